@@ -1,0 +1,74 @@
+"""Neighbour lists reused while valid: built with ``cutoff + skin``, rebuilt after ``skin / 2`` of motion."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from torchsph.neighbours.domain import Domain
+from torchsph.neighbours.pairs import NeighbourPairs, find_pairs
+
+__all__ = ["VerletList", "build_verlet_list"]
+
+
+@dataclass(frozen=True)
+class VerletList:
+    """Pairs within ``cutoff + skin`` of the positions they were built at.
+
+    Between rebuilds, ``at(position)`` re-evaluates ``r_ij`` and ``dist`` on the same index lists.
+    The list still holds every pair closer than ``cutoff`` as long as no particle moved more than
+    ``skin / 2`` since the build (two particles approach by at most ``skin``); ``needs_rebuild``
+    says when that no longer holds. Pairs between ``cutoff`` and ``cutoff + skin`` stay in the list:
+    compactly supported kernels give them zero weight.
+
+    Attributes:
+        pairs: the pairs at build time.
+        reference_position: ``[N, d]`` positions at build time [m].
+        cutoff: the interaction radius [m].
+        skin: the extra search distance [m].
+    """
+
+    pairs: NeighbourPairs
+    reference_position: Tensor
+    cutoff: float
+    skin: float
+
+    @property
+    def domain(self) -> Domain | None:
+        return self.pairs.domain
+
+    def max_displacement(self, position: Tensor) -> float:
+        """Largest distance any particle moved since the build [m] (minimum image on periodic axes)."""
+        if position.shape != self.reference_position.shape:
+            raise ValueError(
+                f"position has shape {tuple(position.shape)}, the list was built for "
+                f"{tuple(self.reference_position.shape)}"
+            )
+        if position.shape[0] == 0:
+            return 0.0
+        moved = position.detach() - self.reference_position
+        if self.domain is not None:
+            moved = self.domain.minimum_image(moved)
+        return float((moved * moved).sum(dim=1).max().sqrt())
+
+    def needs_rebuild(self, position: Tensor) -> bool:
+        """True once some particle moved more than ``skin / 2`` since the build."""
+        return self.max_displacement(position) > 0.5 * self.skin
+
+    def at(self, position: Tensor) -> NeighbourPairs:
+        """The build's index lists with geometry at ``position`` ``[N, d]``."""
+        return self.pairs.at(position)
+
+
+def build_verlet_list(position: Tensor, *, cutoff: float, skin: float, domain: Domain | None = None) -> VerletList:
+    """Search pairs within ``cutoff + skin`` and remember the positions [m].
+
+    Raises:
+        ValueError: ``skin < 0``, or any input ``find_pairs`` rejects.
+    """
+    if not skin >= 0:
+        raise ValueError(f"skin must be >= 0, got {skin!r}")
+    pairs = find_pairs(position, cutoff=cutoff + skin, domain=domain)
+    return VerletList(pairs, position.detach().clone(), float(cutoff), float(skin))
