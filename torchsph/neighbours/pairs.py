@@ -38,7 +38,9 @@ _WINDOW_SLACK = 1e-6
 
 def pair_distance(r_ij: Tensor) -> Tensor:
     """``|r_ij|`` ``[E]`` with a finite (zero) gradient at ``r_ij = 0``."""
-    sq = (r_ij * r_ij).sum(dim=-1)
+    sq = r_ij[:, 0] * r_ij[:, 0]
+    for k in range(1, r_ij.shape[1]):
+        sq = sq + r_ij[:, k] * r_ij[:, k]
     positive = sq > 0
     return torch.where(positive, torch.sqrt(torch.where(positive, sq, torch.ones_like(sq))), torch.zeros_like(sq))
 

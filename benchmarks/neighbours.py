@@ -1,0 +1,465 @@
+#!/usr/bin/env python
+"""Neighbour-search benchmark: ``torchsph.neighbours.find_pairs`` against scipy's cKDTree and vesin.
+
+Workload: a jittered lattice (spacing ``dx = 1``, every coordinate jittered by a uniform
+``[-0.1, 0.1] dx``, fixed ``torch.Generator`` seed), particles generated in lattice row-major order,
+free space (no domain, no periodicity), float64, cutoff ``2.6 dx``.
+
+Measured for each (dimension, N):
+
+* ``find_pairs`` build, on positions in lattice order and on positions permuted into torchsph's own
+  search order (``torchsph.neighbours.pairs._row_index(x, cutoff, None, 2).order``): when the input
+  already is in the search order, ``find_pairs`` skips its final sort back to the caller's indices.
+  The solver keeps particles in that order (it re-sorts them at every neighbour-list rebuild), so
+  the "search order" row is the cost the solver pays; the "lattice order" row is a cold call.
+* ``pairs.at(x)``: re-evaluating ``r_ij`` and ``dist`` on existing lists (a Verlet step).
+* scipy ``cKDTree(x).query_pairs(cutoff, output_type="ndarray")``: tree build + query, half list
+  (each pair once; single-threaded).
+* vesin ``NeighborList(cutoff, full_list=True).compute(points, box, periodic=False, quantities="ij")``:
+  full list (both directions, like torchsph); vesin needs ``[N, 3]`` points, so 2D points get a zero
+  third coordinate (prepared outside the timed region).
+
+Times are the median over repeats after one warm-up call, methods alternating ``A B C ... A B C``
+inside each repeat so that drifts in machine load hit all methods alike. Reported per particle [µs].
+
+Peak memory: every (method, N) is run once more in a fresh subprocess. The subprocess imports,
+builds the points, warms up on a small lattice, then records its current RSS (``VmRSS``) as the
+baseline, resets the kernel's RSS high-water mark (``/proc/self/clear_refs``) and runs one build.
+The reported number is ``VmHWM - baseline``: the extra resident memory at the peak of one build,
+output included. (``ru_maxrss`` is not used: after ``vfork`` + ``exec`` Linux seeds it with the
+parent's high-water mark, which here holds the largest lattice.) If the reset is not permitted the
+column is marked ``~`` (an upper bound that includes the set-up transients).
+
+Before timing, all methods must agree on the pair set (as full directed lists) for ``N <= 1e5``;
+otherwise the script aborts with a non-zero exit status.
+
+Usage::
+
+    python benchmarks/neighbours.py                # full run, a few minutes
+    python benchmarks/neighbours.py --quick        # smoke run, well under 30 s
+    python benchmarks/neighbours.py --threads 4 --out benchmarks/results
+
+Writes ``<out>/neighbours.{json,md}`` (``neighbours_quick.{json,md}`` with ``--quick``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import gc
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+DX = 1.0
+CUTOFF = 2.6 * DX
+JITTER = 0.1 * DX
+SEED = 20240611
+ROWS_PER_CUTOFF = 2  # find_pairs' default
+
+FULL_SIZES = {2: [1_000, 10_000, 100_000, 1_000_000], 3: [1_000, 10_000, 100_000, 300_000]}
+QUICK_SIZES = {2: [1_000, 10_000], 3: [1_000]}
+CHECK_MAX_N = 100_000  # cross-check pair sets up to this size
+LOAD_WARN = 0.5
+
+METHODS = ["torchsph", "torchsph_sorted", "scipy", "vesin"]
+LABELS = {
+    "torchsph": "torchsph find_pairs (lattice order)",
+    "torchsph_sorted": "torchsph find_pairs (search order)",
+    "scipy": "scipy cKDTree query_pairs (half list, 1 thread)",
+    "vesin": "vesin NeighborList (full list)",
+}
+
+
+def repeats_for(n: int, quick: bool) -> int:
+    if quick:
+        return 3
+    if n <= 10_000:
+        return 9
+    if n <= 100_000:
+        return 5
+    return 3  # the largest lattices: each build takes seconds
+
+
+# ----------------------------------------------------------------------------------------------
+# workload
+
+
+def lattice(dim: int, n_target: int):
+    """Jittered lattice of ``round(n_target ** (1/dim)) ** dim`` points, row-major, float64 ``[N, dim]``."""
+    import torch
+
+    side = max(2, round(n_target ** (1.0 / dim)))
+    axes = [torch.arange(side, dtype=torch.float64) * DX] * dim
+    grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, dim)
+    gen = torch.Generator().manual_seed(SEED + 1000 * dim + side)
+    jitter = (2.0 * torch.rand(grid.shape, generator=gen, dtype=torch.float64) - 1.0) * JITTER
+    return (grid + jitter).contiguous()
+
+
+def search_order(x):
+    from torchsph.neighbours.pairs import _row_index
+
+    return _row_index(x, CUTOFF, None, ROWS_PER_CUTOFF).order
+
+
+class Workload:
+    """The points of one (dim, N) in every layout the methods need (prepared outside timing)."""
+
+    def __init__(self, dim: int, n_target: int, threads: int, need: set[str] | None = None):
+        import numpy as np
+
+        need = set(METHODS) if need is None else need
+        self.dim = dim
+        self.x = lattice(dim, n_target)
+        self.n = int(self.x.shape[0])
+        self.order = self.xs = None
+        if "torchsph_sorted" in need:
+            self.order = search_order(self.x)
+            self.xs = self.x.index_select(0, self.order).contiguous()
+        self.x_np = self.x.numpy()
+        self.x3_np = None
+        if "vesin" in need:
+            x3 = np.zeros((self.n, 3), dtype=np.float64)
+            x3[:, :dim] = self.x_np
+            self.x3_np = x3
+            self.box = np.zeros((3, 3), dtype=np.float64)
+            import vesin
+
+            self.vesin = vesin.NeighborList(cutoff=CUTOFF, full_list=True, n_threads=threads)
+
+    # the builds -------------------------------------------------------------------------------
+    def run(self, method: str):
+        if method == "torchsph":
+            from torchsph.neighbours import find_pairs
+
+            return find_pairs(self.x, cutoff=CUTOFF)
+        if method == "torchsph_sorted":
+            from torchsph.neighbours import find_pairs
+
+            return find_pairs(self.xs, cutoff=CUTOFF)
+        if method == "scipy":
+            from scipy.spatial import cKDTree
+
+            return cKDTree(self.x_np).query_pairs(CUTOFF, output_type="ndarray")
+        if method == "vesin":
+            return self.vesin.compute(self.x3_np, self.box, periodic=False, quantities="ij")
+        raise ValueError(method)
+
+
+# ----------------------------------------------------------------------------------------------
+# correctness
+
+
+def full_keys(method: str, result, work: Workload):
+    """Sorted int64 ``i * N + j`` of every directed pair, in the lattice's particle numbering."""
+    import numpy as np
+
+    n = work.n
+    if method == "torchsph":
+        keys = (result.receiver * n + result.sender).numpy()
+    elif method == "torchsph_sorted":
+        order = work.order
+        keys = (order.index_select(0, result.receiver) * n + order.index_select(0, result.sender)).numpy()
+    elif method == "scipy":
+        i, j = result[:, 0].astype(np.int64), result[:, 1].astype(np.int64)
+        keys = np.concatenate([i * n + j, j * n + i])
+    elif method == "vesin":
+        i, j = (a.astype(np.int64) for a in result)
+        keys = i * n + j
+    else:
+        raise ValueError(method)
+    return np.sort(keys, kind="stable")
+
+
+def check_agreement(work: Workload) -> int:
+    import numpy as np
+
+    reference = None
+    for method in METHODS:
+        keys = full_keys(method, work.run(method), work)
+        if method in ("torchsph", "vesin") and keys.size and bool((keys[1:] == keys[:-1]).any()):
+            abort(f"{method}: duplicate pairs for d={work.dim}, N={work.n}")
+        if reference is None:
+            reference = keys
+            continue
+        if keys.shape != reference.shape or not np.array_equal(keys, reference):
+            a, b = set(reference.tolist()), set(keys.tolist())
+            missing, extra = sorted(a - b)[:5], sorted(b - a)[:5]
+            abort(
+                f"pair sets disagree for d={work.dim}, N={work.n}: {METHODS[0]} has {reference.size} pairs, "
+                f"{method} has {keys.size}; e.g. missing from {method}: "
+                f"{[divmod(k, work.n) for k in missing]}, extra: {[divmod(k, work.n) for k in extra]}"
+            )
+    return int(reference.size)
+
+
+def abort(message: str) -> None:
+    print(f"\n*** ABORT: {message}", file=sys.stderr, flush=True)
+    sys.exit(2)
+
+
+# ----------------------------------------------------------------------------------------------
+# timing
+
+
+def load_average() -> float:
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return float("nan")
+
+
+def warn_if_loaded(where: str) -> float:
+    load = load_average()
+    if load > LOAD_WARN:
+        print(f"WARNING: 1-min load average {load:.2f} > {LOAD_WARN} ({where}); timings may be noisy",
+              flush=True)
+    return load
+
+
+def time_methods(work: Workload, repeats: int) -> dict[str, list[float]]:
+    """Seconds per call of each build and re-evaluation, alternating methods within each repeat."""
+    tasks = {m: (lambda m=m: work.run(m)) for m in METHODS}
+    # Lists to re-evaluate: built once here, outside the timed region.
+    pairs = work.run("torchsph")
+    pairs_sorted = work.run("torchsph_sorted")
+    tasks["at"] = lambda: pairs.at(work.x)
+    tasks["at_sorted"] = lambda: pairs_sorted.at(work.xs)
+
+    samples = {name: [] for name in tasks}
+    for task in tasks.values():  # warm-up
+        task()
+    result = None
+    for _ in range(repeats):
+        for name, task in tasks.items():
+            result = None  # free the previous output before the clock starts
+            gc.collect()
+            t0 = time.perf_counter()
+            result = task()
+            samples[name].append(time.perf_counter() - t0)
+    del result
+    return samples
+
+
+# ----------------------------------------------------------------------------------------------
+# peak memory, one fresh subprocess per (method, N)
+
+
+def _status_kib(field: str) -> int | None:
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return None
+
+
+def _reset_peak() -> bool:
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def memory_worker(method: str, dim: int, n_target: int, threads: int) -> None:
+    import resource
+
+    import torch
+
+    torch.set_num_threads(threads)
+    Workload(dim, 500, threads, {method}).run(method)  # lazy initialisation off the books
+    work = Workload(dim, n_target, threads, {method})
+    gc.collect()
+    baseline = _status_kib("VmRSS")
+    exact = _reset_peak() and baseline is not None
+    result = work.run(method)
+    peak = _status_kib("VmHWM")
+    if peak is None:
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    if baseline is None:
+        baseline = 0
+    del result
+    print(json.dumps({"method": method, "dim": dim, "n": work.n, "baseline_mib": baseline / 1024,
+                      "peak_mib": peak / 1024, "extra_mib": (peak - baseline) / 1024, "exact": exact}))
+
+
+def measure_memory(method: str, dim: int, n_target: int, threads: int) -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", method, "--dim", str(dim),
+           "--n", str(n_target), "--threads", str(threads)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=str(ROOT))
+    if proc.returncode != 0:
+        abort(f"memory worker {method} d={dim} N={n_target} failed:\n{proc.stderr}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+# ----------------------------------------------------------------------------------------------
+# report
+
+
+def machine_info(threads: int) -> dict:
+    import numpy as np
+    import scipy
+    import torch
+    import vesin
+
+    cpu = platform.processor() or "unknown"
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {
+        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "cpu": cpu,
+        "cpu_count": os.cpu_count(),
+        "threads": threads,
+        "torch_threads": torch.get_num_threads(),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "vesin": getattr(vesin, "__version__", "unknown"),
+    }
+
+
+def us_per_particle(seconds: list[float], n: int) -> float:
+    return statistics.median(seconds) / n * 1e6
+
+
+def markdown(results: list[dict], info: dict, quick: bool) -> str:
+    lines = [
+        f"# Neighbour search benchmark{' (quick)' if quick else ''}",
+        "",
+        f"{info['date']} · {info['cpu']} · {info['threads']} thread(s) · torch {info['torch']} · "
+        f"scipy {info['scipy']} · vesin {info['vesin']} · Python {info['python']}",
+        "",
+        f"Jittered lattice (dx = {DX:g}, jitter ±{JITTER / DX:g} dx), cutoff = {CUTOFF / DX:g} dx, float64, "
+        "free space. Times: median µs per particle after a warm-up; `at` = `pairs.at(x)` re-evaluation. "
+        "Peak = extra resident memory of one build in a fresh process (output included).",
+        "",
+        "| d | N | pairs/particle | method | build µs/particle | at µs/particle | peak MiB | repeats |",
+        "|---|---:|---:|---|---:|---:|---:|---:|",
+    ]
+    for r in results:
+        for method in METHODS:
+            m = r["methods"][method]
+            at = f"{m['at_us_per_particle']:.3f}" if "at_us_per_particle" in m else "–"
+            mem = m.get("peak_extra_mib")  # None: not measured
+            mem_s = "–" if mem is None else (f"{mem:.0f}" if m.get("peak_exact", True) else f"~{mem:.0f}")
+            lines.append(
+                f"| {r['dim']} | {r['n']} | {r['pairs_per_particle']:.2f} | {LABELS[method]} | "
+                f"{m['build_us_per_particle']:.3f} | {at} | {mem_s} | {r['repeats']} |"
+            )
+    lines.append("")
+    loads = ", ".join(f"{r['dim']}D N={r['n']}: {r['load_before']:.2f}" for r in results)
+    lines.append(f"1-min load average before each size: {loads}.")
+    lines.append("")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="small smoke run (seconds)")
+    parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results"), help="output folder")
+    parser.add_argument("--threads", type=int, default=2, help="threads for torch and vesin (default 2)")
+    parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
+    parser.add_argument("--worker", choices=METHODS, help=argparse.SUPPRESS)
+    parser.add_argument("--dim", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--n", type=int, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+
+    os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
+    if args.worker:
+        memory_worker(args.worker, args.dim, args.n, args.threads)
+        return 0
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    info = machine_info(args.threads)
+    print(f"{info['cpu']}, {info['cpu_count']} CPUs, {args.threads} thread(s), torch {info['torch']}", flush=True)
+    info["load_at_start"] = warn_if_loaded("start")
+
+    sizes = QUICK_SIZES if args.quick else FULL_SIZES
+    results = []
+    t_start = time.perf_counter()
+    for dim in (2, 3):
+        for n_target in sizes[dim]:
+            work = Workload(dim, n_target, args.threads)
+            n = work.n
+            if n <= CHECK_MAX_N:
+                num_pairs = check_agreement(work)
+                checked = True
+            else:
+                num_pairs = work.run("torchsph_sorted").num_pairs
+                checked = False
+            repeats = repeats_for(n, args.quick)
+            load = warn_if_loaded(f"{dim}D N={n}")
+            samples = time_methods(work, repeats)
+            entry = {"dim": dim, "n_target": n_target, "n": n, "num_pairs": num_pairs,
+                     "pairs_per_particle": num_pairs / n, "checked": checked, "repeats": repeats,
+                     "load_before": load, "methods": {}}
+            for method in METHODS:
+                entry["methods"][method] = {"label": LABELS[method],
+                                            "build_s": samples[method],
+                                            "build_us_per_particle": us_per_particle(samples[method], n)}
+            for method, at_name in (("torchsph", "at"), ("torchsph_sorted", "at_sorted")):
+                entry["methods"][method]["at_s"] = samples[at_name]
+                entry["methods"][method]["at_us_per_particle"] = us_per_particle(samples[at_name], n)
+            del work, samples
+            gc.collect()
+            # --quick measures memory at the largest size of each dimension only (subprocesses are slow).
+            if not args.no_memory and (not args.quick or n_target == sizes[dim][-1]):
+                for method in METHODS:
+                    mem = measure_memory(method, dim, n_target, args.threads)
+                    entry["methods"][method]["peak_extra_mib"] = mem["extra_mib"]
+                    entry["methods"][method]["peak_exact"] = mem["exact"]
+            results.append(entry)
+            ms = entry["methods"]
+            print(f"{dim}D N={n:>8d}  pairs/particle {entry['pairs_per_particle']:6.2f}  "
+                  + "  ".join(f"{m} {ms[m]['build_us_per_particle']:.3f}" for m in METHODS)
+                  + f"  at {ms['torchsph']['at_us_per_particle']:.3f}/{ms['torchsph_sorted']['at_us_per_particle']:.3f}"
+                  + f"  µs/particle  ({time.perf_counter() - t_start:.0f} s)", flush=True)
+
+    info["load_at_end"] = load_average()
+    info["wall_s"] = time.perf_counter() - t_start
+    table = markdown(results, info, args.quick)
+    print()
+    print(table)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = "neighbours_quick" if args.quick else "neighbours"
+    payload = {"machine": info, "workload": {"dx": DX, "cutoff": CUTOFF, "jitter": JITTER, "seed": SEED,
+                                             "dtype": "float64", "domain": None,
+                                             "rows_per_cutoff": ROWS_PER_CUTOFF},
+               "results": results}
+    (out / f"{stem}.json").write_text(json.dumps(payload, indent=2) + "\n")
+    (out / f"{stem}.md").write_text(table)
+    print(f"wrote {out / (stem + '.json')} and {out / (stem + '.md')}  ({info['wall_s']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

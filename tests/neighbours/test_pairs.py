@@ -1,0 +1,636 @@
+"""Tests for torchsph.neighbours.pairs: ``find_pairs`` against the O(N^2) reference, and its contract.
+
+Every comparison checks the pair *set* (and the count, so duplicates show up) and then ``r_ij`` and
+``dist`` against ``brute_force_pairs`` after sorting both lists by ``(receiver, sender)``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from torchsph.neighbours import Domain, NeighbourPairs, brute_force_pairs, cell_order, find_pairs, pair_distance
+from torchsph.neighbours.pairs import _pairs_in_rank_order, _row_index, _segments
+
+F32, F64 = torch.float32, torch.float64
+DTYPES = pytest.mark.parametrize("dtype", [F32, F64], ids=["f32", "f64"])
+ROWS = pytest.mark.parametrize("rows_per_cutoff", [1, 2])
+
+
+# ----------------------------------------------------------------------------------------------
+# helpers
+
+
+def _gen(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def _pair_set(p: NeighbourPairs) -> set[tuple[int, int]]:
+    return set(zip(p.receiver.tolist(), p.sender.tolist()))
+
+
+def _sorted(p: NeighbourPairs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    n = max(p.num_particles, 1)
+    perm = torch.argsort(p.receiver * n + p.sender, stable=True)
+    return p.receiver[perm], p.sender[perm], p.r_ij[perm], p.dist[perm]
+
+
+def check_invariants(p: NeighbourPairs, position: torch.Tensor, cutoff: float, domain: Domain | None) -> None:
+    """The layout contract of ``NeighbourPairs`` that holds for every input."""
+    n, d = position.shape
+    e = p.num_pairs
+    assert p.num_particles == n
+    assert p.cutoff == float(cutoff)
+    assert p.domain is domain
+    assert p.receiver.dtype == torch.int64 and p.sender.dtype == torch.int64
+    assert p.receiver.shape == (e,) and p.sender.shape == (e,)
+    assert p.r_ij.shape == (e, d) and p.dist.shape == (e,)
+    assert p.r_ij.dtype == position.dtype and p.dist.dtype == position.dtype
+    assert p.r_ij.device == position.device and p.receiver.device == position.device
+    if e == 0:
+        return
+    assert int(p.receiver.min()) >= 0 and int(p.receiver.max()) < n
+    assert int(p.sender.min()) >= 0 and int(p.sender.max()) < n
+    assert not bool((p.receiver == p.sender).any()), "self pairs"
+    key = p.receiver * n + p.sender
+    assert bool((key[1:] > key[:-1]).all()), "not strictly sorted by (receiver, sender)"
+    # Symmetry: (j, i) is present for every (i, j), with r_ji == -r_ij exactly.
+    rev = p.sender * n + p.receiver
+    slot = torch.searchsorted(key, rev).clamp_(max=e - 1)
+    assert bool((key[slot] == rev).all()), "missing mirrored pair"
+    assert torch.equal(p.r_ij[slot], -p.r_ij)
+    assert torch.equal(p.dist[slot], p.dist)
+    assert bool((p.dist >= 0).all())
+
+
+def assert_matches_brute_force(position: torch.Tensor, cutoff: float, domain: Domain | None = None,
+                               rows_per_cutoff: int = 2) -> NeighbourPairs:
+    got = find_pairs(position, cutoff=cutoff, domain=domain, rows_per_cutoff=rows_per_cutoff)
+    ref = brute_force_pairs(position, cutoff=cutoff, domain=domain)
+    check_invariants(got, position, cutoff, domain)
+    assert_same_pairs(got, ref)
+    return got
+
+
+def assert_same_pairs(got: NeighbourPairs, ref: NeighbourPairs) -> None:
+    got_set, ref_set = _pair_set(got), _pair_set(ref)
+    missing, extra = ref_set - got_set, got_set - ref_set
+    assert not missing and not extra, (
+        f"{len(missing)} missing (e.g. {sorted(missing)[:5]}), {len(extra)} extra (e.g. {sorted(extra)[:5]})"
+    )
+    assert got.num_pairs == ref.num_pairs, "duplicate pairs"
+    gi, gj, gr, gd = _sorted(got)
+    ri, rj, rr, rd = _sorted(ref)
+    torch.testing.assert_close(gi, ri, rtol=0, atol=0)
+    torch.testing.assert_close(gj, rj, rtol=0, atol=0)
+    torch.testing.assert_close(gr, rr)
+    torch.testing.assert_close(gd, rd)
+
+
+def _lattice(counts: tuple[int, ...], spacing: float, lower: tuple[float, ...] | None = None,
+             dtype: torch.dtype = F64) -> torch.Tensor:
+    axes = [torch.arange(c, dtype=F64) * spacing for c in counts]
+    grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, len(counts))
+    if lower is not None:
+        grid = grid + torch.tensor(lower, dtype=F64)
+    return grid.to(dtype)
+
+
+def _uniform(n: int, lower, upper, seed: int, dtype=F64) -> torch.Tensor:
+    lo = torch.tensor(lower, dtype=F64)
+    hi = torch.tensor(upper, dtype=F64)
+    u = torch.rand(n, len(lower), generator=_gen(seed), dtype=F64)
+    return (lo + u * (hi - lo)).to(dtype)
+
+
+def _periodic_subsets(d: int) -> list[tuple[bool, ...]]:
+    return list(itertools.product([False, True], repeat=d))
+
+
+# ----------------------------------------------------------------------------------------------
+# random clouds, every dimension and every periodic subset
+
+
+@DTYPES
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_random_cloud_free_space(d, dtype):
+    n = {1: 300, 2: 500, 3: 600}[d]
+    x = _uniform(n, (-1.5,) * d, (2.5,) * d, seed=10 + d, dtype=dtype)
+    for cutoff in (0.13, 0.4):
+        p = assert_matches_brute_force(x, cutoff)
+        assert p.num_pairs > 0
+
+
+@DTYPES
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_random_cloud_all_periodic_subsets(d, dtype):
+    lower = (-0.7, 0.3, 2.0)[:d]
+    size = (3.1, 2.3, 1.9)[:d]
+    upper = tuple(a + s for a, s in zip(lower, size))
+    n = {1: 200, 2: 400, 3: 500}[d]
+    x = _uniform(n, lower, upper, seed=20 + d, dtype=dtype)
+    for periodic in _periodic_subsets(d):
+        domain = Domain(lower, upper, periodic)
+        for cutoff in (0.21, 0.55):
+            assert_matches_brute_force(x, cutoff, domain)
+
+
+@ROWS
+@pytest.mark.parametrize("d", [2, 3])
+def test_rows_per_cutoff(d, rows_per_cutoff):
+    x = _uniform(400, (0.0,) * d, (2.0,) * d, seed=30 + d)
+    assert_matches_brute_force(x, 0.3, None, rows_per_cutoff)
+    assert_matches_brute_force(x, 0.3, Domain((0.0,) * d, (2.0,) * d, True), rows_per_cutoff)
+    assert_matches_brute_force(x, 0.3, Domain((0.0,) * d, (2.0,) * d, (True,) + (False,) * (d - 1)),
+                               rows_per_cutoff)
+
+
+def test_rows_per_cutoff_invalid():
+    with pytest.raises(ValueError, match="rows_per_cutoff"):
+        find_pairs(torch.zeros(3, 2, dtype=F64), cutoff=1.0, rows_per_cutoff=3)
+
+
+# ----------------------------------------------------------------------------------------------
+# lattices: particles on row boundaries, pairs exactly at the cutoff
+
+
+@DTYPES
+@pytest.mark.parametrize("d", [1, 2, 3])
+@pytest.mark.parametrize("spacing_per_cutoff", [0.5, 1.0, 0.5 * (1.0 + 1e-6)],
+                         ids=["half", "one", "row-height"])
+def test_lattice_on_cell_faces(d, dtype, spacing_per_cutoff):
+    """Lattice points at integer multiples of ``cutoff / 2`` and ``cutoff``: they sit on row faces.
+
+    ``0.5 * (1 + 1e-6)`` is the row height ``find_pairs`` uses, so points land exactly on its faces.
+    """
+    cutoff = 1.0
+    spacing = spacing_per_cutoff * cutoff
+    counts = {1: (40,), 2: (12, 11), 3: (7, 6, 6)}[d]
+    x = _lattice(counts, spacing, dtype=dtype)
+    p = assert_matches_brute_force(x, cutoff)
+    # Pairs exactly at dist == cutoff are excluded: with spacing == cutoff, there are none at all.
+    assert bool((p.dist < cutoff).all())
+    if spacing_per_cutoff == 1.0:
+        assert p.num_pairs == 0
+    upper = tuple((c - 1) * spacing for c in counts)
+    for periodic in _periodic_subsets(d):
+        if any(p_ for p_ in periodic):
+            # A periodic box holding the lattice: length = count * spacing.
+            upper_p = tuple(c * spacing if per else u for c, u, per in zip(counts, upper, periodic))
+            domain = Domain((0.0,) * d, upper_p, periodic)
+        else:
+            domain = Domain((0.0,) * d, upper, periodic)
+        assert_matches_brute_force(x, cutoff, domain)
+
+
+@DTYPES
+@pytest.mark.parametrize("d", [2, 3])
+def test_lattice_cutoff_equals_lattice_distance(d, dtype):
+    """Cutoff exactly a (representable) lattice distance: those pairs are excluded, ``<`` not ``<=``."""
+    x = _lattice((8,) * d, 0.5, lower=(-1.0,) * d, dtype=dtype)
+    for cutoff, spacing_multiple in ((1.0, 2), (1.5, 3), (0.5, 1)):
+        p = assert_matches_brute_force(x, cutoff)
+        assert bool((p.dist < cutoff).all())
+        # Number of lattice vectors strictly shorter than the cutoff, counted directly.
+        m = spacing_multiple
+        vecs = [v for v in itertools.product(range(-m, m + 1), repeat=d)
+                if 0 < sum(c * c for c in v) < m * m]
+        expected = sum(math.prod(8 - abs(c) for c in v) for v in vecs)
+        assert p.num_pairs == expected
+
+
+@pytest.mark.xfail(strict=True, reason="find_pairs keeps dist_sq < cutoff**2, brute_force_pairs keeps dist < cutoff "
+                                       "(cutoff rounded to the dtype): they disagree within an ulp of the cutoff")
+@pytest.mark.parametrize(
+    "position, cutoff",
+    [
+        # float64: dist_sq = 5 < cutoff**2 = 5.000000000000001, but dist = sqrt(5) == cutoff.
+        (torch.tensor([[0.0, 0.0], [1.0, 2.0]], dtype=F64), math.sqrt(5.0)),
+        # float32: dist = 1.1542851925 < cutoff, but float32(cutoff) == dist.
+        (torch.tensor([[0.0], [1.1542852463523583]], dtype=F32), 1.1542852463523583),
+    ],
+    ids=["f64-sqrt5", "f32-rounded-cutoff"],
+)
+def test_cutoff_predicate_matches_brute_force(position, cutoff):
+    """Both searches should apply one predicate for pairs within rounding of the cutoff."""
+    p = find_pairs(position, cutoff=cutoff)
+    assert_same_pairs(p, brute_force_pairs(position, cutoff=cutoff))
+    assert bool((p.dist < cutoff).all())
+
+
+# ----------------------------------------------------------------------------------------------
+# uneven distributions
+
+
+@DTYPES
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_clustered_exact_expansion(d, dtype):
+    """Most particles in one tiny blob, a few far away: the padded block would be huge, so the
+    search takes its exact expansion path (checked below)."""
+    g = _gen(40 + d)
+    blob = 0.3 + 1e-3 * torch.rand(200, d, generator=g, dtype=F64)
+    far = 500.0 * torch.rand(600, d, generator=g, dtype=F64) + 5.0
+    x = torch.cat([far[:300], blob, far[300:]]).to(dtype)
+    cutoff = 0.5
+    for domain in (None, Domain((0.0,) * d, (600.0,) * d, False), Domain((0.0,) * d, (600.0,) * d, True)):
+        index = _row_index(x.to(F64), cutoff, domain, 2)
+        starts, ends = _segments(index, cutoff)
+        counts = ends - starts
+        n, s = counts.shape
+        total = int(counts.sum())
+        assert n * s * int(counts.max()) > 3 * total + 4096, "test no longer hits the exact expansion path"
+        p = assert_matches_brute_force(x, cutoff, domain)
+        assert p.num_pairs >= 200 * 199
+
+
+@DTYPES
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_coincident_particles(d, dtype):
+    """Several particles at one point are mutual neighbours with ``dist == 0``."""
+    g = _gen(50 + d)
+    base = torch.rand(40, d, generator=g, dtype=F64) * 3.0
+    point = torch.full((1, d), 1.25, dtype=F64)
+    x = torch.cat([base[:20], point.expand(5, d), base[20:], point.expand(2, d)]).to(dtype)
+    for domain in (None, Domain((0.0,) * d, (3.0,) * d, True)):
+        p = assert_matches_brute_force(x, 0.4, domain)
+        same = p.dist == 0
+        idx = set(range(20, 25)) | {45, 46}
+        zero_pairs = {(i, j) for i, j in zip(p.receiver[same].tolist(), p.sender[same].tolist())}
+        assert {(i, j) for i in idx for j in idx if i != j} <= zero_pairs
+
+
+def test_all_particles_coincident():
+    x = torch.full((50, 3), -2.0, dtype=F64)
+    p = assert_matches_brute_force(x, 0.1)
+    assert p.num_pairs == 50 * 49
+    assert bool((p.dist == 0).all())
+
+
+def _chunked_reference(x: torch.Tensor, cutoff: float, domain: Domain | None) -> set[tuple[int, int]]:
+    """All pairs ``< cutoff`` with O(chunk * N) memory (for the sparse test)."""
+    out = set()
+    n = x.shape[0]
+    for start in range(0, n, 256):
+        xi = x[start:start + 256]
+        r = xi[:, None, :] - x[None, :, :]
+        if domain is not None:
+            r = domain.minimum_image(r.reshape(-1, x.shape[1])).reshape(r.shape)
+        dist = pair_distance(r)
+        i, j = (dist < cutoff).nonzero(as_tuple=True)
+        i = i + start
+        keep = i != j
+        out |= set(zip(i[keep].tolist(), j[keep].tolist()))
+    return out
+
+
+@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("periodic", [None, False, True], ids=["free", "walls", "periodic"])
+def test_sparse_cloud_over_a_million_cutoffs(d, periodic):
+    """~2000 particles spread over 10^6 cutoffs per axis, a handful of close pairs planted.
+
+    Memory must not scale with the volume of the domain (10^12 / 10^18 cells): this runs in well
+    under a second.
+    """
+    g = _gen(60 + d)
+    n, cutoff, extent = 2000, 1.0, 1.0e6
+    x = torch.rand(n, d, generator=g, dtype=F64) * extent
+    planted = []
+    for k in range(0, 60, 6):  # pairs (k, k+1) and a triple (k+2, k+3, k+4)
+        for m in (1, 3, 4):
+            src = k if m == 1 else k + 2
+            direction = torch.randn(d, generator=g, dtype=F64)
+            offset = direction / direction.norm() * (0.2 + 0.6 * float(torch.rand((), generator=g)))
+            x[k + m] = x[src] + offset * (0.5 if m == 4 else 1.0)
+            planted.append((src, k + m))
+    x = x.clamp(0.0, extent)
+    domain = None if periodic is None else Domain((0.0,) * d, (extent,) * d, periodic)
+    t0 = time.perf_counter()
+    p = find_pairs(x, cutoff=cutoff, domain=domain)
+    elapsed = time.perf_counter() - t0
+    check_invariants(p, x, cutoff, domain)
+    expected = _chunked_reference(x, cutoff, domain)
+    assert _pair_set(p) == expected and p.num_pairs == len(expected)
+    for i, j in planted:
+        assert (i, j) in expected and (j, i) in expected
+    assert elapsed < 10.0, f"sparse search took {elapsed:.2f} s"
+
+
+# ----------------------------------------------------------------------------------------------
+# periodic corner cases
+
+
+@DTYPES
+@ROWS
+@pytest.mark.parametrize("d", [1, 2, 3])
+@pytest.mark.parametrize("width", [2.0, 2.5, 3.0])
+def test_narrow_periodic_box(d, dtype, width, rows_per_cutoff):
+    """Periodic boxes only 2, 2.5 and 3 cutoffs wide: every pair once, with its minimum image."""
+    cutoff = 0.8
+    length = width * cutoff
+    n = {1: 40, 2: 120, 3: 200}[d]
+    x = _uniform(n, (0.0,) * d, (length,) * d, seed=70 + d + int(4 * width), dtype=dtype)
+    for periodic in _periodic_subsets(d):
+        if not any(periodic):
+            continue
+        domain = Domain((0.0,) * d, (length,) * d, periodic)
+        assert_matches_brute_force(x, cutoff, domain, rows_per_cutoff)
+
+
+@pytest.mark.parametrize("d", [1, 2, 3])
+@pytest.mark.parametrize("width", [2.0, 2.5, 3.0])
+def test_narrow_periodic_box_dense(d, width):
+    """Dense narrow periodic box: many pairs per particle, each exactly once."""
+    cutoff = 1.0
+    x = _uniform({1: 30, 2: 150, 3: 300}[d], (0.0,) * d, (width,) * d, seed=80 + d)
+    assert_matches_brute_force(x, cutoff, Domain((0.0,) * d, (width,) * d, True))
+
+
+@DTYPES
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_particles_on_periodic_boundary(d, dtype):
+    """Particles at ``x == lower`` and ``x == upper``: the same point under periodicity (dist 0)."""
+    lower = (-1.0, 0.5, 2.0)[:d]
+    size = (2.0, 3.0, 2.5)[:d]
+    upper = tuple(a + s for a, s in zip(lower, size))
+    g = _gen(90 + d)
+    corners = torch.tensor(list(itertools.product(*[(a, b) for a, b in zip(lower, upper)])), dtype=F64)
+    faces = []
+    for axis in range(d):
+        for value in (lower[axis], upper[axis]):
+            pts = torch.tensor(lower, dtype=F64) + torch.rand(6, d, generator=g, dtype=F64) * torch.tensor(size)
+            pts[:, axis] = value
+            faces.append(pts)
+    interior = _uniform(60, lower, upper, seed=95 + d)
+    x = torch.cat([corners, *faces, interior]).to(dtype)
+    for periodic in _periodic_subsets(d):
+        domain = Domain(lower, upper, periodic)
+        p = assert_matches_brute_force(x, 0.45, domain)
+        if all(periodic):
+            # All corners are one point.
+            nc = corners.shape[0]
+            zero = {(i, j) for i, j, dd in zip(p.receiver.tolist(), p.sender.tolist(), p.dist.tolist())
+                    if dd == 0 and i < nc and j < nc}
+            assert len(zero) == nc * (nc - 1)
+
+
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_unwrapped_positions_on_periodic_axes(d):
+    """On periodic axes positions outside the box are allowed: they are wrapped for the search."""
+    lower, upper = (0.0,) * d, (2.0,) * d
+    x = _uniform(150, (-4.0,) * d, (6.0,) * d, seed=100 + d)
+    domain = Domain(lower, upper, True)
+    p = assert_matches_brute_force(x, 0.3, domain)
+    q = find_pairs(domain.wrap(x), cutoff=0.3, domain=domain)
+    assert _pair_set(p) == _pair_set(q)
+
+
+# ----------------------------------------------------------------------------------------------
+# property test
+
+
+@st.composite
+def _clouds(draw):
+    d = draw(st.integers(1, 3))
+    n = draw(st.integers(0, 60))
+    periodic = tuple(draw(st.lists(st.booleans(), min_size=d, max_size=d)))
+    use_domain = any(periodic) or draw(st.booleans())
+    lower = tuple(draw(st.floats(-5.0, 5.0, allow_nan=False)) for _ in range(d))
+    size = tuple(draw(st.floats(0.5, 10.0, allow_nan=False)) for _ in range(d))
+    upper = tuple(a + s for a, s in zip(lower, size))
+    size = tuple(b - a for a, b in zip(lower, upper))  # as Domain will see it
+    if any(periodic):
+        shortest = min(s for s, p in zip(size, periodic) if p)
+        cutoff = draw(st.floats(0.05, 1.0)) * shortest / 2.0
+    else:
+        cutoff = draw(st.floats(0.05, 5.0))
+    snap = draw(st.sampled_from([None, 2, 4, 7]))  # snap to a grid: ties, coincident points
+    u = draw(st.lists(st.floats(0.0, 1.0), min_size=n * d, max_size=n * d))
+    u = torch.tensor(u, dtype=F64).reshape(n, d)
+    if snap is not None:
+        u = torch.round(u * snap) / snap
+    x = torch.tensor(lower, dtype=F64) + u * torch.tensor(size, dtype=F64)
+    x = torch.minimum(torch.maximum(x, torch.tensor(lower, dtype=F64)), torch.tensor(upper, dtype=F64))
+    domain = Domain(lower, upper, periodic) if use_domain else None
+    rows = draw(st.sampled_from([1, 2]))
+    return x, cutoff, domain, rows
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(_clouds())
+def test_property_matches_brute_force(case):
+    x, cutoff, domain, rows = case
+    assert_matches_brute_force(x, cutoff, domain, rows)
+
+
+# ----------------------------------------------------------------------------------------------
+# empty and tiny inputs
+
+
+@pytest.mark.parametrize("d", [1, 2, 3])
+@pytest.mark.parametrize("n", [0, 1])
+@pytest.mark.parametrize("with_domain", [False, True])
+def test_empty_and_single(d, n, with_domain):
+    x = torch.full((n, d), 0.5, dtype=F64)
+    domain = Domain.unit_box(d, True) if with_domain else None
+    p = find_pairs(x, cutoff=0.3, domain=domain)
+    check_invariants(p, x, 0.3, domain)
+    assert p.num_pairs == 0
+    assert p.r_ij.shape == (0, d)
+    assert p.neighbour_counts().shape == (n,)
+    assert p.to_edge_index().shape == (2, 0)
+
+
+def test_two_far_particles():
+    x = torch.tensor([[0.0, 0.0], [5.0, 5.0]], dtype=F32)
+    p = find_pairs(x, cutoff=1.0)
+    check_invariants(p, x, 1.0, None)
+    assert p.num_pairs == 0
+
+
+# ----------------------------------------------------------------------------------------------
+# bad input
+
+
+@pytest.mark.parametrize(
+    "position, match",
+    [
+        (torch.tensor([[0.0, 0.0], [float("nan"), 0.1]], dtype=F64), "non-finite"),
+        (torch.tensor([[0.0, float("inf")], [0.0, 0.1]], dtype=F64), "non-finite"),
+        (torch.tensor([[0.0, -float("inf")]], dtype=F32), "non-finite"),
+        (torch.zeros(5, dtype=F64), r"shape \[N, d\]"),
+        (torch.zeros(5, 4, dtype=F64), r"shape \[N, d\]"),
+        (torch.zeros(2, 3, 1, dtype=F64), r"shape \[N, d\]"),
+        (torch.zeros(5, 2, dtype=torch.int64), "dtype"),
+        (torch.zeros(5, 2, dtype=torch.float16), "dtype"),
+        ([[0.0, 0.0]], "torch.Tensor"),
+    ],
+    ids=["nan", "inf", "-inf", "1d", "d4", "3d-tensor", "int64", "float16", "list"],
+)
+def test_bad_positions(position, match):
+    with pytest.raises(ValueError, match=match):
+        find_pairs(position, cutoff=0.5)
+
+
+@pytest.mark.parametrize("cutoff", [0.0, -1.0, float("nan"), float("inf")])
+def test_bad_cutoff(cutoff):
+    with pytest.raises(ValueError, match="cutoff"):
+        find_pairs(torch.zeros(3, 2, dtype=F64), cutoff=cutoff)
+
+
+def test_particle_outside_closed_domain():
+    domain = Domain((0.0, 0.0), (1.0, 1.0), (True, False))
+    x = torch.tensor([[0.5, 0.5], [0.2, 1.0 + 1e-9]], dtype=F64)
+    with pytest.raises(ValueError, match="outside the non-periodic domain"):
+        find_pairs(x, cutoff=0.1, domain=domain)
+    # Outside on the periodic axis only is fine.
+    find_pairs(torch.tensor([[1.5, 0.5], [-0.2, 1.0]], dtype=F64), cutoff=0.1, domain=domain)
+
+
+@pytest.mark.parametrize("length", [1.0, 1.99])
+def test_periodic_box_narrower_than_two_cutoffs(length):
+    domain = Domain((0.0, 0.0), (length, 5.0), (True, False))
+    x = torch.tensor([[0.5, 0.5]], dtype=F64)
+    with pytest.raises(ValueError, match=r"periodic axis 0 .* less than 2 \* cutoff"):
+        find_pairs(x, cutoff=1.0, domain=domain)
+    # A closed axis may be as narrow as it likes.
+    find_pairs(x, cutoff=1.0, domain=Domain((0.0, 0.0), (length, 5.0), False))
+
+
+def test_periodic_box_exactly_two_cutoffs_allowed():
+    x = _uniform(50, (0.0, 0.0), (2.0, 2.0), seed=3)
+    assert_matches_brute_force(x, 1.0, Domain((0.0, 0.0), (2.0, 2.0), True))
+
+
+def test_domain_dimension_mismatch():
+    with pytest.raises(ValueError, match="domain has d = 3 but position has d = 2"):
+        find_pairs(torch.zeros(4, 2, dtype=F64), cutoff=0.1, domain=Domain.unit_box(3))
+
+
+# ----------------------------------------------------------------------------------------------
+# gradients
+
+
+@pytest.mark.parametrize("periodic", [False, True])
+def test_find_pairs_is_differentiable(periodic):
+    d = 3
+    domain = Domain.unit_box(d, periodic)
+    x = _uniform(80, (0.0,) * d, (1.0,) * d, seed=110).requires_grad_(True)
+    p = find_pairs(x, cutoff=0.3, domain=domain)
+    assert p.r_ij.requires_grad and p.dist.requires_grad
+    loss = (p.dist ** 3).sum() + (p.r_ij[:, 0] * p.r_ij[:, 1]).sum()
+    (grad,) = torch.autograd.grad(loss, x)
+    ref = brute_force_pairs(x, cutoff=0.3, domain=domain)
+    ref_loss = (ref.dist ** 3).sum() + (ref.r_ij[:, 0] * ref.r_ij[:, 1]).sum()
+    (ref_grad,) = torch.autograd.grad(ref_loss, x)
+    torch.testing.assert_close(grad, ref_grad)
+    # Finite differences on a small system (no pair crosses the cutoff under the perturbation).
+    y = _uniform(12, (0.0,) * d, (1.0,) * d, seed=111).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda z: find_pairs(z, cutoff=0.5, domain=domain).dist, (y,))
+    assert torch.autograd.gradcheck(lambda z: find_pairs(z, cutoff=0.5, domain=domain).r_ij, (y,))
+
+
+def test_no_grad_input_gives_no_graph():
+    x = _uniform(30, (0.0, 0.0), (1.0, 1.0), seed=112)
+    p = find_pairs(x, cutoff=0.4)
+    assert not p.r_ij.requires_grad and not p.dist.requires_grad
+
+
+def test_pair_distance_gradient_at_zero():
+    r = torch.zeros(4, 3, dtype=F64, requires_grad=True)
+    with torch.no_grad():
+        r[1] = torch.tensor([3.0, 4.0, 0.0])
+    dist = pair_distance(r)
+    torch.testing.assert_close(dist.detach(), torch.tensor([0.0, 5.0, 0.0, 0.0], dtype=F64))
+    dist.sum().backward()
+    assert bool(torch.isfinite(r.grad).all())
+    torch.testing.assert_close(r.grad[0], torch.zeros(3, dtype=F64))
+    torch.testing.assert_close(r.grad[1], torch.tensor([0.6, 0.8, 0.0], dtype=F64))
+
+
+def test_coincident_particles_finite_gradient():
+    x = torch.tensor([[0.1, 0.1], [0.1, 0.1], [0.3, 0.1]], dtype=F64, requires_grad=True)
+    p = find_pairs(x, cutoff=0.5)
+    p.dist.sum().backward()
+    assert bool(torch.isfinite(x.grad).all())
+
+
+# ----------------------------------------------------------------------------------------------
+# orderings
+
+
+@pytest.mark.parametrize("d", [1, 2, 3])
+@pytest.mark.parametrize("periodic", [False, True])
+def test_cell_order_permutation(d, periodic):
+    x = _uniform(400, (0.0,) * d, (3.0,) * d, seed=120 + d)
+    domain = Domain((0.0,) * d, (3.0,) * d, periodic)
+    cutoff = 0.35
+    perm = cell_order(x, cell_size=cutoff, domain=domain)
+    assert perm.dtype == torch.int64
+    assert torch.equal(torch.sort(perm).values, torch.arange(x.shape[0]))
+    # Also without a domain.
+    perm_free = cell_order(x, cell_size=cutoff)
+    assert torch.equal(torch.sort(perm_free).values, torch.arange(x.shape[0]))
+
+    ref = find_pairs(x, cutoff=cutoff, domain=domain)
+    got = assert_matches_brute_force(x[perm], cutoff, domain)
+    # Map the permuted indices back: particle k of x[perm] is particle perm[k] of x.
+    mapped = NeighbourPairs(perm[got.receiver], perm[got.sender], got.r_ij, got.dist, got.num_particles,
+                            got.cutoff, domain)
+    assert_same_pairs(mapped, ref)
+
+
+def test_cell_order_empty():
+    assert cell_order(torch.zeros(0, 2, dtype=F64), cell_size=0.1).shape == (0,)
+
+
+@pytest.mark.parametrize(
+    "d, periodic, width",
+    [(1, False, 4.0), (2, False, 4.0), (3, False, 4.0), (1, True, 2.5), (2, True, 2.5), (3, True, 2.0),
+     (2, (True, False), 3.0), (3, (False, True, True), 3.0), (3, True, 5.0)],
+)
+def test_input_in_search_order(d, periodic, width):
+    """Positions already in the search's own order skip the final sort; the result must still be
+    sorted by (receiver, sender) and complete."""
+    x = _uniform(300, (0.0,) * d, (width,) * d, seed=130 + d)
+    domain = Domain((0.0,) * d, (width,) * d, periodic)
+    for rows in (1, 2):
+        order = _row_index(x, 1.0, domain, rows).order
+        xs = x[order]
+        assert torch.equal(_row_index(xs, 1.0, domain, rows).order, torch.arange(x.shape[0]))
+        assert_matches_brute_force(xs, 1.0, domain, rows)
+
+
+def test_rank_order_pairs_are_sorted():
+    """The rank-space kernel itself returns (receiver, sender) in ascending order."""
+    x = _uniform(500, (0.0, 0.0), (6.0, 6.0), seed=140)
+    domain = Domain((0.0, 0.0), (6.0, 6.0), (True, False))
+    index = _row_index(x, 0.7, domain, 2)
+    recv, send, _, _ = _pairs_in_rank_order(x, 0.7, index, domain)
+    key = recv * x.shape[0] + send
+    assert bool((key[1:] > key[:-1]).all())
+
+
+# ----------------------------------------------------------------------------------------------
+# re-evaluation
+
+
+def test_at_reevaluates_geometry():
+    domain = Domain.unit_box(2, True)
+    x = _uniform(200, (0.0, 0.0), (1.0, 1.0), seed=150)
+    p = find_pairs(x, cutoff=0.15, domain=domain)
+    q = p.at(x)
+    torch.testing.assert_close(q.r_ij, p.r_ij)
+    torch.testing.assert_close(q.dist, p.dist)
+    y = domain.wrap(x + 0.01 * torch.randn(x.shape, generator=_gen(151), dtype=F64))
+    q = p.at(y)
+    ref = domain.minimum_image(y[p.receiver] - y[p.sender])
+    torch.testing.assert_close(q.r_ij, ref)
+    torch.testing.assert_close(q.dist, ref.norm(dim=1))
+    assert torch.equal(q.receiver, p.receiver) and torch.equal(q.sender, p.sender)
+    assert q.domain is domain and q.cutoff == p.cutoff and q.num_particles == p.num_particles

@@ -1,0 +1,150 @@
+"""Tests for torchsph.neighbours.verlet: lists built with a skin stay complete for ``skin / 2`` of motion."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from torchsph.neighbours import Domain, VerletList, build_verlet_list, find_pairs
+
+F64 = torch.float64
+
+
+def _gen(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def _pair_set(receiver: torch.Tensor, sender: torch.Tensor) -> set[tuple[int, int]]:
+    return set(zip(receiver.tolist(), sender.tolist()))
+
+
+def _move(x: torch.Tensor, max_step: float, seed: int) -> torch.Tensor:
+    """Every particle moved in a random direction by a random distance ``< max_step``."""
+    g = _gen(seed)
+    direction = torch.randn(x.shape, generator=g, dtype=x.dtype)
+    direction /= direction.norm(dim=1, keepdim=True)
+    length = max_step * torch.rand(x.shape[0], 1, generator=g, dtype=x.dtype)
+    length[0] = max_step * (1.0 - 1e-9)  # one particle moves (almost) the full allowed step
+    return x + direction * length
+
+
+@pytest.mark.parametrize("d", [1, 2, 3])
+@pytest.mark.parametrize("periodic", [None, False, True, "mixed"])
+def test_list_stays_complete_below_half_skin(d, periodic):
+    cutoff, skin = 0.2, 0.06
+    lower, upper = (0.0,) * d, (1.0,) * d
+    n = {1: 100, 2: 400, 3: 600}[d]
+    g = _gen(d)
+    # Keep a margin from closed walls so the moved particles stay inside the domain.
+    x = 0.05 + 0.9 * torch.rand(n, d, generator=g, dtype=F64)
+    if periodic is None:
+        domain = None
+    elif periodic == "mixed":
+        domain = Domain(lower, upper, (True,) + (False,) * (d - 1))
+    else:
+        domain = Domain(lower, upper, periodic)
+    vl = build_verlet_list(x, cutoff=cutoff, skin=skin, domain=domain)
+    assert isinstance(vl, VerletList)
+    assert vl.cutoff == cutoff and vl.skin == skin and vl.domain is domain
+    assert vl.pairs.cutoff == pytest.approx(cutoff + skin)
+    assert not vl.needs_rebuild(x) and vl.max_displacement(x) == 0.0
+
+    for seed in range(3):
+        y = _move(x, 0.5 * skin, seed=100 * d + seed)
+        if domain is not None:
+            y = domain.wrap(y)
+        assert vl.max_displacement(y) <= 0.5 * skin
+        assert not vl.needs_rebuild(y)
+        p = vl.at(y)
+        keep = p.dist < cutoff
+        fresh = find_pairs(y, cutoff=cutoff, domain=domain)
+        assert _pair_set(p.receiver[keep], p.sender[keep]) == _pair_set(fresh.receiver, fresh.sender)
+        assert int(keep.sum()) == fresh.num_pairs
+        # Geometry of the kept pairs equals a fresh search (both sorted by (receiver, sender)).
+        torch.testing.assert_close(p.r_ij[keep], fresh.r_ij)
+        torch.testing.assert_close(p.dist[keep], fresh.dist)
+
+
+def test_needs_rebuild_threshold():
+    cutoff, skin = 0.1, 0.04
+    x = torch.rand(50, 2, generator=_gen(7), dtype=F64)
+    vl = build_verlet_list(x, cutoff=cutoff, skin=skin)
+    y = x.clone()
+    y[3, 0] += 0.49 * skin
+    assert not vl.needs_rebuild(y)
+    assert vl.max_displacement(y) == pytest.approx(0.49 * skin)
+    y[17] += torch.tensor([0.3, 0.4], dtype=F64) * skin * 1.02  # |step| = 0.51 skin
+    assert vl.needs_rebuild(y)
+    assert vl.max_displacement(y) == pytest.approx(0.51 * skin)
+
+
+def test_needs_rebuild_across_periodic_boundary():
+    """A particle wrapped from 0.999 to 0.001 in a unit periodic box moved only 0.002."""
+    domain = Domain.unit_box(1, True)
+    x = torch.tensor([[0.999], [0.5], [0.25]], dtype=F64)
+    vl = build_verlet_list(x, cutoff=0.1, skin=0.01, domain=domain)
+    y = x.clone()
+    y[0, 0] = 0.001
+    assert vl.max_displacement(y) == pytest.approx(0.002)
+    assert not vl.needs_rebuild(y)
+    # Without the periodic axis the same change is a jump of 0.998.
+    closed = build_verlet_list(x, cutoff=0.1, skin=0.01, domain=Domain.unit_box(1, False))
+    assert closed.needs_rebuild(y)
+    # And a real move of more than skin / 2 across the boundary is seen as such.
+    y[0, 0] = 0.0051
+    assert vl.needs_rebuild(y)
+
+
+def test_needs_rebuild_across_periodic_boundary_3d():
+    domain = Domain((0.0, -1.0, 2.0), (1.0, 1.0, 3.0), (True, True, False))
+    x = torch.tensor([[0.999, 0.9995, 2.5], [0.5, 0.0, 2.5]], dtype=F64)
+    vl = build_verlet_list(x, cutoff=0.2, skin=0.02, domain=domain)
+    y = x.clone()
+    y[0, 0], y[0, 1] = 0.001, -0.9995  # moved (0.002, 0.001)
+    assert vl.max_displacement(y) == pytest.approx((0.002 ** 2 + 0.001 ** 2) ** 0.5)
+    assert not vl.needs_rebuild(y)
+    # The wrapped neighbour across the corner is in the list and at() gives its minimum image.
+    p = vl.at(y)
+    assert vl.pairs.num_pairs == p.num_pairs
+
+
+def test_at_is_differentiable():
+    x = torch.rand(40, 3, generator=_gen(9), dtype=F64)
+    vl = build_verlet_list(x, cutoff=0.3, skin=0.05)
+    y = x.clone().requires_grad_(True)
+    p = vl.at(y)
+    p.dist.sum().backward()
+    assert y.grad is not None and bool(torch.isfinite(y.grad).all())
+
+
+def test_reference_position_is_a_copy():
+    x = torch.rand(20, 2, generator=_gen(11), dtype=F64)
+    vl = build_verlet_list(x, cutoff=0.3, skin=0.05)
+    x += 1.0
+    assert vl.needs_rebuild(x)
+
+
+def test_zero_skin_equals_find_pairs():
+    x = torch.rand(200, 2, generator=_gen(13), dtype=F64)
+    vl = build_verlet_list(x, cutoff=0.15, skin=0.0)
+    fresh = find_pairs(x, cutoff=0.15)
+    assert torch.equal(vl.pairs.receiver, fresh.receiver) and torch.equal(vl.pairs.sender, fresh.sender)
+
+
+def test_empty():
+    x = torch.zeros(0, 2, dtype=F64)
+    vl = build_verlet_list(x, cutoff=0.1, skin=0.02)
+    assert vl.max_displacement(x) == 0.0 and not vl.needs_rebuild(x)
+    assert vl.at(x).num_pairs == 0
+
+
+@pytest.mark.parametrize("skin", [-0.01, float("nan")])
+def test_bad_skin(skin):
+    with pytest.raises(ValueError, match="skin"):
+        build_verlet_list(torch.zeros(3, 2, dtype=F64), cutoff=0.1, skin=skin)
+
+
+def test_shape_mismatch():
+    vl = build_verlet_list(torch.rand(10, 2, generator=_gen(15), dtype=F64), cutoff=0.1, skin=0.02)
+    with pytest.raises(ValueError, match="shape"):
+        vl.needs_rebuild(torch.zeros(9, 2, dtype=F64))

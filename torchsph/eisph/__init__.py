@@ -1,0 +1,8 @@
+"""The EISPH scheme (Nomeritae et al. 2016)."""
+
+from torchsph.eisph.config import EISPHConfig, ViscosityForm, WallSlip
+from torchsph.eisph.forces import BodyForce, ConstantAcceleration
+from torchsph.eisph.step import Acceleration, EISPHFields, EISPHStep, StepResult
+
+__all__ = ["EISPHConfig", "ViscosityForm", "WallSlip", "BodyForce", "ConstantAcceleration", "EISPHStep",
+           "EISPHFields", "Acceleration", "StepResult"]

@@ -1,0 +1,80 @@
+"""Particle walls: the generalised wall boundary condition of Adami, Hu & Adams (2012)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from torchsph.sph.operators import PairGeometry, rowwise_dot
+
+__all__ = ["WallState", "adami_wall_state"]
+
+
+@dataclass(frozen=True)
+class WallState:
+    """Extrapolated wall quantities, per particle (meaningful on wall particles only).
+
+    Attributes:
+        pressure: ``[N]`` wall pressure p_w [Pa].
+        ghost_velocity: ``[N, d]`` no-slip ghost velocity 2 u_w - ũ_w [m/s] used by viscosity.
+    """
+
+    pressure: Tensor
+    ghost_velocity: Tensor
+
+
+def adami_wall_state(
+    pressure: Tensor,
+    velocity: Tensor,
+    density: Tensor,
+    body_acceleration: Tensor,
+    is_fluid: Tensor,
+    geometry: PairGeometry,
+) -> WallState:
+    """Wall pressure and ghost velocity from the fluid neighbours of each wall particle.
+
+    ``p_w = (sum_f p_f W_wf + (g - a_w) · sum_f rho_f r_wf W_wf) / sum_f W_wf`` and
+    ``u_ghost = 2 u_w - sum_f u_f W_wf / sum_f W_wf``, with ``r_wf = x_w - x_f``. Walls are taken as
+    unaccelerated (a_w = 0). In EISPH the wall pressure is computed from the previous fluid
+    pressures, before the fluid pressure update (the explicit formula reads the neighbours' p^n).
+
+    Args:
+        pressure: ``[N]`` current pressures p^n [Pa].
+        velocity: ``[N, d]`` velocities; walls hold the prescribed wall velocity [m/s].
+        density: ``[N]`` fluid densities used in the hydrostatic term [kg/m^3].
+        body_acceleration: ``[N, d]`` body force per unit mass at each particle [m/s^2].
+        is_fluid: ``[N]`` bool.
+        geometry: pair geometry; only pairs with a wall receiver and a fluid sender are used.
+
+    References:
+        Adami, Hu & Adams (2012), A generalized wall boundary condition for smoothed particle
+        hydrodynamics, J. Comput. Phys. 231:7057, doi:10.1016/j.jcp.2012.05.005, eqs. (22), (23), (27).
+    """
+    pairs = geometry.pairs
+    n, d = velocity.shape
+    use = (~is_fluid).index_select(0, pairs.receiver) & is_fluid.index_select(0, pairs.sender)
+    idx = use.nonzero().squeeze(1)
+    recv = pairs.receiver.index_select(0, idx)
+    send = pairs.sender.index_select(0, idx)
+    w = geometry.w_ij.index_select(0, idx)
+    r_wf = pairs.r_ij.index_select(0, idx)
+    values = torch.cat(
+        [
+            w.unsqueeze(1),
+            (pressure.index_select(0, send) * w).unsqueeze(1),
+            (density.index_select(0, send) * w).unsqueeze(1) * r_wf,
+            velocity.index_select(0, send) * w.unsqueeze(1),
+        ],
+        dim=1,
+    )
+    sums = velocity.new_zeros((n, 2 + 2 * d)).index_add(0, recv, values)
+    w_sum = sums[:, 0]
+    has_fluid = w_sum > 0
+    safe = torch.where(has_fluid, w_sum, torch.ones_like(w_sum))
+    hydrostatic = rowwise_dot(body_acceleration, sums[:, 2:2 + d])
+    p_wall = torch.where(has_fluid, (sums[:, 1] + hydrostatic) / safe, torch.zeros_like(w_sum))
+    smoothed = sums[:, 2 + d:] / safe.unsqueeze(1)
+    ghost = torch.where(has_fluid.unsqueeze(1), 2.0 * velocity - smoothed, velocity)
+    return WallState(pressure=p_wall, ghost_velocity=ghost)

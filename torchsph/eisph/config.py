@@ -1,0 +1,88 @@
+"""Parameters of the EISPH scheme."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+
+__all__ = ["EISPHConfig", "ViscosityForm", "WallSlip"]
+
+
+class ViscosityForm(str, Enum):
+    """Discrete viscous Laplacian.
+
+    CLEARY: the form of the design notes (Lee et al. 2008; Cleary & Monaghan 1999) with the factor
+        2(d + 2), 8 in 2D and 10 in 3D; conserves angular momentum.
+    MORRIS: Morris, Fox & Zhu (1997); more accurate on coarse neighbourhoods.
+    """
+
+    CLEARY = "cleary"
+    MORRIS = "morris"
+
+
+class WallSlip(str, Enum):
+    """Velocity condition of particle walls in the viscous term (Adami et al. 2012)."""
+
+    NO_SLIP = "no-slip"
+    FREE_SLIP = "free-slip"
+
+
+@dataclass(frozen=True)
+class EISPHConfig:
+    """EISPH parameters (Nomeritae et al. 2016, as rebuilt in the design notes).
+
+    Attributes:
+        rest_density: rho_0 [kg/m^3]; the density every step resets to.
+        viscosity: kinematic viscosity nu [m^2/s], >= 0; 0 skips the viscous pass.
+        viscosity_form: ``ViscosityForm``.
+        eta_sq_ratio: eta^2 / h^2, the clip in 1/(r^2 + eta^2); 0.01 (Shao & Lo 2003).
+        free_surface: detect free-surface particles and hold them at p = 0 (Dirichlet). Without a
+            free surface (periodic or closed boxes) the pressure level is free; it is pinned by
+            holding the mean fluid pressure at ``background_pressure``.
+        free_surface_threshold: a fluid particle is on the free surface when its position
+            divergence ``∇·r`` (``d`` in the bulk) is below this; default 1.5 in 2D and 2.4 in 3D
+            (Lee et al. 2008). 0 < value < d.
+        background_pressure: mean fluid pressure [Pa] when ``free_surface`` is off.
+        min_pressure: clamp the explicit pressure from below [Pa]; ``None`` keeps negative values.
+        wall_slip: ``WallSlip`` of particle walls.
+        pressure_relaxation: omega in p <- (1 - omega) p^n + omega p^EISPH, 0 < omega <= 1.
+    """
+
+    rest_density: float = 1000.0
+    viscosity: float = 0.0
+    viscosity_form: ViscosityForm = ViscosityForm.CLEARY
+    eta_sq_ratio: float = 0.01
+    free_surface: bool = True
+    free_surface_threshold: float | None = None
+    background_pressure: float = 0.0
+    min_pressure: float | None = None
+    wall_slip: WallSlip = WallSlip.NO_SLIP
+    pressure_relaxation: float = 1.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "viscosity_form", ViscosityForm(self.viscosity_form))
+        object.__setattr__(self, "wall_slip", WallSlip(self.wall_slip))
+        _check(self.rest_density > 0 and math.isfinite(self.rest_density), "rest_density", "a finite value > 0",
+               self.rest_density)
+        _check(self.viscosity >= 0 and math.isfinite(self.viscosity), "viscosity", "a finite value >= 0",
+               self.viscosity)
+        _check(0 < self.eta_sq_ratio < 1, "eta_sq_ratio", "0 < value < 1", self.eta_sq_ratio)
+        _check(math.isfinite(self.background_pressure), "background_pressure", "finite", self.background_pressure)
+        _check(0 < self.pressure_relaxation <= 1, "pressure_relaxation", "0 < value <= 1", self.pressure_relaxation)
+        if self.free_surface_threshold is not None:
+            _check(0 < self.free_surface_threshold < 3, "free_surface_threshold", "0 < value < d",
+                   self.free_surface_threshold)
+
+    def surface_threshold(self, dim: int) -> float:
+        """The ``∇·r`` threshold for dimension ``dim``."""
+        if self.free_surface_threshold is not None:
+            if not self.free_surface_threshold < dim:
+                raise ValueError(f"free_surface_threshold must be < d = {dim}, got {self.free_surface_threshold}")
+            return self.free_surface_threshold
+        return {1: 0.75, 2: 1.5, 3: 2.4}[dim]
+
+
+def _check(ok: bool, name: str, allowed: str, value: object) -> None:
+    if not ok:
+        raise ValueError(f"EISPHConfig.{name} must be {allowed}, got {value!r}")

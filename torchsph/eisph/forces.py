@@ -1,0 +1,86 @@
+"""Non-pressure accelerations: viscosity and body forces."""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence, Union
+
+import torch
+from torch import Tensor
+
+from torchsph.eisph.config import ViscosityForm
+from torchsph.sph.operators import PairGeometry, rowwise_dot
+
+__all__ = ["BodyForce", "ConstantAcceleration", "as_body_force", "viscous_acceleration"]
+
+BodyForce = Callable[[Tensor], Tensor]
+"""A body force per unit mass: ``position [N, d] -> acceleration [N, d]`` [m/s^2]."""
+
+
+class ConstantAcceleration:
+    """The same acceleration everywhere (gravity) [m/s^2]."""
+
+    def __init__(self, acceleration: Sequence[float]) -> None:
+        self.acceleration = tuple(float(a) for a in acceleration)
+
+    def __call__(self, position: Tensor) -> Tensor:
+        a = torch.tensor(self.acceleration, dtype=position.dtype, device=position.device)
+        if a.shape[0] != position.shape[1]:
+            raise ValueError(f"body force has {a.shape[0]} components, positions have d = {position.shape[1]}")
+        return a.expand_as(position)
+
+    @property
+    def magnitude(self) -> float:
+        return sum(a * a for a in self.acceleration) ** 0.5
+
+    def __repr__(self) -> str:
+        return f"ConstantAcceleration({self.acceleration})"
+
+
+def as_body_force(value: Union[BodyForce, Sequence[float], None]) -> BodyForce | None:
+    """A callable body force from a vector, a callable, or ``None`` (no body force)."""
+    if value is None or callable(value):
+        return value
+    vector = tuple(float(v) for v in value)
+    return None if all(v == 0.0 for v in vector) else ConstantAcceleration(vector)
+
+
+def viscous_acceleration(
+    velocity: Tensor,
+    sender_velocity: Tensor,
+    volume: Tensor,
+    geometry: PairGeometry,
+    *,
+    viscosity: float,
+    form: ViscosityForm,
+    sender_weight: Tensor | None = None,
+) -> Tensor:
+    """Laminar viscous acceleration ``nu ∇²u`` [m/s^2] of every receiver. Shapes ``[N, d] -> [N, d]``.
+
+    Args:
+        velocity: ``[N, d]`` receiver velocities u_i [m/s].
+        sender_velocity: ``[N, d]`` velocities used for senders (wall ghost velocities for no-slip).
+        volume: ``[N]`` particle volumes m_j / rho_j [m^d].
+        geometry: pair geometry at the current positions.
+        viscosity: kinematic viscosity nu [m^2/s].
+        form: ``ViscosityForm.CLEARY`` (design notes; factor 2(d+2)) or ``MORRIS``.
+        sender_weight: optional ``[N]`` 0/1 weights of senders (free-slip walls drop out).
+
+    References:
+        Cleary & Monaghan (1999), J. Comput. Phys. 148:227, doi:10.1006/jcph.1998.6118 (factor 2(d+2):
+        Español & Revenga 2003, Phys. Rev. E 67:026705); Morris, Fox & Zhu (1997), J. Comput. Phys.
+        136:214, doi:10.1006/jcph.1997.5776.
+    """
+    pairs = geometry.pairs
+    n, d = velocity.shape
+    u_ij = velocity.index_select(0, pairs.receiver) - sender_velocity.index_select(0, pairs.sender)
+    v_j = volume.index_select(0, pairs.sender)
+    if sender_weight is not None:
+        v_j = v_j * sender_weight.index_select(0, pairs.sender)
+    if form is ViscosityForm.CLEARY:
+        # sum_j V_j 2(d+2) nu (u_ij . r_ij) / (r^2 + eta^2) ∇W_ij
+        scale = (2.0 * (d + 2) * viscosity) * v_j * geometry.clipped_ij * rowwise_dot(u_ij, pairs.r_ij)
+        values = scale.unsqueeze(1) * pairs.r_ij
+    else:
+        # sum_j V_j 2 nu (r_ij . ∇W_ij) / (r^2 + eta^2) u_ij
+        values = ((2.0 * viscosity) * v_j * geometry.laplacian_ij).unsqueeze(1) * u_ij
+    return velocity.new_zeros((n, d)).index_add(0, pairs.receiver, values)

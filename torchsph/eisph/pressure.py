@@ -1,0 +1,92 @@
+"""The explicit pressure of EISPH and the pressure-gradient acceleration."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from torchsph.sph.operators import PairGeometry, rowwise_dot
+
+__all__ = ["velocity_and_position_divergence", "explicit_pressure", "pressure_acceleration"]
+
+
+def velocity_and_position_divergence(
+    velocity: Tensor, volume: Tensor, geometry: PairGeometry
+) -> tuple[Tensor, Tensor]:
+    """``(∇·u)_i = sum_j V_j (u_j - u_i)·∇_i W_ij`` [1/s] and ``(∇·r)_i = -sum_j V_j r_ij·∇_i W_ij`` [-].
+
+    Both from one pass over the pairs. ``∇·r`` is about d in the bulk and drops at a free surface.
+
+    References:
+        Monaghan (2005), Rep. Prog. Phys. 68:1703, eq. (4.5) (difference form of the divergence);
+        Lee et al. (2008), J. Comput. Phys. 227:8417 (position divergence as free-surface marker).
+    """
+    pairs = geometry.pairs
+    n = velocity.shape[0]
+    v_j = volume.index_select(0, pairs.sender)
+    u_ji = velocity.index_select(0, pairs.sender) - velocity.index_select(0, pairs.receiver)
+    div_u = v_j * rowwise_dot(u_ji, geometry.grad_w_ij)
+    div_r = -v_j * rowwise_dot(pairs.r_ij, geometry.grad_w_ij)
+    sums = velocity.new_zeros((n, 2)).index_add(0, pairs.receiver, torch.stack([div_u, div_r], dim=1))
+    return sums[:, 0], sums[:, 1]
+
+
+def explicit_pressure(
+    previous_pressure: Tensor,
+    intermediate_density: Tensor,
+    mass: Tensor,
+    geometry: PairGeometry,
+    *,
+    rest_density: float,
+    dt: float,
+) -> Tensor:
+    """One Jacobi sweep of the pressure Poisson equation from the previous pressures [Pa].
+
+    ``p_i = (B_i + sum_j A_ij p_j^n) / sum_j A_ij`` with
+    ``A_ij = 8 m_j / (rho*_i + rho*_j)^2 (r_ij·∇W_ij) / (r_ij^2 + eta^2)`` (<= 0) and
+    ``B_i = (rho_0 - rho*_i) / (rho_0 dt^2)``. Particles without neighbours get p = 0.
+
+    Args:
+        previous_pressure: ``[N]`` p^n of every particle (walls: their extrapolated pressure) [Pa].
+        intermediate_density: ``[N]`` rho* from the continuity equation (walls: rho_0) [kg/m^3].
+        mass: ``[N]`` [kg].
+        geometry: pair geometry.
+        rest_density: rho_0 [kg/m^3].
+        dt: the time step [s].
+
+    References:
+        Nomeritae, Daly, Grimaldi & Bui (2016), Adv. Water Resour. 97:156,
+        doi:10.1016/j.advwatres.2016.09.008; as written in Bui & Nguyen (2017), Int. J. Solids
+        Struct. 125:244, eqs. (76)-(82); Laplacian of Shao & Lo (2003), Adv. Water Resour. 26:787.
+    """
+    pairs = geometry.pairs
+    n = previous_pressure.shape[0]
+    rho_i = intermediate_density.index_select(0, pairs.receiver)
+    rho_j = intermediate_density.index_select(0, pairs.sender)
+    a_ij = 8.0 * mass.index_select(0, pairs.sender) / (rho_i + rho_j) ** 2 * geometry.laplacian_ij
+    values = torch.stack([a_ij, a_ij * previous_pressure.index_select(0, pairs.sender)], dim=1)
+    sums = previous_pressure.new_zeros((n, 2)).index_add(0, pairs.receiver, values)
+    a_sum, ap_sum = sums[:, 0], sums[:, 1]
+    source = (rest_density - intermediate_density) / (rest_density * dt * dt)
+    # sum_j A_ij ~ -S / rho_0 with S h^2 ~ 4.5 in the bulk; a tiny sum means no neighbours.
+    connected = a_sum < -1e-12 * a_sum.abs().max().clamp_min(1e-300)
+    safe = torch.where(connected, a_sum, -torch.ones_like(a_sum))
+    return torch.where(connected, (source + ap_sum) / safe, torch.zeros_like(a_sum))
+
+
+def pressure_acceleration(pressure: Tensor, density: Tensor, mass: Tensor, geometry: PairGeometry) -> Tensor:
+    """``-(∇p / rho)_i = -sum_j m_j (p_i / rho_i^2 + p_j / rho_j^2) ∇_i W_ij`` [m/s^2], ``[N, d]``.
+
+    The symmetric form: pair forces are antisymmetric, so total momentum is conserved.
+
+    References:
+        Monaghan (1992), Annu. Rev. Astron. Astrophys. 30:543, doi:10.1146/annurev.aa.30.090192.002551.
+    """
+    pairs = geometry.pairs
+    n, d = geometry.grad_w_ij.shape[0], pairs.r_ij.shape[1]
+    p_over_rho_sq = pressure / (density * density)
+    coeff = -mass.index_select(0, pairs.sender) * (
+        p_over_rho_sq.index_select(0, pairs.receiver) + p_over_rho_sq.index_select(0, pairs.sender)
+    )
+    return pressure.new_zeros((pressure.shape[0], d)).index_add(0, pairs.receiver,
+                                                                 coeff.unsqueeze(1) * geometry.grad_w_ij)

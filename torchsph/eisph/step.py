@@ -1,0 +1,236 @@
+"""The EISPH step as an ``nn.Module``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence, Union
+
+import torch
+from torch import Tensor, nn
+
+from torchsph.eisph.boundary import adami_wall_state
+from torchsph.eisph.config import EISPHConfig, WallSlip
+from torchsph.eisph.forces import BodyForce, as_body_force, viscous_acceleration
+from torchsph.eisph.pressure import explicit_pressure, pressure_acceleration, velocity_and_position_divergence
+from torchsph.neighbours.pairs import NeighbourPairs
+from torchsph.particles.state import ParticleState
+from torchsph.sph.kernels import Kernel
+from torchsph.sph.operators import pair_geometry
+
+__all__ = ["EISPHStep", "EISPHFields", "Acceleration", "StepResult"]
+
+
+@dataclass(frozen=True)
+class EISPHFields:
+    """Intermediate fields of one evaluation (SPlisHSPlasH's simulation data, returned, not stored).
+
+    Attributes:
+        velocity_star: ``[N, d]`` provisional velocity u* [m/s].
+        density_star: ``[N]`` intermediate density rho* [kg/m^3].
+        velocity_divergence: ``[N]`` ∇·u* [1/s].
+        position_divergence: ``[N]`` ∇·r [-].
+        free_surface: ``[N]`` bool, fluid particles held at p = 0.
+        non_pressure_acceleration: ``[N, d]`` viscous + body force [m/s^2].
+        pressure_acceleration: ``[N, d]`` -∇p/rho [m/s^2].
+    """
+
+    velocity_star: Tensor
+    density_star: Tensor
+    velocity_divergence: Tensor
+    position_divergence: Tensor
+    free_surface: Tensor
+    non_pressure_acceleration: Tensor
+    pressure_acceleration: Tensor
+
+
+@dataclass(frozen=True)
+class Acceleration:
+    """The whole EISPH chain evaluated at one state.
+
+    Attributes:
+        du_dt: ``[N, d]`` total acceleration (zero on walls) [m/s^2].
+        pressure: ``[N]`` the explicit pressure p^{n+1} (walls: extrapolated) [Pa].
+        fields: the intermediate fields.
+    """
+
+    du_dt: Tensor
+    pressure: Tensor
+    fields: EISPHFields
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """The state after one step, with the fields of (the last stage of) its evaluation."""
+
+    state: ParticleState
+    fields: EISPHFields
+    dt: float
+
+
+class EISPHStep(nn.Module):
+    """One explicit incompressible SPH step (Nomeritae et al. 2016).
+
+    ``forward(state, pairs, dt)`` is pure: it reads its inputs, changes none of them in place, keeps
+    nothing on ``self`` and does no neighbour search. In order it computes
+
+    1. the provisional velocity ``u* = u + dt (nu ∇²u + g)`` (viscosity skipped when nu = 0);
+    2. the intermediate density ``rho* = rho_0 (1 - dt ∇·u*)`` from the continuity equation;
+    3. wall pressures from the fluid's previous pressures (Adami et al. 2012);
+    4. the explicit pressure, one Jacobi sweep of the pressure Poisson equation from p^n;
+    5. free-surface particles (∇·r below the threshold) at p = 0;
+    6. the pressure-gradient correction ``u^{n+1} = u* - dt ∇p / rho*``, ``x^{n+1} = x + dt u^{n+1}``.
+
+    ``acceleration(state, pairs, dt)`` is steps 1–5 plus the pressure gradient as a rate, for
+    integrators and learned models. The density is reset to rho_0 every step (Bui & Nguyen 2017);
+    ``state.density`` carries rho* for output. ``pairs`` may come from an older build (a Verlet list):
+    their geometry is re-evaluated at ``state.position``.
+
+    Args:
+        config: ``EISPHConfig``.
+        kernel: the smoothing kernel (its smoothing length sets eta).
+        body_force: a ``[d]`` vector (gravity), a callable ``position -> [N, d]``, or ``None``.
+
+    References:
+        Nomeritae, Daly, Grimaldi & Bui (2016), Explicit incompressible SPH algorithm for free-surface
+        flow modelling: a comparison with weakly compressible schemes, Adv. Water Resour. 97:156,
+        doi:10.1016/j.advwatres.2016.09.008.
+    """
+
+    def __init__(
+        self,
+        config: EISPHConfig,
+        kernel: Kernel,
+        body_force: Union[BodyForce, Sequence[float], None] = None,
+    ) -> None:
+        super().__init__()
+        self.config = config
+        self.kernel = kernel
+        self.body_force = as_body_force(body_force)
+
+    def extra_repr(self) -> str:
+        return f"kernel={self.kernel!r}, config={self.config!r}, body_force={self.body_force!r}"
+
+    # ------------------------------------------------------------------------------------------
+
+    def acceleration(self, state: ParticleState, pairs: NeighbourPairs, dt: float) -> Acceleration:
+        """Evaluate the EISPH chain at ``state``: ``du/dt`` and the new pressure."""
+        cfg = self.config
+        rho0 = cfg.rest_density
+        h = self.kernel.smoothing_length
+        pairs = pairs.at(state.position)
+        geometry = pair_geometry(pairs, self.kernel, eta_sq=cfg.eta_sq_ratio * h * h)
+        fluid = state.is_fluid
+        fluid_col = fluid.unsqueeze(1)
+        has_walls = bool((~fluid).any())
+        # Density is reset to rho_0 every step: volumes are m / rho_0.
+        density0 = torch.full_like(state.mass, rho0)
+        volume = state.mass / rho0
+        velocity = state.velocity
+
+        g = (self.body_force(state.position) if self.body_force is not None
+             else torch.zeros_like(state.position))
+
+        # Walls: pressure and ghost velocity from the fluid's previous state (before the fluid update).
+        if has_walls:
+            wall = adami_wall_state(state.pressure, velocity, density0, g, fluid, geometry)
+            wall_pressure = wall.pressure
+            if cfg.free_surface:
+                # Above a free surface the hydrostatic term turns negative and would glue fluid to the
+                # wall; a free-surface flow has no tension to carry, so walls take p >= 0.
+                wall_pressure = wall_pressure.clamp_min(0.0)
+            previous_pressure = torch.where(fluid, state.pressure, wall_pressure)
+        else:
+            wall = None
+            previous_pressure = state.pressure
+
+        # 1. provisional velocity u* (walls keep their prescribed velocity).
+        non_pressure = g
+        if cfg.viscosity > 0:
+            if wall is None:
+                sender_velocity, sender_weight = velocity, None
+            elif cfg.wall_slip is WallSlip.NO_SLIP:
+                sender_velocity, sender_weight = torch.where(fluid_col, velocity, wall.ghost_velocity), None
+            else:
+                sender_velocity, sender_weight = velocity, fluid.to(velocity.dtype)
+            non_pressure = non_pressure + viscous_acceleration(
+                velocity, sender_velocity, volume, geometry, viscosity=cfg.viscosity,
+                form=cfg.viscosity_form, sender_weight=sender_weight)
+        # Walls take the body force too: their extrapolated pressure (Adami) carries the gradient
+        # rho (g - a_w) that holds them at their prescribed velocity, so in the divergence of u*
+        # they move with u_w + dt g, and a fluid at rest next to a wall sees no false source.
+        non_pressure = torch.where(fluid_col, non_pressure, g)
+        velocity_star = velocity + dt * non_pressure
+        non_pressure = torch.where(fluid_col, non_pressure, torch.zeros_like(non_pressure))
+
+        # 2. intermediate density from the continuity equation with u*.
+        div_u, div_r = velocity_and_position_divergence(velocity_star, volume, geometry)
+        density_star = torch.where(fluid, rho0 * (1.0 - dt * div_u), density0)
+
+        # 3-4. explicit pressure; 5. free surface at p = 0.
+        pressure = explicit_pressure(previous_pressure, density_star, state.mass, geometry, rest_density=rho0, dt=dt)
+        if cfg.pressure_relaxation < 1.0:
+            pressure = (1.0 - cfg.pressure_relaxation) * previous_pressure + cfg.pressure_relaxation * pressure
+        if cfg.free_surface:
+            threshold = cfg.surface_threshold(state.dim)
+            surface = fluid & (div_r < threshold)
+            # A smooth switch (width +-0.25 in ∇·r) instead of a hard one: particles near the
+            # threshold would otherwise flip between p = 0 and the bulk value from step to step.
+            weight = ((div_r - (threshold - 0.25)) / 0.5).clamp(0.0, 1.0)
+            pressure = pressure * weight
+        else:
+            surface = torch.zeros_like(fluid)
+            fluid_f = fluid.to(pressure.dtype)
+            mean = (pressure * fluid_f).sum() / fluid_f.sum().clamp_min(1.0)
+            pressure = pressure - mean + cfg.background_pressure
+        if cfg.min_pressure is not None:
+            pressure = pressure.clamp_min(cfg.min_pressure)
+        pressure = torch.where(fluid, pressure, previous_pressure)
+
+        # 6. pressure-gradient acceleration.
+        a_p = pressure_acceleration(pressure, density_star, state.mass, geometry)
+        a_p = torch.where(fluid_col, a_p, torch.zeros_like(a_p))
+        fields = EISPHFields(
+            velocity_star=velocity_star,
+            density_star=density_star,
+            velocity_divergence=div_u,
+            position_divergence=div_r,
+            free_surface=surface,
+            non_pressure_acceleration=non_pressure,
+            pressure_acceleration=a_p,
+        )
+        return Acceleration(du_dt=non_pressure + a_p, pressure=pressure, fields=fields)
+
+    def forward(self, state: ParticleState, pairs: NeighbourPairs, dt: float) -> StepResult:
+        """One projection step (symplectic Euler): ``u^{n+1} = u* + dt a_p``, ``x^{n+1} = x + dt u^{n+1}``."""
+        acc = self.acceleration(state, pairs, dt)
+        return StepResult(state=advance(state, pairs, dt, acc.du_dt, None, acc), fields=acc.fields, dt=dt)
+
+
+def advance(
+    state: ParticleState,
+    pairs: NeighbourPairs,
+    dt: float,
+    du_dt: Tensor,
+    dx_dt: Tensor | None,
+    acc: Acceleration,
+    *,
+    pressure: Tensor | None = None,
+    density: Tensor | None = None,
+) -> ParticleState:
+    """``u += dt du_dt``; ``x += dt dx_dt`` (``dx_dt`` defaults to the new velocity); fluid only.
+
+    Periodic axes of ``pairs.domain`` wrap the new positions.
+    """
+    fluid_col = state.is_fluid.unsqueeze(1)
+    velocity = torch.where(fluid_col, state.velocity + dt * du_dt, state.velocity)
+    rate = velocity if dx_dt is None else dx_dt
+    position = torch.where(fluid_col, state.position + dt * rate, state.position)
+    if pairs.domain is not None:
+        position = pairs.domain.wrap(position)
+    return state.replace(
+        position=position,
+        velocity=velocity,
+        pressure=acc.pressure if pressure is None else pressure,
+        density=acc.fields.density_star if density is None else density,
+        time=state.time + dt,
+    )

@@ -1,0 +1,111 @@
+"""Time integration of x and u: symplectic Euler (the projection step), RK2 (Heun) and RK4.
+
+Every Runge–Kutta stage re-evaluates the whole EISPH chain (predictor, explicit pressure,
+correction) at the stage's x and u. Each stage starts from the start-of-step pressure p^n, because
+the explicit formula reads the neighbours' previous pressures, and the pressure is combined with
+the same weights as the velocity, i.e. ``Dp/Dt = (p^EISPH - p^n) / dt`` is integrated alongside
+(as in Hirakawa's EISPH code, cited in the design notes).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from torchsph.eisph.step import Acceleration, EISPHStep, StepResult, advance
+from torchsph.neighbours.pairs import NeighbourPairs
+from torchsph.particles.state import ParticleState
+
+__all__ = ["Integrator", "SymplecticEuler", "Heun", "RK4", "INTEGRATORS", "integrator_from_name"]
+
+
+class Integrator(nn.Module):
+    """Base class: ``forward(state, pairs, dt) -> StepResult``; wraps an ``EISPHStep``."""
+
+    #: number of EISPH evaluations per step
+    stages: int = 1
+
+    def __init__(self, step: EISPHStep) -> None:
+        super().__init__()
+        self.step = step
+
+
+class SymplecticEuler(Integrator):
+    """The plain projection step: ``u^{n+1} = u^n + dt a(x^n, u^n)``, ``x^{n+1} = x^n + dt u^{n+1}``."""
+
+    stages = 1
+
+    def forward(self, state: ParticleState, pairs: NeighbourPairs, dt: float) -> StepResult:
+        return self.step(state, pairs, dt)
+
+
+def _stage_state(state: ParticleState, pairs: NeighbourPairs, c_dt: float, dx: Tensor, du: Tensor) -> ParticleState:
+    """``x + c dt dx``, ``u + c dt du`` on fluid particles; pressure stays at p^n."""
+    fluid_col = state.is_fluid.unsqueeze(1)
+    position = torch.where(fluid_col, state.position + c_dt * dx, state.position)
+    if pairs.domain is not None:
+        position = pairs.domain.wrap(position)
+    velocity = torch.where(fluid_col, state.velocity + c_dt * du, state.velocity)
+    return state.replace(position=position, velocity=velocity)
+
+
+class _ExplicitRungeKutta(Integrator):
+    """An explicit Runge–Kutta method with a lower-triangular tableau of stage offsets."""
+
+    a: Sequence[Sequence[float]] = ()
+    b: Sequence[float] = ()
+
+    def forward(self, state: ParticleState, pairs: NeighbourPairs, dt: float) -> StepResult:
+        dx_stages: list[Tensor] = []
+        du_stages: list[Tensor] = []
+        evaluations: list[Acceleration] = []
+        for row in self.a:
+            stage = state
+            if dx_stages:
+                dx = sum(c * k for c, k in zip(row, dx_stages) if c != 0.0)
+                du = sum(c * k for c, k in zip(row, du_stages) if c != 0.0)
+                stage = _stage_state(state, pairs, dt, dx, du)
+            acc = self.step.acceleration(stage, pairs, dt)
+            dx_stages.append(stage.velocity)
+            du_stages.append(acc.du_dt)
+            evaluations.append(acc)
+        dx = sum(c * k for c, k in zip(self.b, dx_stages))
+        du = sum(c * k for c, k in zip(self.b, du_stages))
+        pressure = sum(c * e.pressure for c, e in zip(self.b, evaluations))
+        density = sum(c * e.fields.density_star for c, e in zip(self.b, evaluations))
+        last = evaluations[-1]
+        new_state = advance(state, pairs, dt, du, dx, last, pressure=pressure, density=density)
+        return StepResult(state=new_state, fields=last.fields, dt=dt)
+
+
+class Heun(_ExplicitRungeKutta):
+    """RK2 (Heun): two evaluations, trapezoidal weights."""
+
+    stages = 2
+    a = ((), (1.0,))
+    b = (0.5, 0.5)
+
+
+class RK4(_ExplicitRungeKutta):
+    """Classical fourth-order Runge–Kutta: four evaluations."""
+
+    stages = 4
+    a = ((), (0.5,), (0.0, 0.5), (0.0, 0.0, 1.0))
+    b = (1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0, 1.0 / 6.0)
+
+
+INTEGRATORS: dict[str, type[Integrator]] = {
+    "symplectic-euler": SymplecticEuler,
+    "rk2": Heun,
+    "rk4": RK4,
+}
+
+
+def integrator_from_name(name: str, step: EISPHStep) -> Integrator:
+    """``"symplectic-euler"``, ``"rk2"`` (Heun) or ``"rk4"``."""
+    try:
+        return INTEGRATORS[name](step)
+    except KeyError:
+        raise ValueError(f"unknown integrator {name!r}; valid: {', '.join(INTEGRATORS)}") from None

@@ -1,0 +1,525 @@
+"""Run files: the HDF5 record of one simulation, written atomically.
+
+Layout (all at the HDF5 root)::
+
+    time           [T]        float64   simulated time of each frame [s]
+    step           [T]        int64     solver step of each frame
+    position       [T, N, d]  float32*  particle positions [m]
+    velocity       [T, N, d]  float32*  particle velocities [m/s]
+    pressure       [T, N]     float32*  pressure [Pa]
+    density        [T, N]     float32*  density [kg/m^3]
+    particle_type  [N]        int64     0 = fluid, anything else = boundary/wall
+
+    attrs: config            JSON string of the full resolved config
+           torchsph_version  package version that wrote the file
+           dim               spatial dimension d
+           num_particles     N
+           summary           optional JSON string, set at close
+
+``*`` float32 by default, float64 on request.  Rows are in ``particle_id``
+order in every frame.
+
+Atomicity: :class:`RunFileWriter` streams frames into ``<path>.tmp-<pid>``
+in the same directory and only :meth:`RunFileWriter.close` moves it onto
+``path`` with :func:`os.replace` (atomic on POSIX and Windows when both are
+on one filesystem).  A crash or exception therefore leaves at ``path``
+either the complete old file or nothing, never a partial file.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import torch
+from torch import Tensor
+
+from torchsph._version import __version__
+
+__all__ = ["Frame", "RunFile", "RunFileWriter", "read_run_file"]
+
+logger = logging.getLogger(__name__)
+
+#: Fields stored per frame with the float storage dtype, with their rank per frame.
+_FIELD_NDIM: dict[str, int] = {"position": 2, "velocity": 2, "pressure": 1, "density": 1}
+_GZIP_LEVEL = 4
+#: Target compressed-chunk budget: small frames are grouped several to a chunk,
+#: large frames are split along the particle axis.
+_CHUNK_BYTES_SMALL = 16 * 1024
+_CHUNK_BYTES_MAX = 1024 * 1024
+_MAX_FRAMES_PER_CHUNK = 64
+_TIME_CHUNK = 1024
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """One saved frame, rows in ``particle_id`` order.
+
+    Attributes:
+        time: Simulated time [s].
+        step: Solver step index.
+        position: Positions [N, d] in [m].
+        velocity: Velocities [N, d] in [m/s].
+        pressure: Pressure [N] in [Pa].
+        density: Density [N] in [kg/m^3].
+    """
+
+    time: float
+    step: int
+    position: Tensor
+    velocity: Tensor
+    pressure: Tensor
+    density: Tensor
+
+
+@dataclass(frozen=True, eq=False)
+class RunFile:
+    """A run file read back into memory (see :func:`read_run_file`).
+
+    Attributes:
+        time: Frame times [T] float64 in [s].
+        position: Positions [T, N, d] in [m].
+        velocity: Velocities [T, N, d] in [m/s].
+        pressure: Pressure [T, N] in [Pa].
+        density: Density [T, N] in [kg/m^3].
+        particle_type: Particle types [N] int64 (0 = fluid).
+        config: The full resolved config the run was made with.
+        summary: Optional run summary set by the writer, else ``None``.
+        step: Solver step of each frame [T] int64, or ``None`` for files
+            written without it.
+    """
+
+    time: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+    pressure: np.ndarray
+    density: np.ndarray
+    particle_type: np.ndarray
+    config: dict
+    summary: dict | None
+    step: np.ndarray | None = None
+
+    @property
+    def num_frames(self) -> int:
+        """Number of frames T."""
+        return int(self.time.shape[0])
+
+    @property
+    def num_particles(self) -> int:
+        """Number of particles N."""
+        return int(self.particle_type.shape[0])
+
+    @property
+    def dim(self) -> int:
+        """Spatial dimension d."""
+        return int(self.position.shape[2])
+
+    def frame(self, index: int) -> Frame:
+        """Return frame ``index`` (negative indices count from the end) as tensors.
+
+        Args:
+            index: Frame index in ``[-T, T)``.
+
+        Returns:
+            The :class:`Frame`, fields as CPU tensors of the stored dtype.
+
+        Raises:
+            IndexError: If ``index`` is out of range.
+        """
+        t = self.num_frames
+        if not -t <= index < t:
+            raise IndexError(f"frame index {index} out of range for a run file with {t} frames")
+        step = int(self.step[index]) if self.step is not None else -1
+        return Frame(
+            time=float(self.time[index]),
+            step=step,
+            position=torch.from_numpy(np.array(self.position[index])),
+            velocity=torch.from_numpy(np.array(self.velocity[index])),
+            pressure=torch.from_numpy(np.array(self.pressure[index])),
+            density=torch.from_numpy(np.array(self.density[index])),
+        )
+
+
+def _json_default(obj: Any) -> Any:
+    """Convert the non-JSON types a resolved config may hold."""
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Tensor):
+        return obj.detach().cpu().tolist()
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    if isinstance(obj, (set, frozenset)):
+        return sorted(obj)
+    raise TypeError(f"object of type {type(obj).__name__} is not JSON serialisable")
+
+
+def _to_json(obj: dict, what: str) -> str:
+    if not isinstance(obj, dict):
+        raise TypeError(f"{what} must be a dict, got {type(obj).__name__}")
+    try:
+        return json.dumps(obj, sort_keys=True, default=_json_default, allow_nan=True)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} is not JSON serialisable: {exc}") from exc
+
+
+def _as_numpy(value: Any) -> np.ndarray:
+    if isinstance(value, Tensor):
+        return value.detach().cpu().numpy()
+    return np.asarray(value)
+
+
+class RunFileWriter:
+    """Writes a run file (HDF5, root level), atomically.
+
+    Datasets: ``time`` [T] float64, ``step`` [T] int64, ``position`` and
+    ``velocity`` [T, N, d], ``pressure`` and ``density`` [T, N] (float32 by
+    default, or float64), ``particle_type`` [N] int64; root attributes
+    ``config`` (JSON string of the full resolved config),
+    ``torchsph_version``, ``dim``, ``num_particles`` and, if
+    :meth:`set_summary` was called, ``summary`` (JSON string, written at
+    close).
+
+    Frames stream into ``<path>.tmp-<pid>`` in the same directory
+    (resizable chunked datasets, gzip level 4 for the float fields, flushed
+    after every frame); :meth:`close` renames it onto ``path`` with
+    :func:`os.replace`.  A crash or exception leaves at ``path`` either the
+    complete old file or none, never a partial one.  As a context manager,
+    an exception in the ``with`` block removes the temporary file and
+    writes nothing at ``path``; a clean exit calls :meth:`close`.
+
+    Args:
+        path: Target file path; its directory must exist.
+        particle_type: Particle types [N], integer (0 = fluid).
+        config: Full resolved config; must be JSON serialisable (numpy
+            scalars/arrays, tensors and paths are converted).
+        dtype: Storage dtype of the float fields, ``np.float32`` or
+            ``np.float64``.
+
+    Raises:
+        ValueError: If ``particle_type`` is not a 1-D integer array, the
+            config is not JSON serialisable or ``dtype`` is not float32/64.
+        TypeError: If ``config`` is not a dict.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        particle_type: Tensor,
+        config: dict,
+        dtype: Any = np.float32,
+    ) -> None:
+        self.path = Path(path)
+        self.tmp_path = self.path.with_name(f"{self.path.name}.tmp-{os.getpid()}")
+
+        self._dtype = np.dtype(dtype)
+        if self._dtype not in (np.dtype(np.float32), np.dtype(np.float64)):
+            raise ValueError(f"dtype must be float32 or float64, got {self._dtype}")
+
+        ptype = _as_numpy(particle_type)
+        if ptype.ndim != 1:
+            raise ValueError(f"particle_type must have shape [N], got {tuple(ptype.shape)}")
+        if not (np.issubdtype(ptype.dtype, np.integer) or np.issubdtype(ptype.dtype, np.bool_)):
+            raise ValueError(f"particle_type must be an integer array, got dtype {ptype.dtype}")
+        self._particle_type = ptype.astype(np.int64)
+        self._n = int(ptype.shape[0])
+
+        config_json = _to_json(config, "config")
+
+        self._summary_json: str | None = None
+        self._dim: int | None = None
+        self._num_frames = 0
+        self._closed = False
+        self._file: h5py.File | None = None
+
+        self._file = h5py.File(self.tmp_path, "w")
+        try:
+            f = self._file
+            f.attrs["config"] = config_json
+            f.attrs["torchsph_version"] = __version__
+            f.attrs["num_particles"] = self._n
+            f.create_dataset("particle_type", data=self._particle_type)
+            f.create_dataset("time", shape=(0,), maxshape=(None,), dtype=np.float64, chunks=(_TIME_CHUNK,))
+            f.create_dataset("step", shape=(0,), maxshape=(None,), dtype=np.int64, chunks=(_TIME_CHUNK,))
+            f.flush()
+        except BaseException:
+            self.abort()
+            raise
+        logger.debug("writing run file %s via %s (N=%d, %s)", self.path, self.tmp_path, self._n, self._dtype)
+
+    # ------------------------------------------------------------------ API
+
+    @property
+    def num_frames(self) -> int:
+        """Number of frames appended so far."""
+        return self._num_frames
+
+    def append(self, frame: Frame) -> None:
+        """Validate and append one frame, then flush it to the temporary file.
+
+        The first frame fixes ``d``; every frame must have ``position`` and
+        ``velocity`` of shape [N, d] and ``pressure`` and ``density`` of
+        shape [N], with N = ``len(particle_type)``.  Nothing is written for
+        a rejected frame.
+
+        Args:
+            frame: The frame to store.
+
+        Raises:
+            ValueError: On a wrong shape, or on a non-finite time or
+                non-finite field value (also after conversion to the storage
+                dtype); the message names the field and the frame time.
+            RuntimeError: If the writer is closed.
+        """
+        self._check_open()
+        time = float(frame.time)
+        step = int(frame.step)
+        if not math.isfinite(time):
+            raise ValueError(f"frame at step {step}: field 'time' is non-finite ({time!r})")
+
+        arrays: dict[str, np.ndarray] = {}
+        dim = self._dim
+        for name, ndim in _FIELD_NDIM.items():
+            arr = _as_numpy(getattr(frame, name))
+            if arr.ndim != ndim or arr.shape[0] != self._n:
+                want = "[N, d]" if ndim == 2 else "[N]"
+                raise ValueError(
+                    f"frame at t={time:.6g} s: field '{name}' must have shape {want} with N={self._n}, "
+                    f"got {tuple(arr.shape)}"
+                )
+            if ndim == 2:
+                if dim is None:
+                    if arr.shape[1] < 1:
+                        raise ValueError(f"frame at t={time:.6g} s: field '{name}' has d=0")
+                    dim = int(arr.shape[1])
+                elif arr.shape[1] != dim:
+                    raise ValueError(
+                        f"frame at t={time:.6g} s: field '{name}' must have shape [N, d]=({self._n}, {dim}), "
+                        f"got {tuple(arr.shape)}"
+                    )
+            if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+                raise ValueError(f"frame at t={time:.6g} s: field '{name}' has unsupported dtype {arr.dtype}")
+            with np.errstate(over="ignore", invalid="ignore"):
+                stored = arr.astype(self._dtype, copy=False)
+            finite = np.isfinite(stored)
+            if not finite.all():
+                bad = int(finite.size - np.count_nonzero(finite))
+                raise ValueError(
+                    f"frame at t={time:.6g} s (step {step}): field '{name}' has {bad} non-finite value(s) "
+                    f"(as {self._dtype}); refusing to write a blown-up state"
+                )
+            arrays[name] = stored
+
+        assert dim is not None
+        try:
+            if self._dim is None:
+                self._create_frame_datasets(dim)
+            self._write_frame(time, step, arrays)
+        except BaseException:
+            logger.error("writing frame at t=%.6g s to %s failed; discarding the run file", time, self.tmp_path)
+            self.abort()
+            raise
+
+    def set_summary(self, summary: dict) -> None:
+        """Set the ``summary`` attribute (JSON), written at :meth:`close`.
+
+        Args:
+            summary: JSON-serialisable dict; replaces any earlier summary.
+
+        Raises:
+            ValueError: If it is not JSON serialisable.
+            TypeError: If it is not a dict.
+            RuntimeError: If the writer is closed.
+        """
+        self._check_open()
+        self._summary_json = _to_json(summary, "summary")
+
+    def close(self) -> None:
+        """Finish the file and move it onto ``path`` atomically.
+
+        Idempotent once it has succeeded.
+
+        Raises:
+            ValueError: If no frame was appended (the temporary file is
+                removed and nothing is written at ``path``).
+            OSError: If the rename fails; the complete temporary file is
+                then left in place (and logged) so no data is lost.
+        """
+        if self._closed:
+            return
+        if self._num_frames == 0:
+            self.abort()
+            raise ValueError(f"run file {self.path}: no frames appended; nothing written")
+        assert self._file is not None
+        try:
+            if self._summary_json is not None:
+                self._file.attrs["summary"] = self._summary_json
+            self._file.close()
+        except BaseException:
+            self.abort()
+            raise
+        self._file = None
+        self._closed = True
+        _fsync(self.tmp_path)
+        try:
+            os.replace(self.tmp_path, self.path)
+        except OSError:
+            logger.error("could not move %s onto %s; the complete file is left at the temporary path",
+                         self.tmp_path, self.path)
+            raise
+        logger.info("wrote run file %s (%d frames, N=%d, d=%d)", self.path, self._num_frames, self._n, self._dim)
+
+    def abort(self) -> None:
+        """Discard the run: close and delete the temporary file; ``path`` is untouched.
+
+        Safe to call more than once and after a failed :meth:`close`.
+        """
+        if self._file is not None:
+            try:
+                self._file.close()
+            except Exception:  # noqa: BLE001 - best effort on the way out
+                logger.debug("closing %s during abort failed", self.tmp_path, exc_info=True)
+            self._file = None
+        if not self._closed:
+            try:
+                os.remove(self.tmp_path)
+            except FileNotFoundError:
+                pass
+            except OSError:
+                logger.warning("could not remove temporary run file %s", self.tmp_path, exc_info=True)
+        self._closed = True
+
+    def __enter__(self) -> RunFileWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            logger.debug("exception inside RunFileWriter block; discarding %s", self.tmp_path)
+            self.abort()
+        else:
+            self.close()
+
+    # ------------------------------------------------------------ internals
+
+    def _check_open(self) -> None:
+        if self._closed or self._file is None:
+            raise RuntimeError(f"run file writer for {self.path} is closed")
+
+    def _create_frame_datasets(self, dim: int) -> None:
+        assert self._file is not None
+        f = self._file
+        item = self._dtype.itemsize
+        for name, ndim in _FIELD_NDIM.items():
+            row = (dim,) if ndim == 2 else ()
+            row_bytes = item * (dim if ndim == 2 else 1)
+            frame_bytes = max(1, row_bytes * self._n)
+            if frame_bytes <= _CHUNK_BYTES_SMALL:
+                frames_per_chunk = max(1, min(_MAX_FRAMES_PER_CHUNK, _CHUNK_BYTES_SMALL // frame_bytes))
+                rows_per_chunk = max(1, self._n)
+            else:
+                frames_per_chunk = 1
+                rows_per_chunk = max(1, min(self._n, _CHUNK_BYTES_MAX // row_bytes))
+            f.create_dataset(
+                name,
+                shape=(0, self._n, *row),
+                maxshape=(None, self._n, *row),
+                dtype=self._dtype,
+                chunks=(frames_per_chunk, rows_per_chunk, *row),
+                compression="gzip",
+                compression_opts=_GZIP_LEVEL,
+                shuffle=True,
+            )
+        f.attrs["dim"] = dim
+        self._dim = dim
+
+    def _write_frame(self, time: float, step: int, arrays: dict[str, np.ndarray]) -> None:
+        assert self._file is not None
+        f = self._file
+        t = self._num_frames
+        for name in ("time", "step", *_FIELD_NDIM):
+            f[name].resize(t + 1, axis=0)
+        f["time"][t] = time
+        f["step"][t] = step
+        for name, arr in arrays.items():
+            f[name][t] = arr
+        f.flush()
+        self._num_frames = t + 1
+
+
+def _fsync(path: Path) -> None:
+    """Flush a closed file's data to disk before it is renamed (best effort)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def read_run_file(path: str | os.PathLike[str]) -> RunFile:
+    """Read a whole run file into memory.
+
+    Args:
+        path: A file written by :class:`RunFileWriter`.
+
+    Returns:
+        The :class:`RunFile`: ``time`` [T], ``position``/``velocity``
+        [T, N, d], ``pressure``/``density`` [T, N] in the stored dtype,
+        ``particle_type`` [N] int64, the parsed ``config`` and ``summary``.
+
+    Raises:
+        FileNotFoundError: If ``path`` does not exist.
+        ValueError: If a required dataset or the ``config`` attribute is
+            missing, or the shapes are inconsistent.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"run file not found: {path}")
+    with h5py.File(path, "r") as f:
+        required = ("time", "particle_type", *_FIELD_NDIM)
+        missing = [name for name in required if name not in f]
+        if missing or "config" not in f.attrs:
+            what = missing + ([] if "config" in f.attrs else ["attr 'config'"])
+            raise ValueError(f"{path} is not a torchsph run file (missing {', '.join(what)})")
+        data = {name: np.asarray(f[name][()]) for name in required}
+        step = np.asarray(f["step"][()], dtype=np.int64) if "step" in f else None
+        config = json.loads(_attr_str(f.attrs["config"]))
+        summary = json.loads(_attr_str(f.attrs["summary"])) if "summary" in f.attrs else None
+
+    t = data["time"].shape[0]
+    n = data["particle_type"].shape[0]
+    pos = data["position"]
+    if pos.ndim != 3 or pos.shape[:2] != (t, n):
+        raise ValueError(f"{path}: position has shape {pos.shape}, expected [T={t}, N={n}, d]")
+    expected = {"velocity": pos.shape, "pressure": (t, n), "density": (t, n)}
+    for name, shape in expected.items():
+        if data[name].shape != shape:
+            raise ValueError(f"{path}: {name} has shape {data[name].shape}, expected {shape}")
+    return RunFile(
+        time=data["time"].astype(np.float64, copy=False),
+        position=pos,
+        velocity=data["velocity"],
+        pressure=data["pressure"],
+        density=data["density"],
+        particle_type=data["particle_type"].astype(np.int64, copy=False),
+        config=config,
+        summary=summary,
+        step=step,
+    )
+
+
+def _attr_str(value: Any) -> str:
+    return value.decode("utf-8") if isinstance(value, bytes) else str(value)

@@ -1,0 +1,151 @@
+"""The tensors of one simulation: ``ParticleState``."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from torchsph.particles.kinds import ParticleKind
+
+__all__ = ["ParticleState"]
+
+_FLOAT_FIELDS = ("position", "velocity", "mass", "density", "pressure")
+
+
+@dataclass(frozen=True)
+class ParticleState:
+    """All particles of one simulation at one time.
+
+    Attributes:
+        position: ``[N, d]`` [m].
+        velocity: ``[N, d]`` [m/s]; for walls the prescribed wall velocity.
+        mass: ``[N]`` [kg] (per unit depth in 2D: [kg/m]).
+        density: ``[N]`` [kg/m^3]; after an EISPH step, the intermediate density rho* of the
+            continuity equation (the scheme itself resets rho to the rest density every step).
+        pressure: ``[N]`` [Pa]; the explicit pressure of the last step (EISPH needs it: the new
+            pressure is one Jacobi sweep from the previous one).
+        kind: ``[N]`` int64 ``ParticleKind`` codes.
+        particle_id: ``[N]`` int64 stable identity (the order rows are written in).
+        time: simulated time [s].
+    """
+
+    position: Tensor
+    velocity: Tensor
+    mass: Tensor
+    density: Tensor
+    pressure: Tensor
+    kind: Tensor
+    particle_id: Tensor
+    time: float = 0.0
+
+    def __post_init__(self) -> None:
+        pos = self.position
+        if pos.dim() != 2 or pos.shape[1] not in (1, 2, 3):
+            raise ValueError(f"ParticleState.position must be [N, d] with d in 1..3, got {tuple(pos.shape)}")
+        if not pos.is_floating_point():
+            raise ValueError(f"ParticleState.position must be floating point, got {pos.dtype}")
+        n, d = pos.shape
+        expected = {"velocity": (n, d), "mass": (n,), "density": (n,), "pressure": (n,), "kind": (n,),
+                    "particle_id": (n,)}
+        for name, shape in expected.items():
+            value = getattr(self, name)
+            if tuple(value.shape) != shape:
+                raise ValueError(f"ParticleState.{name} must have shape {list(shape)}, got {list(value.shape)}")
+        for name in _FLOAT_FIELDS[1:]:
+            if getattr(self, name).dtype != pos.dtype:
+                raise ValueError(f"ParticleState.{name} has dtype {getattr(self, name).dtype}, position {pos.dtype}")
+        for name in ("kind", "particle_id"):
+            if getattr(self, name).dtype != torch.int64:
+                raise ValueError(f"ParticleState.{name} must be int64, got {getattr(self, name).dtype}")
+
+    # ------------------------------------------------------------------ construction
+
+    @classmethod
+    def create(
+        cls,
+        position: Tensor,
+        *,
+        mass: Tensor | float,
+        density: Tensor | float,
+        velocity: Tensor | None = None,
+        pressure: Tensor | None = None,
+        kind: Tensor | None = None,
+        time: float = 0.0,
+    ) -> "ParticleState":
+        """Build a state; scalars broadcast, new tensors follow ``position``'s dtype and device."""
+        n = position.shape[0]
+
+        def per_particle(value: Tensor | float) -> Tensor:
+            t = torch.as_tensor(value, dtype=position.dtype, device=position.device)
+            return t.expand(n).clone() if t.dim() == 0 else t
+
+        return cls(
+            position=position,
+            velocity=torch.zeros_like(position) if velocity is None else velocity.to(position),
+            mass=per_particle(mass),
+            density=per_particle(density),
+            pressure=position.new_zeros(n) if pressure is None else pressure.to(position),
+            kind=(torch.full((n,), int(ParticleKind.FLUID), dtype=torch.int64, device=position.device)
+                  if kind is None else kind.to(device=position.device, dtype=torch.int64)),
+            particle_id=torch.arange(n, device=position.device),
+            time=time,
+        )
+
+    # ------------------------------------------------------------------ views
+
+    @property
+    def num_particles(self) -> int:
+        return int(self.position.shape[0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.position.shape[1])
+
+    @property
+    def is_fluid(self) -> Tensor:
+        """``[N]`` bool."""
+        return self.kind == int(ParticleKind.FLUID)
+
+    @property
+    def is_wall(self) -> Tensor:
+        """``[N]`` bool: fixed and moving walls."""
+        return self.kind != int(ParticleKind.FLUID)
+
+    @property
+    def volume(self) -> Tensor:
+        """``[N]`` m/rho [m^d]."""
+        return self.mass / self.density
+
+    # ------------------------------------------------------------------ transforms
+
+    def replace(self, **changes) -> "ParticleState":
+        """A copy with some fields replaced (the dataclass is frozen)."""
+        return dataclasses.replace(self, **changes)
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> "ParticleState":
+        """Move every tensor to ``device``; convert the float fields only to ``dtype``."""
+        changes = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if not isinstance(value, Tensor):
+                continue
+            if f.name in _FLOAT_FIELDS:
+                changes[f.name] = value.to(device=device, dtype=dtype)
+            else:
+                changes[f.name] = value.to(device=device)
+        return self.replace(**changes)
+
+    def permute(self, order: Tensor) -> "ParticleState":
+        """Reorder particles by ``order`` ``[N]`` (a permutation); ``particle_id`` goes along."""
+        if order.shape != (self.num_particles,):
+            raise ValueError(f"order must have shape [{self.num_particles}], got {list(order.shape)}")
+        changes = {f.name: getattr(self, f.name).index_select(0, order)
+                   for f in dataclasses.fields(self) if isinstance(getattr(self, f.name), Tensor)}
+        return self.replace(**changes)
+
+    def in_id_order(self) -> "ParticleState":
+        """The state with rows sorted by ``particle_id``."""
+        return self.permute(torch.argsort(self.particle_id))

@@ -1,0 +1,85 @@
+"""SPH operators shared by every scheme, evaluated over neighbour pairs.
+
+References:
+    Monaghan (2005), Smoothed particle hydrodynamics, Rep. Prog. Phys. 68:1703,
+    doi:10.1088/0034-4885/68/8/R01.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from torchsph.neighbours.pairs import NeighbourPairs
+from torchsph.sph.kernels import Kernel
+
+__all__ = ["PairGeometry", "pair_geometry", "summation_density", "rowwise_dot"]
+
+
+def rowwise_dot(a: Tensor, b: Tensor) -> Tensor:
+    """``sum_k a[:, k] b[:, k]`` for ``[E, d]`` inputs -> ``[E]``.
+
+    Written out per component: torch's reduction over a last axis of length 2 or 3 is several
+    times slower than d fused multiply-adds on CPU.
+    """
+    out = a[:, 0] * b[:, 0]
+    for k in range(1, a.shape[1]):
+        out = out + a[:, k] * b[:, k]
+    return out
+
+
+@dataclass(frozen=True)
+class PairGeometry:
+    """Kernel quantities of every pair, computed once per evaluation and shared by all passes.
+
+    Attributes:
+        pairs: the pairs they belong to.
+        w_ij: ``[E]`` ``W(r_ij)`` [m^-d].
+        grad_w_ij: ``[E, d]`` ``∇_i W_ij`` [m^-(d+1)].
+        laplacian_ij: ``[E]`` ``(r_ij · ∇_i W_ij) / (r_ij^2 + η^2)`` (<= 0) [m^-(d+2)], the pair weight
+            of the Brookshaw / Shao & Lo Laplacian.
+        clipped_ij: ``[E]`` ``(dW/dr / r) / (r_ij^2 + η^2)`` [m^-(d+4)], so that
+            ``(u_ij · r_ij) / (r^2 + η^2) ∇_i W_ij = clipped_ij (u_ij · r_ij) r_ij``.
+    """
+
+    pairs: NeighbourPairs
+    w_ij: Tensor
+    grad_w_ij: Tensor
+    laplacian_ij: Tensor
+    clipped_ij: Tensor
+
+
+def pair_geometry(pairs: NeighbourPairs, kernel: Kernel, *, eta_sq: float) -> PairGeometry:
+    """Kernel value, gradient and Laplacian weights of every pair.
+
+    Args:
+        pairs: pairs with ``r_ij`` and ``dist`` at the positions of interest.
+        kernel: the smoothing kernel.
+        eta_sq: the clip ``η^2`` [m^2] that keeps ``1/(r^2 + η^2)`` finite.
+    """
+    dist = pairs.dist
+    dw_dr = kernel.dw_dr(dist)
+    safe = torch.where(dist > 0, dist, torch.ones_like(dist))
+    dw_dr_over_r = torch.where(dist > 0, dw_dr / safe, torch.zeros_like(dist))
+    dist_sq = dist * dist
+    clipped = dw_dr_over_r / (dist_sq + eta_sq)
+    return PairGeometry(
+        pairs=pairs,
+        w_ij=kernel.w(dist),
+        grad_w_ij=dw_dr_over_r.unsqueeze(1) * pairs.r_ij,
+        laplacian_ij=clipped * dist_sq,
+        clipped_ij=clipped,
+    )
+
+
+def summation_density(mass: Tensor, geometry: PairGeometry, kernel: Kernel) -> Tensor:
+    """``rho_i = m_i W(0) + sum_j m_j W_ij`` [kg/m^3]. Shapes: mass ``[N]`` -> ``[N]``.
+
+    References:
+        Monaghan (2005), eq. (2.7).
+    """
+    pairs = geometry.pairs
+    values = mass.index_select(0, pairs.sender) * geometry.w_ij
+    return (mass * kernel.w_zero).index_add(0, pairs.receiver, values)
