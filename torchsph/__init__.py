@@ -4,7 +4,13 @@ Data flow: scene -> particles -> neighbour pairs -> EISPH step -> integrator -> 
 """
 
 from torchsph._version import __version__
+from torchsph.api import RunResult, run
+from torchsph.eisph import EISPHConfig, EISPHStep, StepResult, ViscosityForm, WallSlip
+from torchsph.integrate.integrators import RK4, Heun, SymplecticEuler, integrator_from_name
+from torchsph.integrate.loop import SimulationError, simulate
 from torchsph.neighbours import Domain, NeighbourPairs, VerletList, build_verlet_list, cell_order, find_pairs
+from torchsph.particles import ParticleKind, ParticleState
+from torchsph.scene.scenes import SCENES, Scene, build_scene, default_config
 from torchsph.sph import (
     KERNELS,
     CubicSpline,
@@ -18,6 +24,25 @@ from torchsph.sph import (
 
 __all__ = [
     "__version__",
+    "run",
+    "RunResult",
+    "simulate",
+    "SimulationError",
+    "Scene",
+    "SCENES",
+    "build_scene",
+    "default_config",
+    "ParticleState",
+    "ParticleKind",
+    "EISPHConfig",
+    "EISPHStep",
+    "StepResult",
+    "ViscosityForm",
+    "WallSlip",
+    "SymplecticEuler",
+    "Heun",
+    "RK4",
+    "integrator_from_name",
     "Domain",
     "NeighbourPairs",
     "find_pairs",

@@ -202,7 +202,7 @@ class DamBreakConfig:
         t_end: [s]; default T = t sqrt(2 g / a) = 8.
     """
 
-    resolution: int = 50
+    resolution: int = 25
     column_width: float = 0.05715
     column_height: float | None = None
     tank_length: float | None = None
