@@ -47,6 +47,13 @@ class EISPHConfig:
         min_pressure: clamp the explicit pressure from below [Pa]; ``None`` keeps negative values.
         wall_slip: ``WallSlip`` of particle walls.
         pressure_relaxation: omega in p <- (1 - omega) p^n + omega p^EISPH, 0 < omega <= 1.
+        artificial_viscosity: alpha of Monaghan's artificial viscosity, >= 0 (0: off). In EISPH the
+            sound speed is implicit, c_eff ~ h / (2 dt); the term is added as the kinematic viscosity
+            alpha h c_eff / (2 (d + 2)) = alpha h^2 / (4 (d + 2) dt) in the viscous pass. It damps the
+            particle-scale noise that the explicit pressure leaves undamped.
+        shifting: A in the Fickian particle shift of Lind et al. (2012) with D = A h |u| dt
+            (Skillen et al. 2013), >= 0 (0: off). Shifting moves particles off their streamlines, so
+            dataset runs keep it off; free-surface particles and their neighbours are not shifted.
     """
 
     rest_density: float = 1000.0
@@ -59,6 +66,8 @@ class EISPHConfig:
     min_pressure: float | None = None
     wall_slip: WallSlip = WallSlip.NO_SLIP
     pressure_relaxation: float = 1.0
+    artificial_viscosity: float = 0.0
+    shifting: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "viscosity_form", ViscosityForm(self.viscosity_form))
@@ -70,12 +79,22 @@ class EISPHConfig:
         _check(0 < self.eta_sq_ratio < 1, "eta_sq_ratio", "0 < value < 1", self.eta_sq_ratio)
         _check(math.isfinite(self.background_pressure), "background_pressure", "finite", self.background_pressure)
         _check(0 < self.pressure_relaxation <= 1, "pressure_relaxation", "0 < value <= 1", self.pressure_relaxation)
+        _check(self.artificial_viscosity >= 0, "artificial_viscosity", ">= 0", self.artificial_viscosity)
+        _check(self.shifting >= 0, "shifting", ">= 0", self.shifting)
+        if self.shifting > 0 and self.free_surface:
+            raise ValueError("EISPHConfig.shifting needs free_surface=False: shifting without the normal "
+                             "correction at a free surface spreads the surface")
         if self.free_surface_threshold is not None:
             _check(0 < self.free_surface_threshold < 3, "free_surface_threshold", "0 < value < d",
                    self.free_surface_threshold)
 
     def surface_threshold(self, dim: int) -> float:
         """The ``∇·r`` threshold for dimension ``dim``."""
+        _check(self.artificial_viscosity >= 0, "artificial_viscosity", ">= 0", self.artificial_viscosity)
+        _check(self.shifting >= 0, "shifting", ">= 0", self.shifting)
+        if self.shifting > 0 and self.free_surface:
+            raise ValueError("EISPHConfig.shifting needs free_surface=False: shifting without the normal "
+                             "correction at a free surface spreads the surface")
         if self.free_surface_threshold is not None:
             if not self.free_surface_threshold < dim:
                 raise ValueError(f"free_surface_threshold must be < d = {dim}, got {self.free_surface_threshold}")

@@ -11,6 +11,7 @@ from torch import Tensor, nn
 from torchsph.eisph.boundary import adami_wall_state
 from torchsph.eisph.config import EISPHConfig, WallSlip
 from torchsph.eisph.forces import BodyForce, as_body_force, viscous_acceleration
+from torchsph.eisph.shifting import fickian_shift
 from torchsph.eisph.pressure import explicit_pressure, pressure_acceleration, velocity_and_position_divergence
 from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.particles.state import ParticleState
@@ -32,6 +33,7 @@ class EISPHFields:
         free_surface: ``[N]`` bool, fluid particles held at p = 0.
         non_pressure_acceleration: ``[N, d]`` viscous + body force [m/s^2].
         pressure_acceleration: ``[N, d]`` -∇p/rho [m/s^2].
+        shift: ``[N, d]`` particle shift added to the new positions [m], or ``None`` (no shifting).
     """
 
     velocity_star: Tensor
@@ -41,6 +43,7 @@ class EISPHFields:
     free_surface: Tensor
     non_pressure_acceleration: Tensor
     pressure_acceleration: Tensor
+    shift: Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -145,7 +148,8 @@ class EISPHStep(nn.Module):
 
         # 1. provisional velocity u* (walls keep their prescribed velocity).
         non_pressure = g
-        if cfg.viscosity > 0:
+        viscosity = cfg.viscosity + cfg.artificial_viscosity * h * h / (4.0 * (state.dim + 2) * dt)
+        if viscosity > 0:
             if wall is None:
                 sender_velocity, sender_weight = velocity, None
             elif cfg.wall_slip is WallSlip.NO_SLIP:
@@ -153,7 +157,7 @@ class EISPHStep(nn.Module):
             else:
                 sender_velocity, sender_weight = velocity, fluid.to(velocity.dtype)
             non_pressure = non_pressure + viscous_acceleration(
-                velocity, sender_velocity, volume, geometry, viscosity=cfg.viscosity,
+                velocity, sender_velocity, volume, geometry, viscosity=viscosity,
                 form=cfg.viscosity_form, sender_weight=sender_weight)
         # Walls take the body force too: their extrapolated pressure (Adami) carries the gradient
         # rho (g - a_w) that holds them at their prescribed velocity, so in the divergence of u*
@@ -197,6 +201,8 @@ class EISPHStep(nn.Module):
             free_surface=surface,
             non_pressure_acceleration=non_pressure,
             pressure_acceleration=a_p,
+            shift=(fickian_shift(velocity, volume, fluid, geometry, self.kernel, dt=dt, coefficient=cfg.shifting)
+                   if cfg.shifting > 0 else None),
         )
         return Acceleration(du_dt=non_pressure + a_p, pressure=pressure, fields=fields)
 
@@ -224,7 +230,10 @@ def advance(
     fluid_col = state.is_fluid.unsqueeze(1)
     velocity = torch.where(fluid_col, state.velocity + dt * du_dt, state.velocity)
     rate = velocity if dx_dt is None else dx_dt
-    position = torch.where(fluid_col, state.position + dt * rate, state.position)
+    position = state.position + dt * rate
+    if acc.fields.shift is not None:
+        position = position + acc.fields.shift
+    position = torch.where(fluid_col, position, state.position)
     if pairs.domain is not None:
         position = pairs.domain.wrap(position)
     return state.replace(

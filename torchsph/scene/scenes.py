@@ -315,8 +315,8 @@ class TaylorGreenConfig:
 
     Attributes:
         resolution: particles per side. velocity: U [m/s]. reynolds: Re. rest_density: [kg/m^3].
-        background_pressure: mean pressure [Pa]; a positive value keeps the particle distribution
-            regular (the symmetric pressure gradient turns it into a restoring force).
+        background_pressure: mean pressure [Pa] (the level is free in a periodic box).
+        shifting: Fickian shifting coefficient A (Lind et al. 2012; D = A h |u| dt); 0 is purely Lagrangian.
         t_end: [s].
     """
 
@@ -325,10 +325,12 @@ class TaylorGreenConfig:
     reynolds: float = 100.0
     rest_density: float = 1.0
     background_pressure: float = 0.0
+    shifting: float = 2.0
     t_end: float = 1.0
     solver: SolverSettings = field(default_factory=lambda: SolverSettings(viscosity_form="morris"))
 
     def __post_init__(self) -> None:
+        _require(self.shifting >= 0, "taylor-green", "shifting", ">= 0", self.shifting)
         _require(self.resolution >= 8, "taylor-green", "resolution", "an integer >= 8", self.resolution)
         _require(self.reynolds > 0, "taylor-green", "reynolds", "> 0", self.reynolds)
 
@@ -358,7 +360,7 @@ def build_taylor_green(cfg: TaylorGreenConfig) -> Scene:
     state = _assemble(fluid, [], rest_density=cfg.rest_density, spacing=dx, fluid_velocity=velocity,
                       fluid_pressure=pressure)
     eisph = EISPHConfig(rest_density=cfg.rest_density, viscosity=cfg.viscosity, free_surface=False,
-                        background_pressure=cfg.background_pressure)
+                        background_pressure=cfg.background_pressure, shifting=cfg.shifting)
     step = _make_step(cfg.solver, dx, 2, eisph, None)
     return Scene("taylor-green", cfg, state, step, Domain.unit_box(2, periodic=True), None, dx, cfg.velocity, 0.0,
                  cfg.t_end, cfg.solver)

@@ -1,0 +1,168 @@
+"""Tests for torchsph.integrate.loop.simulate: frames, run statistics and blow-up detection."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+import torch
+
+from torchsph.eisph import EISPHStep
+from torchsph.integrate.loop import SPEED_LIMIT_FACTOR, RunStats, SimulationError, simulate
+from torchsph.neighbours import cell_order
+from torchsph.scene.scenes import DamBreakConfig, build_scene
+
+F64 = torch.float64
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return build_scene(DamBreakConfig(resolution=8))
+
+
+def _first_fluid(scene) -> int:
+    return int(scene.state.is_fluid.nonzero()[0])
+
+
+# ---------------------------------------------------------------------------------------------- frames
+
+
+def test_frames_in_id_order_and_stats(scene) -> None:
+    state0 = scene.state
+    # the loop keeps particles in cell order: make sure that is a real reordering of this scene
+    order = cell_order(state0.position, cell_size=scene.step.kernel.support_radius, domain=scene.domain)
+    assert not torch.equal(order, torch.arange(state0.num_particles))
+
+    stats = RunStats()
+    frames = list(simulate(scene, t_end=2e-3, frame_interval=4e-4, max_steps=5, progress=False, stats=stats))
+    assert frames[0].time == 0.0 and frames[0].step == 0
+    assert len(frames) >= 2
+    n, d = state0.num_particles, state0.dim
+    ids = state0.in_id_order()
+    for frame in frames:
+        assert frame.position.shape == (n, d) and frame.velocity.shape == (n, d)
+        assert frame.pressure.shape == (n,) and frame.density.shape == (n,)
+        # rows in particle_id order: walls (not advanced) sit exactly where they started, row by row,
+        # and every fluid row is still close to its own start (a few steps of ~1e-4 s)
+        wall = ids.is_wall
+        assert torch.equal(frame.position[wall], ids.position[wall])
+        fluid = ids.is_fluid
+        assert float((frame.position[fluid] - ids.position[fluid]).norm(dim=1).max()) < 0.5 * scene.particle_spacing
+    assert torch.equal(frames[0].position, ids.position)
+    assert torch.equal(frames[0].pressure, ids.pressure)
+    steps = [f.step for f in frames]
+    assert steps == sorted(steps) and len(set(steps)) == len(steps)
+
+    assert stats.steps == 5
+    assert stats.rebuilds >= 1
+    assert stats.frames == len(frames)
+    assert stats.num_particles == n
+    assert stats.wall_time > 0
+    assert stats.particle_steps_per_second > 0
+    assert 0 < stats.min_dt <= stats.max_dt
+    assert sum(stats.limiting.values()) == stats.steps  # adaptive dt: each step records its limit
+
+
+def test_simulate_does_not_change_the_scene_state(scene) -> None:
+    before = scene.state.position.clone(), scene.state.velocity.clone(), scene.state.pressure.clone()
+    list(simulate(scene, t_end=1e-3, max_steps=3, progress=False))
+    assert torch.equal(scene.state.position, before[0])
+    assert torch.equal(scene.state.velocity, before[1])
+    assert torch.equal(scene.state.pressure, before[2])
+
+
+@pytest.mark.parametrize("integrator", ["symplectic-euler", "rk2"])
+def test_frames_land_on_frame_interval_multiples(scene, integrator: str) -> None:
+    interval = 1e-3
+    stats = RunStats()
+    frames = list(simulate(scene, t_end=3e-3, frame_interval=interval, integrator=integrator, progress=False,
+                           stats=stats))
+    times = [f.time for f in frames]
+    assert len(times) == 4  # t = 0, 1, 2, 3 ms
+    for k, t in enumerate(times):
+        assert t == pytest.approx(k * interval, abs=1e-12)
+    # several steps between frames (the adaptive dt is ~4e-4 s), spread evenly, not one tiny step
+    assert stats.steps >= 6
+    assert stats.max_dt / stats.min_dt < 1.5
+
+
+def test_fixed_dt_frames(scene) -> None:
+    frames = list(simulate(scene, t_end=1e-3, frame_interval=5e-4, dt=1e-4, progress=False))
+    assert [f.step for f in frames] == [0, 5, 10]
+    assert [f.time for f in frames] == pytest.approx([0.0, 5e-4, 1e-3], abs=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------- blow-ups
+
+
+def _run(scene, state, **kwargs):
+    return list(simulate(scene, state=state, t_end=2e-3, max_steps=5, progress=False, **kwargs))
+
+
+def test_nan_velocity_raises(scene) -> None:
+    i = _first_fluid(scene)
+    velocity = scene.state.velocity.clone()
+    velocity[i, 0] = math.nan
+    with pytest.raises(SimulationError, match=r"step 0\b.*non-finite") as info:
+        _run(scene, scene.state.replace(velocity=velocity))
+    assert info.value.step == 0 and info.value.time == 0.0
+    assert "non-finite" in info.value.cause
+
+
+def test_huge_velocity_raises(scene) -> None:
+    i = _first_fluid(scene)
+    velocity = scene.state.velocity.clone()
+    velocity[i, 0] = 100.0 * scene.reference_speed
+    assert 100.0 > SPEED_LIMIT_FACTOR
+    with pytest.raises(SimulationError, match="reference speed") as info:
+        _run(scene, scene.state.replace(velocity=velocity))
+    assert "step 0" in str(info.value)
+
+
+def test_particle_outside_closed_domain_raises(scene) -> None:
+    assert scene.bounds is not None
+    i = _first_fluid(scene)
+    position = scene.state.position.clone()
+    position[i, 0] = scene.bounds[0][0] - 5.0 * scene.particle_spacing
+    with pytest.raises(SimulationError, match="left the closed domain") as info:
+        _run(scene, scene.state.replace(position=position))
+    assert "step 0" in str(info.value)
+
+
+def test_blow_up_during_the_run_names_that_step(scene) -> None:
+    """A body force that turns NaN on its third evaluation: the error names step 3 (one evaluation per
+    symplectic-Euler step), not the start."""
+    calls = {"n": 0}
+    gravity = scene.step.body_force
+
+    def failing_gravity(position: torch.Tensor) -> torch.Tensor:
+        calls["n"] += 1
+        g = gravity(position)
+        return torch.full_like(g, math.nan) if calls["n"] == 3 else g
+
+    step = EISPHStep(scene.step.config, scene.step.kernel, body_force=failing_gravity)
+    broken = dataclasses.replace(scene, step=step)
+    with pytest.raises(SimulationError, match=r"step 3\b.*non-finite") as info:
+        _run(broken, broken.state, integrator="symplectic-euler")
+    assert info.value.step == 3
+    assert info.value.time > 0.0
+
+
+def test_valid_run_raises_nothing(scene) -> None:
+    frames = _run(scene, scene.state)
+    assert all(bool(torch.isfinite(f.position).all()) for f in frames)
+
+
+def test_restart_from_a_later_time_keeps_frame_spacing_and_end_time(scene) -> None:
+    """``simulate(scene, state=s)`` with ``s.time = t0 > 0`` (a resumed run): frames stay ``frame_interval``
+    apart and the run ends on ``t_end``, as from t = 0."""
+    t0, interval, t_end = 0.01, 1e-3, 0.012
+    frames = list(simulate(scene, state=scene.state.replace(time=t0), t_end=t_end, frame_interval=interval,
+                           progress=False))
+    times = [f.time for f in frames]
+    assert times[0] == pytest.approx(t0, abs=1e-12)
+    assert times[-1] == pytest.approx(t_end, abs=1e-12)
+    assert len(times) == 3  # t0, t0 + interval, t_end
+    for a, b in zip(times, times[1:]):
+        assert b - a == pytest.approx(interval, abs=1e-12)

@@ -1,0 +1,48 @@
+"""Fickian particle shifting (Lind et al. 2012), for flows without a free surface."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from torchsph.sph.kernels import Kernel
+from torchsph.sph.operators import PairGeometry
+
+__all__ = ["fickian_shift"]
+
+
+def fickian_shift(
+    velocity: Tensor,
+    volume: Tensor,
+    is_fluid: Tensor,
+    geometry: PairGeometry,
+    kernel: Kernel,
+    *,
+    dt: float,
+    coefficient: float,
+    tensile_r: float = 0.2,
+    tensile_n: int = 4,
+) -> Tensor:
+    """Shift ``δr_i = -D_i ∇C_i`` [m] of every fluid particle for one step ``dt``; ``[N, d]``.
+
+    ``∇C_i = sum_j V_j (1 + R (W_ij / W(dx))^n) ∇_i W_ij`` (with the tensile-instability term) and
+    ``D_i = A h |u_i| dt``. Walls get no shift; the shift is capped at 0.2 h per step.
+
+    References:
+        Lind, Xu, Stansby & Rogers (2012), J. Comput. Phys. 231:1499, doi:10.1016/j.jcp.2011.10.027,
+        eqs. (21)-(24); Skillen, Lind, Stansby & Rogers (2013), Comput. Methods Appl. Mech. Eng.
+        265:163, doi:10.1016/j.cma.2013.05.017 (D = A h |u| dt).
+    """
+    pairs = geometry.pairs
+    n, d = velocity.shape
+    h = kernel.smoothing_length
+    spacing = volume ** (1.0 / d)
+    w_dx = kernel.w(spacing)
+    ratio = geometry.w_ij / w_dx.index_select(0, pairs.receiver)
+    weight = volume.index_select(0, pairs.sender) * (1.0 + tensile_r * ratio**tensile_n)
+    grad_c = velocity.new_zeros((n, d)).index_add(0, pairs.receiver, weight.unsqueeze(1) * geometry.grad_w_ij)
+    speed = torch.sqrt((velocity * velocity).sum(dim=1))
+    shift = -(coefficient * h * dt) * speed.unsqueeze(1) * grad_c
+    length = torch.sqrt((shift * shift).sum(dim=1)).clamp_min(1e-300)
+    shift = shift * (0.2 * h / length).clamp(max=1.0).unsqueeze(1)
+    return torch.where(is_fluid.unsqueeze(1), shift, torch.zeros_like(shift))
