@@ -30,7 +30,8 @@ class EISPHFields:
         density_star: ``[N]`` intermediate density rho* [kg/m^3].
         velocity_divergence: ``[N]`` ∇·u* [1/s].
         position_divergence: ``[N]`` ∇·r [-].
-        free_surface: ``[N]`` bool, fluid particles held at p = 0.
+        free_surface: ``[N]`` bool, fluid particles with ∇·r below the free-surface threshold; the
+            pressure is faded to 0 across threshold ± 0.25 in ∇·r (0 below threshold - 0.25).
         non_pressure_acceleration: ``[N, d]`` viscous + body force [m/s^2].
         pressure_acceleration: ``[N, d]`` -∇p/rho [m/s^2].
         shift: ``[N, d]`` particle shift added to the new positions [m], or ``None`` (no shifting).
@@ -80,7 +81,7 @@ class EISPHStep(nn.Module):
     2. the intermediate density ``rho* = rho_0 (1 - dt ∇·u*)`` from the continuity equation;
     3. wall pressures from the fluid's previous pressures (Adami et al. 2012);
     4. the explicit pressure, one Jacobi sweep of the pressure Poisson equation from p^n;
-    5. free-surface particles (∇·r below the threshold) at p = 0;
+    5. free-surface particles (∇·r below the threshold) at p = 0, faded in over ±0.25 in ∇·r;
     6. the pressure-gradient correction ``u^{n+1} = u* - dt ∇p / rho*``, ``x^{n+1} = x + dt u^{n+1}``.
 
     ``acceleration(state, pairs, dt)`` is steps 1–5 plus the pressure gradient as a rate, for

@@ -73,8 +73,8 @@ def _check(state: ParticleState, scene: Scene, step: int) -> float:
         raise SimulationError(step, state.time, f"fluid speed {max_speed:.3g} m/s exceeds {SPEED_LIMIT_FACTOR:g} x "
                                                 f"the reference speed {scene.reference_speed:.3g} m/s")
     if scene.bounds is not None:
-        lower = torch.tensor(scene.bounds[0], dtype=state.position.dtype)
-        upper = torch.tensor(scene.bounds[1], dtype=state.position.dtype)
+        lower = torch.tensor(scene.bounds[0], dtype=state.position.dtype, device=state.position.device)
+        upper = torch.tensor(scene.bounds[1], dtype=state.position.dtype, device=state.position.device)
         slack = 0.5 * scene.particle_spacing
         x = state.position[fluid]
         outside = ((x < lower - slack) | (x > upper + slack)).any(dim=1)
@@ -117,6 +117,8 @@ def simulate(
     """
     t_end = scene.t_end if t_end is None else float(t_end)
     frame_interval = t_end / 100.0 if frame_interval is None else float(frame_interval)
+    if state is not None and not t_end > state.time:
+        raise ValueError(f"t_end = {t_end!r} must be after the start time {state.time!r}")
     if not frame_interval > 0:
         raise ValueError(f"frame_interval must be > 0, got {frame_interval!r}")
     if integrator is None:
@@ -134,7 +136,7 @@ def simulate(
     state = scene.state if state is None else state
     stats.num_particles = state.num_particles
     step_index = 0
-    next_frame = 0.0
+    next_frame = state.time  # a restart writes its first frame at its start time
     verlet: VerletList | None = None
     started = wall_clock.perf_counter()
     bar = tqdm(total=t_end, unit="s", disable=not progress, leave=False, desc=scene.name,

@@ -50,6 +50,7 @@ class SolverSettings:
         viscosity_form: ``cleary`` (design notes, factor 2(d+2)) or ``morris``.
         dtype: ``float64`` or ``float32``.
         skin_ratio: Verlet skin / support radius, in [0, 1].
+        artificial_viscosity: alpha of the artificial viscosity (``EISPHConfig.artificial_viscosity``), >= 0.
     """
 
     kernel: str = "wendland_c2"
@@ -60,9 +61,11 @@ class SolverSettings:
     viscosity_form: str = "cleary"
     dtype: str = "float64"
     skin_ratio: float = 0.4
+    artificial_viscosity: float = 0.0
 
     def __post_init__(self) -> None:
         owner = "solver"
+        _require(self.artificial_viscosity >= 0, owner, "artificial_viscosity", ">= 0", self.artificial_viscosity)
         _require(self.kernel in KERNELS, owner, "kernel", f"one of {sorted(KERNELS)}", self.kernel)
         _require(0.8 < self.smoothing_length_ratio <= 3.0, owner, "smoothing_length_ratio", "in (0.8, 3]",
                  self.smoothing_length_ratio)
@@ -133,7 +136,8 @@ def _assemble(fluid: Tensor, walls: list[tuple[Tensor, ParticleKind, tuple[float
 def _make_step(solver: SolverSettings, spacing: float, dim: int, eisph: EISPHConfig,
                body_force: BodyForce | tuple[float, ...] | None) -> EISPHStep:
     kernel = kernel_from_name(solver.kernel, solver.smoothing_length_ratio * spacing, dim)
-    eisph = dataclasses.replace(eisph, viscosity_form=ViscosityForm(solver.viscosity_form))
+    eisph = dataclasses.replace(eisph, viscosity_form=ViscosityForm(solver.viscosity_form),
+                                artificial_viscosity=solver.artificial_viscosity)
     return EISPHStep(eisph, kernel, body_force=body_force)
 
 
