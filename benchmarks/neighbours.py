@@ -38,6 +38,7 @@ Usage::
     python benchmarks/neighbours.py                # full run, a few minutes
     python benchmarks/neighbours.py --quick        # smoke run, well under 30 s
     python benchmarks/neighbours.py --threads 4 --out benchmarks/results
+    python benchmarks/neighbours.py --wait-quiet 120   # on a shared machine
 
 Writes ``<out>/neighbours.{json,md}`` (``neighbours_quick.{json,md}`` with ``--quick``).
 """
@@ -50,6 +51,7 @@ import gc
 import json
 import os
 import platform
+import signal
 import statistics
 import subprocess
 import sys
@@ -181,11 +183,11 @@ def full_keys(method: str, result, work: Workload):
     return np.sort(keys, kind="stable")
 
 
-def check_agreement(work: Workload) -> int:
+def check_agreement(work: Workload, methods: list[str]) -> int:
     import numpy as np
 
     reference = None
-    for method in METHODS:
+    for method in methods:
         keys = full_keys(method, work.run(method), work)
         if method in ("torchsph", "vesin") and keys.size and bool((keys[1:] == keys[:-1]).any()):
             abort(f"{method}: duplicate pairs for d={work.dim}, N={work.n}")
@@ -227,18 +229,44 @@ def warn_if_loaded(where: str) -> float:
     return load
 
 
-def time_methods(work: Workload, repeats: int) -> dict[str, list[float]]:
-    """Seconds per call of each build and re-evaluation, alternating methods within each repeat."""
-    tasks = {m: (lambda m=m: work.run(m)) for m in METHODS}
-    # Lists to re-evaluate: built once here, outside the timed region.
+def busy_cores(interval: float = 0.5) -> float:
+    """Cores kept busy by *other* processes: ``/proc/stat`` sampled while this process sleeps.
+
+    The 1-min load average is no use between sizes: it counts this benchmark's own work.
+    """
+    def read() -> tuple[int, int]:
+        with open("/proc/stat") as fh:
+            fields = [int(v) for v in fh.readline().split()[1:]]
+        idle = fields[3] + (fields[4] if len(fields) > 4 else 0)
+        return sum(fields[:8]) - idle, sum(fields[:8])
+
+    try:
+        busy0, total0 = read()
+        time.sleep(interval)
+        busy1, total1 = read()
+    except (OSError, ValueError, IndexError):
+        return float("nan")
+    ncpu = os.cpu_count() or 1
+    return ncpu * (busy1 - busy0) / max(total1 - total0, 1)
+
+
+def time_methods(work: Workload, repeats: int, methods: list[str]) -> tuple[dict[str, list[float]], int]:
+    """Seconds per call of each build and re-evaluation, alternating methods within each repeat.
+
+    Returns the samples and the number of (directed) pairs torchsph found.
+    """
+    # Warm-up; the torchsph warm-up builds are also the lists that ``at`` re-evaluates.
     pairs = work.run("torchsph")
     pairs_sorted = work.run("torchsph_sorted")
+    num_pairs = pairs_sorted.num_pairs
+    tasks = {m: (lambda m=m: work.run(m)) for m in methods}
     tasks["at"] = lambda: pairs.at(work.x)
     tasks["at_sorted"] = lambda: pairs_sorted.at(work.xs)
+    for name, task in tasks.items():
+        if name not in ("torchsph", "torchsph_sorted"):
+            task()
 
     samples = {name: [] for name in tasks}
-    for task in tasks.values():  # warm-up
-        task()
     result = None
     for _ in range(repeats):
         for name, task in tasks.items():
@@ -248,7 +276,7 @@ def time_methods(work: Workload, repeats: int) -> dict[str, list[float]]:
             result = task()
             samples[name].append(time.perf_counter() - t0)
     del result
-    return samples
+    return samples, num_pairs
 
 
 # ----------------------------------------------------------------------------------------------
@@ -298,12 +326,20 @@ def memory_worker(method: str, dim: int, n_target: int, threads: int) -> None:
 
 
 def measure_memory(method: str, dim: int, n_target: int, threads: int) -> dict:
+    """Run one build of ``method`` in a fresh process; ``{"crashed": why}`` if that process died."""
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", method, "--dim", str(dim),
            "--n", str(n_target), "--threads", str(threads)]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=str(ROOT))
     if proc.returncode != 0:
-        abort(f"memory worker {method} d={dim} N={n_target} failed:\n{proc.stderr}")
+        if proc.returncode < 0:
+            try:
+                why = f"killed by {signal.Signals(-proc.returncode).name}"
+            except ValueError:
+                why = f"killed by signal {-proc.returncode}"
+        else:
+            why = f"exit status {proc.returncode}"
+        return {"crashed": why, "stderr": proc.stderr[-2000:]}
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
@@ -365,13 +401,20 @@ def markdown(results: list[dict], info: dict, quick: bool) -> str:
             at = f"{m['at_us_per_particle']:.3f}" if "at_us_per_particle" in m else "–"
             mem = m.get("peak_extra_mib")  # None: not measured
             mem_s = "–" if mem is None else (f"{mem:.0f}" if m.get("peak_exact", True) else f"~{mem:.0f}")
+            build = f"{m['build_us_per_particle']:.3f}" if "build_us_per_particle" in m else f"crashed ({m['crashed']})"
             lines.append(
                 f"| {r['dim']} | {r['n']} | {r['pairs_per_particle']:.2f} | {LABELS[method]} | "
-                f"{m['build_us_per_particle']:.3f} | {at} | {mem_s} | {r['repeats']} |"
+                f"{build} | {at} | {mem_s} | {r['repeats']} |"
             )
     lines.append("")
-    loads = ", ".join(f"{r['dim']}D N={r['n']}: {r['load_before']:.2f}" for r in results)
-    lines.append(f"1-min load average before each size: {loads}.")
+    if any("crashed" in r["methods"][m] for r in results for m in METHODS):
+        lines.append("vesin 0.6.2 crashes (SIGFPE) on large flat systems: with more than 1e5 cells its cell list "
+                     "rescales the cell counts, and a 2D system (one cell in z) gets 0 cells in z, then divides "
+                     "by zero.")
+        lines.append("")
+    lines.append(f"1-min load average at start: {info['load_at_start']:.2f}.")
+    busy = ", ".join(f"{r['dim']}D N={r['n']}: {r['busy_cores_other']:.2f}" for r in results)
+    lines.append(f"Cores busy with other processes just before timing each size: {busy}.")
     lines.append("")
     return "\n".join(lines)
 
@@ -384,6 +427,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="small smoke run (seconds)")
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results"), help="output folder")
     parser.add_argument("--threads", type=int, default=2, help="threads for torch and vesin (default 2)")
+    parser.add_argument("--wait-quiet", type=float, default=0.0, metavar="SECONDS",
+                        help="before timing each size, wait up to SECONDS for other processes to go idle")
     parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
     parser.add_argument("--worker", choices=METHODS, help=argparse.SUPPRESS)
     parser.add_argument("--dim", type=int, help=argparse.SUPPRESS)
@@ -407,39 +452,59 @@ def main(argv: list[str] | None = None) -> int:
     t_start = time.perf_counter()
     for dim in (2, 3):
         for n_target in sizes[dim]:
+            # Peak memory first, each build in a fresh process. The vesin run doubles as a crash
+            # probe: vesin 0.6.2 dies with SIGFPE on large flat (2D) systems, see the README note
+            # in the output; such a size then has no vesin numbers.
+            memory = {}
+            measure = not args.no_memory and (not args.quick or n_target == sizes[dim][-1])
+            for method in METHODS:
+                if measure or method == "vesin":
+                    memory[method] = measure_memory(method, dim, n_target, args.threads)
+                    if "crashed" in memory[method]:
+                        print(f"NOTE: {method} crashed for {dim}D N~{n_target} ({memory[method]['crashed']})",
+                              flush=True)
+                        if method != "vesin":
+                            abort(f"{method} crashed:\n{memory[method]['stderr']}")
+            methods = [m for m in METHODS if "crashed" not in memory.get(m, {})]
+
             work = Workload(dim, n_target, args.threads)
             n = work.n
-            if n <= CHECK_MAX_N:
-                num_pairs = check_agreement(work)
-                checked = True
-            else:
-                num_pairs = work.run("torchsph_sorted").num_pairs
-                checked = False
+            checked = n <= CHECK_MAX_N
+            if checked:
+                check_agreement(work, methods)
             repeats = repeats_for(n, args.quick)
-            load = warn_if_loaded(f"{dim}D N={n}")
-            samples = time_methods(work, repeats)
+            load = load_average()
+            others = busy_cores()
+            waited = time.perf_counter()
+            while others > LOAD_WARN and time.perf_counter() - waited < args.wait_quiet:
+                print(f"  waiting for a quiet machine ({others:.2f} cores busy elsewhere)", flush=True)
+                others = busy_cores(2.0)
+            if others > LOAD_WARN:
+                print(f"WARNING: other processes keep {others:.2f} cores busy before timing {dim}D N={n}; "
+                      "timings may be noisy", flush=True)
+            samples, num_pairs = time_methods(work, repeats, methods)
             entry = {"dim": dim, "n_target": n_target, "n": n, "num_pairs": num_pairs,
                      "pairs_per_particle": num_pairs / n, "checked": checked, "repeats": repeats,
-                     "load_before": load, "methods": {}}
+                     "load_before": load, "busy_cores_other": others, "methods": {}}
             for method in METHODS:
-                entry["methods"][method] = {"label": LABELS[method],
-                                            "build_s": samples[method],
-                                            "build_us_per_particle": us_per_particle(samples[method], n)}
+                m = entry["methods"][method] = {"label": LABELS[method]}
+                if method in samples:
+                    m["build_s"] = samples[method]
+                    m["build_us_per_particle"] = us_per_particle(samples[method], n)
+                else:
+                    m["crashed"] = memory[method]["crashed"]
+                if measure and "extra_mib" in memory.get(method, {}):
+                    m["peak_extra_mib"] = memory[method]["extra_mib"]
+                    m["peak_exact"] = memory[method]["exact"]
             for method, at_name in (("torchsph", "at"), ("torchsph_sorted", "at_sorted")):
                 entry["methods"][method]["at_s"] = samples[at_name]
                 entry["methods"][method]["at_us_per_particle"] = us_per_particle(samples[at_name], n)
             del work, samples
             gc.collect()
-            # --quick measures memory at the largest size of each dimension only (subprocesses are slow).
-            if not args.no_memory and (not args.quick or n_target == sizes[dim][-1]):
-                for method in METHODS:
-                    mem = measure_memory(method, dim, n_target, args.threads)
-                    entry["methods"][method]["peak_extra_mib"] = mem["extra_mib"]
-                    entry["methods"][method]["peak_exact"] = mem["exact"]
             results.append(entry)
             ms = entry["methods"]
             print(f"{dim}D N={n:>8d}  pairs/particle {entry['pairs_per_particle']:6.2f}  "
-                  + "  ".join(f"{m} {ms[m]['build_us_per_particle']:.3f}" for m in METHODS)
+                  + "  ".join(f"{m} {ms[m].get('build_us_per_particle', float('nan')):.3f}" for m in METHODS)
                   + f"  at {ms['torchsph']['at_us_per_particle']:.3f}/{ms['torchsph_sorted']['at_us_per_particle']:.3f}"
                   + f"  µs/particle  ({time.perf_counter() - t_start:.0f} s)", flush=True)
 
