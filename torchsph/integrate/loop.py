@@ -144,12 +144,16 @@ def simulate(
     try:
         with torch.no_grad():
             max_speed = _check(state, scene, 0)
+            last_frame_step = -1
             while True:
-                if state.time >= next_frame - 1e-12 * max(1.0, t_end):
+                done = state.time >= t_end * (1 - 1e-12) or (max_steps is not None and step_index >= max_steps)
+                if state.time >= next_frame - 1e-12 * max(1.0, t_end) or (done and last_frame_step != step_index):
                     stats.frames += 1
+                    last_frame_step = step_index
                     yield _frame(state, step_index)
-                    next_frame += frame_interval
-                if state.time >= t_end * (1 - 1e-12) or (max_steps is not None and step_index >= max_steps):
+                    while next_frame <= state.time + 1e-12 * max(1.0, t_end):
+                        next_frame += frame_interval
+                if done:
                     break
                 limits = time_step_limits(smoothing_length=h, max_speed=max_speed,
                                           reference_speed=scene.reference_speed, viscosity=viscosity,

@@ -167,7 +167,9 @@ class HydrostaticConfig:
     rest_density: float = 1000.0
     viscosity: float = 1e-6
     t_end: float | None = None
-    solver: SolverSettings = field(default_factory=SolverSettings)
+    # A tank at rest has nothing to damp its acoustic and particle-scale noise but the numerics:
+    # alpha = 0.5 settles it to max|u| < 0.005 sqrt(gH) (benchmarks/validation.py).
+    solver: SolverSettings = field(default_factory=lambda: SolverSettings(artificial_viscosity=0.5))
 
     def __post_init__(self) -> None:
         _require(self.resolution >= 4, "hydrostatic", "resolution", "an integer >= 4", self.resolution)
@@ -215,7 +217,9 @@ class DamBreakConfig:
     rest_density: float = 1000.0
     viscosity: float = 1e-6
     t_end: float | None = None
-    solver: SolverSettings = field(default_factory=SolverSettings)
+    # alpha = 0.1 puts the surge front on Martin & Moyce's data (RMS 0.07 at 25 particles across,
+    # 0.20 without: the front then runs ahead, see benchmarks/validation.py).
+    solver: SolverSettings = field(default_factory=lambda: SolverSettings(artificial_viscosity=0.1))
 
     def __post_init__(self) -> None:
         _require(self.resolution >= 4, "dam-break", "resolution", "an integer >= 4", self.resolution)
@@ -329,7 +333,9 @@ class TaylorGreenConfig:
     reynolds: float = 100.0
     rest_density: float = 1.0
     background_pressure: float = 0.0
-    shifting: float = 2.0
+    # A = 6 keeps the vortex's stretched particle distribution regular: kinetic-energy error 2.0 %
+    # (A = 6) against 13 % (A = 2) and 25 % (no shifting) at t = 0.5 on 24 x 24 (benchmarks/validation.py).
+    shifting: float = 6.0
     t_end: float = 1.0
     solver: SolverSettings = field(default_factory=lambda: SolverSettings(viscosity_form="morris"))
 

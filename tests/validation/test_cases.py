@@ -1,0 +1,78 @@
+"""Validation against analytic solutions and experiment.
+
+The default run holds short versions; the full acceptance runs of ``benchmarks/validation.py`` are
+marked ``slow`` (``pytest -m slow``). Tolerances are the physical targets; where a short version
+uses a shorter horizon or a coarser resolution, the comment says what that changes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from torchsph.scene.validation import dam_break, hydrostatic, poiseuille, taylor_green
+
+
+def test_hydrostatic_tank_settles_to_rho_g_h():
+    # 40 particles over the depth (the acceptance resolution), to t = 5 sqrt(H/g) instead of 20.
+    r = hydrostatic(40, t_end=5.0 * math.sqrt(1.0 / 9.81))
+    assert r["error"] <= 0.02  # L2(p - rho g (H - y)) / (rho g H) after settling
+    assert r["max_speed_over_sqrt_gH"] <= 0.005
+    assert abs(r["bottom_force_over_weight"] - 1.0) <= 0.01
+
+
+def test_dam_break_front_follows_martin_and_moyce_at_low_resolution():
+    # 12 particles across the column, to T = 2.5; at this resolution the front is resolved by a few
+    # particles, so the target is the acceptance's 0.15 RMS in Z (no time shift) as well.
+    r = dam_break(12, t_end_nd=2.5)
+    assert r["error"] <= 0.15
+    assert r["fluid_inside_walls_max"] == 0
+
+
+def test_taylor_green_energy_decay_rate():
+    # 24 x 24 to t = 0.5: the kinetic energy follows e^{2bt} within the acceptance's 2 % ... at this
+    # coarse resolution the viscous operator (h = 1.3 dx) is about 3 % weak, so 3 % here.
+    r = taylor_green(24, t_end=0.5)
+    assert r["error"] <= 0.03
+
+
+def test_poiseuille_transient_profile():
+    # 16 particles across the channel, the first three reference times of Morris et al. (1997):
+    # within the acceptance's 3 % of u_max for the transient.
+    r = poiseuille(16, t_end=0.1125)
+    assert max(r["errors_by_time"][t] for t in ("0.0225", "0.045", "0.1125")) <= 0.03
+
+
+# ------------------------------------------------------------------------------------ full runs
+
+
+@pytest.mark.slow
+def test_hydrostatic_full():
+    r = hydrostatic(40)
+    assert r["error"] <= 0.02
+    assert r["max_speed_over_sqrt_gH"] <= 0.005
+    assert abs(r["bottom_force_over_weight"] - 1.0) <= 0.01
+
+
+@pytest.mark.slow
+def test_taylor_green_full():
+    coarse = taylor_green(50)
+    assert coarse["error"] <= 0.02
+    fine = taylor_green(100)
+    assert fine["error"] < coarse["error"]
+
+
+@pytest.mark.slow
+def test_poiseuille_full():
+    r = poiseuille(40)
+    assert r["error"] <= 0.01  # steady state
+    assert r["transient_error"] <= 0.03
+
+
+@pytest.mark.slow
+def test_dam_break_full():
+    r = dam_break(50)
+    assert r["error"] <= 0.15
+    assert r["T_end"] >= 8.0 - 1e-6
+    assert r["fluid_inside_walls_max"] == 0
