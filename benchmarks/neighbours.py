@@ -250,6 +250,37 @@ def busy_cores(interval: float = 0.5) -> float:
     return ncpu * (busy1 - busy0) / max(total1 - total0, 1)
 
 
+class ForeignLoad:
+    """Cores used by other processes over a stretch of this process's work (``/proc/stat`` minus own CPU)."""
+
+    def __enter__(self) -> "ForeignLoad":
+        self.value = float("nan")
+        self._start = self._sample()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        end = self._sample()
+        if self._start is None or end is None:
+            return
+        (busy0, total0, own0, t0), (busy1, total1, own1, t1) = self._start, end
+        ncpu = os.cpu_count() or 1
+        all_busy = ncpu * (busy1 - busy0) / max(total1 - total0, 1)
+        self.value = max(all_busy - (own1 - own0) / max(t1 - t0, 1e-9), 0.0)
+
+    @staticmethod
+    def _sample():
+        import resource
+
+        try:
+            with open("/proc/stat") as fh:
+                fields = [int(v) for v in fh.readline().split()[1:]]
+        except (OSError, ValueError):
+            return None
+        idle = fields[3] + (fields[4] if len(fields) > 4 else 0)
+        me = resource.getrusage(resource.RUSAGE_SELF)
+        return sum(fields[:8]) - idle, sum(fields[:8]), me.ru_utime + me.ru_stime, time.perf_counter()
+
+
 def time_methods(work: Workload, repeats: int, methods: list[str]) -> tuple[dict[str, list[float]], int]:
     """Seconds per call of each build and re-evaluation, alternating methods within each repeat.
 
@@ -413,8 +444,10 @@ def markdown(results: list[dict], info: dict, quick: bool) -> str:
                      "by zero.")
         lines.append("")
     lines.append(f"1-min load average at start: {info['load_at_start']:.2f}.")
-    busy = ", ".join(f"{r['dim']}D N={r['n']}: {r['busy_cores_other']:.2f}" for r in results)
-    lines.append(f"Cores busy with other processes just before timing each size: {busy}.")
+    busy = ", ".join(f"{r['dim']}D N={r['n']}: {r['busy_cores_other']:.2f} / {r['busy_cores_other_during']:.2f}"
+                     for r in results)
+    lines.append(f"Cores used by other processes just before / while timing each size: {busy} "
+                 f"(above {LOAD_WARN} the times of that size are suspect; torch's thread pool suffers most).")
     lines.append("")
     return "\n".join(lines)
 
@@ -482,10 +515,15 @@ def main(argv: list[str] | None = None) -> int:
             if others > LOAD_WARN:
                 print(f"WARNING: other processes keep {others:.2f} cores busy before timing {dim}D N={n}; "
                       "timings may be noisy", flush=True)
-            samples, num_pairs = time_methods(work, repeats, methods)
+            with ForeignLoad() as foreign:
+                samples, num_pairs = time_methods(work, repeats, methods)
+            if foreign.value > LOAD_WARN:
+                print(f"WARNING: other processes used {foreign.value:.2f} cores while {dim}D N={n} was timed",
+                      flush=True)
             entry = {"dim": dim, "n_target": n_target, "n": n, "num_pairs": num_pairs,
                      "pairs_per_particle": num_pairs / n, "checked": checked, "repeats": repeats,
-                     "load_before": load, "busy_cores_other": others, "methods": {}}
+                     "load_before": load, "busy_cores_other": others,
+                     "busy_cores_other_during": foreign.value, "methods": {}}
             for method in METHODS:
                 m = entry["methods"][method] = {"label": LABELS[method]}
                 if method in samples:

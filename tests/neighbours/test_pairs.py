@@ -205,8 +205,6 @@ def test_lattice_cutoff_equals_lattice_distance(d, dtype):
         assert p.num_pairs == expected
 
 
-@pytest.mark.xfail(strict=True, reason="find_pairs keeps dist_sq < cutoff**2, brute_force_pairs keeps dist < cutoff "
-                                       "(cutoff rounded to the dtype): they disagree within an ulp of the cutoff")
 @pytest.mark.parametrize(
     "position, cutoff",
     [

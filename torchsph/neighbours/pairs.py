@@ -37,10 +37,10 @@ _WINDOW_SLACK = 1e-6
 
 
 def pair_distance(r_ij: Tensor) -> Tensor:
-    """``|r_ij|`` ``[E]`` with a finite (zero) gradient at ``r_ij = 0``."""
-    sq = r_ij[:, 0] * r_ij[:, 0]
-    for k in range(1, r_ij.shape[1]):
-        sq = sq + r_ij[:, k] * r_ij[:, k]
+    """``|r_ij|`` over the last axis (``[E, d] -> [E]``) with a finite (zero) gradient at ``r_ij = 0``."""
+    sq = r_ij[..., 0] * r_ij[..., 0]
+    for k in range(1, r_ij.shape[-1]):
+        sq = sq + r_ij[..., k] * r_ij[..., k]
     positive = sq > 0
     return torch.where(positive, torch.sqrt(torch.where(positive, sq, torch.ones_like(sq))), torch.zeros_like(sq))
 
@@ -325,7 +325,8 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
                 r = r - length * torch.round(r * (1.0 / length))
             columns.append(r)
             dist_sq = r * r if dist_sq is None else dist_sq.addcmul_(r, r)
-        keep = valid & (dist_sq < cutoff * cutoff)
+        # |r| < cutoff exactly as documented (dist_sq < cutoff^2 differs within an ulp of the cutoff).
+        keep = valid & (torch.sqrt(dist_sq) < cutoff)
         keep &= cand != torch.arange(n, device=counts.device).unsqueeze(1)
         flat = keep.view(-1).nonzero().squeeze(1)
         recv = torch.div(flat, cand.shape[1], rounding_mode="floor")
@@ -342,7 +343,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     if domain is not None:
         r_ij = domain.minimum_image(r_ij)
     dist_sq = (r_ij * r_ij).sum(dim=-1)
-    keep = ((dist_sq < cutoff * cutoff) & (cand != recv)).nonzero().squeeze(1)
+    keep = ((torch.sqrt(dist_sq) < cutoff) & (cand != recv)).nonzero().squeeze(1)
     return recv[keep], cand[keep], r_ij[keep], dist_sq[keep]
 
 
