@@ -22,10 +22,10 @@ def test_hydrostatic_tank_settles_to_rho_g_h():
     assert abs(r["bottom_force_over_weight"] - 1.0) <= 0.01
 
 
-def test_dam_break_front_follows_martin_and_moyce_at_low_resolution():
-    # 12 particles across the column, to T = 2.5; at this resolution the front is resolved by a few
-    # particles, so the target is the acceptance's 0.15 RMS in Z (no time shift) as well.
-    r = dam_break(12, t_end_nd=2.5)
+def test_dam_break_front_follows_martin_and_moyce():
+    # 20 particles across the column (the acceptance: 50), to T = 2.5: the acceptance's target,
+    # 0.15 RMS in Z without a time shift.
+    r = dam_break(20, t_end_nd=2.5)
     assert r["error"] <= 0.15
     assert r["fluid_inside_walls_max"] == 0
 
