@@ -27,11 +27,15 @@ from torchsph.scene.scenes import TaylorGreenConfig
 from torchsph.scene.validation import dam_break, hydrostatic, poiseuille, taylor_green
 
 def _table(rows: list[dict]) -> str:
-    lines = ["| case | resolution | integrator | metric | error | wall s | particle-steps/s |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| case | resolution | integrator | kernel, h/dx | metric | error | other | steps | wall s | "
+             "particle-steps/s |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['case']} | {r['resolution']} | {r['integrator']} | {r['metric']} | {r['error']:.4f} | "
-                     f"{r['wall_time_s']:.1f} | {r['particle_steps_per_s']:.3g} |")
+        other = ", ".join(f"{k} = {v:.4g}" for k, v in r.items()
+                          if k in ("max_speed_over_sqrt_gH", "bottom_force_over_weight", "transient_error",
+                                   "fluid_inside_walls_max", "T_end"))
+        lines.append(f"| {r['case']} | {r['resolution']} | {r['integrator']} | {r['kernel']}, {r['h_over_dx']:g} | "
+                     f"{r['metric']} | {r['error']:.4f} | {other} | {r['steps']} | {r['wall_time_s']:.1f} | "
+                     f"{r['particle_steps_per_s']:.3g} |")
     return "\n".join(lines)
 
 

@@ -84,23 +84,31 @@ def scene_metrics(scene: Scene, frames: list[Frame]) -> dict:
 POISEUILLE_TIMES = (0.0225, 0.045, 0.1125, 0.225, 0.45)
 
 
+def _with_integrator(cfg, integrator: str | None):
+    """The config with another integrator; ``None`` keeps the scene's default."""
+    if integrator is None:
+        return cfg
+    return dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, integrator=integrator))
+
+
 def _run(scene, **kwargs):
     stats = RunStats()
     frames = list(simulate(scene, progress=False, stats=stats, **kwargs))
     return frames, stats
 
 
-def _row(case, resolution, integrator, error_name, error, stats, extra=None):
-    return {"case": case, "resolution": resolution, "integrator": integrator, "metric": error_name,
+def _row(case, resolution, scene, error_name, error, stats, extra=None):
+    return {"case": case, "resolution": resolution, "integrator": scene.solver.integrator,
+            "kernel": scene.solver.kernel, "h_over_dx": scene.solver.smoothing_length_ratio, "metric": error_name,
             "error": error, "wall_time_s": stats.wall_time, "steps": stats.steps,
             "particles": stats.num_particles,
             "particle_steps_per_s": stats.particle_steps_per_second, **(extra or {})}
 
 
-def hydrostatic(resolution: int, integrator: str = "symplectic-euler", t_end: float | None = None) -> dict:
+def hydrostatic(resolution: int, integrator: str | None = None, t_end: float | None = None) -> dict:
     """L2 pressure error / (rho g H) at the end (t = 20 sqrt(H/g)) and the worst max|u| after settling."""
     cfg = HydrostaticConfig(resolution=resolution, t_end=t_end)
-    cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, integrator=integrator))
+    cfg = _with_integrator(cfg, integrator)
     scene = build_scene(cfg)
     frames, stats = _run(scene, frame_interval=scene.t_end / 20)
     settle = 0.25 * scene.t_end if t_end is None else 0.4 * scene.t_end
@@ -114,27 +122,27 @@ def hydrostatic(resolution: int, integrator: str = "symplectic-euler", t_end: fl
     bottom = (~final.is_fluid) & (final.position[:, 1] < 0)
     force = metrics.wall_force(final, scene.step.kernel, scene.step.config, wall_mask=bottom)
     weight = float(final.mass[final.is_fluid].sum()) * cfg.gravity
-    return _row("hydrostatic", resolution, integrator, "max L2(p)/(rho g H), t >= 5 sqrt(H/g)", worst_l2, stats,
+    return _row("hydrostatic", resolution, scene, "max L2(p)/(rho g H), t >= 5 sqrt(H/g)", worst_l2, stats,
                 {"max_speed_over_sqrt_gH": worst_u, "fluid_particles": int((kinds == 0).sum()),
                  "bottom_force_over_weight": float(-force[1]) / weight})
 
 
-def taylor_green(resolution: int, integrator: str = "symplectic-euler", t_end: float = 1.0) -> dict:
+def taylor_green(resolution: int, integrator: str | None = None, t_end: float = 1.0) -> dict:
     """Max relative kinetic-energy error against e^{2bt} over 0 < t <= t_end."""
     cfg = TaylorGreenConfig(resolution=resolution, t_end=t_end)
-    cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, integrator=integrator))
+    cfg = _with_integrator(cfg, integrator)
     scene = build_scene(cfg)
     frames, stats = _run(scene, frame_interval=t_end / 20)
     errors = [scene_metrics(scene, [frames[0], f])["kinetic_energy_relative_error"] for f in frames[1:]]
     curve = [(f.time, scene_metrics(scene, [frames[0], f])["kinetic_energy_ratio"]) for f in frames]
-    return _row("taylor-green", resolution, integrator, f"max |E/E0 - e^(2bt)| / e^(2bt), t <= {t_end:g}",
+    return _row("taylor-green", resolution, scene, f"max |E/E0 - e^(2bt)| / e^(2bt), t <= {t_end:g}",
                 max(errors), stats, {"curve": curve})
 
 
-def poiseuille(resolution: int, integrator: str = "symplectic-euler", t_end: float = 1.0) -> dict:
+def poiseuille(resolution: int, integrator: str | None = None, t_end: float = 1.0) -> dict:
     """Max |u - u_series| / u_max at the reference times (transient) and at t_end (steady)."""
     cfg = PoiseuilleConfig(resolution=resolution, t_end=t_end)
-    cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, integrator=integrator))
+    cfg = _with_integrator(cfg, integrator)
     scene = build_scene(cfg)
     frames, stats = _run(scene, frame_interval=0.0225)
     fluid = scene.state.kind[scene.state.particle_id.argsort()] == 0
@@ -152,14 +160,14 @@ def poiseuille(resolution: int, integrator: str = "symplectic-euler", t_end: flo
         if near:
             transient = max(transient, err)
     steady = profiles[f"{t_end:.4g}"]
-    return _row("poiseuille", resolution, integrator, "max |u - u_exact| / u_max at t_end (steady)", steady, stats,
+    return _row("poiseuille", resolution, scene, "max |u - u_exact| / u_max at t_end (steady)", steady, stats,
                 {"transient_error": transient, "errors_by_time": profiles})
 
 
-def dam_break(resolution: int, integrator: str = "symplectic-euler", t_end_nd: float = 8.0) -> dict:
+def dam_break(resolution: int, integrator: str | None = None, t_end_nd: float = 8.0) -> dict:
     """RMS of Z against Martin & Moyce for T <= 2.5 (no time shift); the run goes on to T = t_end_nd."""
     cfg = DamBreakConfig(resolution=resolution)
-    cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, integrator=integrator))
+    cfg = _with_integrator(cfg, integrator)
     scene = build_scene(cfg)
     frames, stats = _run(scene, t_end=t_end_nd * cfg.time_scale, frame_interval=0.05 * cfg.time_scale)
     times, front = dam_break_front(scene, frames)
@@ -172,6 +180,6 @@ def dam_break(resolution: int, integrator: str = "symplectic-euler", t_end_nd: f
     for f in frames:
         x = f.position[fluid]
         inside = max(inside, int(((x[:, 0] < 0) | (x[:, 0] > cfg.length) | (x[:, 1] < 0)).sum()))
-    return _row("dam-break", resolution, integrator, "RMS(Z - Z_MM), T <= 2.5", rms, stats,
+    return _row("dam-break", resolution, scene, "RMS(Z - Z_MM), T <= 2.5", rms, stats,
                 {"fluid_inside_walls_max": inside, "T_end": float(times[-1]), "curve": list(zip(times.tolist(),
                                                                                                   front.tolist()))})
