@@ -31,17 +31,18 @@ def test_dam_break_front_follows_martin_and_moyce():
 
 
 def test_taylor_green_energy_decay_rate():
-    # 24 x 24 to t = 0.5: the kinetic energy follows e^{2bt} within the acceptance's 2 % ... at this
-    # coarse resolution the viscous operator (h = 1.3 dx) is about 3 % weak, so 3 % here.
-    r = taylor_green(24, t_end=0.5)
-    assert r["error"] <= 0.03
+    # The acceptance resolution, 50 x 50, to t = 0.5 instead of 1: the kinetic energy follows e^{2bt}
+    # within the acceptance's 2 %.
+    r = taylor_green(50, t_end=0.5)
+    assert r["error"] <= 0.02
 
 
-def test_poiseuille_transient_profile():
-    # 16 particles across the channel, the first three reference times of Morris et al. (1997):
-    # within the acceptance's 3 % of u_max for the transient.
-    r = poiseuille(16, t_end=0.1125)
-    assert max(r["errors_by_time"][t] for t in ("0.0225", "0.045", "0.1125")) <= 0.03
+def test_poiseuille_profile_transient_and_steady():
+    # 16 particles across the channel (the acceptance: 40): within the acceptance's 3 % of u_max at the
+    # reference times of Morris et al. (1997) and 1 % at steady state (t = 1 s, 22 decay times).
+    r = poiseuille(16)
+    assert r["transient_error"] <= 0.03
+    assert r["error"] <= 0.01
 
 
 # ------------------------------------------------------------------------------------ full runs

@@ -274,6 +274,9 @@ class PoiseuilleConfig:
         channel_width: L [m]. channel_length: periodic length along x [m]; default L / 2.
         body_force: F along +x [m/s^2]. viscosity: nu [m^2/s]. rest_density: [kg/m^3].
         t_end: [s]; default 1.0 (steady state: the slowest mode decays as exp(-pi^2 nu t / L^2)).
+        solver: the cubic spline at h = 1.3 dx by default: on the lattice this flow keeps, its Morris
+            Laplacian of y^2 is exact to 0.02 %, where Wendland C2 at the same h is 3.7 % weak (measured
+            here: 4.5 % steady-state error at 16 and at 24 particles across, against 0.85 % and 0.44 %).
     """
 
     resolution: int = 40
@@ -283,7 +286,8 @@ class PoiseuilleConfig:
     viscosity: float = 1e-6
     rest_density: float = 1000.0
     t_end: float = 1.0
-    solver: SolverSettings = field(default_factory=lambda: SolverSettings(viscosity_form="morris"))
+    solver: SolverSettings = field(
+        default_factory=lambda: SolverSettings(kernel="cubic_spline", viscosity_form="morris"))
 
     def __post_init__(self) -> None:
         _require(self.resolution >= 8, "poiseuille", "resolution", "an integer >= 8", self.resolution)
