@@ -30,11 +30,12 @@ def _table(rows: list[dict]) -> str:
     lines = ["| case | resolution | integrator | kernel, h/dx | metric | error | other | steps | wall s | "
              "particle-steps/s |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
+        metric = r["metric"].replace("|", "\\|")  # a bare | would split the Markdown cell
         other = ", ".join(f"{k} = {v:.4g}" for k, v in r.items()
                           if k in ("max_speed_over_sqrt_gH", "bottom_force_over_weight", "transient_error",
                                    "fluid_inside_walls_max", "T_end"))
         lines.append(f"| {r['case']} | {r['resolution']} | {r['integrator']} | {r['kernel']}, {r['h_over_dx']:g} | "
-                     f"{r['metric']} | {r['error']:.4f} | {other} | {r['steps']} | {r['wall_time_s']:.1f} | "
+                     f"{metric} | {r['error']:.4f} | {other} | {r['steps']} | {r['wall_time_s']:.1f} | "
                      f"{r['particle_steps_per_s']:.3g} |")
     return "\n".join(lines)
 
@@ -54,6 +55,19 @@ def _plots(rows: list[dict], out: Path) -> None:
             plot_curves([("torchsph", t, e, "o-"), ("analytic e^{2bt}", t, np.exp(2 * b * t), "k--")],
                         out / f"validation_taylor_green_{r['resolution']}.png", xlabel="t [s]",
                         ylabel="E / E0", title="Taylor–Green, Re = 100", logy=True)
+        if r["case"] == "poiseuille":
+            curves = []
+            for i, (label, (y, u)) in enumerate(sorted(r["profiles"].items(), key=lambda kv: float(kv[0]))):
+                y = np.asarray(y)
+                fine = np.linspace(0.0, r["channel_width"], 101)
+                exact = metrics.poiseuille_velocity(fine, float(label), width=r["channel_width"],
+                                                    body_force=r["body_force"], viscosity=r["viscosity"])
+                colour = f"C{i % 10}"
+                curves.append((f"t = {label} s", y / r["channel_width"], np.asarray(u) / r["max_velocity"],
+                               {"marker": "o", "ls": "", "ms": 3, "color": colour}))
+                curves.append((None, fine / r["channel_width"], exact / r["max_velocity"], {"color": colour}))
+            plot_curves(curves, out / f"validation_poiseuille_{r['resolution']}.png", xlabel="y / L",
+                        ylabel="u / u_max", title="Poiseuille (Morris et al. 1997): dots SPH, lines series")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -80,15 +94,22 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(row)
             print(f"{case} {res}: {row['metric']} = {row['error']:.4f} ({time.perf_counter() - started:.0f} s)",
                   flush=True)
-    table = _table(rows)
-    print(table)
+            _save(rows, args)  # after every case: a long run interrupted keeps what it finished
+    print(_table(rows))
+    _plots(rows, args.out)
+    return 0
+
+
+def _save(rows: list[dict], args: argparse.Namespace) -> None:
     machine = {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
                "torch": torch.__version__, "date": time.strftime("%Y-%m-%d")}
     name = "validation_quick" if args.quick else "validation"
-    (args.out / f"{name}.json").write_text(json.dumps({"machine": machine, "rows": rows}, indent=1))
-    (args.out / f"{name}.md").write_text(table + "\n")
-    _plots(rows, args.out)
-    return 0
+    for suffix, text in ((".json", json.dumps({"machine": machine, "rows": rows}, indent=1)),
+                         (".md", _table(rows) + "\n")):
+        target = args.out / f"{name}{suffix}"
+        tmp = target.with_suffix(suffix + ".tmp")
+        tmp.write_text(text)
+        os.replace(tmp, target)
 
 
 if __name__ == "__main__":

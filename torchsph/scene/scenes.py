@@ -271,7 +271,8 @@ class PoiseuilleConfig:
 
     Attributes:
         resolution: particles across the channel width L.
-        channel_width: L [m]. channel_length: periodic length along x [m]; default L / 2.
+        channel_width: L [m]. channel_length: periodic length along x [m]; default L / 2 (longer where the
+            resolution is so coarse that the search radius would not fit twice).
         body_force: F along +x [m/s^2]. viscosity: nu [m^2/s]. rest_density: [kg/m^3].
         t_end: [s]; default 1.0 (steady state: the slowest mode decays as exp(-pi^2 nu t / L^2)).
         solver: the cubic spline at h = 1.3 dx by default: on the lattice this flow keeps, its Morris
@@ -304,7 +305,11 @@ def build_poiseuille(cfg: PoiseuilleConfig) -> Scene:
     width = cfg.channel_width
     dx = width / cfg.resolution
     layers = _wall_layers(cfg.solver)
-    length = cfg.channel_length if cfg.channel_length is not None else 0.5 * width
+    if cfg.channel_length is not None:
+        length = cfg.channel_length
+    else:  # L / 2, but long enough for a unique minimum image of the search radius (support + skin)
+        support = KERNELS[cfg.solver.kernel](cfg.solver.smoothing_length_ratio, 2).support_radius * dx
+        length = max(0.5 * width, 2.0 * (1.0 + cfg.solver.skin_ratio) * support + dx)
     length = max(round(length / dx), 1) * dx
     fluid = lattice_block([0.0, 0.0], [length, width], dx, dtype=dtype)
     bottom = lattice_block([0.0, -layers * dx], [length, 0.0], dx, dtype=dtype)

@@ -146,7 +146,7 @@ def poiseuille(resolution: int, integrator: str | None = None, t_end: float = 1.
     scene = build_scene(cfg)
     frames, stats = _run(scene, frame_interval=0.0225)
     fluid = scene.state.kind[scene.state.particle_id.argsort()] == 0
-    transient, profiles = 0.0, {}
+    transient, profiles, curves = 0.0, {}, {}
     for f in frames:
         near = [t for t in POISEUILLE_TIMES if abs(f.time - t) < 1e-9]
         if not near and abs(f.time - t_end) > 1e-9:
@@ -157,11 +157,15 @@ def poiseuille(resolution: int, integrator: str | None = None, t_end: float = 1.
                                             viscosity=cfg.viscosity)
         err = float(np.abs(u - exact).max() / cfg.max_velocity)
         profiles[f"{f.time:.4g}"] = err
+        order = np.argsort(y)
+        curves[f"{f.time:.4g}"] = (y[order].tolist(), u[order].tolist())
         if near:
             transient = max(transient, err)
     steady = profiles[f"{t_end:.4g}"]
     return _row("poiseuille", resolution, scene, "max |u - u_exact| / u_max at t_end (steady)", steady, stats,
-                {"transient_error": transient, "errors_by_time": profiles})
+                {"transient_error": transient, "errors_by_time": profiles, "profiles": curves,
+                 "channel_width": cfg.channel_width, "body_force": cfg.body_force, "viscosity": cfg.viscosity,
+                 "max_velocity": cfg.max_velocity})
 
 
 def dam_break(resolution: int, integrator: str | None = None, t_end_nd: float = 8.0) -> dict:
