@@ -120,15 +120,16 @@ def test_total_mass_constant_over_dam_break_steps(dam_break_8) -> None:
     assert abs(state.time - 20 * 3e-4) < 1e-15
 
 
-@pytest.mark.parametrize("form", ["cleary", "morris"])
+@pytest.mark.parametrize("form", ["cleary", "morris", "normalised"])
 @pytest.mark.parametrize("name", INTEGRATOR_NAMES)
 def test_momentum_conserved_in_periodic_box(name: str, form: str) -> None:
     """Pressure and viscous pair forces are antisymmetric: sum m u is constant to round-off.
 
     Taylor–Green start (no walls, periodic box) with jittered positions and random velocities, so the
     pressure and viscous terms are far from any symmetric cancellation of the regular lattice.
+    Shifting is off: its Taylor correction of the velocity is not a pair force.
     """
-    scene = build_scene(TaylorGreenConfig(resolution=16, solver=SolverSettings(viscosity_form=form)))
+    scene = build_scene(TaylorGreenConfig(resolution=16, shifting=0.0, solver=SolverSettings(viscosity_form=form)))
     g = torch.Generator().manual_seed(7)
     s0 = scene.state
     position = scene.domain.wrap(jitter(s0.position, 0.1 * scene.particle_spacing, g))

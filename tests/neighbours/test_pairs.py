@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from torchsph.neighbours import Domain, NeighbourPairs, brute_force_pairs, cell_order, find_pairs, pair_distance
-from torchsph.neighbours.pairs import _pairs_in_rank_order, _row_index, _segments
+from torchsph.neighbours.pairs import _pairs_in_rank_order, _row_index
 
 F32, F64 = torch.float32, torch.float64
 DTYPES = pytest.mark.parametrize("dtype", [F32, F64], ids=["f32", "f64"])
@@ -228,21 +228,14 @@ def test_cutoff_predicate_matches_brute_force(position, cutoff):
 
 @DTYPES
 @pytest.mark.parametrize("d", [1, 2, 3])
-def test_clustered_exact_expansion(d, dtype):
-    """Most particles in one tiny blob, a few far away: the padded block would be huge, so the
-    search takes its exact expansion path (checked below)."""
+def test_clustered_blob_and_sparse_cloud(d, dtype):
+    """Most particles in one tiny blob, a few far away: very uneven candidate ranges."""
     g = _gen(40 + d)
     blob = 0.3 + 1e-3 * torch.rand(200, d, generator=g, dtype=F64)
     far = 500.0 * torch.rand(600, d, generator=g, dtype=F64) + 5.0
     x = torch.cat([far[:300], blob, far[300:]]).to(dtype)
     cutoff = 0.5
     for domain in (None, Domain((0.0,) * d, (600.0,) * d, False), Domain((0.0,) * d, (600.0,) * d, True)):
-        index = _row_index(x.to(F64), cutoff, domain, 2)
-        starts, ends = _segments(index, cutoff)
-        counts = ends - starts
-        n, s = counts.shape
-        total = int(counts.sum())
-        assert n * s * int(counts.max()) > 3 * total + 4096, "test no longer hits the exact expansion path"
         p = assert_matches_brute_force(x, cutoff, domain)
         assert p.num_pairs >= 200 * 199
 

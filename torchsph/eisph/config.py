@@ -15,10 +15,16 @@ class ViscosityForm(str, Enum):
     CLEARY: the form of the design notes (Lee et al. 2008; Cleary & Monaghan 1999) with the factor
         2(d + 2), 8 in 2D and 10 in 3D; conserves angular momentum.
     MORRIS: Morris, Fox & Zhu (1997); more accurate on coarse neighbourhoods.
+    NORMALISED: the Morris form with each particle's weights scaled so that their second moment is
+        exact (sum_j V_j F_ij r_ij^2 = -d), symmetrised over the pair: the scalar part of the
+        corrected Laplacian of Fatehi & Manzari (2011). It removes the kernel's quadrature bias
+        (Wendland C2 at h = 1.3 dx is 3.7 % weak on a lattice), which the plain forms carry at every
+        resolution. For flows without a free surface (a truncated support would be scaled up).
     """
 
     CLEARY = "cleary"
     MORRIS = "morris"
+    NORMALISED = "normalised"
 
 
 class WallSlip(str, Enum):
@@ -54,6 +60,8 @@ class EISPHConfig:
         shifting: A in the Fickian particle shift of Lind et al. (2012) with D = A h |u| dt
             (Skillen et al. 2013), >= 0 (0: off). Shifting moves particles off their streamlines, so
             dataset runs keep it off; free-surface particles and their neighbours are not shifted.
+            A shifted particle's velocity gets the Taylor correction (δr · ∇) u (Lind et al. 2012),
+            which is not a pair force: total momentum is then conserved only to O(δr²).
     """
 
     rest_density: float = 1000.0

@@ -62,13 +62,14 @@ def viscous_acceleration(
         volume: ``[N]`` particle volumes m_j / rho_j [m^d].
         geometry: pair geometry at the current positions.
         viscosity: kinematic viscosity nu [m^2/s].
-        form: ``ViscosityForm.CLEARY`` (design notes; factor 2(d+2)) or ``MORRIS``.
+        form: ``ViscosityForm.CLEARY`` (design notes; factor 2(d+2)), ``MORRIS`` or ``NORMALISED``.
         sender_weight: optional ``[N]`` 0/1 weights of senders (free-slip walls drop out).
 
     References:
         Cleary & Monaghan (1999), J. Comput. Phys. 148:227, doi:10.1006/jcph.1998.6118 (factor 2(d+2):
         Español & Revenga 2003, Phys. Rev. E 67:026705); Morris, Fox & Zhu (1997), J. Comput. Phys.
-        136:214, doi:10.1006/jcph.1997.5776.
+        136:214, doi:10.1006/jcph.1997.5776; Fatehi & Manzari (2011), Comput. Math. Appl. 61:482,
+        doi:10.1016/j.camwa.2010.11.028 (the normalised form).
     """
     pairs = geometry.pairs
     n, d = velocity.shape
@@ -80,7 +81,15 @@ def viscous_acceleration(
         # sum_j V_j 2(d+2) nu (u_ij . r_ij) / (r^2 + eta^2) ∇W_ij
         scale = (2.0 * (d + 2) * viscosity) * v_j * geometry.clipped_ij * rowwise_dot(u_ij, pairs.r_ij)
         values = scale.unsqueeze(1) * pairs.r_ij
-    else:
+    elif form is ViscosityForm.MORRIS:
         # sum_j V_j 2 nu (r_ij . ∇W_ij) / (r^2 + eta^2) u_ij
         values = ((2.0 * viscosity) * v_j * geometry.laplacian_ij).unsqueeze(1) * u_ij
+    else:
+        # Morris weights times (c_i + c_j) / 2, c_i = -d / sum_j V_j F_ij r_ij^2 (all senders, walls
+        # included, so a free-slip wall does not look like a truncated support).
+        all_v_j = volume.index_select(0, pairs.sender)
+        moment = velocity.new_zeros(n).index_add(0, pairs.receiver, all_v_j * geometry.laplacian_ij * pairs.dist**2)
+        scale = torch.where(moment < 0, -d / torch.where(moment < 0, moment, -1.0), 1.0)
+        c_ij = 0.5 * (scale.index_select(0, pairs.receiver) + scale.index_select(0, pairs.sender))
+        values = ((2.0 * viscosity) * v_j * geometry.laplacian_ij * c_ij).unsqueeze(1) * u_ij
     return velocity.new_zeros((n, d)).index_add(0, pairs.receiver, values)

@@ -8,7 +8,7 @@ from torch import Tensor
 from torchsph.sph.kernels import Kernel
 from torchsph.sph.operators import PairGeometry
 
-__all__ = ["fickian_shift"]
+__all__ = ["fickian_shift", "shifted_velocity_correction"]
 
 
 def fickian_shift(
@@ -46,3 +46,23 @@ def fickian_shift(
     length = torch.sqrt((shift * shift).sum(dim=1)).clamp_min(1e-300)
     shift = shift * (0.2 * h / length).clamp(max=1.0).unsqueeze(1)
     return torch.where(is_fluid.unsqueeze(1), shift, torch.zeros_like(shift))
+
+
+def shifted_velocity_correction(velocity: Tensor, volume: Tensor, geometry: PairGeometry, shift: Tensor) -> Tensor:
+    """``δu_i = (δr_i · ∇) u_i`` [m/s], ``[N, d]``: the velocity at the shifted position.
+
+    A shifted particle that kept its velocity would carry the value of its old position, which
+    diffuses momentum across streamlines; the first-order Taylor correction removes that.
+    ``∇u_i = sum_j V_j (u_j - u_i) ⊗ ∇_i W_ij``.
+
+    References:
+        Lind, Xu, Stansby & Rogers (2012), J. Comput. Phys. 231:1499, doi:10.1016/j.jcp.2011.10.027,
+        eq. (25) (hydrodynamic variables corrected by a Taylor expansion).
+    """
+    pairs = geometry.pairs
+    n, d = velocity.shape
+    u_ji = velocity.index_select(0, pairs.sender) - velocity.index_select(0, pairs.receiver)
+    v_j = volume.index_select(0, pairs.sender)
+    # (δr_i · ∇) u_i = sum_j V_j (u_j - u_i) (δr_i · ∇_i W_ij): one [E] dot, no [E, d, d] tensor.
+    projection = v_j * (shift.index_select(0, pairs.receiver) * geometry.grad_w_ij).sum(dim=1)
+    return velocity.new_zeros((n, d)).index_add(0, pairs.receiver, projection.unsqueeze(1) * u_ji)

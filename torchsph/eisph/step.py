@@ -11,7 +11,7 @@ from torch import Tensor, nn
 from torchsph.eisph.boundary import adami_wall_state
 from torchsph.eisph.config import EISPHConfig, WallSlip
 from torchsph.eisph.forces import BodyForce, as_body_force, viscous_acceleration
-from torchsph.eisph.shifting import fickian_shift
+from torchsph.eisph.shifting import fickian_shift, shifted_velocity_correction
 from torchsph.eisph.pressure import explicit_pressure, pressure_acceleration, velocity_and_position_divergence
 from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.particles.state import ParticleState
@@ -35,6 +35,7 @@ class EISPHFields:
         non_pressure_acceleration: ``[N, d]`` viscous + body force [m/s^2].
         pressure_acceleration: ``[N, d]`` -∇p/rho [m/s^2].
         shift: ``[N, d]`` particle shift added to the new positions [m], or ``None`` (no shifting).
+        shift_velocity: ``[N, d]`` ``(δr · ∇) u`` added to the new velocities [m/s] with the shift.
     """
 
     velocity_star: Tensor
@@ -45,6 +46,7 @@ class EISPHFields:
     non_pressure_acceleration: Tensor
     pressure_acceleration: Tensor
     shift: Tensor | None = None
+    shift_velocity: Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -194,6 +196,8 @@ class EISPHStep(nn.Module):
         # 6. pressure-gradient acceleration.
         a_p = pressure_acceleration(pressure, density_star, state.mass, geometry)
         a_p = torch.where(fluid_col, a_p, torch.zeros_like(a_p))
+        shift = (fickian_shift(velocity, volume, fluid, geometry, self.kernel, dt=dt, coefficient=cfg.shifting)
+                 if cfg.shifting > 0 else None)
         fields = EISPHFields(
             velocity_star=velocity_star,
             density_star=density_star,
@@ -202,8 +206,9 @@ class EISPHStep(nn.Module):
             free_surface=surface,
             non_pressure_acceleration=non_pressure,
             pressure_acceleration=a_p,
-            shift=(fickian_shift(velocity, volume, fluid, geometry, self.kernel, dt=dt, coefficient=cfg.shifting)
-                   if cfg.shifting > 0 else None),
+            shift=shift,
+            shift_velocity=(shifted_velocity_correction(velocity, volume, geometry, shift)
+                            if shift is not None else None),
         )
         return Acceleration(du_dt=non_pressure + a_p, pressure=pressure, fields=fields)
 
@@ -234,6 +239,7 @@ def advance(
     position = state.position + dt * rate
     if acc.fields.shift is not None:
         position = position + acc.fields.shift
+        velocity = velocity + acc.fields.shift_velocity
     position = torch.where(fluid_col, position, state.position)
     if pairs.domain is not None:
         position = pairs.domain.wrap(position)

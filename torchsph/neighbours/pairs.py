@@ -10,10 +10,11 @@ receiver then sender. The search (all vectorised torch ops, memory O(N + E)):
 2. Inside a row the particles are sorted along the first axis, so the 3 neighbouring cells of a row
    (and any window ``[x - w, x + w]``) are one contiguous run found by ``searchsorted``: the 3^d
    cell stencil collapses to 3^(d-1) rows, each trimmed to the exact window the cutoff allows.
-3. Half the stencil is searched (rows whose offset is lexicographically positive, plus the forward
-   half of the particle's own row); each candidate is decided by an exact, antisymmetric predicate,
-   so no pair is found twice, also on periodic boxes only 2–3 cutoffs wide.
-4. A distance filter, the mirrored half, and one sort by ``receiver * N + sender``.
+3. Every range is expanded into candidates with one cumulative sum (ranges are disjoint and
+   ascending, so the candidates come out in (receiver, sender) rank order), then one squared
+   distance filter against the largest ``s`` with ``sqrt(s) < cutoff`` (exactly ``|r_ij| < cutoff``).
+4. Back to the caller's indices with one batched sort of each receiver's senders, skipped when the
+   particles already are in search order (the solver keeps them so: see ``cell_order``).
 
 Rows are ``cutoff / rows_per_cutoff`` high (no smaller than ``cutoff / 2``): halving the row height
 cuts the candidates from about 1.9x to 1.5x the kept pairs in 2D (see ``benchmarks/neighbours.py``).
@@ -296,55 +297,133 @@ def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
     return starts, ends
 
 
+def _distance_sq_threshold(cutoff: float, dtype: torch.dtype) -> Tensor:
+    """The largest ``s`` of ``dtype`` with ``sqrt(s) < cutoff``: ``dist_sq <= s`` is ``dist < cutoff`` exactly.
+
+    ``sqrt`` is correctly rounded and monotone, so one comparison of squared distances decides the
+    documented ``|r_ij| < cutoff`` without a square root per candidate.
+    """
+    c = torch.tensor(cutoff, dtype=dtype)
+    s = c * c
+    down, up = torch.tensor(-math.inf, dtype=dtype), torch.tensor(math.inf, dtype=dtype)
+    while bool(torch.sqrt(s) >= c):
+        s = torch.nextafter(s, down)
+    while bool(torch.sqrt(torch.nextafter(s, up)) < c):
+        s = torch.nextafter(s, up)
+    return s
+
+
+def _candidate_ranks(starts: Tensor, ends: Tensor, first_receiver: int) -> tuple[Tensor, Tensor]:
+    """Expand the rank ranges ``[n, S]`` into ``(receiver rank, candidate rank)``, both ``[T]``.
+
+    ``candidate = cumsum(delta)`` with ``delta = 1`` inside a range and a jump to the next range's
+    start at each boundary: two passes over the candidates, no gather.
+    """
+    n = starts.shape[0]
+    counts = (ends - starts).reshape(-1)
+    nonempty = (counts > 0).nonzero().squeeze(1)
+    seg_start = starts.reshape(-1).index_select(0, nonempty)
+    seg_count = counts.index_select(0, nonempty)
+    total = int(seg_count.sum())
+    first = torch.cumsum(seg_count, 0) - seg_count
+    jump = seg_start.clone()
+    jump[1:] -= seg_start[:-1] + seg_count[:-1] - 1
+    delta = torch.ones(total, dtype=_INDEX_DTYPE, device=starts.device)
+    delta.index_copy_(0, first, jump.to(_INDEX_DTYPE))
+    candidate = torch.cumsum(delta, 0, dtype=_INDEX_DTYPE)
+    receiver = torch.repeat_interleave(
+        torch.arange(first_receiver, first_receiver + n, dtype=_INDEX_DTYPE, device=starts.device),
+        (ends - starts).sum(dim=1), output_size=total)
+    return receiver, candidate
+
+
+# Candidates per block: the block's temporaries (a few arrays of this length) stay in cache.
+_BLOCK_CANDIDATES = 1 << 18
+# int32 ranks while expanding (half the memory traffic of int64); outputs are int64.
+_INDEX_DTYPE = torch.int32
+
+
 def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, domain: Domain | None):
-    """Pairs in rank space, sorted by (receiver rank, sender rank): ``(recv, send, r_ij, dist_sq)``."""
+    """Pairs in rank space, sorted by (receiver rank, sender rank): ``(recv, send, r_ij, dist_sq)``.
+
+    The candidates of each receiver are disjoint ascending rank ranges, so the expanded list is
+    already in (receiver, sender) order and the filter keeps that order. Receivers are processed in
+    blocks of about ``_BLOCK_CANDIDATES`` candidates: peak memory is the output plus one block.
+    """
     n, d = position.shape
+    if n >= 2**31 - 1:
+        raise ValueError(f"find_pairs handles fewer than 2^31 - 1 particles, got {n}")
     starts, ends = _segments(index, cutoff)
-    counts = ends - starts
-    sorted_pos = position.index_select(0, index.order)
-    s = counts.shape[1]
-    max_count = int(counts.max())
-    total = int(counts.sum())
-    if total == 0:
-        empty = counts.new_zeros(0)
+    per_receiver = (ends - starts).sum(dim=1)
+    if int(per_receiver.sum()) == 0:
+        empty = starts.new_zeros(0)
         return empty, empty, position.new_zeros(0, d), position.new_zeros(0)
-    if n * s * max_count <= 3 * total + 4096:
-        # Padded [N, S*M] block: receivers broadcast, only senders are gathered, one axis at a time
-        # (index_select on 1-D columns and no reduction over a tiny last axis: both much faster).
-        steps = torch.arange(max_count, device=counts.device)
-        valid = (steps < counts.unsqueeze(-1)).view(n, -1)
-        cand = torch.where(valid, (starts.unsqueeze(-1) + steps).view(n, -1), 0)
-        flat_cand = cand.view(-1)
+    sorted_pos = position.index_select(0, index.order)
+    coords = [sorted_pos[:, axis].contiguous() for axis in range(d)]
+    lengths = [domain.size[axis] if domain is not None and domain.periodic[axis] else None for axis in range(d)]
+    threshold = _distance_sq_threshold(cutoff, position.dtype)
+    # Receiver blocks: cut the running candidate count every _BLOCK_CANDIDATES.
+    running = torch.cumsum(per_receiver, 0)
+    total = int(running[-1])
+    cuts = []
+    if total > _BLOCK_CANDIDATES:
+        marks = torch.arange(_BLOCK_CANDIDATES, total, _BLOCK_CANDIDATES, device=running.device)
+        cuts = torch.unique(torch.searchsorted(running, marks, right=True)).tolist()
+    bounds = [0] + [c for c in cuts if 0 < c < n] + [n]
+    out_recv, out_send, out_r, out_sq = [], [], [], []
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        recv, cand = _candidate_ranks(starts[a:b], ends[a:b], a)
         columns = []
         dist_sq = None
-        for axis in range(d):
-            x = sorted_pos[:, axis].contiguous()
-            r = (x.unsqueeze(1) - x.index_select(0, flat_cand).view(n, -1))
-            if domain is not None and domain.periodic[axis]:
-                length = domain.size[axis]
-                r = r - length * torch.round(r * (1.0 / length))
+        for x, length in zip(coords, lengths):
+            # 1-D gathers per axis: much faster than gathering [T, d] rows.
+            r = x.index_select(0, recv)
+            r -= x.index_select(0, cand)
+            if length is not None:
+                r -= length * torch.round(r * (1.0 / length))
             columns.append(r)
-            dist_sq = r * r if dist_sq is None else dist_sq.addcmul_(r, r)
-        # |r| < cutoff exactly as documented (dist_sq < cutoff^2 differs within an ulp of the cutoff).
-        keep = valid & (torch.sqrt(dist_sq) < cutoff)
-        keep &= cand != torch.arange(n, device=counts.device).unsqueeze(1)
-        flat = keep.view(-1).nonzero().squeeze(1)
-        recv = torch.div(flat, cand.shape[1], rounding_mode="floor")
-        r_ij = torch.stack([r.view(-1).index_select(0, flat) for r in columns], dim=1)
-        return recv, flat_cand.index_select(0, flat), r_ij, dist_sq.view(-1).index_select(0, flat)
-    # Exact expansion for very uneven ranges (clustered particles).
-    flat_counts = counts.reshape(-1)
-    seg = torch.repeat_interleave(torch.arange(n * s, device=counts.device), flat_counts)
-    first = torch.cumsum(flat_counts, 0) - flat_counts
-    cand = torch.arange(total, device=counts.device) - first.index_select(0, seg)
-    cand += starts.reshape(-1).index_select(0, seg)
-    recv = seg // s
-    r_ij = sorted_pos.index_select(0, recv) - sorted_pos.index_select(0, cand)
-    if domain is not None:
-        r_ij = domain.minimum_image(r_ij)
-    dist_sq = (r_ij * r_ij).sum(dim=-1)
-    keep = ((torch.sqrt(dist_sq) < cutoff) & (cand != recv)).nonzero().squeeze(1)
-    return recv[keep], cand[keep], r_ij[keep], dist_sq[keep]
+            # Same association as pair_distance, so dist_sq <= threshold is its |r| < cutoff.
+            dist_sq = r * r if dist_sq is None else dist_sq + r * r
+        keep = dist_sq <= threshold
+        keep &= cand != recv
+        flat = keep.nonzero().squeeze(1)
+        out_recv.append(recv.index_select(0, flat))
+        out_send.append(cand.index_select(0, flat))
+        out_r.append(torch.stack([c.index_select(0, flat) for c in columns], dim=1))
+        out_sq.append(dist_sq.index_select(0, flat))
+    return (torch.cat(out_recv).long(), torch.cat(out_send).long(), torch.cat(out_r), torch.cat(out_sq))
+
+
+def _caller_order(order: Tensor, recv: Tensor, send: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Rank-space pairs (sorted by rank) as caller indices sorted by (receiver, sender), and the
+    permutation ``perm`` of the pairs: ``(receiver, sender, perm)``.
+
+    Each receiver's senders are sorted in one batched row sort of a ``[N, max neighbours]`` block
+    (several times faster than sorting all ``E`` keys), unless the neighbour counts are so uneven
+    that the block would be much larger than ``E``.
+    """
+    n = order.shape[0]
+    e = recv.shape[0]
+    recv_o = order.index_select(0, recv)
+    send_o = order.index_select(0, send)
+    counts = torch.bincount(recv, minlength=n)  # per rank
+    width = int(counts.max()) if e else 0
+    if n * width > 4 * e + 4096:
+        key, perm = torch.sort(recv_o * n + send_o, stable=True)
+        receiver = torch.div(key, n, rounding_mode="floor")
+        return receiver, key - receiver * n, perm
+    inverse = torch.empty_like(order)
+    inverse[order] = torch.arange(n, device=order.device)
+    first = torch.cumsum(counts, 0) - counts
+    slot = torch.arange(e, device=order.device) - first.index_select(0, recv)
+    block = torch.full((n, width), n, dtype=_INDEX_DTYPE, device=order.device)
+    block.view(-1).index_copy_(0, recv_o * width + slot, send_o.to(_INDEX_DTYPE))
+    senders, columns = torch.sort(block, dim=1)  # the sentinel n sorts after every sender
+    filled = senders < n
+    perm = (first.index_select(0, inverse).unsqueeze(1) + columns).masked_select(filled)
+    receiver = torch.repeat_interleave(torch.arange(n, device=order.device), counts.index_select(0, inverse),
+                                       output_size=e)
+    return receiver, senders.masked_select(filled).long(), perm
 
 
 def _empty_pairs(position: Tensor, cutoff: float, domain: Domain | None) -> NeighbourPairs:
@@ -387,11 +466,8 @@ def find_pairs(
         recv, send, r_ij, dist_sq = _pairs_in_rank_order(position.detach(), cutoff, index, domain)
         order = index.order
         if not bool((order == torch.arange(n, device=order.device)).all()):
-            # Back to the caller's indices; sorting restores (receiver, sender) order. Particles kept
-            # in cell order (see ``cell_order``) skip this step.
-            key, perm = torch.sort(order.index_select(0, recv) * n + order.index_select(0, send), stable=True)
-            recv = torch.div(key, n, rounding_mode="floor")
-            send = key - recv * n
+            # Back to the caller's indices. Particles kept in search order (the solver's) skip this.
+            recv, send, perm = _caller_order(order, recv, send)
             r_ij = r_ij.index_select(0, perm)
             dist_sq = dist_sq.index_select(0, perm)
     pairs = NeighbourPairs(recv, send, r_ij, torch.sqrt(dist_sq), n, cutoff, domain)

@@ -47,7 +47,8 @@ class SolverSettings:
         integrator: ``symplectic-euler``, ``rk2`` or ``rk4``.
         cfl: advective Courant number C in dt <= C h / max(U, U_ref), in (0, 1].
         dt: fixed time step [s] instead of the adaptive one (warned about when beyond a limit).
-        viscosity_form: ``cleary`` (design notes, factor 2(d+2)) or ``morris``.
+        viscosity_form: ``cleary`` (design notes, factor 2(d+2)), ``morris`` or ``normalised`` (Morris with
+            the exact second moment, ``ViscosityForm.NORMALISED``).
         dtype: ``float64`` or ``float32``.
         skin_ratio: Verlet skin / support radius, in [0, 1].
         artificial_viscosity: alpha of the artificial viscosity (``EISPHConfig.artificial_viscosity``), >= 0.
@@ -74,7 +75,8 @@ class SolverSettings:
         _require(0 < self.cfl <= 1, owner, "cfl", "in (0, 1]", self.cfl)
         _require(self.dt is None or (self.dt > 0 and math.isfinite(self.dt)), owner, "dt", "a finite value > 0",
                  self.dt)
-        _require(self.viscosity_form in ("cleary", "morris"), owner, "viscosity_form", "cleary or morris",
+        _require(self.viscosity_form in ("cleary", "morris", "normalised"), owner, "viscosity_form",
+                 "cleary, morris or normalised",
                  self.viscosity_form)
         _require(self.dtype in _DTYPES, owner, "dtype", "float32 or float64", self.dtype)
         _require(0 <= self.skin_ratio <= 1, owner, "skin_ratio", "in [0, 1]", self.skin_ratio)
@@ -347,7 +349,7 @@ class TaylorGreenConfig:
     shifting: float = 6.0
     t_end: float = 1.0
     # RK2: kinetic-energy error <= 1.3 % to t = 1 on 50 x 50, against 2.3 % with symplectic Euler.
-    solver: SolverSettings = field(default_factory=lambda: SolverSettings(viscosity_form="morris", integrator="rk2"))
+    solver: SolverSettings = field(default_factory=lambda: SolverSettings(viscosity_form="normalised", integrator="rk2"))
 
     def __post_init__(self) -> None:
         _require(self.shifting >= 0, "taylor-green", "shifting", ">= 0", self.shifting)

@@ -1,0 +1,108 @@
+"""Dataset export for learned simulators: LagrangeBench HDF5 and gns npz layouts.
+
+Data flow: trajectories ``[T, N, d]`` + :class:`DatasetMetadata` ->
+:class:`LagrangeBenchWriter` (``{train,valid,test}.h5`` + ``metadata.json``) or
+:func:`write_gns_split` (``{split}.npz``) -> :mod:`torchsph.loader`.
+
+Velocities and accelerations are never stored; they are per-frame finite differences
+of positions (:mod:`torchsph.datasets.frames`), and so are the statistics.
+"""
+
+from torchsph.datasets.frames import frame_accelerations, frame_displacement, frame_velocities, wrap_into_box
+from torchsph.datasets.gns import (
+    GNS_KINEMATIC,
+    GNS_WATER,
+    GNSMetadata,
+    GNSTrajectory,
+    gns_metadata,
+    gns_particle_type,
+    gns_split_path,
+    kind_from_gns_type,
+    read_gns_metadata,
+    read_gns_split,
+    write_gns_metadata,
+    write_gns_split,
+)
+from torchsph.datasets.lagrangebench import (
+    LAGRANGEBENCH_FLUID,
+    LAGRANGEBENCH_MOVING_WALL,
+    LAGRANGEBENCH_PAD,
+    LAGRANGEBENCH_SOLID_WALL,
+    SPLITS,
+    BodyForce,
+    ConstantBodyForce,
+    LagrangeBenchData,
+    LagrangeBenchTrajectory,
+    LagrangeBenchWriter,
+    ReversePoiseuilleBodyForce,
+    force_py_source,
+    innermost_wall_layer,
+    kind_from_lagrangebench_type,
+    lagrangebench_name,
+    lagrangebench_particle_type,
+    read_lagrangebench,
+    read_lagrangebench_split,
+    split_path,
+    write_force_py,
+)
+from torchsph.datasets.metadata import (
+    LAGRANGEBENCH_READ_KEYS,
+    METADATA_FILENAME,
+    STATISTICS_DESCRIPTION,
+    DatasetMetadata,
+    FrameStatistics,
+    default_connectivity_radius,
+    frame_statistics,
+    lagrangebench_directory_name,
+    read_metadata,
+    write_metadata,
+)
+
+__all__ = [
+    "DatasetMetadata",
+    "FrameStatistics",
+    "LAGRANGEBENCH_READ_KEYS",
+    "METADATA_FILENAME",
+    "STATISTICS_DESCRIPTION",
+    "frame_statistics",
+    "default_connectivity_radius",
+    "lagrangebench_directory_name",
+    "read_metadata",
+    "write_metadata",
+    "frame_displacement",
+    "frame_velocities",
+    "frame_accelerations",
+    "wrap_into_box",
+    "SPLITS",
+    "LAGRANGEBENCH_FLUID",
+    "LAGRANGEBENCH_SOLID_WALL",
+    "LAGRANGEBENCH_MOVING_WALL",
+    "LAGRANGEBENCH_PAD",
+    "LagrangeBenchWriter",
+    "LagrangeBenchTrajectory",
+    "LagrangeBenchData",
+    "ConstantBodyForce",
+    "ReversePoiseuilleBodyForce",
+    "BodyForce",
+    "lagrangebench_particle_type",
+    "kind_from_lagrangebench_type",
+    "innermost_wall_layer",
+    "lagrangebench_name",
+    "split_path",
+    "force_py_source",
+    "write_force_py",
+    "read_lagrangebench_split",
+    "read_lagrangebench",
+    "GNS_KINEMATIC",
+    "GNS_WATER",
+    "GNSTrajectory",
+    "GNSMetadata",
+    "gns_particle_type",
+    "kind_from_gns_type",
+    "gns_split_path",
+    "write_gns_split",
+    "read_gns_split",
+    "gns_metadata",
+    "write_gns_metadata",
+    "read_gns_metadata",
+]

@@ -1,0 +1,85 @@
+"""Typed conversion of JSON values for the metadata dataclasses.
+
+Each converter takes the full field label (``"DatasetMetadata.dx"``) so its
+``ValueError`` names the field, and returns a plain Python value (tuples for
+lists) so frozen dataclasses stay hashable and compare equal after a JSON round
+trip.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import numpy as np
+from torch import Tensor
+
+__all__ = ["to_int", "to_float", "to_bool", "to_str", "to_float_tuple", "to_int_tuple", "to_bool_tuple", "to_bounds"]
+
+
+def _reject_bool(label: str, value: Any, what: str) -> None:
+    # bool is a subclass of int in Python; `true` where a number belongs is a typo, not a 1.
+    if isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{label} must be {what}, got the bool {value!r}")
+
+
+def to_int(label: str, value: Any) -> int:
+    _reject_bool(label, value, "an int")
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)) and float(value).is_integer():
+        return int(value)
+    raise ValueError(f"{label} must be an int, got {value!r}")
+
+
+def to_float(label: str, value: Any) -> float:
+    _reject_bool(label, value, "a number")
+    if not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{label} must be a number, got {value!r}")
+    out = float(value)
+    if not math.isfinite(out):
+        raise ValueError(f"{label} must be finite, got {out!r}")
+    return out
+
+
+def to_bool(label: str, value: Any) -> bool:
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    raise ValueError(f"{label} must be true or false, got {value!r}")
+
+
+def to_str(label: str, value: Any) -> str:
+    if isinstance(value, str):
+        return value
+    raise ValueError(f"{label} must be a string, got {value!r}")
+
+
+def _as_list(label: str, value: Any) -> list:
+    if isinstance(value, (Tensor, np.ndarray)):
+        value = value.tolist()
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):
+        raise ValueError(f"{label} must be a list, got {value!r}")
+    return list(value)
+
+
+def to_float_tuple(label: str, value: Any) -> tuple[float, ...]:
+    return tuple(to_float(f"{label}[{i}]", v) for i, v in enumerate(_as_list(label, value)))
+
+
+def to_int_tuple(label: str, value: Any) -> tuple[int, ...]:
+    return tuple(to_int(f"{label}[{i}]", v) for i, v in enumerate(_as_list(label, value)))
+
+
+def to_bool_tuple(label: str, value: Any) -> tuple[bool, ...]:
+    return tuple(to_bool(f"{label}[{i}]", v) for i, v in enumerate(_as_list(label, value)))
+
+
+def to_bounds(label: str, value: Any) -> tuple[tuple[float, float], ...]:
+    rows = _as_list(label, value)
+    out = []
+    for i, row in enumerate(rows):
+        pair = to_float_tuple(f"{label}[{i}]", row)
+        if len(pair) != 2:
+            raise ValueError(f"{label}[{i}] must be [lo, hi], got {row!r}")
+        out.append((pair[0], pair[1]))
+    return tuple(out)

@@ -1,0 +1,635 @@
+"""LagrangeBench dataset layout: writer, reader, wall trimming and ``force.py``.
+
+A dataset is a directory::
+
+    <root>/{2D|3D}_{ABC}_{num_particles_max}_{N}kevery{write_every}/
+        metadata.json           see torchsph.datasets.metadata
+        train.h5  valid.h5  test.h5
+        force.py                only for cases with an external body force (RPF, DAM)
+
+Each split file holds one HDF5 group per trajectory, named with a 5-digit
+zero-padded index starting at ``00000`` in every split (h5py lists keys sorted by
+name, so the padding keeps trajectory order).  A group holds exactly two
+datasets and the file carries no attributes:
+
+``position``       float32 ``[T, N, d]`` [m], time first, gzip-compressed
+``particle_type``  int32 ``[N]``: 0 fluid, 1 solid wall, 2 moving wall (LagrangeBench
+                   ``NodeType``; its 3 is a *non-kinematic* rigid body and -1 padding,
+                   neither of which this writer produces)
+
+Every trajectory of a split must have the same T: LagrangeBench reads T from
+``00000/position`` only.  Only positions are stored; velocities and accelerations
+are rebuilt from finite differences (:mod:`torchsph.datasets.frames`).
+
+Resume and atomicity: :meth:`LagrangeBenchWriter.append` rebuilds the split file
+as a whole — copy the current ``<split>.h5`` byte for byte to a temporary sibling,
+add the new group there, fsync, and :func:`os.replace` it onto ``<split>.h5``.  An
+interrupted append therefore leaves the previous file, with every earlier
+trajectory, intact (at worst a ``.<split>.h5.tmp-<pid>`` leftover that may be
+deleted).  To resume, construct a new writer on the same directory, ask
+:meth:`LagrangeBenchWriter.num_trajectories` how many trajectories each split
+already holds, and skip those; new ones are appended with the next index.  The cost
+is one raw file copy per append (O(n²) bytes over a split, seconds even for the
+100-trajectory TGV split), paid for never leaving a half-written HDF5 file, which
+h5py cannot repair.  ``metadata.json`` (and ``force.py``) are written last, by
+:meth:`LagrangeBenchWriter.finalize`, because the statistics need all three splits.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import re
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence, Union
+
+import h5py
+import numpy as np
+import torch
+from torch import Tensor
+
+from torchsph.datasets._atomic import atomic_write_text, building
+from torchsph.datasets.frames import frame_displacement
+from torchsph.datasets.metadata import (
+    STATISTICS_DESCRIPTION,
+    DatasetMetadata,
+    frame_statistics,
+    read_metadata,
+    write_metadata,
+)
+from torchsph.particles.kinds import ParticleKind
+
+__all__ = [
+    "SPLITS",
+    "LAGRANGEBENCH_FLUID",
+    "LAGRANGEBENCH_SOLID_WALL",
+    "LAGRANGEBENCH_MOVING_WALL",
+    "LAGRANGEBENCH_PAD",
+    "LagrangeBenchTrajectory",
+    "LagrangeBenchData",
+    "LagrangeBenchWriter",
+    "ConstantBodyForce",
+    "ReversePoiseuilleBodyForce",
+    "BodyForce",
+    "lagrangebench_particle_type",
+    "kind_from_lagrangebench_type",
+    "innermost_wall_layer",
+    "lagrangebench_name",
+    "split_path",
+    "force_py_source",
+    "write_force_py",
+    "read_lagrangebench_split",
+    "read_lagrangebench",
+]
+
+#: The fixed split names; LagrangeBench opens ``<dataset>/<split>.h5``.
+SPLITS: tuple[str, ...] = ("train", "valid", "test")
+
+#: LagrangeBench ``NodeType`` codes (``lagrangebench/utils.py``).
+LAGRANGEBENCH_PAD = -1
+LAGRANGEBENCH_FLUID = 0
+LAGRANGEBENCH_SOLID_WALL = 1
+LAGRANGEBENCH_MOVING_WALL = 2
+
+#: Our particle kinds -> LagrangeBench codes.  Identical values today, but spelled out
+#: because the code 3 means three different things across the ecosystem.
+_KIND_TO_LAGRANGEBENCH: dict[int, int] = {
+    int(ParticleKind.FLUID): LAGRANGEBENCH_FLUID,
+    int(ParticleKind.WALL): LAGRANGEBENCH_SOLID_WALL,
+    int(ParticleKind.MOVING_WALL): LAGRANGEBENCH_MOVING_WALL,
+}
+_LAGRANGEBENCH_TO_KIND: dict[int, int] = {v: k for k, v in _KIND_TO_LAGRANGEBENCH.items()}
+
+#: Group names have 5 digits; a 100000th trajectory would break h5py's name order.
+_MAX_TRAJECTORIES = 100_000
+
+#: LagrangeBench raises FileNotFoundError for these names without a force.py.
+_NAMES_NEEDING_FORCE = ("dam2d", "rpf2d", "rpf3d")
+
+
+# ---------------------------------------------------------------- helpers
+
+
+def _as_numpy(value: Any) -> np.ndarray:
+    if isinstance(value, Tensor):
+        return value.detach().cpu().numpy()
+    return np.asarray(value)
+
+
+def _check_split(split: str) -> None:
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
+
+
+def split_path(directory: str | os.PathLike[str], split: str) -> Path:
+    """``<directory>/<split>.h5`` for ``split`` in ``train``, ``valid``, ``test``."""
+    _check_split(split)
+    return Path(directory) / f"{split}.h5"
+
+
+def _map_codes(codes: np.ndarray, table: dict[int, int], what: str) -> np.ndarray:
+    if not (np.issubdtype(codes.dtype, np.integer)):
+        raise ValueError(f"particle_type must be an integer array, got dtype {codes.dtype}")
+    present = sorted(int(c) for c in np.unique(codes))
+    unknown = [c for c in present if c not in table]
+    if unknown:
+        raise ValueError(f"particle_type holds {what} code(s) {unknown}; allowed codes are {sorted(table)}")
+    out = np.empty(codes.shape, dtype=np.int32)
+    for src, dst in table.items():
+        out[codes == src] = dst
+    return out
+
+
+def lagrangebench_particle_type(kind: Tensor | np.ndarray) -> np.ndarray:
+    """Map our :class:`~torchsph.particles.kinds.ParticleKind` codes [N] to LagrangeBench codes, int32 [N].
+
+    FLUID -> 0, WALL -> 1 (``SOLID_WALL``), MOVING_WALL -> 2.  Both wall kinds are
+    kinematic in LagrangeBench (excluded from the loss, reset to the ground truth in
+    rollouts).
+
+    Raises:
+        ValueError: On a code that is not a ParticleKind.
+    """
+    return _map_codes(_as_numpy(kind), _KIND_TO_LAGRANGEBENCH, "ParticleKind")
+
+
+def kind_from_lagrangebench_type(code: Tensor | np.ndarray) -> np.ndarray:
+    """Map LagrangeBench codes [N] back to ParticleKind codes, int64 [N].
+
+    Raises:
+        ValueError: On padding (-1), rigid bodies (3) or any other code we do not export.
+    """
+    return _map_codes(_as_numpy(code), _LAGRANGEBENCH_TO_KIND, "LagrangeBench").astype(np.int64)
+
+
+def lagrangebench_name(directory: str | os.PathLike[str]) -> str | None:
+    """The dataset name LagrangeBench infers from a directory (``2D_TGV_...`` -> ``tgv2d``), or ``None``.
+
+    Same regex as ``lagrangebench.data.data.get_dataset_name_from_path``:
+    ``(?:2D|3D)_[A-Z]{3}`` on the directory's base name.
+    """
+    base = os.path.basename(os.path.normpath(os.fspath(directory)))
+    match = re.search(r"(?:2D|3D)_[A-Z]{3}", base)
+    if match is None:
+        return None
+    dim, case = match.group(0).split("_")
+    return f"{case}{dim}".lower()
+
+
+def innermost_wall_layer(
+    position: Tensor | np.ndarray,
+    particle_type: Tensor | np.ndarray,
+    spacing: float,
+    *,
+    periodic_box: Sequence[float] | None = None,
+    tolerance: float = 0.5,
+) -> Tensor:
+    """Keep-mask [N] selecting all fluid particles and the innermost layer of wall particles.
+
+    LagrangeBench datasets keep only the wall layer next to the fluid (of the 3 SPH
+    layers).  A wall or moving-wall particle is kept if, at frame 0, some fluid
+    particle lies within ``(1 + tolerance) * spacing`` in the **Chebyshev** (max-
+    norm) distance.  On an axis-aligned wall lattice that distance is exactly one
+    spacing for every particle of the innermost layer *including its corners* (which
+    are √2 or √3 spacings away in the Euclidean norm) and two spacings for the next
+    layer, so the default tolerance leaves half a spacing of margin for relaxed,
+    jittered fluid.  Walls that are not axis-aligned lattices need a hand-made mask.
+
+    Note: jax-sph's LDC export trims by coordinates and keeps the lid row
+    (moving wall) across the *full* box width, two particles per side wider than this
+    rule keeps (2708 particles in 2D LDC versus 2704 here); build the mask by
+    coordinates to reproduce that count exactly.
+
+    Args:
+        position: Positions [T, N, d] (frame 0 is used) or [N, d] [m].
+        particle_type: ParticleKind codes [N].
+        spacing: Wall lattice spacing [m] (> 0), normally ``dx``.
+        periodic_box: Box lengths [d] [m] for minimum-image distances, or ``None``.
+        tolerance: Margin in spacings, in (0, 1).
+
+    Returns:
+        Bool tensor [N]: True for every fluid particle and every innermost wall particle;
+        pass it as ``keep`` to :meth:`LagrangeBenchWriter.append`.
+
+    Raises:
+        ValueError: On bad shapes, unknown kinds, no fluid particles, ``spacing <= 0``
+            or ``tolerance`` outside (0, 1).
+    """
+    pos = torch.as_tensor(_as_numpy(position))
+    if pos.ndim == 3:
+        pos = pos[0]
+    if pos.ndim != 2:
+        raise ValueError(f"position must have shape [T, N, d] or [N, d], got {tuple(pos.shape)}")
+    kinds = torch.as_tensor(_as_numpy(particle_type).astype(np.int64))
+    if kinds.shape != (pos.shape[0],):
+        raise ValueError(f"particle_type must have shape [N] = ({pos.shape[0]},), got {tuple(kinds.shape)}")
+    lagrangebench_particle_type(kinds)  # raises on unknown kinds
+    if not (math.isfinite(spacing) and spacing > 0):
+        raise ValueError(f"spacing must be > 0 [m], got {spacing!r}")
+    if not 0.0 < tolerance < 1.0:
+        raise ValueError(f"tolerance must be in (0, 1) spacings, got {tolerance!r}")
+
+    fluid = kinds == int(ParticleKind.FLUID)
+    if not bool(fluid.any()):
+        raise ValueError("innermost_wall_layer needs at least one fluid particle")
+    keep = fluid.clone()
+    wall_index = torch.nonzero(~fluid).flatten()
+    fluid_position = pos[fluid].to(torch.float64)
+    cutoff = (1.0 + tolerance) * spacing
+    # Bound the [chunk, N_fluid, d] temporary to ~32 MB of float64.
+    chunk = max(1, (1 << 22) // max(1, fluid_position.numel()))
+    for start in range(0, wall_index.numel(), chunk):
+        index = wall_index[start : start + chunk]
+        gap = frame_displacement(pos[index].to(torch.float64)[:, None, :], fluid_position[None], periodic_box)
+        nearest = gap.abs().amax(dim=-1).amin(dim=1)
+        keep[index[nearest < cutoff]] = True
+    return keep
+
+
+# ---------------------------------------------------------------- force.py
+
+
+@dataclass(frozen=True)
+class ConstantBodyForce:
+    """A uniform body force per unit mass [m/s^2], e.g. gravity ``(0, -1)`` for the dam break.
+
+    LagrangeBench uses ``force_fn`` only as a node feature, so the units are those of
+    the generating run (``g_ext_magnitude`` in the metadata).
+    """
+
+    vector: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        vector = tuple(float(v) for v in self.vector)
+        if len(vector) not in (2, 3) or not all(math.isfinite(v) for v in vector):
+            raise ValueError(f"ConstantBodyForce.vector must be 2 or 3 finite numbers, got {self.vector!r}")
+        object.__setattr__(self, "vector", vector)
+
+    @property
+    def dim(self) -> int:
+        return len(self.vector)
+
+
+@dataclass(frozen=True)
+class ReversePoiseuilleBodyForce:
+    """The reverse-Poiseuille force: ``+magnitude`` along x for ``y <= interface_y``, ``-magnitude`` above.
+
+    This is LagrangeBench's RPF ``force.py`` (``[-1, 0(, 0)]`` if ``y > 1`` else
+    ``[1, 0(, 0)]``) for ``magnitude = 1``, ``interface_y = 1`` [m].
+    """
+
+    dim: int
+    magnitude: float = 1.0
+    interface_y: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.dim not in (2, 3):
+            raise ValueError(f"ReversePoiseuilleBodyForce.dim must be 2 or 3, got {self.dim!r}")
+        for name in ("magnitude", "interface_y"):
+            if not math.isfinite(float(getattr(self, name))):
+                raise ValueError(f"ReversePoiseuilleBodyForce.{name} must be finite, got {getattr(self, name)!r}")
+
+
+BodyForce = Union[ConstantBodyForce, ReversePoiseuilleBodyForce]
+
+
+def _jnp_array(values: Sequence[float]) -> str:
+    return "jnp.array([" + ", ".join(repr(float(v)) for v in values) + "])"
+
+
+def force_py_source(force: BodyForce) -> str:
+    """Source text of a LagrangeBench ``force.py`` defining ``force_fn(r: (d,)) -> (d,)``.
+
+    LagrangeBench imports the file with ``importlib`` and vmaps ``force_fn`` over
+    particles, so it must be JAX-traceable: ``jnp.where`` instead of ``if``.  The
+    constant case adds ``zeros_like(r)`` so the output follows ``r``'s dtype.
+    """
+    header = '"""External body force for LagrangeBench, written by torchsph."""\n\nimport jax.numpy as jnp\n\n\n'
+    if isinstance(force, ConstantBodyForce):
+        body = f"def force_fn(r):\n    return jnp.zeros_like(r) + {_jnp_array(force.vector)}\n"
+    elif isinstance(force, ReversePoiseuilleBodyForce):
+        m = float(force.magnitude)
+        above = [-m] + [0.0] * (force.dim - 1)
+        below = [m] + [0.0] * (force.dim - 1)
+        body = (
+            "def force_fn(r):\n"
+            f"    return jnp.where(r[1] > {float(force.interface_y)!r}, {_jnp_array(above)}, {_jnp_array(below)})\n"
+        )
+    else:
+        raise ValueError(f"force must be a ConstantBodyForce or ReversePoiseuilleBodyForce, got {force!r}")
+    return header + body
+
+
+def write_force_py(directory: str | os.PathLike[str], force: BodyForce) -> Path:
+    """Write ``<directory>/force.py`` atomically and return its path."""
+    path = Path(directory) / "force.py"
+    atomic_write_text(path, force_py_source(force))
+    return path
+
+
+# ---------------------------------------------------------------- reading
+
+
+@dataclass(frozen=True, eq=False)
+class LagrangeBenchTrajectory:
+    """One trajectory as stored.
+
+    Attributes:
+        position: float32 [T, N, d] [m].
+        particle_type: LagrangeBench codes [N] (as stored; int32 from this writer).
+    """
+
+    position: np.ndarray
+    particle_type: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class LagrangeBenchData:
+    """A whole dataset directory read into memory."""
+
+    metadata: DatasetMetadata
+    train: tuple[LagrangeBenchTrajectory, ...]
+    valid: tuple[LagrangeBenchTrajectory, ...]
+    test: tuple[LagrangeBenchTrajectory, ...]
+
+
+def _group_names(f: h5py.File, path: Path) -> list[str]:
+    names = list(f.keys())
+    expected = [f"{i:05d}" for i in range(len(names))]
+    if names != expected:
+        shown = names if len(names) <= 6 else names[:3] + ["..."] + names[-2:]
+        raise ValueError(f"{path}: groups must be named 00000, 00001, ... consecutively, got {shown}")
+    for name in names:
+        members = set(f[name].keys())
+        if not {"position", "particle_type"} <= members:
+            raise ValueError(f"{path}: group {name} must hold 'position' and 'particle_type', has {sorted(members)}")
+    return names
+
+
+def read_lagrangebench_split(directory: str | os.PathLike[str], split: str) -> tuple[LagrangeBenchTrajectory, ...]:
+    """Read every trajectory of ``<directory>/<split>.h5`` into memory, in group order.
+
+    Raises:
+        FileNotFoundError: If the split file does not exist.
+        ValueError: If the group layout is not LagrangeBench's.
+    """
+    path = split_path(directory, split)
+    with h5py.File(path, "r") as f:
+        return tuple(
+            LagrangeBenchTrajectory(
+                position=np.asarray(f[name]["position"][()]),
+                particle_type=np.asarray(f[name]["particle_type"][()]),
+            )
+            for name in _group_names(f, path)
+        )
+
+
+def read_lagrangebench(directory: str | os.PathLike[str]) -> LagrangeBenchData:
+    """Read ``metadata.json`` and all three splits of a dataset directory."""
+    return LagrangeBenchData(
+        metadata=read_metadata(directory),
+        train=read_lagrangebench_split(directory, "train"),
+        valid=read_lagrangebench_split(directory, "valid"),
+        test=read_lagrangebench_split(directory, "test"),
+    )
+
+
+# ---------------------------------------------------------------- writing
+
+
+@dataclass(frozen=True)
+class _SplitSummary:
+    num_trajectories: int
+    num_frames: int | None  # T of group 00000, None for an empty split
+    dim: int | None
+    max_particles: int
+
+
+def _split_summary(path: Path) -> _SplitSummary:
+    if not path.exists():
+        return _SplitSummary(0, None, None, 0)
+    with h5py.File(path, "r") as f:
+        names = _group_names(f, path)
+        if not names:
+            return _SplitSummary(0, None, None, 0)
+        shape = f["00000/position"].shape
+        max_particles = max(int(f[name]["position"].shape[1]) for name in names)
+        return _SplitSummary(len(names), int(shape[0]), int(shape[2]), max_particles)
+
+
+class _SplitTrajectories(Sequence):
+    """Lazy ``(position h5py.Dataset, particle_type ndarray)`` pairs over open split files."""
+
+    def __init__(self, files: Sequence[h5py.File]) -> None:
+        self._items = [(f[name]["position"], f[name]["particle_type"][()]) for f in files for name in sorted(f.keys())]
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __getitem__(self, index):  # type: ignore[override]
+        return self._items[index]
+
+
+class LagrangeBenchWriter:
+    """Writes a LagrangeBench dataset directory, one trajectory at a time, atomically.
+
+    Usage::
+
+        writer = LagrangeBenchWriter(directory, metadata, body_force=None)
+        for position, kind in runs:                       # [T, N, d], [N]
+            keep = innermost_wall_layer(position, kind, metadata.dx)
+            writer.append("train", position, kind, keep=keep)
+        ...                                              # valid, test
+        final = writer.finalize()                        # metadata.json (+ force.py)
+
+    ``metadata`` provides the run's fixed keys (``dim``, ``dx``, ``dt``,
+    ``write_every``, ``bounds``, ``periodic_boundary_conditions``,
+    ``default_connectivity_radius`` and any informational ones).  The derived keys
+    ``num_particles_max``, ``vel_*``/``acc_*``, ``sequence_length_train``/``_test``,
+    ``num_trajs_train``/``_test`` and ``sequence_length`` are always recomputed from
+    the written files by :meth:`finalize`, whatever ``metadata`` says.
+
+    See the module docstring for how an interrupted run resumes.
+
+    Args:
+        directory: Dataset directory; created if missing.  Existing split files are
+            appended to (resume).
+        metadata: The dataset's fixed metadata.
+        body_force: Written as ``force.py`` by :meth:`finalize`; required if the
+            directory name makes LagrangeBench expect one (``2D_DAM``, ``2D_RPF``,
+            ``3D_RPF``).
+
+    Raises:
+        ValueError: If ``body_force`` has a different dimension than ``metadata``.
+    """
+
+    def __init__(
+        self,
+        directory: str | os.PathLike[str],
+        metadata: DatasetMetadata,
+        *,
+        body_force: BodyForce | None = None,
+    ) -> None:
+        if not isinstance(metadata, DatasetMetadata):
+            raise ValueError(f"metadata must be a DatasetMetadata, got {type(metadata).__name__}")
+        if body_force is not None and body_force.dim != metadata.dim:
+            raise ValueError(f"body_force has dim {body_force.dim} but metadata.dim is {metadata.dim}")
+        self.directory = Path(directory)
+        self.metadata = metadata
+        self.body_force = body_force
+        self.directory.mkdir(parents=True, exist_ok=True)
+
+    def num_trajectories(self, split: str) -> int:
+        """Trajectories already in ``<split>.h5`` (0 if it does not exist): the resume point."""
+        return _split_summary(split_path(self.directory, split)).num_trajectories
+
+    def append(
+        self,
+        split: str,
+        position: Tensor | np.ndarray,
+        particle_type: Tensor | np.ndarray,
+        *,
+        keep: Tensor | np.ndarray | None = None,
+    ) -> int:
+        """Add one trajectory to ``<split>.h5`` as the next group; atomic at the file level.
+
+        Args:
+            split: ``"train"``, ``"valid"`` or ``"test"``.
+            position: Trajectory [T, N, d] [m], T >= 3 (one acceleration), rows in a
+                fixed particle order; stored as float32.
+            particle_type: ParticleKind codes [N] (0 fluid, 1 wall, 2 moving wall);
+                mapped to LagrangeBench codes.
+            keep: Optional bool mask [N] of particles to store, normally from
+                :func:`innermost_wall_layer`; it may drop wall particles only.
+
+        Returns:
+            The trajectory's index in the split (its group name is ``f"{index:05d}"``).
+
+        Raises:
+            ValueError: On a bad split name, shape, kind code or mask; a ``keep`` that
+                drops a fluid particle; non-finite positions; positions outside
+                ``[0, L)`` of a periodic dataset; or a T different from the split's
+                first trajectory.
+        """
+        _check_split(split)
+        pos = _as_numpy(position)
+        if pos.ndim != 3 or pos.shape[2] != self.metadata.dim:
+            raise ValueError(
+                f"position must have shape [T, N, d] with d = metadata.dim = {self.metadata.dim}, "
+                f"got {tuple(pos.shape)}"
+            )
+        if not np.issubdtype(pos.dtype, np.floating):
+            raise ValueError(f"position must be a float array, got dtype {pos.dtype}")
+        num_frames, num_particles, dim = (int(s) for s in pos.shape)
+        if num_frames < 3:
+            raise ValueError(f"position needs T >= 3 frames (one acceleration), got T = {num_frames}")
+        kinds = _as_numpy(particle_type)
+        if kinds.shape != (num_particles,):
+            raise ValueError(f"particle_type must have shape [N] = ({num_particles},), got {tuple(kinds.shape)}")
+        codes = lagrangebench_particle_type(kinds)
+
+        if keep is not None:
+            mask = _as_numpy(keep)
+            if mask.dtype != np.bool_ or mask.shape != (num_particles,):
+                raise ValueError(
+                    f"keep must be a bool mask of shape [N] = ({num_particles},), got {mask.dtype} {tuple(mask.shape)}"
+                )
+            dropped_fluid = int(np.count_nonzero(~mask & (codes == LAGRANGEBENCH_FLUID)))
+            if dropped_fluid:
+                raise ValueError(f"keep may drop wall particles only, but it drops {dropped_fluid} fluid particle(s)")
+            pos = pos[:, mask]
+            codes = codes[mask]
+        if codes.shape[0] == 0:
+            raise ValueError("no particles left to store")
+
+        with np.errstate(over="ignore", invalid="ignore"):
+            stored = np.ascontiguousarray(pos, dtype=np.float32)
+        if not np.isfinite(stored).all():
+            raise ValueError("position holds non-finite values (as float32); refusing to store a blown-up run")
+        box = self.metadata.periodic_box
+        if box is not None:
+            side = np.asarray(box, dtype=np.float32)
+            # A position just below L, wrapped in float64, can round up to exactly L in
+            # float32; jax-md's mod maps L to 0, so store that directly.
+            stored = np.where(stored == side, np.float32(0.0), stored)
+            outside = (stored < 0) | (stored >= side)
+            if outside.any():
+                t, i, axis = (int(v) for v in np.argwhere(outside)[0])
+                raise ValueError(
+                    f"position[{t}, {i}, {axis}] = {float(stored[t, i, axis])!r} lies outside [0, {box[axis]!r}); a periodic "
+                    "LagrangeBench dataset needs positions wrapped into [0, L)"
+                )
+
+        target = split_path(self.directory, split)
+        summary = _split_summary(target)
+        if summary.num_frames is not None and summary.num_frames != num_frames:
+            raise ValueError(
+                f"every trajectory of a split must have the same T (LagrangeBench reads T from 00000 only): "
+                f"{split} has T = {summary.num_frames}, got T = {num_frames}"
+            )
+        index = summary.num_trajectories
+        if index >= _MAX_TRAJECTORIES:
+            raise ValueError(f"a split holds at most {_MAX_TRAJECTORIES} trajectories (5-digit group names)")
+
+        with building(target) as temporary:
+            if target.exists():
+                shutil.copyfile(target, temporary)
+            with h5py.File(temporary, "a") as f:
+                group = f.create_group(f"{index:05d}")
+                group.create_dataset("position", data=stored, compression="gzip")
+                group.create_dataset("particle_type", data=codes.astype(np.int32))
+        return index
+
+    def finalize(self) -> DatasetMetadata:
+        """Compute the derived keys from the files, write ``force.py`` and ``metadata.json``.
+
+        Returns:
+            The complete metadata as written.
+
+        Raises:
+            ValueError: If a split is missing or empty, dimensions disagree, or the
+                directory name needs a ``force.py`` but no ``body_force`` was given.
+        """
+        summaries = {split: _split_summary(split_path(self.directory, split)) for split in SPLITS}
+        empty = [split for split, s in summaries.items() if s.num_trajectories == 0]
+        if empty:
+            raise ValueError(f"finalize needs trajectories in every split; empty or missing: {empty}")
+        dims = {s.dim for s in summaries.values()}
+        if dims != {self.metadata.dim}:
+            raise ValueError(f"split files have dimension(s) {sorted(dims)} but metadata.dim is {self.metadata.dim}")
+        name = lagrangebench_name(self.directory)
+        if self.body_force is None and name in _NAMES_NEEDING_FORCE:
+            raise ValueError(f"LagrangeBench requires force.py for dataset '{name}'; pass body_force")
+
+        files = [h5py.File(split_path(self.directory, split), "r") for split in SPLITS]
+        try:
+            statistics = frame_statistics(
+                _SplitTrajectories(files),
+                periodic_box=self.metadata.periodic_box,
+                fluid_type=LAGRANGEBENCH_FLUID,
+            )
+        finally:
+            for f in files:
+                f.close()
+
+        train, test = summaries["train"], summaries["test"]
+        assert train.num_frames is not None and test.num_frames is not None
+        metadata = dataclasses.replace(
+            self.metadata,
+            num_particles_max=max(s.max_particles for s in summaries.values()),
+            sequence_length_train=train.num_frames,
+            num_trajs_train=train.num_trajectories,
+            sequence_length_test=test.num_frames,
+            num_trajs_test=test.num_trajectories,
+            # DeepMind/gns roll out sequence_length - 6 steps; the shortest split bounds it.
+            sequence_length=min(s.num_frames for s in summaries.values() if s.num_frames is not None) - 1,
+            description=self.metadata.description or STATISTICS_DESCRIPTION,
+        ).with_statistics(statistics)
+        if self.body_force is not None:
+            write_force_py(self.directory, self.body_force)
+        write_metadata(self.directory, metadata)
+        self.metadata = metadata
+        return metadata
