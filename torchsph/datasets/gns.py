@@ -166,7 +166,9 @@ def write_gns_split(
     for index, (position, particle_type) in enumerate(trajectories):
         pos = _as_numpy(position)
         if pos.ndim != 3 or pos.shape[2] not in (2, 3) or pos.shape[0] < 2:
-            raise ValueError(f"trajectory {index}: position must be [T, N, d] with T >= 2, d in (2, 3), got {pos.shape}")
+            raise ValueError(
+                f"trajectory {index}: position must be [T, N, d] with T >= 2, d in (2, 3), got {pos.shape}"
+            )
         if dim is not None and pos.shape[2] != dim:
             raise ValueError(f"trajectory {index}: d = {pos.shape[2]} differs from trajectory 0 (d = {dim})")
         dim = pos.shape[2]
@@ -175,13 +177,16 @@ def write_gns_split(
             raise ValueError(f"trajectory {index}: position holds non-finite values (as float32)")
         kinds = _as_numpy(particle_type)
         if kinds.shape != (pos.shape[1],):
-            raise ValueError(f"trajectory {index}: particle_type must have shape [N] = ({pos.shape[1]},), got {kinds.shape}")
+            raise ValueError(
+                f"trajectory {index}: particle_type must have shape [N] = ({pos.shape[1]},), got {kinds.shape}"
+            )
         entry: tuple = (stored, gns_particle_type(kinds))
         if material_property is not None:
             material = _as_numpy(material_property[index]).astype(np.float64)
             if material.shape != (pos.shape[1],):
                 raise ValueError(
-                    f"trajectory {index}: material_property must have shape [N] = ({pos.shape[1]},), got {material.shape}"
+                    f"trajectory {index}: material_property must have shape [N] = ({pos.shape[1]},), "
+                    f"got {material.shape}"
                 )
             entry = entry + (material,)
         items[index] = entry
@@ -206,7 +211,9 @@ def _trajectory_from_tuple(entry: Any, where: str) -> GNSTrajectory:
         particle_type = np.full(num_particles, particle_type.item())
     particle_type = particle_type.astype(np.int64)
     if particle_type.shape != (num_particles,):
-        raise ValueError(f"{where}: particle_type must be [N] = ({num_particles},) or a scalar, got {particle_type.shape}")
+        raise ValueError(
+            f"{where}: particle_type must be [N] = ({num_particles},) or a scalar, got {particle_type.shape}"
+        )
     material = None
     if len(parts) == 3:
         material = np.asarray(parts[2], dtype=np.float64)
@@ -318,7 +325,9 @@ class GNSMetadata:
         if self.dim not in (2, 3):
             raise ValueError(f"GNSMetadata.dim must be 2 or 3, got {self.dim!r}")
         if len(self.bounds) != self.dim or any(lo >= hi for lo, hi in self.bounds):
-            raise ValueError(f"GNSMetadata.bounds must be dim = {self.dim} pairs [lo, hi] with lo < hi, got {self.bounds}")
+            raise ValueError(
+                f"GNSMetadata.bounds must be dim = {self.dim} pairs [lo, hi] with lo < hi, got {self.bounds}"
+            )
         for name in ("vel_mean", "vel_std", "acc_mean", "acc_std"):
             if len(getattr(self, name)) != self.dim:
                 raise ValueError(f"GNSMetadata.{name} must have dim = {self.dim} entries, got {getattr(self, name)}")
@@ -389,7 +398,8 @@ def gns_metadata(metadata: DatasetMetadata) -> GNSMetadata:
         raise ValueError(
             "gns has no periodic boundaries; periodic_boundary_conditions must be all false for a gns export"
         )
-    missing = [k for k in ("sequence_length", "vel_mean", "vel_std", "acc_mean", "acc_std") if getattr(metadata, k) is None]
+    needed = ("sequence_length", "vel_mean", "vel_std", "acc_mean", "acc_std")
+    missing = [k for k in needed if getattr(metadata, k) is None]
     if missing:
         raise ValueError(f"metadata lacks {missing}; finalize the dataset (or fill them) first")
     return GNSMetadata(

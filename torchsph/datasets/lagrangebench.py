@@ -29,9 +29,10 @@ trajectory, intact (at worst a ``.<split>.h5.tmp-<pid>`` leftover that may be
 deleted).  To resume, construct a new writer on the same directory, ask
 :meth:`LagrangeBenchWriter.num_trajectories` how many trajectories each split
 already holds, and skip those; new ones are appended with the next index.  The cost
-is one raw file copy per append (O(n²) bytes over a split, seconds even for the
-100-trajectory TGV split), paid for never leaving a half-written HDF5 file, which
-h5py cannot repair.  ``metadata.json`` (and ``force.py``) are written last, by
+is one raw file copy (and fsync) per append, O(n²) bytes over a split -- about
+12 GB of sequential copying for a 100-trajectory, 250 MB TGV-2D train split, small
+next to the simulations themselves -- paid for never leaving a half-written HDF5
+file, which h5py cannot repair.  ``metadata.json`` (and ``force.py``) are written last, by
 :meth:`LagrangeBenchWriter.finalize`, because the statistics need all three splits.
 """
 
@@ -559,8 +560,8 @@ class LagrangeBenchWriter:
             if outside.any():
                 t, i, axis = (int(v) for v in np.argwhere(outside)[0])
                 raise ValueError(
-                    f"position[{t}, {i}, {axis}] = {float(stored[t, i, axis])!r} lies outside [0, {box[axis]!r}); a periodic "
-                    "LagrangeBench dataset needs positions wrapped into [0, L)"
+                    f"position[{t}, {i}, {axis}] = {float(stored[t, i, axis])!r} lies outside [0, {box[axis]!r}); "
+                    "a periodic LagrangeBench dataset needs positions wrapped into [0, L)"
                 )
 
         target = split_path(self.directory, split)

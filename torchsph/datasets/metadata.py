@@ -490,8 +490,10 @@ def lagrangebench_directory_name(
 
     ``N`` is the number of training frames in thousands, which the official archives
     round to one significant digit (100 x 126 frames -> ``10k``, 20001 -> ``20k``,
-    9999 -> ``10k``); below 1000 frames the plain count is used.  The name is informational except for the ``{2D|3D}_{ABC}`` prefix, from
-    which LagrangeBench infers the dataset name (``2D_TGV`` -> ``tgv2d``).
+    9999 -> ``10k``; this rule is inferred from the archive names); below 1000 frames
+    the plain count is used.  The name is informational except for the
+    ``{2D|3D}_{ABC}`` prefix, from which LagrangeBench infers the dataset name
+    (``2D_TGV`` -> ``tgv2d``).
 
     Raises:
         ValueError: If ``case`` is not exactly three capital letters or a count is < 1.

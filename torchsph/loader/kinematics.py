@@ -17,8 +17,8 @@ positions, which is how a model step is checked against the data without a model
 These functions take the loader's particle-major window layout ``[N, L, d]``
 (LagrangeBench's ``(N, L, D)`` samples); :mod:`torchsph.datasets.frames` holds the
 time-major ``[T, N, d]`` versions they are built on.  Do the replay in float64
-(LagrangeBench's preprocessing default): in float32 the round-off of ~100 chained
-steps grows to ~1e-5 m on a unit box.
+(LagrangeBench's preprocessing default): in float32 the round-off of 124 chained
+steps reaches ~5e-6 m on the unit-box test fixture, in float64 ~1e-15 m.
 """
 
 from __future__ import annotations
@@ -114,7 +114,8 @@ def rollout_accelerations(
     _check_window(position_history, 2, "position_history")
     if acceleration.ndim != 3 or acceleration.shape[0] != position_history.shape[0]:
         raise ValueError(
-            f"acceleration must have shape [N, K, d] with N = {position_history.shape[0]}, got {tuple(acceleration.shape)}"
+            f"acceleration must have shape [N, K, d] with N = {position_history.shape[0]}, "
+            f"got {tuple(acceleration.shape)}"
         )
     history = position_history[:, -2:]
     frames = []
