@@ -104,6 +104,11 @@ def _save(rows: list[dict], args: argparse.Namespace) -> None:
     machine = {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
                "torch": torch.__version__, "date": time.strftime("%Y-%m-%d")}
     name = "validation_quick" if args.quick else "validation"
+    previous = args.out / f"{name}.json"
+    if previous.exists():  # keep the rows of the cases this run did not repeat
+        ran = {r["case"] for r in rows}
+        kept = [r for r in json.loads(previous.read_text())["rows"] if r["case"] not in ran]
+        rows = kept + rows
     for suffix, text in ((".json", json.dumps({"machine": machine, "rows": rows}, indent=1)),
                          (".md", _table(rows) + "\n")):
         target = args.out / f"{name}{suffix}"

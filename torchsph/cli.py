@@ -29,6 +29,21 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--print-config", action="store_true", help="print the full config as TOML and exit")
     run.add_argument("--quiet", action="store_true", help="no progress bar, no log lines")
     run.add_argument("--json", action="store_true", help="print the summary as JSON")
+    dataset = sub.add_parser(
+        "dataset", help="generate a LagrangeBench dataset from a recipe",
+        description="Generate (or resume) a dataset from a TOML recipe: one committed file per trajectory, "
+                    "then {train,valid,test}.h5, metadata.json and force.py. Rerun the same command to resume. "
+                    "Under torchrun the trajectories are sharded over the ranks.")
+    dataset.add_argument("recipe", type=Path, help="a TOML recipe (scene keys plus a [dataset] table), "
+                                                   "e.g. datasets/tgv2d/recipe.toml")
+    dataset.add_argument("--out", type=Path, required=True,
+                         help="dataset directory (name it like 2D_TGV_2500_10kevery16 for LagrangeBench)")
+    dataset.add_argument("--trajectories", type=int, help="total trajectories, spread over the splits in the "
+                                                         "recipe's proportions (>= 3)")
+    dataset.add_argument("--seed", type=int, help="base seed (trajectory k uses seed + k)")
+    dataset.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
+    dataset.add_argument("--quiet", action="store_true", help="no progress bars, no log lines")
+    dataset.add_argument("--json", action="store_true", help="print the report as JSON")
     return parser
 
 
@@ -60,6 +75,32 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dataset(args: argparse.Namespace) -> int:
+    from torchsph.datasets.generate import generate_dataset
+
+    report = generate_dataset(args.recipe, args.out, trajectories=args.trajectories, seed=args.seed,
+                              workers=args.workers, progress=not args.quiet)
+    if report.metadata is None:  # a torchrun rank other than 0: rank 0 reports
+        return 0
+    summary = {
+        "directory": str(report.directory),
+        "splits": {split: list(seeds) for split, seeds in report.split_seeds.items()},
+        "failed_seeds": list(report.failed_seeds),
+        "generated": len(report.generated),
+        "skipped": len(report.skipped),
+        "num_particles_max": report.metadata.num_particles_max,
+    }
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    elif not args.quiet:
+        counts = ", ".join(f"{split} {len(seeds)}" for split, seeds in report.split_seeds.items())
+        print(f"dataset {report.directory}: {counts} trajectories; generated {len(report.generated)}, "
+              f"resumed past {len(report.skipped)}")
+        if report.failed_seeds:
+            print(f"left out (blew up): seeds {list(report.failed_seeds)}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -71,6 +112,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "run":
             return _run(args)
+        if args.command == "dataset":
+            return _dataset(args)
     except ValueError as exc:
         parser.exit(2, f"torchsph: error: {exc}\n")
     except RuntimeError as exc:  # SimulationError: a blow-up, reported, nothing written

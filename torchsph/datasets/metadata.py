@@ -24,7 +24,8 @@ plus the informational keys the jax-sph generator writes (``case``, ``solver``,
 ``num_trajs_train``, ``sequence_length_test``, ``num_trajs_test``), an optional
 ``description``, ``sequence_length`` (frames − 1, the DeepMind/gns convention, so the
 same file also satisfies those loaders) and this project's own provenance keys
-(``scheme``, ``kernel``, ``rho0``, ``c0``, ``u_ref``, ``h_factor``, ``seeds``).
+(``scheme``, ``kernel``, ``rho0``, ``c0``, ``u_ref``, ``h_factor``, ``seeds``,
+``failed_seeds``).
 LagrangeBench ignores keys it does not read, so the extras are harmless.
 
 Statistics convention (jax-sph ``gen_dataset.py``, ``compute_statistics_h5``):
@@ -133,6 +134,7 @@ _KEY_ORDER: tuple[str, ...] = (
     "u_ref",
     "h_factor",
     "seeds",
+    "failed_seeds",
 )
 
 #: Written as the default ``description`` so a reader of the file knows the units.
@@ -185,6 +187,7 @@ _CONVERTERS: dict[str, Callable[[str, Any], Any]] = {
     "u_ref": to_float,
     "h_factor": to_float,
     "seeds": to_int_tuple,
+    "failed_seeds": to_int_tuple,
 }
 
 
@@ -248,6 +251,7 @@ class DatasetMetadata:
         description: Free text; the writer puts the statistics convention here.
         scheme, kernel, rho0 [kg/m^3], c0 [m/s], u_ref [m/s], h_factor, seeds:
             this project's provenance keys.
+        failed_seeds: seeds whose run blew up and was left out (``torchsph dataset``).
 
     Raises:
         ValueError: On a wrong type or a value outside the allowed range; the
@@ -289,6 +293,7 @@ class DatasetMetadata:
     u_ref: float | None = None
     h_factor: float | None = None
     seeds: tuple[int, ...] | None = None
+    failed_seeds: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
         # Normalise first (lists -> tuples, numpy scalars -> Python), so the frozen

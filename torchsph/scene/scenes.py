@@ -344,12 +344,15 @@ class TaylorGreenConfig:
     reynolds: float = 100.0
     rest_density: float = 1.0
     background_pressure: float = 0.0
-    # A = 6 keeps the vortex's stretched particle distribution regular: kinetic-energy error 2.0 %
-    # (A = 6) against 13 % (A = 2) and 25 % (no shifting) at t = 0.5 on 24 x 24 (benchmarks/validation.py).
+    # A = 6 keeps the vortex's stretched particle distribution regular (with A = 2 the disorder
+    # dissipates 9.7 % of the energy by t = 1 on 32 x 32; A = 10 injects 14 % on 50 x 50).
     shifting: float = 6.0
     t_end: float = 1.0
-    # RK2: kinetic-energy error <= 1.3 % to t = 1 on 50 x 50, against 2.3 % with symplectic Euler.
-    solver: SolverSettings = field(default_factory=lambda: SolverSettings(viscosity_form="normalised", integrator="rk2"))
+    # The normalised Morris Laplacian: the plain forms carry the kernel's 3.7 % quadrature bias at
+    # every resolution (Morris: 1.2 % at 50 x 50 but 2.5 % at 100 x 100, from too little dissipation).
+    # RK4 with it: 1.8 % (50 x 50) and 0.7 % (100 x 100) to t = 1, against 2.2 % / - with RK2.
+    solver: SolverSettings = field(
+        default_factory=lambda: SolverSettings(viscosity_form="normalised", integrator="rk4"))
 
     def __post_init__(self) -> None:
         _require(self.shifting >= 0, "taylor-green", "shifting", ">= 0", self.shifting)
@@ -435,6 +438,11 @@ SCENES: dict[str, tuple[type, Callable[[object], Scene]]] = {
     "taylor-green": (TaylorGreenConfig, build_taylor_green),
     "lid-driven-cavity": (LidDrivenCavityConfig, build_lid_driven_cavity),
 }
+
+# The LagrangeBench dataset geometries (torchsph/scene/dataset_scenes.py builds on the helpers above).
+from torchsph.scene.dataset_scenes import DATASET_SCENES  # noqa: E402
+
+SCENES.update(DATASET_SCENES)
 
 
 def default_config(name: str) -> object:

@@ -1,0 +1,280 @@
+"""The LagrangeBench cases as our scenes: export geometry and per-seed initial conditions.
+
+For every scene a dataset can be made of, :func:`case_export` gives what the exported files need
+that the solver does not: the three-letter case code, the shift that puts the outer wall corner
+at 0 (LagrangeBench ``bounds`` start at 0), the bounds and periodic flags, the mask of particles
+exported (all fluid, only the innermost wall layer), and the body force for ``force.py``.
+
+:func:`randomised_state` makes the initial state of one seed: Gaussian jitter of the fluid
+lattice, an optional relaxation that spreads the particles evenly again (a constant-coefficient
+Fickian shift, Lind et al. 2012, with temporary walls around the fluid on closed axes so a free
+surface stays put), and the scene's initial velocity and pressure re-evaluated at the new
+positions. All randomness comes from the ``torch.Generator`` passed in.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+import torch
+from torch import Tensor
+
+from torchsph.datasets.lagrangebench import BodyForce, ConstantBodyForce, ReversePoiseuilleBodyForce
+from torchsph.neighbours.domain import Domain
+from torchsph.neighbours.pairs import find_pairs
+from torchsph.particles.kinds import ParticleKind
+from torchsph.particles.state import ParticleState
+from torchsph.scene.dataset_scenes import (
+    DamBreakTankConfig,
+    LidDrivenCavity3DConfig,
+    ReversePoiseuilleConfig,
+    TaylorGreen3DConfig,
+    taylor_green_3d_fields,
+)
+from torchsph.scene.sampling import lattice_block
+from torchsph.scene.scenes import LidDrivenCavityConfig, Scene, TaylorGreenConfig, taylor_green_velocity
+from torchsph.sph.operators import pair_geometry
+
+__all__ = ["CaseExport", "case_export", "supported_scenes", "randomised_state", "relax_positions",
+           "innermost_layer_mask"]
+
+
+@dataclass(frozen=True, eq=False)
+class CaseExport:
+    """How a scene is written as a LagrangeBench dataset.
+
+    Attributes:
+        case: three capital letters (``TGV``, ``RPF``, ``LDC``, ``DAM``).
+        offset: ``[d]`` added to every position on export [m], so that ``bounds`` start at 0.
+        bounds: ``[[0, L]] * d`` [m] after the offset.
+        periodic: three flags (``periodic_boundary_conditions``).
+        keep: ``[N]`` bool in particle_id order: every fluid particle, the innermost wall layer.
+        body_force: ``force.py`` contents, or ``None``.
+        g_ext_magnitude: magnitude of the body force [m/s^2] (0 without one).
+        viscosity: nu [m^2/s].
+        reference_speed: u_ref [m/s].
+        walls: the scene has wall particles (``is_bc_trick`` is written as true).
+    """
+
+    case: str
+    offset: tuple[float, ...]
+    bounds: tuple[tuple[float, float], ...]
+    periodic: tuple[bool, bool, bool]
+    keep: Tensor
+    body_force: BodyForce | None
+    g_ext_magnitude: float
+    viscosity: float
+    reference_speed: float
+    walls: bool
+
+
+def innermost_layer_mask(position: Tensor, kind: Tensor, lower: tuple[float, ...], upper: tuple[float, ...],
+                         spacing: float, periodic: tuple[bool, ...]) -> Tensor:
+    """``[N]`` bool: fluid particles and wall particles less than one spacing outside the box ``[lower, upper]``.
+
+    The distance is the Chebyshev (max-norm) distance over the non-periodic axes, so the corners of
+    the innermost layer are kept and the second layer (1.5 spacings out) is not. Decided from the
+    geometry, not from where the fluid is at t = 0 (a dam-break column touches two walls only).
+    """
+    lo = torch.tensor(lower, dtype=position.dtype)
+    hi = torch.tensor(upper, dtype=position.dtype)
+    outside = torch.maximum(lo - position, position - hi).clamp_min(0.0)
+    closed = torch.tensor([not p for p in periodic])
+    distance = torch.where(closed, outside, torch.zeros_like(outside)).amax(dim=1)
+    fluid = kind == int(ParticleKind.FLUID)
+    return fluid | ((distance > 0) & (distance < spacing))
+
+
+def _layers(scene: Scene, lower: tuple[float, ...], upper: tuple[float, ...]) -> float:
+    """Thickness of the wall layers [m]: the distance from the box to the outermost wall particle + dx/2."""
+    kind = scene.state.kind
+    walls = scene.state.position[kind != int(ParticleKind.FLUID)]
+    lo = torch.tensor(lower, dtype=walls.dtype)
+    return float((lo - walls).amax()) + 0.5 * scene.particle_spacing
+
+
+def _id_order(scene: Scene) -> ParticleState:
+    return scene.state.in_id_order()
+
+
+def case_export(scene: Scene) -> CaseExport:
+    """The export rules of ``scene`` (see module docstring).
+
+    Raises:
+        ValueError: If the scene is not one of :func:`supported_scenes`.
+    """
+    cfg = scene.config
+    state = _id_order(scene)
+    position, kind = state.position, state.kind
+    dx = scene.particle_spacing
+    all_fluid = torch.ones(state.num_particles, dtype=torch.bool)
+    if isinstance(cfg, TaylorGreenConfig):
+        return CaseExport("TGV", (0.0, 0.0), ((0.0, 1.0), (0.0, 1.0)), (True, True, True), all_fluid, None, 0.0,
+                          cfg.viscosity, cfg.velocity, False)
+    if isinstance(cfg, TaylorGreen3DConfig):
+        side = cfg.side
+        return CaseExport("TGV", (0.0,) * 3, ((0.0, side),) * 3, (True, True, True), all_fluid, None, 0.0,
+                          cfg.viscosity, cfg.velocity, False)
+    if isinstance(cfg, ReversePoiseuilleConfig):
+        return CaseExport("RPF", (0.0,) * cfg.dim, tuple((0.0, b) for b in cfg.box), (True, True, True), all_fluid,
+                          ReversePoiseuilleBodyForce(cfg.dim, cfg.body_force, 0.5 * cfg.height), cfg.body_force,
+                          cfg.viscosity, 1.0, False)
+    if isinstance(cfg, LidDrivenCavityConfig):
+        thick = _layers(scene, (0.0, 0.0), (1.0, 1.0))
+        keep = innermost_layer_mask(position, kind, (0.0, 0.0), (1.0, 1.0), dx, (False, False))
+        # jax-sph keeps the lid row across the full box width (2708 particles in LDC 2D).
+        lid = (kind == int(ParticleKind.MOVING_WALL)) & (position[:, 1] - 1.0 < dx)
+        return CaseExport("LDC", (thick, thick), ((0.0, 1.0 + 2 * thick),) * 2, (False, False, False), keep | lid,
+                          None, 0.0, cfg.lid_velocity / cfg.reynolds, cfg.lid_velocity, True)
+    if isinstance(cfg, LidDrivenCavity3DConfig):
+        thick = _layers(scene, (0.0, 0.0, -math.inf), (1.0, 1.0, math.inf))
+        periodic = (False, False, True)
+        keep = innermost_layer_mask(position, kind, (0.0, 0.0, 0.0), (1.0, 1.0, cfg.depth), dx, periodic)
+        lid = (kind == int(ParticleKind.MOVING_WALL)) & (position[:, 1] - 1.0 < dx)
+        return CaseExport("LDC", (thick, thick, 0.0),
+                          ((0.0, 1.0 + 2 * thick), (0.0, 1.0 + 2 * thick), (0.0, cfg.depth)), periodic, keep | lid,
+                          None, 0.0, cfg.lid_velocity / cfg.reynolds, cfg.lid_velocity, True)
+    if isinstance(cfg, DamBreakTankConfig):
+        upper = (cfg.tank_length, cfg.tank_height)
+        thick = _layers(scene, (0.0, 0.0), upper)
+        keep = innermost_layer_mask(position, kind, (0.0, 0.0), upper, dx, (False, False))
+        return CaseExport("DAM", (thick, thick), tuple((0.0, u + 2 * thick) for u in upper), (False, False, False),
+                          keep, ConstantBodyForce((0.0, -cfg.gravity)), cfg.gravity, cfg.viscosity,
+                          cfg.reference_speed, True)
+    raise ValueError(f"scene {scene.name!r} cannot be exported as a dataset; supported scenes: "
+                     f"{', '.join(supported_scenes())}")
+
+
+def supported_scenes() -> tuple[str, ...]:
+    """Scene names :func:`case_export` knows."""
+    return ("taylor-green", "reverse-poiseuille", "lid-driven-cavity", "dam-break-tank", "taylor-green-3d",
+            "lid-driven-cavity-3d")
+
+
+# ------------------------------------------------------------------------------ initial conditions
+
+
+def _initial_fields(scene: Scene, fluid_position: Tensor) -> tuple[Tensor, Tensor]:
+    """Velocity ``[F, d]`` and pressure ``[F]`` of the scene's initial condition at ``fluid_position``."""
+    cfg = scene.config
+    if isinstance(cfg, TaylorGreenConfig):
+        velocity = taylor_green_velocity(fluid_position, cfg.velocity)
+        x, y = fluid_position[:, 0] * (4 * math.pi), fluid_position[:, 1] * (4 * math.pi)
+        pressure = (-0.25 * cfg.rest_density * cfg.velocity**2 * (torch.cos(x) + torch.cos(y))
+                    + cfg.background_pressure)
+        return velocity, pressure
+    if isinstance(cfg, TaylorGreen3DConfig):
+        return taylor_green_3d_fields(fluid_position, cfg.velocity, cfg.rest_density, cfg.background_pressure)
+    if isinstance(cfg, DamBreakTankConfig):
+        pressure = cfg.rest_density * cfg.gravity * (cfg.column_height - fluid_position[:, 1]).clamp_min(0.0)
+        return torch.zeros_like(fluid_position), pressure
+    return torch.zeros_like(fluid_position), fluid_position.new_zeros(fluid_position.shape[0])
+
+
+def _temporary_walls(lower: Tensor, upper: Tensor, spacing: float, layers: int, periodic: tuple[bool, ...],
+                     dtype: torch.dtype) -> Tensor:
+    """Lattice layers around the box ``[lower, upper]`` on its closed axes only ``[W, d]`` [m]."""
+    lo = [float(v) - (0 if p else layers * spacing) for v, p in zip(lower, periodic)]
+    hi = [float(v) + (0 if p else layers * spacing) for v, p in zip(upper, periodic)]
+    points = lattice_block(lo, hi, spacing, dtype=dtype)
+    inside = ((points > lower) & (points < upper)).all(dim=1)
+    return points[~inside]
+
+
+def relax_positions(position: Tensor, *, spacing: float, support_radius: float, smoothing_length: float,
+                    lower: Tensor, upper: Tensor, periodic: tuple[bool, ...], iterations: int,
+                    coefficient: float = 0.1) -> Tensor:
+    """Spread fluid particles ``[F, d]`` evenly inside the box ``[lower, upper]`` [m].
+
+    Each iteration moves every particle by ``δr = -D ∇C`` with ``∇C_i = sum_j V_j ∇_i W_ij`` over
+    the fluid and a temporary wall lattice on the closed axes, ``D = coefficient h^2``, capped at
+    ``0.2 h`` (the Fickian shift of Lind et al. 2012 at a constant diffusion coefficient), then
+    wraps periodic axes and clamps closed ones half a spacing inside the box.
+
+    References:
+        Lind, Xu, Stansby & Rogers (2012), J. Comput. Phys. 231:1499, doi:10.1016/j.jcp.2011.10.027.
+    """
+    from torchsph.sph.kernels import WendlandC2
+
+    if iterations <= 0:
+        return position
+    d = position.shape[1]
+    dtype = position.dtype
+    layers = int(math.ceil(support_radius / spacing - 1e-9))
+    walls = _temporary_walls(lower, upper, spacing, layers, periodic, dtype)
+    num_fluid = position.shape[0]
+    kernel = WendlandC2(smoothing_length, d)
+    volume = torch.full((num_fluid + walls.shape[0],), spacing**d, dtype=dtype)
+    outer_lo = [float(v) - (0 if p else (layers + 1) * spacing) for v, p in zip(lower, periodic)]
+    outer_hi = [float(v) + (0 if p else (layers + 1) * spacing) for v, p in zip(upper, periodic)]
+    domain = Domain(outer_lo, outer_hi, periodic)
+    periodic_mask = torch.tensor(periodic)
+    margin = 0.25 * spacing
+    h = smoothing_length
+    for _ in range(iterations):
+        everything = torch.cat([position, walls])
+        pairs = find_pairs(everything, cutoff=kernel.support_radius, domain=domain)
+        geometry = pair_geometry(pairs, kernel, eta_sq=0.01 * h * h)
+        grad_c = everything.new_zeros(everything.shape).index_add(
+            0, pairs.receiver, volume.index_select(0, pairs.sender).unsqueeze(1) * geometry.grad_w_ij)[:num_fluid]
+        shift = -(coefficient * h * h) * grad_c
+        length = shift.norm(dim=1, keepdim=True).clamp_min(1e-300)
+        shift = shift * (0.2 * h / length).clamp(max=1.0)
+        position = domain.wrap(position + shift)
+        clamped = torch.minimum(torch.maximum(position, lower + margin), upper - margin)
+        position = torch.where(periodic_mask, position, clamped)
+    return position
+
+
+def randomised_state(scene: Scene, *, generator: torch.Generator, jitter: float, relax_iterations: int,
+                     relax_coefficient: float = 0.1) -> ParticleState:
+    """The initial state of one seed: jittered, relaxed fluid with the initial fields at the new positions.
+
+    Args:
+        scene: a built scene (its state is the regular lattice).
+        generator: the seed's RNG (CPU); the only randomness used.
+        jitter: std of the Gaussian displacement in particle spacings (LagrangeBench: 0.25), >= 0.
+        relax_iterations: relaxation iterations after the jitter (0: none).
+        relax_coefficient: D / h^2 of the relaxation shift.
+
+    Returns:
+        A ``ParticleState`` in particle_id order; walls untouched.
+    """
+    state = scene.state.in_id_order()
+    if jitter == 0 and relax_iterations == 0:
+        return state
+    dx = scene.particle_spacing
+    fluid = state.is_fluid
+    x = state.position[fluid]
+    d = x.shape[1]
+    periodic = scene.domain.periodic if scene.domain is not None else (False,) * d
+    # The box the fluid lattice fills (cell-centred: half a spacing beyond the outermost centres).
+    lower = x.amin(dim=0) - 0.5 * dx
+    upper = x.amax(dim=0) + 0.5 * dx
+    if scene.domain is not None:
+        dom_lo = torch.tensor(scene.domain.lower, dtype=x.dtype)
+        dom_hi = torch.tensor(scene.domain.upper, dtype=x.dtype)
+        per = torch.tensor(periodic)
+        lower = torch.where(per, dom_lo, lower)
+        upper = torch.where(per, dom_hi, upper)
+    if jitter > 0:
+        noise = torch.randn(x.shape, generator=generator, dtype=x.dtype)
+        x = x + jitter * dx * noise
+        if scene.domain is not None:
+            x = scene.domain.wrap(x)
+        margin = 0.25 * dx
+        clamped = torch.minimum(torch.maximum(x, lower + margin), upper - margin)
+        x = torch.where(torch.tensor(periodic), x, clamped)
+    h = scene.step.kernel.smoothing_length
+    x = relax_positions(x, spacing=dx, support_radius=scene.step.kernel.support_radius, smoothing_length=h,
+                        lower=lower, upper=upper, periodic=tuple(periodic), iterations=relax_iterations,
+                        coefficient=relax_coefficient)
+    velocity, pressure = _initial_fields(scene, x)
+    position = state.position.clone()
+    position[fluid] = x
+    new_velocity = state.velocity.clone()
+    new_velocity[fluid] = velocity
+    new_pressure = state.pressure.clone()
+    new_pressure[fluid] = pressure
+    return state.replace(position=position, velocity=new_velocity, pressure=new_pressure)
+

@@ -1,0 +1,863 @@
+"""Dataset generation: a recipe in, a LagrangeBench dataset directory out, resumably and in parallel.
+
+A **recipe** is a TOML scene file (``scene = "taylor-green"``, scene keys, ``[solver]``) plus a
+``[dataset]`` table::
+
+    [dataset]
+    name = "2D_TGV_2500_10kevery16"   # suggested directory name (LagrangeBench infers the case from it)
+    dt = 0.0025                        # solver step [s]
+    write_every = 16                   # steps per frame: frame spacing dt * write_every = 0.04 s
+    frame_spacing = 0.04               # optional, checked against dt * write_every
+    t_end = 5.0                        # [s]: frames at multiples of frame_spacing up to t_end (126 here)
+    seed = 0                           # trajectory k uses seed + k
+    max_extra_seeds = 20               # seeds tried beyond the needed ones to replace blow-ups
+
+    [dataset.splits]                   # independent trajectories per split ...
+    train = 100
+    valid = 50
+    test = 50
+
+    # [dataset.time_split]             # ... or one long run cut into consecutive frame ranges
+    # skip_frames = 998
+    # train = 20001
+    # valid = 10001
+    # test = 10001
+
+    [dataset.initial]                  # per-seed initial condition (torchsph.datasets.cases)
+    jitter = 0.25                      # Gaussian std of the lattice jitter [dx]
+    relax_iterations = 100             # relaxation shifts after the jitter
+
+    [dataset.vary]                     # optional: scene keys drawn uniformly per seed
+    # column_length = [1.8, 2.2]
+
+Dataset runs never shift particles (``shifting`` is forced to 0; a recipe asking for it is an
+error), so finite differences of the stored positions are the particle velocities.
+
+**Layout of the output directory** ``DIR``::
+
+    DIR/generation.json                 the resolved recipe and its fingerprint (resume guard)
+    DIR/trajectories/seed-000007.h5     one committed trajectory per seed (atomic)
+    DIR/trajectories/seed-000007.failed.json   a blow-up: seed, step, time, cause
+    DIR/trajectories/seed-000000-run/segment-00012.h5   time-split runs: frames + restart state
+    DIR/{train,valid,test}.h5, metadata.json, force.py   written by the final merge
+
+**Determinism**: trajectory k draws everything from ``torch.Generator().manual_seed(seed + k)``
+and runs with one intra-op thread and deterministic algorithms, so its arrays do not depend on
+the number of workers or ranks. A long time-split run restarts from its stored state at every
+segment boundary whether or not it was interrupted, so a resumed run equals an uninterrupted one.
+
+**Resume**: rerunning the same command skips every committed trajectory and every recorded
+failure and finishes the rest; files reach their final names only through
+:mod:`torchsph.datasets._atomic`. Blown-up seeds are replaced by the next seeds (at most
+``max_extra_seeds``); the splits take the first successful seeds in seed order, so the result
+does not depend on which process finished first. ``metadata.json`` lists ``seeds`` (split
+order) and ``failed_seeds``.
+
+**Scale-out**: ``workers=K`` runs a local spawn-context process pool (one torch thread per
+worker). Under ``torchrun`` (``RANK``/``WORLD_SIZE`` set, or a process group already
+initialised) the gloo group is used: rank r generates the seeds with ``k % world_size == r``,
+all ranks meet at a barrier after each wave, and rank 0 merges. Ranks must share ``DIR``
+(one machine, or a shared filesystem across nodes).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import json
+import logging
+import math
+import multiprocessing
+import os
+import sys
+import time as wall_clock
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from datetime import timedelta
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import h5py
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+import torchsph.scene.dataset_scenes  # noqa: F401  (registers the dataset scenes)
+from torchsph.datasets._atomic import atomic_write_text, building
+from torchsph.datasets.bulk import FrameSegments, prepare_positions, write_lagrangebench_split, write_trajectory_file
+from torchsph.datasets.cases import CaseExport, case_export, randomised_state
+from torchsph.datasets.frames import wrap_into_box
+from torchsph.datasets.lagrangebench import SPLITS, LagrangeBenchWriter, lagrangebench_name
+from torchsph.datasets.metadata import METADATA_FILENAME, DatasetMetadata, default_connectivity_radius
+from torchsph.integrate.loop import RunStats, SimulationError, simulate
+from torchsph.particles.state import ParticleState
+from torchsph.scene.files import config_from_dict, config_to_dict, with_overrides
+from torchsph.scene.scenes import Scene, build_scene
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = ["SplitCounts", "TimeSplit", "DatasetRecipe", "GenerationReport", "load_recipe", "recipe_from_dict",
+           "generate_dataset", "trajectory_path", "failure_path"]
+
+logger = logging.getLogger(__name__)
+
+GENERATION_FILENAME = "generation.json"
+TRAJECTORY_DIR = "trajectories"
+
+
+def _fail(name: str, allowed: str, value: object) -> None:
+    raise ValueError(f"dataset.{name} must be {allowed}, got {value!r}")
+
+
+def _int(name: str, value: Any, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        _fail(name, f"an integer >= {minimum}", value)
+    return int(value)
+
+
+def _float(name: str, value: Any, *, positive: bool = True, minimum: float | None = None) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(float(value)):
+        _fail(name, "a finite number", value)
+    value = float(value)
+    if positive and not value > 0:
+        _fail(name, "> 0", value)
+    if minimum is not None and value < minimum:
+        _fail(name, f">= {minimum}", value)
+    return value
+
+
+def _table(name: str, value: Any, keys: Sequence[str]) -> dict:
+    if not isinstance(value, dict):
+        _fail(name, "a table", value)
+    unknown = sorted(set(value) - set(keys))
+    if unknown:
+        raise ValueError(f"unknown key(s) {', '.join(unknown)} in [dataset.{name}]; valid keys: {', '.join(keys)}")
+    return value
+
+
+# ---------------------------------------------------------------------------------------------- recipe
+
+
+@dataclass(frozen=True)
+class SplitCounts:
+    """Independent trajectories per split (each >= 1)."""
+
+    train: int
+    valid: int
+    test: int
+
+    def __post_init__(self) -> None:
+        for split in SPLITS:
+            _int(f"splits.{split}", getattr(self, split), 1)
+
+    @property
+    def total(self) -> int:
+        return self.train + self.valid + self.test
+
+    def scaled(self, total: int) -> "SplitCounts":
+        """Counts summing to ``total`` (>= 3) in about this one's proportions, each >= 1."""
+        _int("trajectories", total, 3)
+        valid = max(1, round(total * self.valid / self.total))
+        test = max(1, round(total * self.test / self.total))
+        train = total - valid - test
+        if train < 1:
+            valid, test, train = 1, 1, total - 2
+        return SplitCounts(train, valid, test)
+
+
+@dataclass(frozen=True)
+class TimeSplit:
+    """One long run cut into consecutive frame ranges after ``skip_frames`` spin-up frames."""
+
+    skip_frames: int
+    train: int
+    valid: int
+    test: int
+
+    def __post_init__(self) -> None:
+        _int("time_split.skip_frames", self.skip_frames, 0)
+        for split in SPLITS:
+            _int(f"time_split.{split}", getattr(self, split), 3)
+
+    @property
+    def total_frames(self) -> int:
+        return self.skip_frames + self.train + self.valid + self.test
+
+    def frame_range(self, split: str) -> tuple[int, int]:
+        """Global frames ``[start, stop)`` of ``split``."""
+        start = self.skip_frames
+        for name in SPLITS:
+            stop = start + getattr(self, name)
+            if name == split:
+                return start, stop
+            start = stop
+        raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
+
+
+@dataclass(frozen=True)
+class DatasetRecipe:
+    """A dataset: the scene, the sampling in time, the splits and the per-seed randomisation.
+
+    Attributes:
+        name: suggested directory name (``2D_TGV_...``; LagrangeBench infers the case from its prefix).
+        scene: the typed scene config (shifting off, ``solver.dt == dt``).
+        dt: solver step [s] (> 0).
+        write_every: solver steps per stored frame (>= 1).
+        t_end: end time [s]; frames are stored at multiples of ``dt write_every`` up to it (>= 3 frames).
+        splits: trajectories per split, or ``None`` with ``time_split``.
+        time_split: frame ranges of one long run, or ``None`` with ``splits``.
+        seed: base seed; trajectory k uses ``seed + k`` (>= 0).
+        jitter: Gaussian std of the initial lattice jitter [dx] (>= 0).
+        relax_iterations: relaxation iterations after the jitter (>= 0).
+        relax_coefficient: D / h^2 of the relaxation shift, in (0, 0.5].
+        vary: ``(key, low, high)`` scene keys drawn uniformly per seed, in order.
+        max_extra_seeds: seeds tried beyond the needed ones to replace blow-ups (>= 0).
+        checkpoint_frames: frames per segment of a time-split run (>= 1).
+    """
+
+    name: str
+    scene: object
+    dt: float
+    write_every: int
+    t_end: float
+    splits: SplitCounts | None = None
+    time_split: TimeSplit | None = None
+    seed: int = 0
+    jitter: float = 0.0
+    relax_iterations: int = 0
+    relax_coefficient: float = 0.1
+    vary: tuple[tuple[str, float, float], ...] = ()
+    max_extra_seeds: int = 0
+    checkpoint_frames: int = 500
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            _fail("name", "a non-empty string", self.name)
+        _float("dt", self.dt)
+        _int("write_every", self.write_every, 1)
+        _float("t_end", self.t_end)
+        if (self.splits is None) == (self.time_split is None):
+            raise ValueError("a recipe needs exactly one of [dataset.splits] and [dataset.time_split]")
+        _int("seed", self.seed, 0)
+        _float("initial.jitter", self.jitter, positive=False, minimum=0.0)
+        _int("initial.relax_iterations", self.relax_iterations, 0)
+        coefficient = _float("initial.relax_coefficient", self.relax_coefficient)
+        if coefficient > 0.5:
+            _fail("initial.relax_coefficient", "in (0, 0.5]", coefficient)
+        _int("max_extra_seeds", self.max_extra_seeds, 0)
+        _int("checkpoint_frames", self.checkpoint_frames, 1)
+        if self.num_frames < 3:
+            _fail("t_end", f">= 2 frame spacings dt * write_every = {self.frame_spacing!r} (3 frames)", self.t_end)
+        if self.time_split is not None and self.time_split.total_frames > self.num_frames:
+            _fail("time_split", f"at most t_end / frame_spacing + 1 = {self.num_frames} frames in all",
+                  self.time_split.total_frames)
+        fields = {f.name: f for f in dataclasses.fields(self.scene)}
+        for key, low, high in self.vary:
+            if key not in fields or key == "solver" or not isinstance(getattr(self.scene, key), (int, float)) \
+                    or isinstance(getattr(self.scene, key), bool) or "float" not in str(fields[key].type):
+                floats = [n for n, f in fields.items() if "float" in str(f.type)]
+                raise ValueError(f"dataset.vary.{key}: not a float scene key; valid keys: {', '.join(floats)}")
+            if not (math.isfinite(low) and math.isfinite(high) and low <= high):
+                raise ValueError(f"dataset.vary.{key} must be [low, high] with low <= high, got {[low, high]}")
+        if getattr(self.scene, "shifting", 0.0) != 0.0:
+            raise ValueError("dataset runs keep particles moving with their velocity: shifting must be 0")
+        if getattr(self.scene.solver, "dt", None) != self.dt:
+            raise ValueError(f"solver.dt = {self.scene.solver.dt!r} differs from dataset.dt = {self.dt!r}")
+
+    @property
+    def frame_spacing(self) -> float:
+        """Simulated time between stored frames, ``dt * write_every`` [s]."""
+        return self.dt * self.write_every
+
+    @property
+    def num_frames(self) -> int:
+        """Frames at multiples of the frame spacing up to ``t_end`` (as jax-sph), the first at t = 0."""
+        return int(math.floor(self.t_end / self.frame_spacing + 1e-6)) + 1
+
+    @property
+    def run_end(self) -> float:
+        """Time of the last frame [s]: ``(num_frames - 1) * frame_spacing``."""
+        return (self.num_frames - 1) * self.frame_spacing
+
+    @property
+    def needed_runs(self) -> int:
+        """Successful runs the dataset needs."""
+        return self.splits.total if self.splits is not None else 1
+
+    def with_trajectories(self, total: int | None) -> "DatasetRecipe":
+        """The recipe with ``total`` trajectories spread over the splits in the recipe's proportions."""
+        if total is None:
+            return self
+        if self.splits is None:
+            raise ValueError("--trajectories applies to recipes with [dataset.splits]; this recipe time-splits "
+                             "one long run")
+        return dataclasses.replace(self, splits=self.splits.scaled(total))
+
+    def with_seed(self, seed: int | None) -> "DatasetRecipe":
+        return self if seed is None else dataclasses.replace(self, seed=seed)
+
+    def draw_scene(self, generator: torch.Generator) -> object:
+        """The scene config of one seed: the ``vary`` keys drawn uniformly from ``generator``, in order."""
+        changes = {}
+        for key, low, high in self.vary:
+            u = float(torch.rand((), generator=generator, dtype=torch.float64))
+            changes[key] = low + (high - low) * u
+        return with_overrides(self.scene, **changes) if changes else self.scene
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able description (scene as a scene-file dict)."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out["scene"] = config_to_dict(self.scene)
+        out["splits"] = dataclasses.asdict(self.splits) if self.splits is not None else None
+        out["time_split"] = dataclasses.asdict(self.time_split) if self.time_split is not None else None
+        out["vary"] = [list(v) for v in self.vary]
+        return out
+
+    def fingerprint(self) -> str:
+        """Hash of everything that decides a trajectory's arrays (not the name, counts or base seed)."""
+        data = self.to_dict()
+        for key in ("name", "seed", "max_extra_seeds") + (("splits",) if self.splits is not None else ()):
+            data.pop(key)
+        text = json.dumps(data, sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+_DATASET_KEYS = ("name", "dt", "write_every", "frame_spacing", "t_end", "seed", "max_extra_seeds",
+                 "checkpoint_frames", "splits", "time_split", "initial", "vary")
+
+
+def recipe_from_dict(data: dict) -> DatasetRecipe:
+    """A recipe from a parsed TOML document (scene keys, ``[solver]``, ``[dataset]``)."""
+    data = dict(data)
+    if "dataset" not in data:
+        raise ValueError("a recipe needs a [dataset] table (name, dt, write_every, t_end, splits or time_split)")
+    table = _table("", data.pop("dataset"), _DATASET_KEYS)
+    for key in ("name", "dt", "write_every", "t_end"):
+        if key not in table:
+            raise ValueError(f"[dataset] needs the key {key!r}")
+    dt = _float("dt", table["dt"])
+    write_every = _int("write_every", table["write_every"], 1)
+    if "frame_spacing" in table:
+        spacing = _float("frame_spacing", table["frame_spacing"])
+        if abs(spacing - dt * write_every) > 1e-9 * spacing:
+            _fail("frame_spacing", f"dt * write_every = {dt * write_every!r}", spacing)
+
+    solver = dict(data.get("solver", {})) if isinstance(data.get("solver"), dict) else data.get("solver")
+    if isinstance(solver, dict):
+        if "dt" in solver and solver["dt"] != dt:
+            raise ValueError(f"solver.dt = {solver['dt']!r} differs from dataset.dt = {dt!r}; set dt in [dataset]")
+        solver["dt"] = dt
+        solver.setdefault("dtype", "float32")  # dataset generation defaults to float32 (style §10.2)
+        data["solver"] = solver
+    else:
+        data["solver"] = {"dt": dt, "dtype": "float32"}
+    if data.get("shifting", 0.0) not in (0, 0.0):
+        raise ValueError("shifting must be 0 in a dataset recipe: shifted particles do not move with their "
+                         "velocity, and finite differences of positions would not be velocities")
+    scene = config_from_dict(data)
+    if hasattr(scene, "shifting"):
+        scene = dataclasses.replace(scene, shifting=0.0)
+
+    splits = time_split = None
+    if "splits" in table:
+        s = _table("splits", table["splits"], SPLITS)
+        splits = SplitCounts(**{k: s.get(k) for k in SPLITS})
+    if "time_split" in table:
+        s = _table("time_split", table["time_split"], ("skip_frames",) + SPLITS)
+        time_split = TimeSplit(**{k: s.get(k, 0 if k == "skip_frames" else None) for k in ("skip_frames",) + SPLITS})
+    initial = _table("initial", table.get("initial", {}), ("jitter", "relax_iterations", "relax_coefficient"))
+    vary_table = table.get("vary", {})
+    if not isinstance(vary_table, dict):
+        _fail("vary", "a table of key = [low, high]", vary_table)
+    vary = []
+    for key, bounds in vary_table.items():
+        if not (isinstance(bounds, list) and len(bounds) == 2):
+            _fail(f"vary.{key}", "[low, high]", bounds)
+        vary.append((key, _float(f"vary.{key}[0]", bounds[0], positive=False),
+                     _float(f"vary.{key}[1]", bounds[1], positive=False)))
+    return DatasetRecipe(
+        name=table["name"], scene=scene, dt=dt, write_every=write_every, t_end=_float("t_end", table["t_end"]),
+        splits=splits, time_split=time_split, seed=table.get("seed", 0),
+        jitter=initial.get("jitter", 0.0), relax_iterations=initial.get("relax_iterations", 0),
+        relax_coefficient=initial.get("relax_coefficient", 0.1), vary=tuple(vary),
+        max_extra_seeds=table.get("max_extra_seeds", 0), checkpoint_frames=table.get("checkpoint_frames", 500),
+    )
+
+
+def load_recipe(path: str | os.PathLike[str]) -> DatasetRecipe:
+    """Read a TOML recipe (a scene file with a ``[dataset]`` table)."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML: {exc}") from exc
+    return recipe_from_dict(data)
+
+
+# ---------------------------------------------------------------------------------------------- paths
+
+
+def trajectory_path(directory: Path, seed: int) -> Path:
+    """The committed trajectory of ``seed``."""
+    return Path(directory) / TRAJECTORY_DIR / f"seed-{seed:06d}.h5"
+
+
+def failure_path(directory: Path, seed: int) -> Path:
+    """The failure record of ``seed``."""
+    return Path(directory) / TRAJECTORY_DIR / f"seed-{seed:06d}.failed.json"
+
+
+def _run_dir(directory: Path, seed: int) -> Path:
+    return Path(directory) / TRAJECTORY_DIR / f"seed-{seed:06d}-run"
+
+
+def _segment_path(run_dir: Path, index: int) -> Path:
+    return run_dir / f"segment-{index:05d}.h5"
+
+
+def _is_finished(directory: Path, recipe: DatasetRecipe, seed: int) -> bool:
+    if recipe.time_split is None:
+        return trajectory_path(directory, seed).exists()
+    return (_run_dir(directory, seed) / "complete.json").exists()
+
+
+# ---------------------------------------------------------------------------------------------- one run
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """What happened to one seed: ``status`` is ``generated``, ``skipped`` or ``failed``."""
+
+    seed: int
+    status: str
+    message: str = ""
+    steps: int = 0
+    frames: int = 0
+    num_particles: int = 0
+    wall_time: float = 0.0
+
+
+@contextlib.contextmanager
+def _reproducible(threads: int = 1) -> Iterator[None]:
+    """One intra-op thread and deterministic algorithms for the block; restored afterwards."""
+    old_threads = torch.get_num_threads()
+    old_det = torch.are_deterministic_algorithms_enabled()
+    old_warn = torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.set_num_threads(threads)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old_threads)
+        torch.use_deterministic_algorithms(old_det, warn_only=old_warn)
+
+
+def _check_lagrangian(scene: Scene) -> None:
+    if scene.step.config.shifting != 0.0:
+        raise ValueError(f"scene {scene.name!r} shifts particles (shifting = {scene.step.config.shifting}); "
+                         "dataset runs need shifting = 0")
+
+
+def _prepare_run(recipe: DatasetRecipe, seed: int) -> tuple[Scene, CaseExport, ParticleState]:
+    generator = torch.Generator().manual_seed(seed)
+    scene = build_scene(recipe.draw_scene(generator))
+    _check_lagrangian(scene)
+    export = case_export(scene)
+    state = randomised_state(scene, generator=generator, jitter=recipe.jitter,
+                             relax_iterations=recipe.relax_iterations, relax_coefficient=recipe.relax_coefficient)
+    return scene, export, state
+
+
+def _periodic_box(export: CaseExport) -> tuple[float, ...] | None:
+    return tuple(hi - lo for lo, hi in export.bounds) if any(export.periodic) else None
+
+
+def _export_frame(position: torch.Tensor, export: CaseExport) -> np.ndarray:
+    """Positions ``[N, d]`` (id order) shifted to the dataset bounds, kept rows only, float64 numpy."""
+    shifted = position.to(torch.float64) + torch.tensor(export.offset, dtype=torch.float64)
+    shifted = wrap_into_box(shifted, _periodic_box(export))
+    return shifted[export.keep].numpy()
+
+
+def _write_failure(directory: Path, seed: int, exc: SimulationError) -> RunOutcome:
+    record = {"seed": seed, "step": exc.step, "time": exc.time, "cause": exc.cause, "message": str(exc)}
+    path = failure_path(directory, seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(record, indent=2) + "\n")
+    logger.warning("seed %d blew up and is left out: %s", seed, exc)
+    return RunOutcome(seed, "failed", str(exc))
+
+
+def _frame_bar(total: int, seed: int, progress: bool, slot: int) -> tqdm:
+    return tqdm(total=total, desc=f"seed {seed}", unit="frame", position=slot + 1, leave=False,
+                disable=not progress, dynamic_ncols=True)
+
+
+def _generate_trajectory(recipe: DatasetRecipe, directory: Path, seed: int, *, progress: bool, slot: int) -> RunOutcome:
+    scene, export, state = _prepare_run(recipe, seed)
+    stats = RunStats()
+    frames: list[np.ndarray] = []
+    bar = _frame_bar(recipe.num_frames, seed, progress, slot)
+    try:
+        for frame in simulate(scene, state=state, t_end=recipe.run_end, frame_interval=recipe.frame_spacing,
+                              dt=recipe.dt, progress=False, stats=stats):
+            frames.append(_export_frame(frame.position, export))
+            bar.update()
+    except SimulationError as exc:
+        return _write_failure(directory, seed, exc)
+    finally:
+        bar.close()
+    if len(frames) != recipe.num_frames:
+        raise RuntimeError(f"seed {seed}: the run gave {len(frames)} frames, expected {recipe.num_frames}")
+    position = prepare_positions(np.stack(frames), _periodic_box(export))
+    kinds = scene.state.in_id_order().kind[export.keep].numpy()
+    write_trajectory_file(trajectory_path(directory, seed), position, kinds,
+                          attrs={"seed": seed, "steps": stats.steps, "wall_time_s": stats.wall_time,
+                                 "num_particles_simulated": scene.state.num_particles})
+    return RunOutcome(seed, "generated", steps=stats.steps, frames=len(frames), num_particles=position.shape[1],
+                      wall_time=stats.wall_time)
+
+
+def _state_from_frame(frame: Any, template: ParticleState) -> ParticleState:
+    return ParticleState(position=frame.position, velocity=frame.velocity, mass=template.mass,
+                         density=frame.density, pressure=frame.pressure, kind=template.kind,
+                         particle_id=template.particle_id, time=float(frame.time))
+
+
+def _load_checkpoint(path: Path, template: ParticleState) -> ParticleState:
+    with h5py.File(path, "r") as f:
+        group = f["state"]
+        arrays = {k: torch.from_numpy(group[k][()]) for k in ("position", "velocity", "pressure", "density")}
+        return ParticleState(mass=template.mass, kind=template.kind, particle_id=template.particle_id,
+                             time=float(group.attrs["time"]), **arrays)
+
+
+def _completed_segments(run_dir: Path) -> int:
+    """Number of consecutive readable segments from 0 (a half-written one never has its final name)."""
+    count = 0
+    while _segment_path(run_dir, count).exists():
+        count += 1
+    return count
+
+
+def _generate_long_run(recipe: DatasetRecipe, directory: Path, seed: int, *, progress: bool, slot: int) -> RunOutcome:
+    assert recipe.time_split is not None
+    scene, export, initial = _prepare_run(recipe, seed)
+    run_dir = _run_dir(directory, seed)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    template = initial  # id order: mass, kind and ids never change
+    total = recipe.time_split.total_frames
+    per_segment = recipe.checkpoint_frames
+    num_segments = max(1, math.ceil((total - 1) / per_segment))
+    done = _completed_segments(run_dir)
+    state = initial if done == 0 else _load_checkpoint(_segment_path(run_dir, done - 1), template)
+    kinds = template.kind[export.keep].numpy()
+    box = _periodic_box(export)
+    stats = RunStats()
+    steps = 0
+    started = wall_clock.perf_counter()
+    bar = _frame_bar(total, seed, progress, slot)
+    bar.update(min(total, done * per_segment + 1) if done else 0)
+    try:
+        for j in range(done, num_segments):
+            first = 0 if j == 0 else j * per_segment + 1
+            last = min((j + 1) * per_segment, total - 1)
+            frames: list[np.ndarray] = []
+            last_frame = None
+            for frame in simulate(scene, state=state, t_end=last * recipe.frame_spacing,
+                                  frame_interval=recipe.frame_spacing, dt=recipe.dt, progress=False, stats=stats):
+                if j > 0 and frame.step == 0:
+                    continue  # the restart frame repeats the previous segment's last one
+                frames.append(_export_frame(frame.position, export))
+                last_frame = frame
+                bar.update()
+            steps += stats.steps
+            if len(frames) != last - first + 1:
+                raise RuntimeError(f"seed {seed}, segment {j}: {len(frames)} frames, expected {last - first + 1}")
+            state = _state_from_frame(last_frame, template)
+            target = _segment_path(run_dir, j)
+            with building(target) as temporary:
+                with h5py.File(temporary, "w") as f:
+                    f.create_dataset("position", data=prepare_positions(np.stack(frames), box), compression="gzip")
+                    f.create_dataset("particle_type", data=kinds.astype(np.int32))
+                    f.attrs["first_frame"] = first
+                    group = f.create_group("state")
+                    for key in ("position", "velocity", "pressure", "density"):
+                        group.create_dataset(key, data=getattr(state, key).numpy())
+                    group.attrs["time"] = state.time
+    except SimulationError as exc:
+        return _write_failure(directory, seed, exc)
+    finally:
+        bar.close()
+    atomic_write_text(run_dir / "complete.json", json.dumps({"seed": seed, "frames": total}) + "\n")
+    return RunOutcome(seed, "generated", steps=steps, frames=total, num_particles=int(kinds.shape[0]),
+                      wall_time=wall_clock.perf_counter() - started)
+
+
+def _run_seed(recipe: DatasetRecipe, directory: Path, seed: int, progress: bool, slot: int) -> RunOutcome:
+    """Generate one seed unless it is already committed or recorded as failed."""
+    if _is_finished(directory, recipe, seed):
+        return RunOutcome(seed, "skipped")
+    if failure_path(directory, seed).exists():
+        return RunOutcome(seed, "failed", json.loads(failure_path(directory, seed).read_text()).get("message", ""))
+    with _reproducible():
+        if recipe.time_split is None:
+            return _generate_trajectory(recipe, directory, seed, progress=progress, slot=slot)
+        return _generate_long_run(recipe, directory, seed, progress=progress, slot=slot)
+
+
+# ---------------------------------------------------------------------------------------------- workers
+
+_WORKER_SLOT = 0
+
+
+def _init_worker(counter: Any) -> None:
+    global _WORKER_SLOT
+    torch.set_num_threads(1)
+    with counter.get_lock():
+        _WORKER_SLOT = counter.value
+        counter.value += 1
+
+
+def _worker_run(recipe: DatasetRecipe, directory: str, seed: int, progress: bool) -> RunOutcome:
+    return _run_seed(recipe, Path(directory), seed, progress, _WORKER_SLOT)
+
+
+def _run_many(recipe: DatasetRecipe, directory: Path, seeds: Sequence[int], *, workers: int, progress: bool,
+              overall: tqdm) -> list[RunOutcome]:
+    outcomes: list[RunOutcome] = []
+
+    def record(outcome: RunOutcome) -> None:
+        outcomes.append(outcome)
+        if outcome.status != "failed":
+            overall.update()
+        if outcome.status == "failed":
+            overall.write(f"seed {outcome.seed} failed and is left out: {outcome.message}")
+
+    if workers <= 1 or len(seeds) <= 1:
+        for seed in seeds:
+            record(_run_seed(recipe, directory, seed, progress, 0))
+        return outcomes
+    context = multiprocessing.get_context("spawn")
+    counter = context.Value("i", 0)
+    with ProcessPoolExecutor(max_workers=min(workers, len(seeds)), mp_context=context, initializer=_init_worker,
+                             initargs=(counter,)) as pool:
+        futures = [pool.submit(_worker_run, recipe, str(directory), seed, progress) for seed in seeds]
+        for future in as_completed(futures):
+            record(future.result())
+    return outcomes
+
+
+# ---------------------------------------------------------------------------------------------- distributed
+
+
+@dataclass(frozen=True)
+class _Group:
+    rank: int
+    world_size: int
+    owned: bool
+
+
+def _process_group() -> _Group:
+    """The torch.distributed group in use: an initialised one, one torchrun asks for, or none."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return _Group(dist.get_rank(), dist.get_world_size(), False)
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    if world_size > 1 and "RANK" in os.environ:
+        if not dist.is_available():
+            raise RuntimeError("WORLD_SIZE > 1 but torch.distributed is not available in this build")
+        # Waves can take hours: the default 30 min barrier timeout would kill a healthy run.
+        dist.init_process_group("gloo", timeout=timedelta(days=7))
+        return _Group(dist.get_rank(), dist.get_world_size(), True)
+    return _Group(0, 1, False)
+
+
+def _barrier(group: _Group) -> None:
+    if group.world_size > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+
+
+# ---------------------------------------------------------------------------------------------- driver
+
+
+@dataclass(frozen=True)
+class GenerationReport:
+    """What :func:`generate_dataset` did.
+
+    Attributes:
+        directory: the dataset directory.
+        split_seeds: seeds of each split's trajectories in group order (the run's seed for time splits).
+        failed_seeds: every seed tried that blew up.
+        generated: seeds simulated by this call (this rank).
+        skipped: seeds found committed and not recomputed (this rank).
+        metadata: the metadata written (rank 0), else ``None``.
+    """
+
+    directory: Path
+    split_seeds: dict[str, tuple[int, ...]]
+    failed_seeds: tuple[int, ...]
+    generated: tuple[int, ...]
+    skipped: tuple[int, ...]
+    metadata: DatasetMetadata | None
+
+
+def _prepare_directory(directory: Path, recipe: DatasetRecipe, group: _Group) -> None:
+    record_path = directory / GENERATION_FILENAME
+    if group.rank == 0:
+        if record_path.exists():
+            previous = json.loads(record_path.read_text())
+            if previous.get("fingerprint") != recipe.fingerprint():
+                raise ValueError(f"{directory} holds trajectories of a different recipe (fingerprint "
+                                 f"{previous.get('fingerprint')} != {recipe.fingerprint()}); use another --out")
+        elif directory.exists() and any(directory.iterdir()):
+            raise ValueError(f"{directory} is not empty and holds no {GENERATION_FILENAME}; use an empty or new --out")
+        (directory / TRAJECTORY_DIR).mkdir(parents=True, exist_ok=True)
+        atomic_write_text(record_path, json.dumps({"fingerprint": recipe.fingerprint(), "recipe": recipe.to_dict()},
+                                                  indent=2, default=str) + "\n")
+    _barrier(group)
+    if group.rank != 0:
+        previous = json.loads(record_path.read_text())
+        if previous.get("fingerprint") != recipe.fingerprint():
+            raise ValueError(f"rank {group.rank}: the recipe differs from rank 0's")
+
+
+def _base_metadata(recipe: DatasetRecipe, scene: Scene, export: CaseExport, seeds: Sequence[int],
+                   failed: Sequence[int]) -> DatasetMetadata:
+    solver = scene.solver
+    dim = scene.state.dim
+    pbc = tuple(export.periodic)  # three flags, as jax-sph writes even in 2D
+    return DatasetMetadata(
+        dim=dim, dx=scene.particle_spacing, dt=recipe.dt, write_every=recipe.write_every, bounds=export.bounds,
+        default_connectivity_radius=default_connectivity_radius(scene.particle_spacing),
+        periodic_boundary_conditions=pbc, case=export.case, solver="EISPH", density_evolution=False,
+        t_end=recipe.t_end if recipe.time_split is None else (recipe.time_split.total_frames - 1) * recipe.frame_spacing,
+        viscosity=export.viscosity, g_ext_magnitude=export.g_ext_magnitude,
+        artificial_alpha=solver.artificial_viscosity, free_slip=scene.step.config.wall_slip.value == "free-slip",
+        is_bc_trick=export.walls, scheme="EISPH", kernel=solver.kernel, rho0=scene.step.config.rest_density,
+        u_ref=export.reference_speed, h_factor=solver.smoothing_length_ratio, seeds=tuple(seeds),
+        failed_seeds=tuple(failed),
+    )
+
+
+def _merge(directory: Path, recipe: DatasetRecipe, split_seeds: dict[str, tuple[int, ...]],
+           failed: Sequence[int]) -> DatasetMetadata:
+    """Rank 0: the split files in one go each, then ``force.py`` and ``metadata.json``."""
+    (directory / METADATA_FILENAME).unlink(missing_ok=True)  # a half-merged directory never looks finished
+    if recipe.time_split is None:
+        for split in SPLITS:
+            write_lagrangebench_split(directory, split, [trajectory_path(directory, s) for s in split_seeds[split]])
+    else:
+        (seed,) = split_seeds["train"]
+        run_dir = _run_dir(directory, seed)
+        paths = tuple(_segment_path(run_dir, j) for j in range(_completed_segments(run_dir)))
+        for split in SPLITS:
+            start, stop = recipe.time_split.frame_range(split)
+            write_lagrangebench_split(directory, split, [FrameSegments(paths, start, stop)])
+    scene = build_scene(recipe.scene)
+    export = case_export(scene)
+    used = [s for split in SPLITS for s in split_seeds[split]]
+    if recipe.time_split is not None:
+        used = used[:1]
+    base = _base_metadata(recipe, scene, export, used, failed)
+    if lagrangebench_name(directory) is None:
+        logger.warning("LagrangeBench infers the case from the directory name; %s does not start with "
+                       "%dD_%s_ (suggested: %s)", directory.name, base.dim, export.case, recipe.name)
+    return LagrangeBenchWriter(directory, base, body_force=export.body_force).finalize()
+
+
+def generate_dataset(
+    recipe: DatasetRecipe | str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    *,
+    trajectories: int | None = None,
+    seed: int | None = None,
+    workers: int = 1,
+    progress: bool = True,
+) -> GenerationReport:
+    """Generate (or resume) the dataset of ``recipe`` into ``out_dir``.
+
+    Args:
+        recipe: a :class:`DatasetRecipe` or the path of a TOML recipe.
+        out_dir: the dataset directory (name it ``2D_TGV_...`` for LagrangeBench).
+        trajectories: total trajectories instead of the recipe's, spread over the splits in its
+            proportions (>= 3; split recipes only).
+        seed: base seed instead of the recipe's.
+        workers: local worker processes (>= 1).
+        progress: tqdm bars per trajectory and overall.
+
+    Returns:
+        A :class:`GenerationReport`.
+
+    Raises:
+        ValueError: On a bad recipe or argument, or an ``out_dir`` holding another recipe's data.
+        RuntimeError: If too many seeds blew up to fill the splits (raise ``max_extra_seeds``).
+    """
+    if not isinstance(recipe, DatasetRecipe):
+        recipe = load_recipe(recipe)
+    recipe = recipe.with_trajectories(trajectories).with_seed(seed)
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    directory = Path(out_dir)
+    group = _process_group()
+    try:
+        _prepare_directory(directory, recipe, group)
+        needed = recipe.needed_runs
+        limit = needed + recipe.max_extra_seeds
+        succeeded: list[int] = []
+        failed: list[int] = []
+        generated: list[int] = []
+        skipped: list[int] = []
+        next_index = 0
+        overall = tqdm(total=needed, desc=recipe.name, unit="traj", position=0, disable=not progress or group.rank,
+                       dynamic_ncols=True)
+        try:
+            while len(succeeded) < needed and next_index < limit:
+                wave = list(range(next_index, min(limit, next_index + needed - len(succeeded))))
+                mine = [recipe.seed + k for k in wave if k % group.world_size == group.rank]
+                for outcome in _run_many(recipe, directory, mine, workers=workers, progress=progress,
+                                         overall=overall):
+                    if outcome.status == "generated":
+                        generated.append(outcome.seed)
+                    elif outcome.status == "skipped":
+                        skipped.append(outcome.seed)
+                _barrier(group)
+                for k in wave:  # every rank reads the wave's outcome from the shared directory
+                    s = recipe.seed + k
+                    if _is_finished(directory, recipe, s):
+                        succeeded.append(s)
+                    elif failure_path(directory, s).exists():
+                        failed.append(s)
+                    else:
+                        raise RuntimeError(f"seed {s} has neither a trajectory nor a failure record after its wave")
+                next_index = wave[-1] + 1
+        finally:
+            overall.close()
+        failed = sorted(set(failed))
+        if len(succeeded) < needed:
+            raise RuntimeError(f"only {len(succeeded)} of {needed} runs succeeded ({len(failed)} blew up: seeds "
+                               f"{failed}); raise dataset.max_extra_seeds (now {recipe.max_extra_seeds}) to try more")
+        succeeded = sorted(succeeded)[:needed]
+        if recipe.splits is not None:
+            split_seeds, start = {}, 0
+            for split in SPLITS:
+                count = getattr(recipe.splits, split)
+                split_seeds[split] = tuple(succeeded[start:start + count])
+                start += count
+        else:
+            split_seeds = {split: (succeeded[0],) for split in SPLITS}
+        metadata = _merge(directory, recipe, split_seeds, failed) if group.rank == 0 else None
+        _barrier(group)
+        return GenerationReport(directory, split_seeds, tuple(failed), tuple(generated), tuple(skipped), metadata)
+    finally:
+        if group.owned:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
