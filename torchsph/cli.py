@@ -10,7 +10,12 @@ from pathlib import Path
 
 from torchsph._version import __version__
 
-SCENE_HELP = "a built-in scene (hydrostatic, dam-break, poiseuille, taylor-green, lid-driven-cavity) or a TOML scene file"
+
+
+def _scene_help() -> str:
+    from torchsph.scene.scenes import SCENES
+
+    return f"a built-in scene ({', '.join(SCENES)}) or a TOML scene file"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -19,7 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command")
     run = sub.add_parser("run", help="run a scene and write a run file",
                          description="Run a scene; writes an HDF5 run file and a PNG beside it.")
-    run.add_argument("scene", help=SCENE_HELP)
+    run.add_argument("scene", help=_scene_help())
     run.add_argument("--resolution", type=int, help="particles across the scene's reference length")
     run.add_argument("--t-end", type=float, help="end time [s]")
     run.add_argument("--integrator", choices=["symplectic-euler", "rk2", "rk4"])
