@@ -209,7 +209,7 @@ def test_bad_constructor_arguments(tmp_path):
 
 
 def _read_png_shape(path) -> tuple[int, ...]:
-    image = pytest.importorskip("matplotlib.image")
+    import matplotlib.image as image
     return image.imread(path).shape
 
 
@@ -225,7 +225,6 @@ def small_run(tmp_path) -> RunFile:
 
 @pytest.mark.parametrize("color_by", ["pressure", "velocity", "density"])
 def test_plot_frame_png_size(tmp_path, small_run, color_by):
-    pytest.importorskip("matplotlib")
     size, dpi = (5, 3), 80
     out = tmp_path / f"frame_{color_by}.png"
     plot_frame(small_run, out, color_by=color_by, size=size, dpi=dpi)
@@ -234,7 +233,6 @@ def test_plot_frame_png_size(tmp_path, small_run, color_by):
 
 
 def test_plot_frame_3d_and_bad_args(tmp_path):
-    pytest.importorskip("matplotlib")
     rng = np.random.default_rng(0)
     run = RunFile(
         time=np.array([0.0]),
@@ -256,7 +254,6 @@ def test_plot_frame_3d_and_bad_args(tmp_path):
 
 
 def test_plot_front_png_size(tmp_path):
-    pytest.importorskip("matplotlib")
     t = np.linspace(0.0, 3.0, 20)
     reference = np.array([[0.41, 1.11], [0.84, 1.22], [1.19, 1.44], [1.43, 1.67], [1.63, 1.89]])
     out = tmp_path / "front.png"
@@ -266,7 +263,6 @@ def test_plot_front_png_size(tmp_path):
 
 
 def test_plot_curves_png(tmp_path):
-    pytest.importorskip("matplotlib")
     x = np.linspace(1.0, 10.0, 10)
     out = tmp_path / "curves.png"
     plot_curves(
