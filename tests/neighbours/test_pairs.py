@@ -625,3 +625,46 @@ def test_at_reevaluates_geometry():
     torch.testing.assert_close(q.dist, ref.norm(dim=1))
     assert torch.equal(q.receiver, p.receiver) and torch.equal(q.sender, p.sender)
     assert q.domain is domain and q.cutoff == p.cutoff and q.num_particles == p.num_particles
+
+
+# ----------------------------------------------------------------------------------------------
+# batches of scenes and the solver's order
+
+
+@pytest.mark.parametrize("d, periodic", [(2, False), (2, (True, False)), (3, True)])
+def test_batch_pairs_never_join_scenes(d, periodic):
+    """Scenes concatenated with a batch index: the pairs are brute force's pairs within each scene."""
+    g = _gen(160 + d)
+    x = torch.rand(400, d, generator=g, dtype=F64) * 2.0
+    batch = torch.randint(0, 4, (400,), generator=g)
+    domain = Domain((0.0,) * d, (2.0,) * d, periodic)
+    got = find_pairs(x, cutoff=0.3, domain=domain, batch=batch)
+    ref = brute_force_pairs(x, cutoff=0.3, domain=domain)
+    same = batch[ref.receiver] == batch[ref.sender]
+    assert bool(((batch[ref.receiver] != batch[ref.sender]).any()))  # not vacuous: scenes overlap in space
+    assert torch.equal(got.receiver, ref.receiver[same]) and torch.equal(got.sender, ref.sender[same])
+    torch.testing.assert_close(got.r_ij, ref.r_ij[same], rtol=0, atol=1e-12)
+    # Each scene alone gives the same pairs.
+    for b in range(4):
+        idx = (batch == b).nonzero().squeeze(1)
+        alone = find_pairs(x[idx], cutoff=0.3, domain=domain)
+        mask = batch[got.receiver] == b
+        assert torch.equal(idx[alone.receiver], got.receiver[mask])
+        assert torch.equal(idx[alone.sender], got.sender[mask])
+
+
+def test_batch_rejects_bad_input():
+    x = torch.rand(10, 2, dtype=F64)
+    for bad, match in ((torch.zeros(10, dtype=torch.int32), "int64"), (torch.zeros(9, dtype=torch.int64), "shape"),
+                       (-torch.ones(10, dtype=torch.int64), ">= 0")):
+        with pytest.raises(ValueError, match=match):
+            find_pairs(x, cutoff=0.2, batch=bad)
+
+
+@pytest.mark.parametrize("d, periodic", [(2, False), (2, True), (3, (True, False, True))])
+def test_cell_order_is_the_search_order(d, periodic):
+    """After ``permute(cell_order(x, cell_size=c))`` a search with cutoff c needs no reorder."""
+    x = _uniform(500, (0.0,) * d, (3.0,) * d, seed=170 + d)
+    domain = Domain((0.0,) * d, (3.0,) * d, periodic)
+    xs = x[cell_order(x, cell_size=0.4, domain=domain)]
+    assert torch.equal(_row_index(xs, 0.4, domain, 2).order, torch.arange(x.shape[0]))

@@ -173,7 +173,8 @@ def simulate(
                 # Rebuild when the list might miss a pair within this step (RK stages included).
                 margin = 1.5 * step_dt * max_speed
                 if verlet is None or verlet.max_displacement(state.position) + margin > 0.5 * skin:
-                    order = cell_order(state.position, cell_size=support, domain=scene.domain)
+                    # The search order of the list below: its build then skips the reorder.
+                    order = cell_order(state.position, cell_size=support + skin, domain=scene.domain)
                     state = state.permute(order)
                     verlet = build_verlet_list(state.position, cutoff=support, skin=skin, domain=scene.domain)
                     stats.rebuilds += 1

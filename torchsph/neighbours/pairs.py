@@ -129,6 +129,17 @@ def _check_inputs(position: Tensor, cutoff: float, domain: Domain | None) -> Non
         )
 
 
+def _check_batch(batch: Tensor | None, position: Tensor) -> None:
+    if batch is None:
+        return
+    if not isinstance(batch, Tensor) or batch.dtype != torch.int64:
+        raise ValueError(f"batch must be an int64 tensor of shape [N], got {getattr(batch, 'dtype', type(batch))}")
+    if batch.shape != (position.shape[0],):
+        raise ValueError(f"batch must have shape [N] = [{position.shape[0]}], got {tuple(batch.shape)}")
+    if batch.numel() and int(batch.min()) < 0:
+        raise ValueError(f"batch must be >= 0 (a scene index), got min {int(batch.min())}")
+
+
 # ----------------------------------------------------------------------------------------------
 # the search
 
@@ -216,9 +227,11 @@ class _RowIndex:
     row_pitch: float
     x_length: float
     periodic_x: bool
+    sorted_batch_row: Tensor | None = None  # [N] int64 scene * rows-per-scene, or None (one scene)
 
 
-def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_cutoff: int) -> _RowIndex:
+def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_cutoff: int,
+               batch: Tensor | None = None) -> _RowIndex:
     n = position.shape[0]
     position64 = position.to(torch.float64)
     axes = _row_axes(position64, cutoff, domain, rows_per_cutoff)
@@ -237,17 +250,23 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
     for axis in axes:
         strides.append(stride)
         stride *= axis.count
-    if stride > 2**62:
+    scenes = int(batch.max()) + 1 if batch is not None else 1
+    if stride * scenes > 2**62:
         raise ValueError("domain too large for the row hash (more than 2^62 rows); split the domain")
     row_id = torch.zeros(n, dtype=torch.int64, device=position.device)
     for c, st in zip(coords, strides):
         row_id += c * st
+    # Scenes of a batch are the slowest hash coordinate: the stencil never leaves a scene's rows.
+    batch_row = batch * stride if batch is not None else None
+    if batch_row is not None:
+        row_id += batch_row
     occupied, dense_row = torch.unique(row_id, sorted=True, return_inverse=True)
     key = dense_row.to(torch.float64) * row_pitch + x_rel
     order = torch.argsort(key, stable=True)
     return _RowIndex(order, key.index_select(0, order), x_rel.index_select(0, order),
                      [c.index_select(0, order) for c in coords], occupied, axes, strides, row_pitch,
-                     x_length, periodic_x)
+                     x_length, periodic_x,
+                     batch_row.index_select(0, order) if batch_row is not None else None)
 
 
 def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
@@ -257,7 +276,8 @@ def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
     slack = _WINDOW_SLACK * cutoff + 8.0 * float(index.sorted_key[-1].abs()) * torch.finfo(torch.float64).eps
     lows, highs = [], []
     for steps, half_width in _stencil(index.axes, cutoff):
-        q = torch.zeros(n, dtype=torch.int64, device=device)
+        q = (torch.zeros(n, dtype=torch.int64, device=device) if index.sorted_batch_row is None
+             else index.sorted_batch_row.clone())
         valid = torch.ones(n, dtype=torch.bool, device=device)
         for c, st, axis, step in zip(index.sorted_coords, index.strides, index.axes, steps):
             cc = c + step
@@ -437,6 +457,7 @@ def find_pairs(
     *,
     cutoff: float,
     domain: Domain | None = None,
+    batch: Tensor | None = None,
     rows_per_cutoff: int = 2,
 ) -> NeighbourPairs:
     """All directed pairs closer than ``cutoff``, sorted by receiver then sender.
@@ -445,6 +466,8 @@ def find_pairs(
         position: ``[N, d]`` float32/float64 positions [m], d in {1, 2, 3}.
         cutoff: search radius [m]; pairs with ``|r_ij| < cutoff`` are returned.
         domain: box and periodic axes; ``None`` for free space (no bounds, no wrapping).
+        batch: optional ``[N]`` int64 scene index >= 0 of every particle (independent scenes
+            concatenated, PyG style, sharing ``domain``): no pair joins two scenes.
         rows_per_cutoff: 1 or 2; the row height is ``cutoff / rows_per_cutoff`` (a tuning knob).
 
     Returns:
@@ -455,6 +478,7 @@ def find_pairs(
             non-periodic domain, or a periodic axis shorter than ``2 * cutoff``.
     """
     _check_inputs(position, cutoff, domain)
+    _check_batch(batch, position)
     if rows_per_cutoff not in (1, 2):
         raise ValueError(f"rows_per_cutoff must be 1 or 2, got {rows_per_cutoff!r}")
     n = int(position.shape[0])
@@ -462,7 +486,7 @@ def find_pairs(
     if n < 2:
         return _empty_pairs(position, cutoff, domain)
     with torch.no_grad():
-        index = _row_index(position.detach(), cutoff, domain, rows_per_cutoff)
+        index = _row_index(position.detach(), cutoff, domain, rows_per_cutoff, batch)
         recv, send, r_ij, dist_sq = _pairs_in_rank_order(position.detach(), cutoff, index, domain)
         order = index.order
         if not bool((order == torch.arange(n, device=order.device)).all()):
@@ -475,22 +499,17 @@ def find_pairs(
     return pairs.at(position) if position.requires_grad else pairs
 
 
-def cell_order(position: Tensor, *, cell_size: float, domain: Domain | None = None) -> Tensor:
-    """A permutation ``[N]`` that sorts particles by a linear hash of cells of ``cell_size`` [m].
+def cell_order(position: Tensor, *, cell_size: float, domain: Domain | None = None,
+               batch: Tensor | None = None) -> Tensor:
+    """A permutation ``[N]`` into the order ``find_pairs`` searches in for ``cutoff = cell_size`` [m].
 
     Apply it with ``state.permute(order)``: neighbours then sit close in memory, which speeds up
-    every gather of a pair pass.
+    every gather of a pair pass, and a ``find_pairs`` call with that cutoff on the permuted particles
+    skips its reorder back to the caller's indices (the solver calls it at every list rebuild).
     """
     _check_inputs(position, cell_size, None)
+    _check_batch(batch, position)
     if position.shape[0] == 0:
         return torch.zeros(0, dtype=torch.int64, device=position.device)
-    pos = position.detach().to(torch.float64)
-    lower = pos.min(dim=0).values if domain is None else torch.tensor(domain.lower, dtype=torch.float64,
-                                                                       device=pos.device)
-    cells = torch.floor((pos - lower) / cell_size).to(torch.int64)
-    cells -= cells.min(dim=0).values
-    dims = cells.max(dim=0).values + 1
-    hash_ = cells[:, -1].clone()
-    for axis in range(pos.shape[1] - 2, -1, -1):
-        hash_ = hash_ * dims[axis] + cells[:, axis]
-    return torch.argsort(hash_, stable=True)
+    with torch.no_grad():
+        return _row_index(position.detach(), float(cell_size), domain, 2, batch).order

@@ -62,13 +62,16 @@ class VerletList:
         return self.pairs.at(position)
 
 
-def build_verlet_list(position: Tensor, *, cutoff: float, skin: float, domain: Domain | None = None) -> VerletList:
+def build_verlet_list(position: Tensor, *, cutoff: float, skin: float, domain: Domain | None = None,
+                      batch: Tensor | None = None) -> VerletList:
     """Search pairs within ``cutoff + skin`` and remember the positions [m].
+
+    ``batch``: optional ``[N]`` scene index, as in ``find_pairs`` (no pair joins two scenes).
 
     Raises:
         ValueError: ``skin < 0``, or any input ``find_pairs`` rejects.
     """
     if not skin >= 0:
         raise ValueError(f"skin must be >= 0, got {skin!r}")
-    pairs = find_pairs(position, cutoff=cutoff + skin, domain=domain)
+    pairs = find_pairs(position, cutoff=cutoff + skin, domain=domain, batch=batch)
     return VerletList(pairs, position.detach().clone(), float(cutoff), float(skin))
