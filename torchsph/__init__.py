@@ -8,6 +8,7 @@ from torchsph.api import RunResult, run
 from torchsph.eisph import EISPHConfig, EISPHStep, StepResult, ViscosityForm, WallSlip
 from torchsph.integrate.integrators import RK4, Heun, SymplecticEuler, integrator_from_name
 from torchsph.integrate.loop import SimulationError, simulate
+from torchsph.learning import PhysicalParameters, rollout
 from torchsph.neighbours import Domain, NeighbourPairs, VerletList, build_verlet_list, cell_order, find_pairs
 from torchsph.particles import ParticleKind, ParticleState
 from torchsph.scene.scenes import SCENES, Scene, build_scene, default_config
@@ -27,6 +28,8 @@ __all__ = [
     "run",
     "RunResult",
     "simulate",
+    "rollout",
+    "PhysicalParameters",
     "SimulationError",
     "Scene",
     "SCENES",

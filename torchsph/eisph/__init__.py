@@ -2,7 +2,10 @@
 
 from torchsph.eisph.config import EISPHConfig, ViscosityForm, WallSlip
 from torchsph.eisph.forces import BodyForce, ConstantAcceleration
+from torchsph.eisph.parameters import PhysicalParameters, ScaledKernel
+from torchsph.eisph.stages import ExplicitPressure, PressureInputs, PressureStage
 from torchsph.eisph.step import Acceleration, EISPHFields, EISPHStep, StepResult
 
 __all__ = ["EISPHConfig", "ViscosityForm", "WallSlip", "BodyForce", "ConstantAcceleration", "EISPHStep",
-           "EISPHFields", "Acceleration", "StepResult"]
+           "EISPHFields", "Acceleration", "StepResult", "PhysicalParameters", "ScaledKernel", "ExplicitPressure",
+           "PressureInputs", "PressureStage"]

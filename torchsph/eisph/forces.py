@@ -50,7 +50,7 @@ def viscous_acceleration(
     volume: Tensor,
     geometry: PairGeometry,
     *,
-    viscosity: float,
+    viscosity: float | Tensor,
     form: ViscosityForm,
     sender_weight: Tensor | None = None,
 ) -> Tensor:
@@ -61,7 +61,7 @@ def viscous_acceleration(
         sender_velocity: ``[N, d]`` velocities used for senders (wall ghost velocities for no-slip).
         volume: ``[N]`` particle volumes m_j / rho_j [m^d].
         geometry: pair geometry at the current positions.
-        viscosity: kinematic viscosity nu [m^2/s].
+        viscosity: kinematic viscosity nu [m^2/s] (a float, or a scalar tensor to differentiate).
         form: ``ViscosityForm.CLEARY`` (design notes; factor 2(d+2)), ``MORRIS`` or ``NORMALISED``.
         sender_weight: optional ``[N]`` 0/1 weights of senders (free-slip walls drop out).
 

@@ -37,7 +37,7 @@ def explicit_pressure(
     mass: Tensor,
     geometry: PairGeometry,
     *,
-    rest_density: float,
+    rest_density: float | Tensor,
     dt: float,
 ) -> Tensor:
     """One Jacobi sweep of the pressure Poisson equation from the previous pressures [Pa].
@@ -51,7 +51,7 @@ def explicit_pressure(
         intermediate_density: ``[N]`` rho* from the continuity equation (walls: rho_0) [kg/m^3].
         mass: ``[N]`` [kg].
         geometry: pair geometry.
-        rest_density: rho_0 [kg/m^3].
+        rest_density: rho_0 [kg/m^3] (a float, or a scalar tensor to differentiate).
         dt: the time step [s].
 
     References:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from torchsph.neighbours.pairs import pair_distance
 from torchsph.sph.kernels import Kernel
 from torchsph.sph.operators import PairGeometry
 
@@ -41,7 +42,7 @@ def fickian_shift(
     ratio = geometry.w_ij / w_dx.index_select(0, pairs.receiver)
     weight = volume.index_select(0, pairs.sender) * (1.0 + tensile_r * ratio**tensile_n)
     grad_c = velocity.new_zeros((n, d)).index_add(0, pairs.receiver, weight.unsqueeze(1) * geometry.grad_w_ij)
-    speed = torch.sqrt((velocity * velocity).sum(dim=1))
+    speed = pair_distance(velocity)  # |u| with a finite gradient at rest
     shift = -(coefficient * h * dt) * speed.unsqueeze(1) * grad_c
     length = torch.sqrt((shift * shift).sum(dim=1)).clamp_min(1e-300)
     shift = shift * (0.2 * h / length).clamp(max=1.0).unsqueeze(1)

@@ -8,11 +8,13 @@ from typing import Sequence, Union
 import torch
 from torch import Tensor, nn
 
-from torchsph.eisph.boundary import adami_wall_state
-from torchsph.eisph.config import EISPHConfig, WallSlip
-from torchsph.eisph.forces import BodyForce, as_body_force, viscous_acceleration
+from torchsph.eisph.config import EISPHConfig
+from torchsph.eisph.forces import BodyForce, as_body_force
+from torchsph.eisph.parameters import PhysicalParameters, ScaledKernel
+from torchsph.eisph.pressure import velocity_and_position_divergence
 from torchsph.eisph.shifting import fickian_shift, shifted_velocity_correction
-from torchsph.eisph.pressure import explicit_pressure, pressure_acceleration, velocity_and_position_divergence
+from torchsph.eisph.stages import (AdamiWalls, ExplicitPressure, NonPressureAcceleration, PressureGradientAcceleration,
+                                   PressureInputs, PressureStage)
 from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.particles.state import ParticleState
 from torchsph.sph.kernels import Kernel
@@ -79,7 +81,8 @@ class EISPHStep(nn.Module):
     ``forward(state, pairs, dt)`` is pure: it reads its inputs, changes none of them in place, keeps
     nothing on ``self`` and does no neighbour search. In order it computes
 
-    1. the provisional velocity ``u* = u + dt (nu ∇²u + g)`` (viscosity skipped when nu = 0);
+    1. the provisional velocity ``u* = u + dt (nu ∇²u + g + a_learned)`` (viscosity skipped when
+       nu = 0; ``a_learned`` only with a ``learned_acceleration`` module);
     2. the intermediate density ``rho* = rho_0 (1 - dt ∇·u*)`` from the continuity equation;
     3. wall pressures from the fluid's previous pressures (Adami et al. 2012);
     4. the explicit pressure, one Jacobi sweep of the pressure Poisson equation from p^n;
@@ -91,10 +94,24 @@ class EISPHStep(nn.Module):
     ``state.density`` carries rho* for output. ``pairs`` may come from an older build (a Verlet list):
     their geometry is re-evaluated at ``state.position``.
 
+    The stages are submodules (``walls``, ``non_pressure``, ``learned_acceleration``, ``pressure``,
+    ``pressure_gradient``; see ``torchsph.eisph.stages``): forward hooks work on each, and the
+    pressure stage can be replaced. The step is differentiable with respect to the state's float
+    tensors, to ``physical_parameters`` and to the parameters of the plugged-in modules; neighbour
+    indices are data.
+
     Args:
         config: ``EISPHConfig``.
         kernel: the smoothing kernel (its smoothing length sets eta).
-        body_force: a ``[d]`` vector (gravity), a callable ``position -> [N, d]``, or ``None``.
+        body_force: a ``[d]`` vector (gravity), a callable ``position -> [N, d]`` (an ``nn.Module``
+            is registered as a submodule), or ``None``.
+        physical_parameters: a ``PhysicalParameters`` module whose tensors override the float
+            viscosity, gravity, rest density and smoothing length; ``None`` (default) uses the floats.
+        learned_acceleration: an ``nn.Module`` ``(state, pairs) -> [N, d]`` [m/s^2] added to the
+            fluid's non-pressure acceleration, ``pairs`` being re-evaluated at ``state.position``;
+            ``None`` (default) costs nothing.
+        pressure_stage: a ``PressureStage`` ``(PressureInputs) -> [N]`` [Pa]; default
+            ``ExplicitPressure(config)``.
 
     References:
         Nomeritae, Daly, Grimaldi & Bui (2016), Explicit incompressible SPH algorithm for free-surface
@@ -107,96 +124,122 @@ class EISPHStep(nn.Module):
         config: EISPHConfig,
         kernel: Kernel,
         body_force: Union[BodyForce, Sequence[float], None] = None,
+        *,
+        physical_parameters: PhysicalParameters | None = None,
+        learned_acceleration: nn.Module | None = None,
+        pressure_stage: PressureStage | None = None,
     ) -> None:
         super().__init__()
         self.config = config
         self.kernel = kernel
         self.body_force = as_body_force(body_force)
+        self.physical_parameters = physical_parameters
+        self.walls = AdamiWalls(config)
+        self.non_pressure = NonPressureAcceleration(config)
+        self.learned_acceleration = learned_acceleration
+        self.pressure = pressure_stage if pressure_stage is not None else ExplicitPressure(config)
+        self.pressure_gradient = PressureGradientAcceleration()
 
     def extra_repr(self) -> str:
         return f"kernel={self.kernel!r}, config={self.config!r}, body_force={self.body_force!r}"
 
+    def replace(self, **changes) -> "EISPHStep":
+        """A new step with the same config, kernel, body force and stages except ``changes``.
+
+        Keys: ``config``, ``kernel``, ``body_force``, ``physical_parameters``,
+        ``learned_acceleration``, ``pressure_stage``. Modules are shared, not copied. A new ``config``
+        rebuilds the default stages that read it (a replaced pressure stage is kept).
+        """
+        valid = ("config", "kernel", "body_force", "physical_parameters", "learned_acceleration", "pressure_stage")
+        unknown = [k for k in changes if k not in valid]
+        if unknown:
+            raise ValueError(f"unknown EISPHStep field(s) {unknown}; valid: {', '.join(valid)}")
+        pressure = self.pressure
+        if "config" in changes and isinstance(pressure, ExplicitPressure):
+            pressure = None
+        args = {"config": self.config, "kernel": self.kernel, "body_force": self.body_force,
+                "physical_parameters": self.physical_parameters,
+                "learned_acceleration": self.learned_acceleration, "pressure_stage": pressure}
+        args.update(changes)
+        return EISPHStep(args.pop("config"), args.pop("kernel"), args.pop("body_force"), **args)
+
     # ------------------------------------------------------------------------------------------
+
+    def effective_kernel(self) -> Kernel:
+        """The kernel in use: ``self.kernel``, or a ``ScaledKernel`` with the tensor smoothing length."""
+        params = self.physical_parameters
+        if params is not None and params.smoothing_length is not None:
+            return ScaledKernel(self.kernel, params.smoothing_length)  # type: ignore[return-value]
+        return self.kernel
+
+    @property
+    def support_radius(self) -> float:
+        """Support radius of the kernel in use [m] (the cutoff a neighbour search needs)."""
+        return self.effective_kernel().support_radius
 
     def acceleration(self, state: ParticleState, pairs: NeighbourPairs, dt: float) -> Acceleration:
         """Evaluate the EISPH chain at ``state``: ``du/dt`` and the new pressure."""
         cfg = self.config
-        rho0 = cfg.rest_density
-        h = self.kernel.smoothing_length
+        params = self.physical_parameters
+        like = state.position
+        kernel = self.effective_kernel()
+        rho0 = _resolve(params, "rest_density", cfg.rest_density, like)
+        h = _resolve(params, "smoothing_length", self.kernel.smoothing_length, like)
         pairs = pairs.at(state.position)
-        geometry = pair_geometry(pairs, self.kernel, eta_sq=cfg.eta_sq_ratio * h * h)
+        geometry = pair_geometry(pairs, kernel, eta_sq=cfg.eta_sq_ratio * h * h)
         fluid = state.is_fluid
         fluid_col = fluid.unsqueeze(1)
         has_walls = bool((~fluid).any())
         # Density is reset to rho_0 every step: volumes are m / rho_0.
-        density0 = torch.full_like(state.mass, rho0)
+        density0 = (torch.full_like(state.mass, rho0) if not isinstance(rho0, Tensor)
+                    else rho0.expand_as(state.mass))
         volume = state.mass / rho0
-        velocity = state.velocity
 
-        g = (self.body_force(state.position) if self.body_force is not None
-             else torch.zeros_like(state.position))
+        gravity = params.gravity if params is not None else None
+        if gravity is not None:
+            g = _like(gravity, like).expand_as(state.position)
+        elif self.body_force is not None:
+            g = self.body_force(state.position)
+        else:
+            g = torch.zeros_like(state.position)
 
         # Walls: pressure and ghost velocity from the fluid's previous state (before the fluid update).
         if has_walls:
-            wall = adami_wall_state(state.pressure, velocity, density0, g, fluid, geometry)
-            wall_pressure = wall.pressure
-            if cfg.free_surface:
-                # Above a free surface the hydrostatic term turns negative and would glue fluid to the
-                # wall; a free-surface flow has no tension to carry, so walls take p >= 0.
-                wall_pressure = wall_pressure.clamp_min(0.0)
-            previous_pressure = torch.where(fluid, state.pressure, wall_pressure)
+            wall = self.walls(state, geometry, density0, g)
+            previous_pressure = torch.where(fluid, state.pressure, wall.pressure)
         else:
             wall = None
             previous_pressure = state.pressure
 
         # 1. provisional velocity u* (walls keep their prescribed velocity).
-        non_pressure = g
-        viscosity = cfg.viscosity + cfg.artificial_viscosity * h * h / (4.0 * (state.dim + 2) * dt)
-        if viscosity > 0:
-            if wall is None:
-                sender_velocity, sender_weight = velocity, None
-            elif cfg.wall_slip is WallSlip.NO_SLIP:
-                sender_velocity, sender_weight = torch.where(fluid_col, velocity, wall.ghost_velocity), None
-            else:
-                sender_velocity, sender_weight = velocity, fluid.to(velocity.dtype)
-            non_pressure = non_pressure + viscous_acceleration(
-                velocity, sender_velocity, volume, geometry, viscosity=viscosity,
-                form=cfg.viscosity_form, sender_weight=sender_weight)
+        nu = _resolve(params, "viscosity", cfg.viscosity, like)
+        viscosity = nu + cfg.artificial_viscosity * h * h / (4.0 * (state.dim + 2) * dt)
+        non_pressure = self.non_pressure(state, geometry, wall, g, volume, viscosity)
+        if self.learned_acceleration is not None:
+            non_pressure = non_pressure + self.learned_acceleration(state, pairs)
         # Walls take the body force too: their extrapolated pressure (Adami) carries the gradient
         # rho (g - a_w) that holds them at their prescribed velocity, so in the divergence of u*
         # they move with u_w + dt g, and a fluid at rest next to a wall sees no false source.
         non_pressure = torch.where(fluid_col, non_pressure, g)
-        velocity_star = velocity + dt * non_pressure
+        velocity_star = state.velocity + dt * non_pressure
         non_pressure = torch.where(fluid_col, non_pressure, torch.zeros_like(non_pressure))
 
         # 2. intermediate density from the continuity equation with u*.
         div_u, div_r = velocity_and_position_divergence(velocity_star, volume, geometry)
         density_star = torch.where(fluid, rho0 * (1.0 - dt * div_u), density0)
 
-        # 3-4. explicit pressure; 5. free surface at p = 0.
-        pressure = explicit_pressure(previous_pressure, density_star, state.mass, geometry, rest_density=rho0, dt=dt)
-        if cfg.pressure_relaxation < 1.0:
-            pressure = (1.0 - cfg.pressure_relaxation) * previous_pressure + cfg.pressure_relaxation * pressure
-        if cfg.free_surface:
-            threshold = cfg.surface_threshold(state.dim)
-            surface = fluid & (div_r < threshold)
-            # A smooth switch (width +-0.25 in ∇·r) instead of a hard one: particles near the
-            # threshold would otherwise flip between p = 0 and the bulk value from step to step.
-            weight = ((div_r - (threshold - 0.25)) / 0.5).clamp(0.0, 1.0)
-            pressure = pressure * weight
-        else:
-            surface = torch.zeros_like(fluid)
-            fluid_f = fluid.to(pressure.dtype)
-            mean = (pressure * fluid_f).sum() / fluid_f.sum().clamp_min(1.0)
-            pressure = pressure - mean + cfg.background_pressure
-        if cfg.min_pressure is not None:
-            pressure = pressure.clamp_min(cfg.min_pressure)
+        # 3-5. explicit pressure, free surface at p = 0 (or the pinned mean); walls keep p_w.
+        pressure = self.pressure(PressureInputs(
+            state=state, geometry=geometry, previous_pressure=previous_pressure, density_star=density_star,
+            velocity_divergence=div_u, position_divergence=div_r, rest_density=rho0, dt=dt))
         pressure = torch.where(fluid, pressure, previous_pressure)
+        surface = (fluid & (div_r < cfg.surface_threshold(state.dim)) if cfg.free_surface
+                   else torch.zeros_like(fluid))
 
         # 6. pressure-gradient acceleration.
-        a_p = pressure_acceleration(pressure, density_star, state.mass, geometry)
+        a_p = self.pressure_gradient(pressure, density_star, state.mass, geometry)
         a_p = torch.where(fluid_col, a_p, torch.zeros_like(a_p))
-        shift = (fickian_shift(velocity, volume, fluid, geometry, self.kernel, dt=dt, coefficient=cfg.shifting)
+        shift = (fickian_shift(state.velocity, volume, fluid, geometry, kernel, dt=dt, coefficient=cfg.shifting)
                  if cfg.shifting > 0 else None)
         fields = EISPHFields(
             velocity_star=velocity_star,
@@ -207,7 +250,7 @@ class EISPHStep(nn.Module):
             non_pressure_acceleration=non_pressure,
             pressure_acceleration=a_p,
             shift=shift,
-            shift_velocity=(shifted_velocity_correction(velocity, volume, geometry, shift)
+            shift_velocity=(shifted_velocity_correction(state.velocity, volume, geometry, shift)
                             if shift is not None else None),
         )
         return Acceleration(du_dt=non_pressure + a_p, pressure=pressure, fields=fields)
@@ -216,6 +259,16 @@ class EISPHStep(nn.Module):
         """One projection step (symplectic Euler): ``u^{n+1} = u* + dt a_p``, ``x^{n+1} = x + dt u^{n+1}``."""
         acc = self.acceleration(state, pairs, dt)
         return StepResult(state=advance(state, pairs, dt, acc.du_dt, None, acc), fields=acc.fields, dt=dt)
+
+
+def _like(value: Tensor, like: Tensor) -> Tensor:
+    return value.to(dtype=like.dtype, device=like.device)
+
+
+def _resolve(params: PhysicalParameters | None, name: str, default: float, like: Tensor) -> float | Tensor:
+    """The tensor override of ``name`` cast like ``like``, or the float ``default``."""
+    value = getattr(params, name, None) if params is not None else None
+    return default if value is None else _like(value, like)
 
 
 def advance(
