@@ -167,7 +167,13 @@ class ExplicitPressure(nn.Module):
             pressure = pressure * weight
         else:
             fluid_f = fluid.to(pressure.dtype)
-            mean = (pressure * fluid_f).sum() / fluid_f.sum().clamp_min(1.0)
+            if state.batch is None:
+                mean = (pressure * fluid_f).sum() / fluid_f.sum().clamp_min(1.0)
+            else:  # each scene of a batch pins its own mean
+                scenes = int(state.batch.max()) + 1
+                total = pressure.new_zeros(scenes).index_add(0, state.batch, pressure * fluid_f)
+                count = pressure.new_zeros(scenes).index_add(0, state.batch, fluid_f)
+                mean = (total / count.clamp_min(1.0)).index_select(0, state.batch)
             pressure = pressure - mean + cfg.background_pressure
         if cfg.min_pressure is not None:
             pressure = pressure.clamp_min(cfg.min_pressure)

@@ -30,6 +30,8 @@ class ParticleState:
         kind: ``[N]`` int64 ``ParticleKind`` codes.
         particle_id: ``[N]`` int64 stable identity (the order rows are written in).
         time: simulated time [s].
+        batch: optional ``[N]`` int64 scene index when independent scenes are concatenated
+            (``torchsph.integrate.batch.concatenate_states``); ``None`` for one scene.
     """
 
     position: Tensor
@@ -40,6 +42,7 @@ class ParticleState:
     kind: Tensor
     particle_id: Tensor
     time: float = 0.0
+    batch: Tensor | None = None
 
     def __post_init__(self) -> None:
         pos = self.position
@@ -60,6 +63,9 @@ class ParticleState:
         for name in ("kind", "particle_id"):
             if getattr(self, name).dtype != torch.int64:
                 raise ValueError(f"ParticleState.{name} must be int64, got {getattr(self, name).dtype}")
+        if self.batch is not None and (tuple(self.batch.shape) != (n,) or self.batch.dtype != torch.int64):
+            raise ValueError(f"ParticleState.batch must be an int64 [N] = [{n}] scene index, got "
+                             f"{self.batch.dtype} {list(self.batch.shape)}")
 
     # ------------------------------------------------------------------ construction
 
