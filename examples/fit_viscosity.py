@@ -1,0 +1,55 @@
+"""Fit the viscosity of a Taylor–Green vortex to a reference rollout by gradient descent.
+
+    .venv/bin/python examples/fit_viscosity.py
+
+The reference is a rollout at nu = 0.01 m^2/s (Re = 100); the model starts at twice that and learns
+nu through a checkpointed rollout (``torchsph.rollout``) with ``PhysicalParameters``. The loss is
+the mean squared position error over the rollout.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+import torchsph
+from torchsph.learning import rebuild_pairs
+from torchsph.scene.scenes import TaylorGreenConfig
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--max-steps", type=int, default=None, help="optimisation iterations (default 40)")
+    args = parser.parse_args()
+    iterations = 40 if args.max_steps is None else args.max_steps
+    scene = torchsph.build_scene(TaylorGreenConfig(resolution=10, shifting=0.0))
+    true_viscosity = scene.config.viscosity
+    pairs_fn = rebuild_pairs(scene.step.support_radius, domain=scene.domain)
+    dt, steps = 5e-3, 8
+
+    def positions(step: torch.nn.Module) -> torch.Tensor:
+        return torchsph.rollout(step, scene.state, steps, dt=dt, pairs_fn=pairs_fn, observe=lambda s: s.position,
+                                checkpoint_every=4).observations
+
+    with torch.no_grad():
+        target = positions(scene.step)
+    # Learn log(nu) so the viscosity stays positive.
+    log_nu = torch.nn.Parameter(torch.tensor(2.0 * true_viscosity, dtype=torch.float64).log())
+    optimiser = torch.optim.Adam([log_nu], lr=0.1)
+    schedule = torch.optim.lr_scheduler.ExponentialLR(optimiser, gamma=0.9)  # settle, don't orbit
+    for it in range(iterations):
+        optimiser.zero_grad()
+        model = scene.step.replace(physical_parameters=torchsph.PhysicalParameters(viscosity=log_nu.exp()))
+        error = scene.domain.minimum_image((positions(model) - target).reshape(-1, 2))
+        loss = error.square().sum(dim=1).mean() / scene.particle_spacing**2
+        loss.backward()
+        optimiser.step()
+        schedule.step()
+        if it % 5 == 0 or it == iterations - 1:
+            print(f"iteration {it:3d}: loss {loss.item():.3e}, nu = {log_nu.exp().item():.5f} m^2/s "
+                  f"(true {true_viscosity:.5f})")
+
+
+if __name__ == "__main__":
+    main()
