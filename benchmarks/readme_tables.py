@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-TABLES = ("neighbours", "validation", "datasets")
+TABLES = ("neighbours", "validation", "gradients", "batching", "datasets")
 
 
 def main() -> int:
@@ -23,6 +23,8 @@ def main() -> int:
     text = readme.read_text()
     for name in TABLES:
         source = ROOT / "benchmarks" / "results" / f"{name}.md"
+        if not source.exists():  # only a --quick run so far
+            source = source.with_name(f"{name}_quick.md")
         pattern = re.compile(rf"(<!-- {name}:begin -->\n).*?(<!-- {name}:end -->)", re.S)
         if not source.exists() or not pattern.search(text):
             continue
