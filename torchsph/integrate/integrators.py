@@ -9,6 +9,8 @@ the same weights as the velocity, i.e. ``Dp/Dt = (p^EISPH - p^n) / dt`` is integ
 
 from __future__ import annotations
 
+import dataclasses
+
 from typing import Sequence
 
 import torch
@@ -52,7 +54,11 @@ def _stage_state(state: ParticleState, pairs: NeighbourPairs, c_dt: float, dx: T
 
 
 class _ExplicitRungeKutta(Integrator):
-    """An explicit Runge–Kutta method with a lower-triangular tableau of stage offsets."""
+    """An explicit Runge–Kutta method with a lower-triangular tableau of stage offsets.
+
+    Positions and velocities combine the stages with the tableau's weights; a particle shift (Fickian
+    shifting) is taken from the first stage, the start of the step, as in the projection step.
+    """
 
     a: Sequence[Sequence[float]] = ()
     b: Sequence[float] = ()
@@ -76,7 +82,11 @@ class _ExplicitRungeKutta(Integrator):
         pressure = sum(c * e.pressure for c, e in zip(self.b, evaluations))
         density = sum(c * e.fields.density_star for c, e in zip(self.b, evaluations))
         last = evaluations[-1]
-        new_state = advance(state, pairs, dt, du, dx, last, pressure=pressure, density=density)
+        # The shift (if any) from the start of the step, as in the projection step: the stages'
+        # shifts are measured at predicted positions the step does not keep.
+        shifted = dataclasses.replace(last, fields=dataclasses.replace(
+            last.fields, shift=evaluations[0].fields.shift, shift_velocity=evaluations[0].fields.shift_velocity))
+        new_state = advance(state, pairs, dt, du, dx, shifted, pressure=pressure, density=density)
         return StepResult(state=new_state, fields=last.fields, dt=dt)
 
 
