@@ -350,7 +350,7 @@ class TaylorGreenConfig:
     t_end: float = 1.0
     # The normalised Morris Laplacian: the plain forms carry the kernel's 3.7 % quadrature bias at
     # every resolution (Morris: 1.2 % at 50 x 50 but 2.5 % at 100 x 100, from too little dissipation).
-    # RK4 with it: 1.8 % (50 x 50) and 0.4 % (100 x 100) to t = 1, against 2.2 % at 50 x 50 with RK2.
+    # RK4 with it, the shift taken at the start of each step: 1.8 % (50 x 50), 0.4 % (100 x 100) to t = 1.
     solver: SolverSettings = field(
         default_factory=lambda: SolverSettings(viscosity_form="normalised", integrator="rk4"))
 
