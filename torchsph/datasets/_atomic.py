@@ -15,6 +15,8 @@ import os
 from pathlib import Path
 from typing import Iterator
 
+from torchsph.io.atomic import fsync_path as _fsync_directory
+
 __all__ = ["temporary_sibling", "commit_temporary", "building", "atomic_write_text"]
 
 
@@ -32,21 +34,6 @@ def temporary_sibling(target: Path) -> Path:
 def _fsync_file(path: Path) -> None:
     with open(path, "rb") as fh:
         os.fsync(fh.fileno())
-
-
-def _fsync_directory(directory: Path) -> None:
-    # Directories cannot be opened for fsync on Windows; there the rename is
-    # already durable enough, so skip silently.
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def commit_temporary(temporary: Path, target: Path) -> None:

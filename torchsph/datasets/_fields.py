@@ -8,8 +8,9 @@ trip.
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from typing import Any, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 from torch import Tensor
@@ -83,3 +84,19 @@ def to_bounds(label: str, value: Any) -> tuple[tuple[float, float], ...]:
             raise ValueError(f"{label}[{i}] must be [lo, hi], got {row!r}")
         out.append((pair[0], pair[1]))
     return tuple(out)
+
+
+def normalise_fields(obj: Any, converters: Mapping[str, Callable[[str, Any], Any]]) -> None:
+    """Convert every non-``None`` field of the frozen dataclass ``obj`` in place with its converter.
+
+    A ``None`` field without a default is an error naming it. Lists become tuples and numpy scalars
+    Python numbers, so an instance read back from JSON compares equal and hashes.
+    """
+    owner = type(obj).__name__
+    for field in dataclasses.fields(obj):
+        value = getattr(obj, field.name)
+        if value is None:
+            if field.default is dataclasses.MISSING:
+                raise ValueError(f"{owner}.{field.name} is required, got None")
+            continue
+        object.__setattr__(obj, field.name, converters[field.name](f"{owner}.{field.name}", value))

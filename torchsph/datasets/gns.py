@@ -27,7 +27,6 @@ on), so :func:`gns_metadata` refuses periodic datasets.  In the DeepMind
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 from dataclasses import dataclass
@@ -38,7 +37,7 @@ import numpy as np
 from torch import Tensor
 
 from torchsph.datasets._atomic import atomic_write_text, building
-from torchsph.datasets._fields import to_bounds, to_float, to_float_tuple, to_int
+from torchsph.datasets._fields import normalise_fields, to_bounds, to_float, to_float_tuple, to_int
 from torchsph.datasets.metadata import METADATA_FILENAME, DatasetMetadata
 from torchsph.particles.kinds import ParticleKind
 
@@ -315,13 +314,7 @@ class GNSMetadata:
     boundary_augment: float | None = None
 
     def __post_init__(self) -> None:
-        for field in dataclasses.fields(self):
-            value = getattr(self, field.name)
-            if value is None:
-                if field.default is dataclasses.MISSING:
-                    raise ValueError(f"GNSMetadata.{field.name} is required, got None")
-                continue
-            object.__setattr__(self, field.name, _CONVERTERS[field.name](f"GNSMetadata.{field.name}", value))
+        normalise_fields(self, _CONVERTERS)
         if self.dim not in (2, 3):
             raise ValueError(f"GNSMetadata.dim must be 2 or 3, got {self.dim!r}")
         if len(self.bounds) != self.dim or any(lo >= hi for lo, hi in self.bounds):

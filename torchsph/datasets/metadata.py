@@ -55,6 +55,7 @@ from torch import Tensor
 
 from torchsph.datasets._atomic import atomic_write_text
 from torchsph.datasets._fields import (
+    normalise_fields,
     to_bool,
     to_bool_tuple,
     to_bounds,
@@ -298,13 +299,7 @@ class DatasetMetadata:
     def __post_init__(self) -> None:
         # Normalise first (lists -> tuples, numpy scalars -> Python), so the frozen
         # instance is hashable and compares equal to one read back from JSON.
-        for field in dataclasses.fields(self):
-            value = getattr(self, field.name)
-            if value is None:
-                if field.default is dataclasses.MISSING:
-                    raise ValueError(f"DatasetMetadata.{field.name} is required, got None")
-                continue
-            object.__setattr__(self, field.name, _CONVERTERS[field.name](f"DatasetMetadata.{field.name}", value))
+        normalise_fields(self, _CONVERTERS)
         self._validate()
 
     def _validate(self) -> None:

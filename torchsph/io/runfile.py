@@ -42,6 +42,7 @@ import torch
 from torch import Tensor
 
 from torchsph._version import __version__
+from torchsph.io.atomic import fsync_path as _fsync
 
 __all__ = ["Frame", "RunFile", "RunFileWriter", "read_run_file"]
 
@@ -453,20 +454,6 @@ class RunFileWriter:
             f[name][t] = arr
         f.flush()
         self._num_frames = t + 1
-
-
-def _fsync(path: Path) -> None:
-    """Flush a closed file's data to disk before it is renamed (best effort)."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def read_run_file(path: str | os.PathLike[str]) -> RunFile:
