@@ -40,6 +40,8 @@ References:
 
 from __future__ import annotations
 
+import abc
+
 import math
 from dataclasses import dataclass, field
 from typing import Callable, Optional, Sequence, Tuple
@@ -121,7 +123,7 @@ def _safe_norm(v: Tensor) -> Tensor:
 # Base class
 # ----------------------------------------------------------------------------------------------
 
-class SignedDistance:
+class SignedDistance(abc.ABC):
     """Base of the signed distance functions: ``phi > 0`` in the fluid, ``< 0`` in the solid.
 
     Subclasses are frozen dataclasses implementing :meth:`_distance` (on a validated
@@ -129,11 +131,13 @@ class SignedDistance:
     """
 
     @property
-    def dim(self) -> int:  # pragma: no cover - overridden
-        raise NotImplementedError
+    @abc.abstractmethod
+    def dim(self) -> int:
+        """Spatial dimension d."""
 
-    def _distance(self, position: Tensor) -> Tensor:  # pragma: no cover - overridden
-        raise NotImplementedError
+    @abc.abstractmethod
+    def _distance(self, position: Tensor) -> Tensor:
+        """``[N]`` signed distance [m] at a validated ``[N, d]`` ``position``."""
 
     def _gradient(self, position: Tensor) -> Tensor:
         with torch.enable_grad():

@@ -100,3 +100,38 @@ def normalise_fields(obj: Any, converters: Mapping[str, Callable[[str, Any], Any
                 raise ValueError(f"{owner}.{field.name} is required, got None")
             continue
         object.__setattr__(obj, field.name, converters[field.name](f"{owner}.{field.name}", value))
+
+
+def as_numpy(value: Any) -> np.ndarray:
+    """A tensor (detached, on the CPU) or array-like as a numpy array."""
+    if isinstance(value, Tensor):
+        return value.detach().cpu().numpy()
+    return np.asarray(value)
+
+
+def map_codes(codes: np.ndarray, table: Mapping[int, int], what: str, dtype: type = np.int64) -> np.ndarray:
+    """Particle-type codes translated through ``table``; unknown codes are an error naming them."""
+    if not np.issubdtype(codes.dtype, np.integer):
+        raise ValueError(f"particle_type must be an integer array, got dtype {codes.dtype}")
+    unknown = sorted(int(c) for c in np.unique(codes) if int(c) not in table)
+    if unknown:
+        raise ValueError(f"particle_type holds {what} code(s) {unknown}; allowed codes are {sorted(table)}")
+    out = np.empty(codes.shape, dtype=dtype)
+    for src, dst in table.items():
+        out[codes == src] = dst
+    return out
+
+
+def json_object(obj: Any, keys: Sequence[str]) -> dict[str, Any]:
+    """The fields ``keys`` of ``obj`` as JSON values (tuples as lists), ``None`` fields omitted."""
+    out: dict[str, Any] = {}
+    for key in keys:
+        value = getattr(obj, key)
+        if value is None:
+            continue
+        if key == "bounds":
+            value = [list(pair) for pair in value]
+        elif isinstance(value, tuple):
+            value = list(value)
+        out[key] = value
+    return out

@@ -83,7 +83,6 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-import torchsph.scene.dataset_scenes  # noqa: F401  (registers the dataset scenes)
 from torchsph.datasets._atomic import atomic_write_text, building
 from torchsph.datasets.bulk import FrameSegments, prepare_positions, write_lagrangebench_split, write_trajectory_file
 from torchsph.datasets.cases import CaseExport, case_export, randomised_state

@@ -37,7 +37,16 @@ import numpy as np
 from torch import Tensor
 
 from torchsph.datasets._atomic import atomic_write_text, building
-from torchsph.datasets._fields import normalise_fields, to_bounds, to_float, to_float_tuple, to_int
+from torchsph.datasets._fields import (
+    as_numpy,
+    json_object,
+    map_codes,
+    normalise_fields,
+    to_bounds,
+    to_float,
+    to_float_tuple,
+    to_int,
+)
 from torchsph.datasets.metadata import METADATA_FILENAME, DatasetMetadata
 from torchsph.particles.kinds import ParticleKind
 
@@ -72,27 +81,11 @@ _GNS_TO_KIND: dict[int, int] = {GNS_WATER: int(ParticleKind.FLUID), GNS_KINEMATI
 _SPLITS = ("train", "valid", "test")
 
 
-def _as_numpy(value: Any) -> np.ndarray:
-    if isinstance(value, Tensor):
-        return value.detach().cpu().numpy()
-    return np.asarray(value)
-
-
-def _map(codes: np.ndarray, table: dict[int, int], what: str) -> np.ndarray:
-    if not np.issubdtype(codes.dtype, np.integer):
-        raise ValueError(f"particle_type must be an integer array, got dtype {codes.dtype}")
-    unknown = sorted(int(c) for c in np.unique(codes) if int(c) not in table)
-    if unknown:
-        raise ValueError(f"particle_type holds {what} code(s) {unknown}; allowed codes are {sorted(table)}")
-    out = np.empty(codes.shape, dtype=np.int64)
-    for src, dst in table.items():
-        out[codes == src] = dst
-    return out
 
 
 def gns_particle_type(kind: Tensor | np.ndarray) -> np.ndarray:
     """ParticleKind codes [N] -> gns codes int64 [N]: FLUID -> 5, WALL and MOVING_WALL -> 3."""
-    return _map(_as_numpy(kind), _KIND_TO_GNS, "ParticleKind")
+    return map_codes(as_numpy(kind), _KIND_TO_GNS, "ParticleKind")
 
 
 def kind_from_gns_type(code: Tensor | np.ndarray) -> np.ndarray:
@@ -101,7 +94,7 @@ def kind_from_gns_type(code: Tensor | np.ndarray) -> np.ndarray:
     Raises:
         ValueError: On any other gns code (sand 6, goop 7, rigid 0, ...).
     """
-    return _map(_as_numpy(code), _GNS_TO_KIND, "gns")
+    return map_codes(as_numpy(code), _GNS_TO_KIND, "gns")
 
 
 def gns_split_path(directory: str | os.PathLike[str], split: str) -> Path:
@@ -163,7 +156,7 @@ def write_gns_split(
     items = np.empty(len(trajectories), dtype=object)  # assigned one by one: np.array() would broadcast tuples
     dim = None
     for index, (position, particle_type) in enumerate(trajectories):
-        pos = _as_numpy(position)
+        pos = as_numpy(position)
         if pos.ndim != 3 or pos.shape[2] not in (2, 3) or pos.shape[0] < 2:
             raise ValueError(
                 f"trajectory {index}: position must be [T, N, d] with T >= 2, d in (2, 3), got {pos.shape}"
@@ -174,14 +167,14 @@ def write_gns_split(
         stored = np.ascontiguousarray(pos, dtype=np.float32)
         if not np.isfinite(stored).all():
             raise ValueError(f"trajectory {index}: position holds non-finite values (as float32)")
-        kinds = _as_numpy(particle_type)
+        kinds = as_numpy(particle_type)
         if kinds.shape != (pos.shape[1],):
             raise ValueError(
                 f"trajectory {index}: particle_type must have shape [N] = ({pos.shape[1]},), got {kinds.shape}"
             )
         entry: tuple = (stored, gns_particle_type(kinds))
         if material_property is not None:
-            material = _as_numpy(material_property[index]).astype(np.float64)
+            material = as_numpy(material_property[index]).astype(np.float64)
             if material.shape != (pos.shape[1],):
                 raise ValueError(
                     f"trajectory {index}: material_property must have shape [N] = ({pos.shape[1]},), "
@@ -337,17 +330,7 @@ class GNSMetadata:
 
     def to_json(self) -> str:
         """Serialise; ``None`` fields are omitted."""
-        out: dict[str, Any] = {}
-        for key in _REQUIRED + _OPTIONAL:
-            value = getattr(self, key)
-            if value is None:
-                continue
-            if key == "bounds":
-                value = [list(pair) for pair in value]
-            elif isinstance(value, tuple):
-                value = list(value)
-            out[key] = value
-        return json.dumps(out, indent=2) + "\n"
+        return json.dumps(json_object(self, _REQUIRED + _OPTIONAL), indent=2) + "\n"
 
     @classmethod
     def from_json(cls, text: str, *, section: str = "train") -> "GNSMetadata":

@@ -45,7 +45,7 @@ import re
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence, Union
+from typing import Sequence, Union
 
 import h5py
 import numpy as np
@@ -53,6 +53,7 @@ import torch
 from torch import Tensor
 
 from torchsph.datasets._atomic import atomic_write_text, building
+from torchsph.datasets._fields import as_numpy, map_codes
 from torchsph.datasets.frames import frame_displacement
 from torchsph.datasets.metadata import (
     STATISTICS_DESCRIPTION,
@@ -114,10 +115,6 @@ _NAMES_NEEDING_FORCE = ("dam2d", "rpf2d", "rpf3d")
 # ---------------------------------------------------------------- helpers
 
 
-def _as_numpy(value: Any) -> np.ndarray:
-    if isinstance(value, Tensor):
-        return value.detach().cpu().numpy()
-    return np.asarray(value)
 
 
 def _check_split(split: str) -> None:
@@ -131,19 +128,6 @@ def split_path(directory: str | os.PathLike[str], split: str) -> Path:
     return Path(directory) / f"{split}.h5"
 
 
-def _map_codes(codes: np.ndarray, table: dict[int, int], what: str) -> np.ndarray:
-    if not (np.issubdtype(codes.dtype, np.integer)):
-        raise ValueError(f"particle_type must be an integer array, got dtype {codes.dtype}")
-    present = sorted(int(c) for c in np.unique(codes))
-    unknown = [c for c in present if c not in table]
-    if unknown:
-        raise ValueError(f"particle_type holds {what} code(s) {unknown}; allowed codes are {sorted(table)}")
-    out = np.empty(codes.shape, dtype=np.int32)
-    for src, dst in table.items():
-        out[codes == src] = dst
-    return out
-
-
 def lagrangebench_particle_type(kind: Tensor | np.ndarray) -> np.ndarray:
     """Map our :class:`~torchsph.particles.kinds.ParticleKind` codes [N] to LagrangeBench codes, int32 [N].
 
@@ -154,7 +138,7 @@ def lagrangebench_particle_type(kind: Tensor | np.ndarray) -> np.ndarray:
     Raises:
         ValueError: On a code that is not a ParticleKind.
     """
-    return _map_codes(_as_numpy(kind), _KIND_TO_LAGRANGEBENCH, "ParticleKind")
+    return map_codes(as_numpy(kind), _KIND_TO_LAGRANGEBENCH, "ParticleKind", np.int32)
 
 
 def kind_from_lagrangebench_type(code: Tensor | np.ndarray) -> np.ndarray:
@@ -163,7 +147,7 @@ def kind_from_lagrangebench_type(code: Tensor | np.ndarray) -> np.ndarray:
     Raises:
         ValueError: On padding (-1), rigid bodies (3) or any other code we do not export.
     """
-    return _map_codes(_as_numpy(code), _LAGRANGEBENCH_TO_KIND, "LagrangeBench").astype(np.int64)
+    return map_codes(as_numpy(code), _LAGRANGEBENCH_TO_KIND, "LagrangeBench")
 
 
 def lagrangebench_name(directory: str | os.PathLike[str]) -> str | None:
@@ -219,12 +203,12 @@ def innermost_wall_layer(
         ValueError: On bad shapes, unknown kinds, no fluid particles, ``spacing <= 0``
             or ``tolerance`` outside (0, 1).
     """
-    pos = torch.as_tensor(_as_numpy(position))
+    pos = torch.as_tensor(as_numpy(position))
     if pos.ndim == 3:
         pos = pos[0]
     if pos.ndim != 2:
         raise ValueError(f"position must have shape [T, N, d] or [N, d], got {tuple(pos.shape)}")
-    kinds = torch.as_tensor(_as_numpy(particle_type).astype(np.int64))
+    kinds = torch.as_tensor(as_numpy(particle_type).astype(np.int64))
     if kinds.shape != (pos.shape[0],):
         raise ValueError(f"particle_type must have shape [N] = ({pos.shape[0]},), got {tuple(kinds.shape)}")
     lagrangebench_particle_type(kinds)  # raises on unknown kinds
@@ -516,7 +500,7 @@ class LagrangeBenchWriter:
                 first trajectory.
         """
         _check_split(split)
-        pos = _as_numpy(position)
+        pos = as_numpy(position)
         if pos.ndim != 3 or pos.shape[2] != self.metadata.dim:
             raise ValueError(
                 f"position must have shape [T, N, d] with d = metadata.dim = {self.metadata.dim}, "
@@ -527,13 +511,13 @@ class LagrangeBenchWriter:
         num_frames, num_particles, dim = (int(s) for s in pos.shape)
         if num_frames < 3:
             raise ValueError(f"position needs T >= 3 frames (one acceleration), got T = {num_frames}")
-        kinds = _as_numpy(particle_type)
+        kinds = as_numpy(particle_type)
         if kinds.shape != (num_particles,):
             raise ValueError(f"particle_type must have shape [N] = ({num_particles},), got {tuple(kinds.shape)}")
         codes = lagrangebench_particle_type(kinds)
 
         if keep is not None:
-            mask = _as_numpy(keep)
+            mask = as_numpy(keep)
             if mask.dtype != np.bool_ or mask.shape != (num_particles,):
                 raise ValueError(
                     f"keep must be a bool mask of shape [N] = ({num_particles},), got {mask.dtype} {tuple(mask.shape)}"

@@ -55,6 +55,7 @@ from torch import Tensor
 
 from torchsph.datasets._atomic import atomic_write_text
 from torchsph.datasets._fields import (
+    json_object,
     normalise_fields,
     to_bool,
     to_bool_tuple,
@@ -397,17 +398,7 @@ class DatasetMetadata:
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON object as plain Python values, in jax-sph's key order, ``None`` fields omitted."""
-        out: dict[str, Any] = {}
-        for key in _KEY_ORDER:
-            value = getattr(self, key)
-            if value is None:
-                continue
-            if key == "bounds":
-                value = [list(pair) for pair in value]
-            elif isinstance(value, tuple):
-                value = list(value)
-            out[key] = value
-        return out
+        return json_object(self, _KEY_ORDER)
 
     def to_json(self) -> str:
         """Serialise to ``metadata.json`` text.

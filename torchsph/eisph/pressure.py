@@ -83,7 +83,7 @@ def pressure_acceleration(pressure: Tensor, density: Tensor, mass: Tensor, geome
         Monaghan (1992), Annu. Rev. Astron. Astrophys. 30:543, doi:10.1146/annurev.aa.30.090192.002551.
     """
     pairs = geometry.pairs
-    n, d = geometry.grad_w_ij.shape[0], pairs.r_ij.shape[1]
+    d = pairs.r_ij.shape[1]
     p_over_rho_sq = pressure / (density * density)
     coeff = -mass.index_select(0, pairs.sender) * (
         p_over_rho_sq.index_select(0, pairs.receiver) + p_over_rho_sq.index_select(0, pairs.sender)
