@@ -1,9 +1,15 @@
-"""Each built-in scene's validation metric, computed from its frames."""
+"""Each built-in scene's validation metric, computed from its frames.
+
+The validation cases (``hydrostatic``, ``taylor_green``, ``poiseuille``, ``dam_break``) take the
+resolution, an integrator and any other ``SolverSettings`` key as a keyword (``kernel=``, ``cfl=``);
+``None`` keeps the scene's default.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 import torch
@@ -84,11 +90,12 @@ def scene_metrics(scene: Scene, frames: list[Frame]) -> dict:
 POISEUILLE_TIMES = (0.0225, 0.045, 0.1125, 0.225, 0.45)
 
 
-def _with_integrator(cfg, integrator: str | None):
-    """The config with another integrator; ``None`` keeps the scene's default."""
-    if integrator is None:
+def _with_solver(cfg, integrator: str | None, solver: dict):
+    """The config with other solver settings (``SolverSettings`` keys); ``None`` keeps the scene's default."""
+    changes = {key: value for key, value in {"integrator": integrator, **solver}.items() if value is not None}
+    if not changes:
         return cfg
-    return dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, integrator=integrator))
+    return dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, **changes))
 
 
 def _run(scene, **kwargs):
@@ -105,10 +112,11 @@ def _row(case, resolution, scene, error_name, error, stats, extra=None):
             "particle_steps_per_s": stats.particle_steps_per_second, **(extra or {})}
 
 
-def hydrostatic(resolution: int, integrator: str | None = None, t_end: float | None = None) -> dict:
+def hydrostatic(resolution: int, integrator: str | None = None, t_end: float | None = None,
+    **solver: Any) -> dict:
     """L2 pressure error / (rho g H) at the end (t = 20 sqrt(H/g)) and the worst max|u| after settling."""
     cfg = HydrostaticConfig(resolution=resolution, t_end=t_end)
-    cfg = _with_integrator(cfg, integrator)
+    cfg = _with_solver(cfg, integrator, solver)
     scene = build_scene(cfg)
     frames, stats = _run(scene, frame_interval=scene.t_end / 20)
     settle = 0.25 * scene.t_end if t_end is None else 0.4 * scene.t_end
@@ -127,10 +135,11 @@ def hydrostatic(resolution: int, integrator: str | None = None, t_end: float | N
                  "bottom_force_over_weight": float(-force[1]) / weight})
 
 
-def taylor_green(resolution: int, integrator: str | None = None, t_end: float = 1.0) -> dict:
+def taylor_green(resolution: int, integrator: str | None = None, t_end: float = 1.0,
+    **solver: Any) -> dict:
     """Max relative kinetic-energy error against e^{2bt} over 0 < t <= t_end."""
     cfg = TaylorGreenConfig(resolution=resolution, t_end=t_end)
-    cfg = _with_integrator(cfg, integrator)
+    cfg = _with_solver(cfg, integrator, solver)
     scene = build_scene(cfg)
     frames, stats = _run(scene, frame_interval=t_end / 20)
     errors = [scene_metrics(scene, [frames[0], f])["kinetic_energy_relative_error"] for f in frames[1:]]
@@ -139,10 +148,11 @@ def taylor_green(resolution: int, integrator: str | None = None, t_end: float = 
                 max(errors), stats, {"curve": curve})
 
 
-def poiseuille(resolution: int, integrator: str | None = None, t_end: float = 1.0) -> dict:
+def poiseuille(resolution: int, integrator: str | None = None, t_end: float = 1.0,
+    **solver: Any) -> dict:
     """Max |u - u_series| / u_max at the reference times (transient) and at t_end (steady)."""
     cfg = PoiseuilleConfig(resolution=resolution, t_end=t_end)
-    cfg = _with_integrator(cfg, integrator)
+    cfg = _with_solver(cfg, integrator, solver)
     scene = build_scene(cfg)
     frames, stats = _run(scene, frame_interval=0.0225)
     fluid = scene.state.kind[scene.state.particle_id.argsort()] == 0
@@ -168,10 +178,11 @@ def poiseuille(resolution: int, integrator: str | None = None, t_end: float = 1.
                  "max_velocity": cfg.max_velocity})
 
 
-def dam_break(resolution: int, integrator: str | None = None, t_end_nd: float = 8.0) -> dict:
+def dam_break(resolution: int, integrator: str | None = None, t_end_nd: float = 8.0,
+    **solver: Any) -> dict:
     """RMS of Z against Martin & Moyce for T <= 2.5 (no time shift); the run goes on to T = t_end_nd."""
     cfg = DamBreakConfig(resolution=resolution)
-    cfg = _with_integrator(cfg, integrator)
+    cfg = _with_solver(cfg, integrator, solver)
     scene = build_scene(cfg)
     frames, stats = _run(scene, t_end=t_end_nd * cfg.time_scale, frame_interval=0.05 * cfg.time_scale)
     times, front = dam_break_front(scene, frames)

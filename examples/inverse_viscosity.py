@@ -1,6 +1,6 @@
 """Fit the viscosity of a Taylor–Green vortex to a reference rollout by gradient descent.
 
-    .venv/bin/python examples/fit_viscosity.py
+    .venv/bin/python examples/inverse_viscosity.py
 
 The reference is a rollout at nu = 0.01 m^2/s (Re = 100); the model starts at twice that and learns
 nu through a checkpointed rollout (``torchsph.rollout``) with ``PhysicalParameters``. The loss is
@@ -49,6 +49,8 @@ def main() -> None:
         if it % 5 == 0 or it == iterations - 1:
             print(f"iteration {it:3d}: loss {loss.item():.3e}, nu = {log_nu.exp().item():.5f} m^2/s "
                   f"(true {true_viscosity:.5f})")
+    error = abs(log_nu.exp().item() / true_viscosity - 1)
+    print(f"recovered nu = {log_nu.exp().item():.6f} m^2/s, {error:.2%} from the true {true_viscosity:g}")
 
 
 if __name__ == "__main__":
