@@ -1,4 +1,4 @@
-"""The ``torchsph`` command line: ``torchsph run SCENE``."""
+"""The ``torchsph`` command line: ``torchsph run SCENE``, ``dataset``, ``render RUN.h5``, ``plot RUN.h5``."""
 
 from __future__ import annotations
 
@@ -29,11 +29,18 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--t-end", type=float, help="end time [s]")
     run.add_argument("--integrator", choices=["symplectic-euler", "rk2", "rk4"])
     run.add_argument("--kernel", choices=["wendland_c2", "wendland_c4", "cubic_spline", "quintic_spline"])
-    run.add_argument("--out", type=Path, help="run file (default: runs/SCENE.h5)")
-    run.add_argument("--frames", type=int, default=100, help="number of frames to write (default 100)")
+    run.add_argument("--out", type=Path, help="run file (default: the scene file's [output] path, else "
+                                              "runs/SCENE.h5)")
+    run.add_argument("--frames", type=int, help="number of frames to write (default: the scene file's "
+                                                "[output] frames, else 100)")
+    run.add_argument("--max-steps", type=int, help="stop after this many time steps (smoke runs)")
     run.add_argument("--print-config", action="store_true", help="print the full config as TOML and exit")
     run.add_argument("--quiet", action="store_true", help="no progress bar, no log lines")
     run.add_argument("--json", action="store_true", help="print the summary as JSON")
+    run.add_argument("--resume", action="store_true",
+                     help="continue an interrupted run from its last complete frame (OUT.partial and "
+                          "OUT.resume.pt), bitwise as if uninterrupted; same scene, options and --frames; "
+                          "starts from t = 0 when there is nothing to resume")
     dataset = sub.add_parser(
         "dataset", help="generate a LagrangeBench dataset from a recipe",
         description="Generate (or resume) a dataset from a TOML recipe: one committed file per trajectory, "
@@ -49,7 +56,44 @@ def build_parser() -> argparse.ArgumentParser:
     dataset.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
     dataset.add_argument("--quiet", action="store_true", help="no progress bars, no log lines")
     dataset.add_argument("--json", action="store_true", help="print the report as JSON")
+    render = sub.add_parser("render", help="animate a run file as a GIF or MP4",
+                            description="Animate every frame of a run file: fluid coloured by a field, walls "
+                                        "grey (3D: projected onto x-z). MP4 needs ffmpeg (pip install "
+                                        "imageio-ffmpeg).")
+    render.add_argument("run_file", type=Path, help="a run file (RUN.h5) written by torchsph run")
+    render.add_argument("--color-by", choices=["velocity", "pressure", "density"], default="velocity",
+                        help="colour of the fluid: speed |u| [m/s], pressure [Pa] or density [kg/m^3] "
+                             "(default velocity)")
+    render.add_argument("--out", type=Path, help="movie.gif or movie.mp4 (default: RUN.gif beside the run file)")
+    render.add_argument("--fps", type=float, default=20.0, help="frames per second (default 20)")
+    render.add_argument("--quiet", action="store_true", help="no progress bar, no log lines, no output")
+    render.add_argument("--json", action="store_true", help="print the written path as JSON")
+    plot = sub.add_parser("plot", help="plot a run's validation curve against its reference",
+                          description="Plot the scene's validation curve against its reference from a run file: "
+                                      "front vs Martin & Moyce (dam-break), velocity profiles vs the series "
+                                      "solution (poiseuille), kinetic-energy decay vs analytic (taylor-green), "
+                                      "pressure vs hydrostatic (hydrostatic).")
+    plot.add_argument("run_file", type=Path, help="a run file (RUN.h5) written by torchsph run")
+    plot.add_argument("--out", type=Path, help="PNG (default: RUN_validation.png beside the run file)")
+    plot.add_argument("--quiet", action="store_true", help="no log lines, no output")
+    plot.add_argument("--json", action="store_true", help="print the written path as JSON")
     return parser
+
+
+def _output(args: argparse.Namespace, config: object, name: str) -> tuple[Path, int]:
+    """The run file and frame count: the command line's, else the scene's ``[output]`` table's, else defaults."""
+    from torchsph.scene.custom import OutputSettings
+
+    output = getattr(config, "output", None)
+    output = output if isinstance(output, OutputSettings) else None
+    frames = args.frames if args.frames is not None else (output.frames if output is not None else 100)
+    if args.out is not None:
+        return args.out, frames
+    if output is not None and output.path is not None:
+        return Path(output.path), frames
+    # A scene file's own name tells its runs apart (several files may describe "custom" scenes).
+    stem = Path(args.scene).stem if output is not None and Path(args.scene).suffix == ".toml" else name
+    return Path("runs") / f"{stem}.h5", frames
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -62,11 +106,16 @@ def _run(args: argparse.Namespace) -> int:
         sys.stdout.write(config_to_toml(config))
         return 0
     name = scene_name(config)
-    out = args.out if args.out is not None else Path("runs") / f"{name}.h5"
+    out, frames = _output(args, config, name)
     out.parent.mkdir(parents=True, exist_ok=True)
     from torchsph.scene.scenes import build_scene
     t_end = build_scene(config).t_end if args.t_end is None else args.t_end
-    result = run(config, out=out, frame_interval=t_end / max(args.frames, 1), progress=not args.quiet)
+    try:
+        result = run(config, out=out, frame_interval=t_end / max(frames, 1), progress=not args.quiet,
+                     resume=args.resume, max_steps=args.max_steps)
+    except KeyboardInterrupt:
+        print(f"torchsph: interrupted; rerun the same command with --resume to continue {out}", file=sys.stderr)
+        return 130
     s = result.summary
     if args.json:
         print(json.dumps({**s, "run_file": str(out)}, indent=2))
@@ -106,6 +155,47 @@ def _dataset(args: argparse.Namespace) -> int:
     return 0
 
 
+def _report_path(args: argparse.Namespace, path: Path) -> None:
+    """Print the written path (a JSON object under --json, nothing under --quiet)."""
+    if args.json:
+        print(json.dumps({"run_file": str(args.run_file), "path": str(path)}, indent=2))
+    elif not args.quiet:
+        print(path)
+
+
+def _check_run_file(path: Path) -> None:
+    if not path.is_file():
+        raise ValueError(f"run file not found: {path}")
+
+
+def _render(args: argparse.Namespace) -> int:
+    from torchsph.io.render import render_run
+
+    _check_run_file(args.run_file)
+    out = args.out if args.out is not None else args.run_file.with_suffix(".gif")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path = render_run(args.run_file, out, color_by=args.color_by, fps=args.fps, progress=not args.quiet)
+    except ImportError as exc:  # matplotlib missing
+        raise RuntimeError(str(exc)) from exc
+    _report_path(args, path)
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from torchsph.io.plots import plot_validation
+
+    _check_run_file(args.run_file)
+    out = args.out if args.out is not None else args.run_file.with_name(f"{args.run_file.stem}_validation.png")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path = plot_validation(args.run_file, out)
+    except ImportError as exc:  # matplotlib missing
+        raise RuntimeError(str(exc)) from exc
+    _report_path(args, path)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -119,6 +209,10 @@ def main(argv: list[str] | None = None) -> int:
             return _run(args)
         if args.command == "dataset":
             return _dataset(args)
+        if args.command == "render":
+            return _render(args)
+        if args.command == "plot":
+            return _plot(args)
     except ValueError as exc:
         parser.exit(2, f"torchsph: error: {exc}\n")
     except RuntimeError as exc:  # SimulationError: a blow-up, reported, nothing written

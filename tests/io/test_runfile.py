@@ -38,7 +38,8 @@ def _frame(t: float, step: int, gen: torch.Generator, **override) -> Frame:
 
 
 def _leftovers(directory) -> list[str]:
-    return sorted(p.name for p in directory.iterdir() if ".tmp-" in p.name)
+    """Temporary or partial run files left in ``directory``."""
+    return sorted(p.name for p in directory.iterdir() if ".tmp-" in p.name or p.name.endswith(".partial"))
 
 
 def test_round_trip(tmp_path):

@@ -55,11 +55,17 @@ def adami_wall_state(
     pairs = geometry.pairs
     n, d = velocity.shape
     use = (~is_fluid).index_select(0, pairs.receiver) & is_fluid.index_select(0, pairs.sender)
-    idx = use.nonzero().squeeze(1)
-    recv = pairs.receiver.index_select(0, idx)
-    send = pairs.sender.index_select(0, idx)
-    w = geometry.w_ij.index_select(0, idx)
-    r_wf = pairs.r_ij.index_select(0, idx)
+    if torch.compiler.is_compiling():
+        # torch.compile: mask instead of selecting (nonzero's data-dependent size breaks the graph);
+        # the other pairs add exact zeros, so the sums are the same.
+        recv, send, r_wf = pairs.receiver, pairs.sender, pairs.r_ij
+        w = torch.where(use, geometry.w_ij, torch.zeros_like(geometry.w_ij))
+    else:
+        idx = use.nonzero().squeeze(1)
+        recv = pairs.receiver.index_select(0, idx)
+        send = pairs.sender.index_select(0, idx)
+        w = geometry.w_ij.index_select(0, idx)
+        r_wf = pairs.r_ij.index_select(0, idx)
     values = torch.cat(
         [
             w.unsqueeze(1),

@@ -39,6 +39,8 @@ def explicit_pressure(
     *,
     rest_density: float | Tensor,
     dt: float,
+    boundary_weight: Tensor | None = None,
+    boundary_pressure_sum: Tensor | None = None,
 ) -> Tensor:
     """One Jacobi sweep of the pressure Poisson equation from the previous pressures [Pa].
 
@@ -53,6 +55,10 @@ def explicit_pressure(
         geometry: pair geometry.
         rest_density: rho_0 [kg/m^3] (a float, or a scalar tensor to differentiate).
         dt: the time step [s].
+        boundary_weight: optional ``[N]`` ``sum_b A_ib`` (<= 0) of map boundaries, one more term of
+            ``sum_j A_ij`` (``torchsph.eisph.map_boundaries.boundary_pressure_sums``).
+        boundary_pressure_sum: ``[N]`` ``sum_b A_ib p_b``, joining ``sum_j A_ij p_j^n``;
+            required with ``boundary_weight``.
 
     References:
         Nomeritae, Daly, Grimaldi & Bui (2016), Adv. Water Resour. 97:156,
@@ -67,6 +73,10 @@ def explicit_pressure(
     values = torch.stack([a_ij, a_ij * previous_pressure.index_select(0, pairs.sender)], dim=1)
     sums = previous_pressure.new_zeros((n, 2)).index_add(0, pairs.receiver, values)
     a_sum, ap_sum = sums[:, 0], sums[:, 1]
+    if boundary_weight is not None:
+        # Koschier & Bender (2017) / Bender et al. (2019): the boundary as one more neighbour.
+        a_sum = a_sum + boundary_weight
+        ap_sum = ap_sum + boundary_pressure_sum
     source = (rest_density - intermediate_density) / (rest_density * dt * dt)
     # sum_j A_ij ~ -S / rho_0 with S h^2 ~ 4.5 in the bulk; a tiny sum means no neighbours.
     connected = a_sum < -1e-12 * a_sum.abs().max().clamp_min(1e-300)

@@ -10,6 +10,10 @@
    default (Nomeritae et al. 2016);
 5. ``pressure_gradient``: ``PressureGradientAcceleration``, ``-∇p / rho`` [m/s^2] (Monaghan 1992).
 
+With map boundaries (``EISPHStep(..., boundaries=...)``) a sixth stage, ``map_boundaries``
+(``torchsph.eisph.map_boundaries.MapBoundaries``), samples the density / volume maps once before
+step 2 and its ``MapContact`` joins the sums of steps 2–5; without them the stage is ``None``.
+
 Every stage is a module attribute of the step, so ``register_forward_hook`` works on each, and
 each stage's output is what the step uses (a hook that returns a value replaces the output, as
 ``nn.Module`` forward hooks do). The stages are stateless: they read their inputs and the frozen
@@ -28,6 +32,7 @@ from torch import Tensor, nn
 from torchsph.eisph.boundary import WallState, adami_wall_state
 from torchsph.eisph.config import EISPHConfig, WallSlip
 from torchsph.eisph.forces import viscous_acceleration
+from torchsph.eisph.map_boundaries import MapContact, boundary_pressure_sums
 from torchsph.eisph.pressure import explicit_pressure, pressure_acceleration
 from torchsph.particles.state import ParticleState
 from torchsph.sph.operators import PairGeometry
@@ -110,6 +115,10 @@ class PressureInputs:
         position_divergence: ``[N]`` ∇·r [-] (about d in the bulk, lower at a free surface).
         rest_density: rho_0 [kg/m^3] (float or scalar tensor).
         dt: the time step [s].
+        boundary: the map boundaries' ``MapContact`` (their terms of the pressure sums), or
+            ``None`` (no map boundaries).
+        body_acceleration: ``[N, d]`` body force per unit mass g [m/s^2] (the hydrostatic head
+            of the map boundaries' pressure), or ``None``.
     """
 
     state: ParticleState
@@ -120,6 +129,8 @@ class PressureInputs:
     position_divergence: Tensor
     rest_density: Scalar
     dt: float
+    boundary: MapContact | None = None
+    body_acceleration: Tensor | None = None
 
 
 class PressureStage(Protocol):
@@ -157,8 +168,19 @@ class ExplicitPressure(nn.Module):
         state = inputs.state
         fluid = state.is_fluid
         previous = inputs.previous_pressure
-        pressure = explicit_pressure(previous, inputs.density_star, state.mass, inputs.geometry,
-                                     rest_density=inputs.rest_density, dt=inputs.dt)
+        if inputs.boundary is None:
+            pressure = explicit_pressure(previous, inputs.density_star, state.mass, inputs.geometry,
+                                         rest_density=inputs.rest_density, dt=inputs.dt)
+        else:
+            # Map boundaries: one more neighbour whose pressure is the particle's own previous one plus
+            # the hydrostatic head (torchsph.eisph.map_boundaries); held >= 0 with a free surface.
+            g = (inputs.body_acceleration if inputs.body_acceleration is not None
+                 else torch.zeros_like(state.position))
+            weight, weighted = boundary_pressure_sums(previous, inputs.density_star, g, inputs.rest_density,
+                                                      inputs.boundary, clamp=cfg.free_surface)
+            pressure = explicit_pressure(
+                previous, inputs.density_star, state.mass, inputs.geometry, rest_density=inputs.rest_density,
+                dt=inputs.dt, boundary_weight=weight, boundary_pressure_sum=weighted)
         if cfg.pressure_relaxation < 1.0:
             pressure = (1.0 - cfg.pressure_relaxation) * previous + cfg.pressure_relaxation * pressure
         if cfg.free_surface:

@@ -10,6 +10,9 @@ from torch import Tensor, nn
 
 from torchsph.eisph.config import EISPHConfig
 from torchsph.eisph.forces import BodyForce, as_body_force
+from torchsph.eisph.map_boundaries import (MapBoundaries, MapBoundary, MapContact, boundary_position_divergence,
+                                           boundary_pressure_acceleration, boundary_velocity_divergence,
+                                           boundary_viscous_acceleration)
 from torchsph.eisph.parameters import PhysicalParameters, ScaledKernel
 from torchsph.eisph.pressure import velocity_and_position_divergence
 from torchsph.eisph.shifting import fickian_shift, shifted_velocity_correction
@@ -38,6 +41,8 @@ class EISPHFields:
         pressure_acceleration: ``[N, d]`` -∇p/rho [m/s^2].
         shift: ``[N, d]`` particle shift added to the new positions [m], or ``None`` (no shifting).
         shift_velocity: ``[N, d]`` ``(δr · ∇) u`` added to the new velocities [m/s] with the shift.
+        boundary: the map boundaries' ``MapContact`` at this state (their parts of the sums, the
+            boundary density), or ``None`` (no map boundaries).
     """
 
     velocity_star: Tensor
@@ -49,6 +54,7 @@ class EISPHFields:
     pressure_acceleration: Tensor
     shift: Tensor | None = None
     shift_velocity: Tensor | None = None
+    boundary: MapContact | None = None
 
 
 @dataclass(frozen=True)
@@ -95,8 +101,8 @@ class EISPHStep(nn.Module):
     their geometry is re-evaluated at ``state.position``.
 
     The stages are submodules (``walls``, ``non_pressure``, ``learned_acceleration``, ``pressure``,
-    ``pressure_gradient``; see ``torchsph.eisph.stages``): forward hooks work on each, and the
-    pressure stage can be replaced. The step is differentiable with respect to the state's float
+    ``pressure_gradient``, ``map_boundaries``; see ``torchsph.eisph.stages``): forward hooks work on
+    each, and the pressure stage can be replaced. The step is differentiable with respect to the state's float
     tensors, to ``physical_parameters`` and to the parameters of the plugged-in modules; neighbour
     indices are data.
 
@@ -112,6 +118,11 @@ class EISPHStep(nn.Module):
             ``None`` (default) costs nothing.
         pressure_stage: a ``PressureStage`` ``(PressureInputs) -> [N]`` [Pa]; default
             ``ExplicitPressure(config)``.
+        boundaries: ``MapBoundary`` s (density or volume maps, Koschier & Bender 2017; Bender et al.
+            2019), alongside or instead of wall particles; their terms join the continuity, pressure,
+            pressure-gradient and viscous sums, and ``forward`` (and every integrator) projects
+            particles that still got into a wall back out (``constrain``). Empty (default): no
+            ``map_boundaries`` stage and no extra work. See ``torchsph.eisph.map_boundaries``.
 
     References:
         Nomeritae, Daly, Grimaldi & Bui (2016), Explicit incompressible SPH algorithm for free-surface
@@ -128,8 +139,17 @@ class EISPHStep(nn.Module):
         physical_parameters: PhysicalParameters | None = None,
         learned_acceleration: nn.Module | None = None,
         pressure_stage: PressureStage | None = None,
+        boundaries: Sequence[MapBoundary] = (),
     ) -> None:
         super().__init__()
+        boundaries = tuple(boundaries)
+        if boundaries:
+            if physical_parameters is not None and physical_parameters.smoothing_length is not None:
+                raise ValueError("map boundaries hold for the h they were built with; a tensor smoothing_length "
+                                 "in physical_parameters cannot be combined with them")
+            if config.shifting > 0:
+                raise ValueError("EISPHConfig.shifting is not supported with map boundaries: the shift's "
+                                 "concentration gradient has no boundary part and would push particles into walls")
         self.config = config
         self.kernel = kernel
         self.body_force = as_body_force(body_force)
@@ -139,6 +159,9 @@ class EISPHStep(nn.Module):
         self.learned_acceleration = learned_acceleration
         self.pressure = pressure_stage if pressure_stage is not None else ExplicitPressure(config)
         self.pressure_gradient = PressureGradientAcceleration()
+        h = kernel.smoothing_length
+        self.map_boundaries = (MapBoundaries(boundaries, kernel, config.eta_sq_ratio * h * h)
+                               if boundaries else None)
 
     def extra_repr(self) -> str:
         return f"kernel={self.kernel!r}, config={self.config!r}, body_force={self.body_force!r}"
@@ -147,10 +170,11 @@ class EISPHStep(nn.Module):
         """A new step with the same config, kernel, body force and stages except ``changes``.
 
         Keys: ``config``, ``kernel``, ``body_force``, ``physical_parameters``,
-        ``learned_acceleration``, ``pressure_stage``. Modules are shared, not copied. A new ``config``
-        rebuilds the default stages that read it (a replaced pressure stage is kept).
+        ``learned_acceleration``, ``pressure_stage``, ``boundaries``. Modules are shared, not copied. A
+        new ``config`` rebuilds the default stages that read it (a replaced pressure stage is kept).
         """
-        valid = ("config", "kernel", "body_force", "physical_parameters", "learned_acceleration", "pressure_stage")
+        valid = ("config", "kernel", "body_force", "physical_parameters", "learned_acceleration", "pressure_stage",
+                 "boundaries")
         unknown = [k for k in changes if k not in valid]
         if unknown:
             raise ValueError(f"unknown EISPHStep field(s) {unknown}; valid: {', '.join(valid)}")
@@ -159,11 +183,26 @@ class EISPHStep(nn.Module):
             pressure = None
         args = {"config": self.config, "kernel": self.kernel, "body_force": self.body_force,
                 "physical_parameters": self.physical_parameters,
-                "learned_acceleration": self.learned_acceleration, "pressure_stage": pressure}
+                "learned_acceleration": self.learned_acceleration, "pressure_stage": pressure,
+                "boundaries": self.boundaries}
         args.update(changes)
         return EISPHStep(args.pop("config"), args.pop("kernel"), args.pop("body_force"), **args)
 
     # ------------------------------------------------------------------------------------------
+
+    @property
+    def boundaries(self) -> tuple[MapBoundary, ...]:
+        """The map boundaries (empty without them)."""
+        return self.map_boundaries.boundaries if self.map_boundaries is not None else ()
+
+    def constrain(self, state: ParticleState, *, previous: ParticleState | None = None,
+                  contact: MapContact | None = None) -> ParticleState:
+        """The state after the position update with map-boundary penetrations undone (anti-penetration,
+        ``MapBoundaries.project``); ``state`` itself without map boundaries. ``previous`` and its
+        ``contact`` (the start of the step) let it skip particles that cannot have reached a wall."""
+        if self.map_boundaries is None:
+            return state
+        return self.map_boundaries.project(state, previous=previous, contact=contact)
 
     def effective_kernel(self) -> Kernel:
         """The kernel in use: ``self.kernel``, or a ``ScaledKernel`` with the tensor smoothing length."""
@@ -189,7 +228,9 @@ class EISPHStep(nn.Module):
         geometry = pair_geometry(pairs, kernel, eta_sq=cfg.eta_sq_ratio * h * h)
         fluid = state.is_fluid
         fluid_col = fluid.unsqueeze(1)
-        has_walls = bool((~fluid).any())
+        # Under torch.compile the wall pass always runs (no wall particle: it adds zeros), since
+        # branching on tensor data would break the graph.
+        has_walls = torch.compiler.is_compiling() or bool((~fluid).any())
         # Density is reset to rho_0 every step: volumes are m / rho_0.
         density0 = (torch.full_like(state.mass, rho0) if not isinstance(rho0, Tensor)
                     else rho0.expand_as(state.mass))
@@ -211,10 +252,15 @@ class EISPHStep(nn.Module):
             wall = None
             previous_pressure = state.pressure
 
+        # Map boundaries: every map sampled once at this state; the sums below take their terms.
+        contact = self.map_boundaries(state, rho0) if self.map_boundaries is not None else None
+
         # 1. provisional velocity u* (walls keep their prescribed velocity).
         nu = _resolve(params, "viscosity", cfg.viscosity, like)
         viscosity = nu + cfg.artificial_viscosity * h * h / (4.0 * (state.dim + 2) * dt)
         non_pressure = self.non_pressure(state, geometry, wall, g, volume, viscosity)
+        if contact is not None and (isinstance(viscosity, Tensor) or viscosity > 0):
+            non_pressure = non_pressure + boundary_viscous_acceleration(state.velocity, contact, viscosity)
         if self.learned_acceleration is not None:
             non_pressure = non_pressure + self.learned_acceleration(state, pairs)
         # Walls take the body force too: their extrapolated pressure (Adami) carries the gradient
@@ -226,18 +272,25 @@ class EISPHStep(nn.Module):
 
         # 2. intermediate density from the continuity equation with u*.
         div_u, div_r = velocity_and_position_divergence(velocity_star, volume, geometry)
+        if contact is not None:
+            div_u = div_u + boundary_velocity_divergence(velocity_star, g, dt, contact)
+            div_r = div_r + boundary_position_divergence(contact)
         density_star = torch.where(fluid, rho0 * (1.0 - dt * div_u), density0)
 
         # 3-5. explicit pressure, free surface at p = 0 (or the pinned mean); walls keep p_w.
         pressure = self.pressure(PressureInputs(
             state=state, geometry=geometry, previous_pressure=previous_pressure, density_star=density_star,
-            velocity_divergence=div_u, position_divergence=div_r, rest_density=rho0, dt=dt))
+            velocity_divergence=div_u, position_divergence=div_r, rest_density=rho0, dt=dt, boundary=contact,
+            body_acceleration=g if contact is not None else None))
         pressure = torch.where(fluid, pressure, previous_pressure)
         surface = (fluid & (div_r < cfg.surface_threshold(state.dim)) if cfg.free_surface
                    else torch.zeros_like(fluid))
 
         # 6. pressure-gradient acceleration.
         a_p = self.pressure_gradient(pressure, density_star, state.mass, geometry)
+        if contact is not None:
+            a_p = a_p + boundary_pressure_acceleration(pressure, density_star, g, rho0, contact,
+                                                       clamp=cfg.free_surface)
         a_p = torch.where(fluid_col, a_p, torch.zeros_like(a_p))
         shift = (fickian_shift(state.velocity, volume, fluid, geometry, kernel, dt=dt, coefficient=cfg.shifting)
                  if cfg.shifting > 0 else None)
@@ -252,13 +305,16 @@ class EISPHStep(nn.Module):
             shift=shift,
             shift_velocity=(shifted_velocity_correction(state.velocity, volume, geometry, shift)
                             if shift is not None else None),
+            boundary=contact,
         )
         return Acceleration(du_dt=non_pressure + a_p, pressure=pressure, fields=fields)
 
     def forward(self, state: ParticleState, pairs: NeighbourPairs, dt: float) -> StepResult:
         """One projection step (symplectic Euler): ``u^{n+1} = u* + dt a_p``, ``x^{n+1} = x + dt u^{n+1}``."""
         acc = self.acceleration(state, pairs, dt)
-        return StepResult(state=advance(state, pairs, dt, acc.du_dt, None, acc), fields=acc.fields, dt=dt)
+        new_state = self.constrain(advance(state, pairs, dt, acc.du_dt, None, acc), previous=state,
+                                   contact=acc.fields.boundary)
+        return StepResult(state=new_state, fields=acc.fields, dt=dt)
 
 
 def _like(value: Tensor, like: Tensor) -> Tensor:

@@ -1,25 +1,29 @@
-"""The run loop: neighbour-list reuse, adaptive time steps, frames, blow-up detection."""
+"""The run loop: neighbour-list reuse, adaptive time steps, frames, blow-up detection, checkpoints."""
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
+import os
 import time as wall_clock
 from dataclasses import dataclass, field
-from typing import Iterator
+from pathlib import Path
+from typing import Callable, Iterator
 
 import torch
 from tqdm.auto import tqdm
 
 from torchsph.integrate.integrators import Integrator, integrator_from_name
 from torchsph.integrate.timestep import check_time_step, time_step_limits
+from torchsph.io.atomic import fsync_path
 from torchsph.io.runfile import Frame
 from torchsph.neighbours.pairs import cell_order
 from torchsph.neighbours.verlet import VerletList, build_verlet_list
 from torchsph.particles.state import ParticleState
 from torchsph.scene.scenes import Scene
 
-__all__ = ["SimulationError", "RunStats", "simulate"]
+__all__ = ["SimulationError", "RunStats", "LoopCheckpoint", "simulate"]
 
 logger = logging.getLogger(__name__)
 
@@ -53,6 +57,95 @@ class RunStats:
     @property
     def particle_steps_per_second(self) -> float:
         return self.steps * self.num_particles / self.wall_time if self.wall_time > 0 else 0.0
+
+
+#: version of the on-disk layout written by ``LoopCheckpoint.save``
+_CHECKPOINT_FORMAT = 1
+_STATE_TENSORS = ("position", "velocity", "mass", "density", "pressure", "kind", "particle_id")
+
+
+@dataclass(frozen=True)
+class LoopCheckpoint:
+    """What ``simulate`` needs to continue a run bitwise as if it had not stopped.
+
+    ``simulate`` hands one out right after each frame has been consumed (written); passing it back
+    as ``resume_from`` continues from there. The particles stay in the loop's cell order and the
+    neighbour list is rebuilt from exactly the positions it was built at, so the pair lists, the
+    rebuild schedule and every later step are the same as in the uninterrupted run.
+
+    Attributes:
+        state: the particles at the frame, in the loop's (cell) order, full precision; ``state.time`` [s].
+        step: steps taken so far.
+        next_frame_time: time of the next frame [s].
+        verlet_reference_position: ``[N, d]`` positions [m] the current neighbour list was built at, rows
+            as in ``state``; ``None`` before the first build.
+        t_end: the run's end time [s]; a resume must ask for the same.
+        frame_interval: the run's time between frames [s]; a resume must ask for the same.
+        stats: the run's counters so far (``stats.frames`` frames handed out, ``stats.wall_time`` [s]).
+    """
+
+    state: ParticleState
+    step: int
+    next_frame_time: float
+    verlet_reference_position: torch.Tensor | None
+    t_end: float
+    frame_interval: float
+    stats: RunStats
+
+    @property
+    def frames(self) -> int:
+        """Frames handed out before this checkpoint."""
+        return self.stats.frames
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write to ``path`` atomically: a temporary file beside it, fsync, ``os.replace``.
+
+        A crash leaves at ``path`` the complete old checkpoint or the complete new one.
+        """
+        path = Path(path)
+        s = self.state
+        payload = {
+            "format": _CHECKPOINT_FORMAT,
+            "state": {name: getattr(s, name).detach().cpu() for name in _STATE_TENSORS},
+            "state_time": float(s.time),
+            "state_batch": None if s.batch is None else s.batch.cpu(),
+            "step": int(self.step),
+            "next_frame_time": float(self.next_frame_time),
+            "verlet_reference_position": (None if self.verlet_reference_position is None
+                                          else self.verlet_reference_position.detach().cpu()),
+            "t_end": float(self.t_end),
+            "frame_interval": float(self.frame_interval),
+            "stats": dataclasses.asdict(self.stats),
+        }
+        tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+        try:
+            torch.save(payload, tmp)
+            fsync_path(tmp)
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        fsync_path(path.parent)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str], device: torch.device | str | None = None) -> "LoopCheckpoint":
+        """Read a checkpoint written by ``save`` (tensors onto ``device``; default CPU).
+
+        Raises:
+            ValueError: the file is not a checkpoint of this format (names the file and what is wrong).
+        """
+        try:
+            payload = torch.load(Path(path), map_location=device or "cpu", weights_only=True)
+        except Exception as exc:  # noqa: BLE001 - any unreadable file gets the same clear message
+            raise ValueError(f"{path}: not a readable torchsph loop checkpoint ({exc})") from exc
+        if not isinstance(payload, dict) or payload.get("format") != _CHECKPOINT_FORMAT:
+            found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+            raise ValueError(f"{path}: loop checkpoint format must be {_CHECKPOINT_FORMAT}, got {found!r}")
+        state = ParticleState(**payload["state"], time=payload["state_time"], batch=payload["state_batch"])
+        return cls(state=state, step=payload["step"], next_frame_time=payload["next_frame_time"],
+                   verlet_reference_position=payload["verlet_reference_position"],
+                   t_end=payload["t_end"], frame_interval=payload["frame_interval"],
+                   stats=RunStats(**payload["stats"]))
 
 
 def _frame(state: ParticleState, step: int) -> Frame:
@@ -95,6 +188,8 @@ def simulate(
     progress: bool = True,
     stats: RunStats | None = None,
     state: ParticleState | None = None,
+    resume_from: LoopCheckpoint | None = None,
+    on_checkpoint: Callable[[LoopCheckpoint], None] | None = None,
 ) -> Iterator[Frame]:
     """Run ``scene`` and yield frames (rows in ``particle_id`` order), the first at t = 0.
 
@@ -110,14 +205,27 @@ def simulate(
         frame_interval: simulated time between frames [s]; default t_end / 100.
         integrator: an ``Integrator``, a name, or ``None`` for the scene's setting.
         dt: fixed time step [s]; default adaptive (``scene.solver.dt`` if set).
-        max_steps: stop after this many steps (smoke tests).
+        max_steps: stop after this many steps in all (a resumed run counts the steps before it).
         progress: show a tqdm bar over simulated time.
         stats: a ``RunStats`` to fill in.
         state: start from this state instead of ``scene.state``.
+        resume_from: continue from a ``LoopCheckpoint`` an earlier ``simulate`` of the same scene handed
+            out; the frames up to it are not yielded again. Excludes ``state``; ``t_end`` and
+            ``frame_interval`` must be the checkpoint's.
+        on_checkpoint: called with a ``LoopCheckpoint`` after each frame, once the consumer has taken
+            it (the generator only resumes then), e.g. to save it for a resume.
+
+    Raises:
+        ValueError: ``t_end`` not after the start time, ``frame_interval <= 0``, ``state`` together with
+            ``resume_from``, or a checkpoint that does not fit the scene or the requested times.
     """
     t_end = scene.t_end if t_end is None else float(t_end)
     frame_interval = t_end / 100.0 if frame_interval is None else float(frame_interval)
-    if state is not None and not t_end > state.time:
+    if resume_from is not None:
+        if state is not None:
+            raise ValueError("simulate: pass either state or resume_from, not both")
+        _check_resumable(resume_from, scene, t_end, frame_interval)
+    elif state is not None and not t_end > state.time:
         raise ValueError(f"t_end = {t_end!r} must be after the start time {state.time!r}")
     if not frame_interval > 0:
         raise ValueError(f"frame_interval must be > 0, got {frame_interval!r}")
@@ -133,18 +241,36 @@ def simulate(
     h = kernel.smoothing_length
     viscosity = scene.step.config.viscosity
 
-    state = scene.state if state is None else state
-    stats.num_particles = state.num_particles
-    step_index = 0
-    next_frame = state.time  # a restart writes its first frame at its start time
     verlet: VerletList | None = None
+    if resume_from is None:
+        state = scene.state if state is None else state
+        stats.num_particles = state.num_particles
+        step_index = 0
+        next_frame = state.time  # a restart writes its first frame at its start time
+        last_frame_step = -1
+        earlier_wall_time = 0.0
+    else:
+        device = scene.state.position.device
+        state = resume_from.state.to(device=device)
+        for f in dataclasses.fields(RunStats):
+            setattr(stats, f.name, getattr(resume_from.stats, f.name))
+        stats.limiting = dict(resume_from.stats.limiting)
+        step_index = resume_from.step
+        next_frame = resume_from.next_frame_time
+        last_frame_step = step_index  # the checkpoint was taken right after this step's frame
+        earlier_wall_time = resume_from.stats.wall_time
+        if resume_from.verlet_reference_position is not None:
+            # Rebuilt from the very positions of the interrupted run's last build: the same pairs in
+            # the same order, and the same rebuild schedule from here on (bitwise identical steps).
+            verlet = build_verlet_list(resume_from.verlet_reference_position.to(device), cutoff=support, skin=skin,
+                                       domain=scene.domain)
     started = wall_clock.perf_counter()
-    bar = tqdm(total=t_end, unit="s", disable=not progress, leave=False, desc=scene.name,
+    bar = tqdm(total=t_end, initial=state.time, unit="s", disable=not progress, leave=False, desc=scene.name,
                bar_format="{l_bar}{bar}| {n:.3g}/{total:.3g} s [{elapsed}<{remaining}]")
     try:
         with torch.no_grad():
-            max_speed = _check(state, scene, 0)
-            last_frame_step = -1
+            # On a resume this recomputes, bitwise, the speed the interrupted run had here.
+            max_speed = _check(state, scene, step_index)
             while True:
                 done = state.time >= t_end * (1 - 1e-12) or (max_steps is not None and step_index >= max_steps)
                 if state.time >= next_frame - 1e-12 * max(1.0, t_end) or (done and last_frame_step != step_index):
@@ -153,6 +279,13 @@ def simulate(
                     yield _frame(state, step_index)
                     while next_frame <= state.time + 1e-12 * max(1.0, t_end):
                         next_frame += frame_interval
+                    if on_checkpoint is not None:
+                        counters = dataclasses.replace(stats, limiting=dict(stats.limiting),
+                                                       wall_time=earlier_wall_time + wall_clock.perf_counter() - started)
+                        on_checkpoint(LoopCheckpoint(
+                            state=state, step=step_index, next_frame_time=next_frame,
+                            verlet_reference_position=None if verlet is None else verlet.reference_position,
+                            t_end=t_end, frame_interval=frame_interval, stats=counters))
                 if done:
                     break
                 limits = time_step_limits(smoothing_length=h, max_speed=max_speed,
@@ -188,4 +321,24 @@ def simulate(
                 bar.update(step_dt)
     finally:
         bar.close()
-        stats.wall_time = wall_clock.perf_counter() - started
+        stats.wall_time = earlier_wall_time + wall_clock.perf_counter() - started
+
+
+def _check_resumable(checkpoint: LoopCheckpoint, scene: Scene, t_end: float, frame_interval: float) -> None:
+    """Raise ``ValueError`` naming the field where ``checkpoint`` cannot continue a run of ``scene``."""
+    s, ref = checkpoint.state, scene.state
+    if (s.num_particles, s.dim, s.position.dtype) != (ref.num_particles, ref.dim, ref.position.dtype):
+        raise ValueError(f"resume_from.state has {s.num_particles} particles in {s.dim}D ({s.position.dtype}), "
+                         f"the scene {ref.num_particles} in {ref.dim}D ({ref.position.dtype})")
+    if not torch.equal(torch.sort(s.particle_id.cpu()).values, torch.sort(ref.particle_id.cpu()).values):
+        raise ValueError("resume_from.state.particle_id must be a permutation of the scene's particle ids")
+    ref_pos = checkpoint.verlet_reference_position
+    if ref_pos is not None and tuple(ref_pos.shape) != tuple(s.position.shape):
+        raise ValueError(f"resume_from.verlet_reference_position must have shape {list(s.position.shape)}, "
+                         f"got {list(ref_pos.shape)}")
+    # Exact comparisons: the same float arithmetic gives the same value, and any other value would
+    # move the frame times (and so the steps) away from the interrupted run's.
+    for name, value in (("t_end", t_end), ("frame_interval", frame_interval)):
+        if getattr(checkpoint, name) != value:
+            raise ValueError(f"{name} = {value!r} s, but the run being resumed used {name} = "
+                             f"{getattr(checkpoint, name)!r} s; resume with the same value")

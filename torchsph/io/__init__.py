@@ -1,13 +1,16 @@
-"""Run files (atomic HDF5 record of a simulation) and PNG plots of them.
+"""Run files (atomic HDF5 record of a simulation), their XDMF index for ParaView, VTU frames,
+PNG plots and GIF/MP4 animations.
 
-:mod:`torchsph.io.plots` needs matplotlib (the ``viz`` extra) only when a
-plot function is called.
+:mod:`torchsph.io.plots` and :mod:`torchsph.io.render` need matplotlib (the ``viz`` extra), and
+``write_vtu`` needs meshio, only when called.
 """
 
 from __future__ import annotations
 
-from torchsph.io.plots import plot_curves, plot_frame, plot_front
+from torchsph.io.plots import plot_curves, plot_frame, plot_front, plot_validation
+from torchsph.io.render import render_run
 from torchsph.io.runfile import Frame, RunFile, RunFileWriter, read_run_file
+from torchsph.io.xdmf import write_vtu, write_xdmf
 
 __all__ = [
     "Frame",
@@ -17,4 +20,8 @@ __all__ = [
     "plot_frame",
     "plot_front",
     "plot_curves",
+    "plot_validation",
+    "render_run",
+    "write_xdmf",
+    "write_vtu",
 ]

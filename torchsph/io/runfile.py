@@ -19,11 +19,13 @@ Layout (all at the HDF5 root)::
 ``*`` float32 by default, float64 on request.  Rows are in ``particle_id``
 order in every frame.
 
-Atomicity: :class:`RunFileWriter` streams frames into ``<path>.tmp-<pid>``
+Atomicity: :class:`RunFileWriter` streams frames into ``<path>.partial``
 in the same directory and only :meth:`RunFileWriter.close` moves it onto
 ``path`` with :func:`os.replace` (atomic on POSIX and Windows when both are
 on one filesystem).  A crash or exception therefore leaves at ``path``
-either the complete old file or nothing, never a partial file.
+either the complete old file or nothing, never a partial file.  The partial
+file has a stable name and holds every frame flushed so far, so an
+interrupted run can continue it (:meth:`RunFileWriter.reopen`).
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ from torch import Tensor
 from torchsph._version import __version__
 from torchsph.io.atomic import fsync_path as _fsync
 
-__all__ = ["Frame", "RunFile", "RunFileWriter", "read_run_file"]
+__all__ = ["Frame", "RunFile", "RunFileWriter", "partial_path", "read_run_file"]
 
 logger = logging.getLogger(__name__)
 
@@ -189,13 +191,15 @@ class RunFileWriter:
     :meth:`set_summary` was called, ``summary`` (JSON string, written at
     close).
 
-    Frames stream into ``<path>.tmp-<pid>`` in the same directory
+    Frames stream into ``<path>.partial`` in the same directory
     (resizable chunked datasets, gzip level 4 for the float fields, flushed
-    after every frame); :meth:`close` renames it onto ``path`` with
-    :func:`os.replace`.  A crash or exception leaves at ``path`` either the
-    complete old file or none, never a partial one.  As a context manager,
-    an exception in the ``with`` block removes the temporary file and
-    writes nothing at ``path``; a clean exit calls :meth:`close`.
+    after every frame; an earlier partial file there is replaced);
+    :meth:`close` renames it onto ``path`` with :func:`os.replace`.  A crash
+    or exception leaves at ``path`` either the complete old file or none,
+    never a partial one.  :meth:`abort` deletes the partial file,
+    :meth:`suspend` keeps it for :meth:`reopen`.  As a context manager, an
+    exception in the ``with`` block removes the partial file and writes
+    nothing at ``path``; a clean exit calls :meth:`close`.
 
     Args:
         path: Target file path; its directory must exist.
@@ -219,29 +223,10 @@ class RunFileWriter:
         config: dict,
         dtype: Any = np.float32,
     ) -> None:
-        self.path = Path(path)
-        self.tmp_path = self.path.with_name(f"{self.path.name}.tmp-{os.getpid()}")
-
-        self._dtype = np.dtype(dtype)
-        if self._dtype not in (np.dtype(np.float32), np.dtype(np.float64)):
-            raise ValueError(f"dtype must be float32 or float64, got {self._dtype}")
-
-        ptype = _as_numpy(particle_type)
-        if ptype.ndim != 1:
-            raise ValueError(f"particle_type must have shape [N], got {tuple(ptype.shape)}")
-        if not (np.issubdtype(ptype.dtype, np.integer) or np.issubdtype(ptype.dtype, np.bool_)):
-            raise ValueError(f"particle_type must be an integer array, got dtype {ptype.dtype}")
-        self._particle_type = ptype.astype(np.int64)
-        self._n = int(ptype.shape[0])
-
+        self._setup(path, particle_type, dtype)
         config_json = _to_json(config, "config")
-
-        self._summary_json: str | None = None
-        self._dim: int | None = None
-        self._num_frames = 0
-        self._closed = False
-        self._file: h5py.File | None = None
-
+        if self.tmp_path.exists():
+            logger.info("replacing the partial run file %s left by an earlier, unfinished run", self.tmp_path)
         self._file = h5py.File(self.tmp_path, "w")
         try:
             f = self._file
@@ -256,6 +241,99 @@ class RunFileWriter:
             self.abort()
             raise
         logger.debug("writing run file %s via %s (N=%d, %s)", self.path, self.tmp_path, self._n, self._dtype)
+
+    def _setup(self, path: str | os.PathLike[str], particle_type: Tensor, dtype: Any) -> None:
+        self.path = Path(path)
+        self.tmp_path = partial_path(self.path)
+
+        self._dtype = np.dtype(dtype)
+        if self._dtype not in (np.dtype(np.float32), np.dtype(np.float64)):
+            raise ValueError(f"dtype must be float32 or float64, got {self._dtype}")
+
+        ptype = _as_numpy(particle_type)
+        if ptype.ndim != 1:
+            raise ValueError(f"particle_type must have shape [N], got {tuple(ptype.shape)}")
+        if not (np.issubdtype(ptype.dtype, np.integer) or np.issubdtype(ptype.dtype, np.bool_)):
+            raise ValueError(f"particle_type must be an integer array, got dtype {ptype.dtype}")
+        self._particle_type = ptype.astype(np.int64)
+        self._n = int(ptype.shape[0])
+
+        self._summary_json: str | None = None
+        self._dim: int | None = None
+        self._num_frames = 0
+        self._closed = False
+        self._file: h5py.File | None = None
+
+    @classmethod
+    def reopen(
+        cls,
+        path: str | os.PathLike[str],
+        *,
+        particle_type: Tensor,
+        config: dict,
+        num_frames: int,
+    ) -> RunFileWriter:
+        """Continue the partial file ``<path>.partial`` of an interrupted run after frame ``num_frames - 1``.
+
+        Frames beyond the first ``num_frames`` (written after the run's last
+        checkpoint) are dropped.  The storage dtype is the file's.
+
+        Args:
+            path: Target file path, as given to the writer that was interrupted.
+            particle_type: Particle types [N] of the run being continued.
+            config: Full resolved config of the run being continued; must
+                equal the one stored in the partial file.
+            num_frames: Frames to keep, in ``[0, frames in the file]``.
+
+        Raises:
+            FileNotFoundError: If there is no partial file.
+            ValueError: If the partial file is not a readable run file, was
+                written with another config (the message names the keys that
+                differ) or other particle types, or holds fewer than
+                ``num_frames`` frames.
+        """
+        writer = cls.__new__(cls)
+        writer._setup(path, particle_type, np.float32)
+        partial = writer.tmp_path
+        if not partial.exists():
+            raise FileNotFoundError(f"no partial run file {partial} to resume")
+        try:
+            f = h5py.File(partial, "r+")
+        except OSError as exc:
+            raise ValueError(f"partial run file {partial} cannot be opened ({exc}); rerun without resuming") from exc
+        writer._file = f
+        try:
+            if "config" not in f.attrs or "time" not in f or "particle_type" not in f:
+                raise ValueError(f"{partial} is not a torchsph run file (no config, time or particle_type)")
+            stored = json.loads(_attr_str(f.attrs["config"]))
+            wanted = json.loads(_to_json(config, "config"))
+            if stored != wanted:
+                raise ValueError(f"the partial run file {partial} was written with another config "
+                                 f"({_config_difference(stored, wanted)}); rerun without resuming to start over, "
+                                 f"or resume with the config it was started with")
+            if not np.array_equal(np.asarray(f["particle_type"][()]), writer._particle_type):
+                raise ValueError(f"the partial run file {partial} holds other particle types than this run")
+            have = int(f["time"].shape[0])
+            if not 0 <= num_frames <= have:
+                raise ValueError(f"num_frames must be in [0, {have}] (the frames in {partial}), got {num_frames}")
+            if "position" in f:
+                writer._dtype = np.dtype(f["position"].dtype)
+                writer._dim = int(f["position"].shape[2])
+            if have > num_frames:
+                logger.info("dropping %d frame(s) of %s written after the last checkpoint", have - num_frames,
+                            partial)
+                for name in ("time", "step", *_FIELD_NDIM):
+                    if name in f:
+                        f[name].resize(num_frames, axis=0)
+                f.flush()
+            writer._num_frames = num_frames
+        except BaseException:
+            f.close()
+            writer._file = None
+            writer._closed = True  # never delete the partial file of a refused resume
+            raise
+        logger.info("continuing run file %s after frame %d (%s)", writer.path, num_frames, partial)
+        return writer
 
     # ------------------------------------------------------------------ API
 
@@ -325,10 +403,57 @@ class RunFileWriter:
             if self._dim is None:
                 self._create_frame_datasets(dim)
             self._write_frame(time, step, arrays)
-        except BaseException:
+        except Exception:
             logger.error("writing frame at t=%.6g s to %s failed; discarding the run file", time, self.tmp_path)
             self.abort()
             raise
+        # A KeyboardInterrupt or SystemExit mid-write is an interruption, not a bad file: the caller
+        # decides between abort() and suspend() (a resume drops the half-written frame).
+
+    def read_frames(self) -> list[Frame]:
+        """The frames in the file so far, as CPU tensors of the storage dtype (e.g. after :meth:`reopen`).
+
+        Raises:
+            RuntimeError: If the writer is closed.
+        """
+        self._check_open()
+        assert self._file is not None
+        f = self._file
+        if self._num_frames == 0:
+            return []
+        data = {name: np.asarray(f[name][: self._num_frames]) for name in ("time", "step", *_FIELD_NDIM)}
+        return [Frame(time=float(data["time"][t]), step=int(data["step"][t]),
+                      **{name: torch.from_numpy(np.array(data[name][t])) for name in _FIELD_NDIM})
+                for t in range(self._num_frames)]
+
+    def sync(self) -> None:
+        """Flush and ``fsync`` the partial file: the frames appended so far survive a crash of the machine.
+
+        Raises:
+            RuntimeError: If the writer is closed.
+        """
+        self._check_open()
+        assert self._file is not None
+        self._file.flush()
+        handle = self._file.id.get_vfd_handle()
+        if isinstance(handle, int):  # the POSIX driver's file descriptor; other drivers: flush only
+            os.fsync(handle)
+
+    def suspend(self) -> None:
+        """Close the file but keep ``<path>.partial`` for :meth:`reopen` (an interrupted run); ``path`` is untouched.
+
+        Safe to call on a closed writer (it does nothing then).
+        """
+        if self._closed:
+            return
+        if self._file is not None:
+            try:
+                self._file.close()
+            except Exception:  # noqa: BLE001 - best effort on the way out; reopen checks the file
+                logger.warning("closing %s failed; it may not be resumable", self.tmp_path, exc_info=True)
+            self._file = None
+        self._closed = True
+        logger.info("kept the partial run file %s (%d frames)", self.tmp_path, self._num_frames)
 
     def set_summary(self, summary: dict) -> None:
         """Set the ``summary`` attribute (JSON), written at :meth:`close`.
@@ -454,6 +579,28 @@ class RunFileWriter:
             f[name][t] = arr
         f.flush()
         self._num_frames = t + 1
+
+
+def partial_path(path: str | os.PathLike[str]) -> Path:
+    """Where :class:`RunFileWriter` streams the run file ``path`` until it is complete: ``<path>.partial``."""
+    path = Path(path)
+    return path.with_name(f"{path.name}.partial")
+
+
+def _config_difference(stored: Any, wanted: Any, prefix: str = "") -> str:
+    """The keys where two JSON configs differ, e.g. ``solver.cfl: 0.1 in the file, 0.2 now``."""
+    if isinstance(stored, dict) and isinstance(wanted, dict):
+        parts = []
+        for key in sorted(set(stored) | set(wanted)):
+            name = f"{prefix}{key}"
+            if key not in stored:
+                parts.append(f"{name}: absent in the file, {wanted[key]!r} now")
+            elif key not in wanted:
+                parts.append(f"{name}: {stored[key]!r} in the file, absent now")
+            elif stored[key] != wanted[key]:
+                parts.append(_config_difference(stored[key], wanted[key], f"{name}."))
+        return "; ".join(parts)
+    return f"{prefix.rstrip('.')}: {stored!r} in the file, {wanted!r} now"
 
 
 def read_run_file(path: str | os.PathLike[str]) -> RunFile:

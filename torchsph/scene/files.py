@@ -10,8 +10,34 @@ A scene file names a built-in scene and overrides any of its documented keys::
     kernel = "wendland_c2"
     integrator = "rk2"
 
-Unknown keys and values of the wrong type or outside their range are errors that name the key and
-what is allowed. ``torchsph run SCENE --print-config`` prints a complete file to start from.
+or describes a whole case with ``scene = "custom"`` (``torchsph.scene.custom.CustomSceneConfig``)::
+
+    scene = "custom"
+    dimension = 2
+    spacing = 0.02                       # dx [m]
+    t_end = 1.5                          # [s]
+
+    [domain]                             # the fluid's box [m]
+    lower = [0.0, 0.0]
+    upper = [1.6, 0.8]
+
+    [[fluid]]                            # one table per block
+    shape = "box"
+    lower = [0.0, 0.0]
+    upper = [0.4, 0.6]
+
+    [[wall]]
+    shape = "tank"
+    lower = [0.0, 0.0]
+    upper = [1.6, 0.8]
+    open_top = false
+
+A custom file must give ``dimension``, ``spacing``, ``[domain]`` and at least one ``[[fluid]]``; without
+``[[wall]]`` blocks it has no walls. Every other key starts from the scene's default.
+
+Unknown keys and values of the wrong type or outside their range are errors that name the key path
+(``fluid[1].shape``, counting blocks from 0) and what is allowed. ``torchsph run SCENE --print-config``
+prints a complete file to start from.
 """
 
 from __future__ import annotations
@@ -20,9 +46,12 @@ import dataclasses
 import json
 import math
 import sys
+import types
+import typing
 from pathlib import Path
 from typing import Any
 
+from torchsph.scene.custom import CustomSceneConfig
 from torchsph.scene.scenes import SCENES, SolverSettings
 
 if sys.version_info >= (3, 11):
@@ -33,7 +62,9 @@ else:  # pragma: no cover
 __all__ = ["config_from_dict", "config_to_dict", "config_to_toml", "load_scene_file", "with_overrides",
            "scene_name"]
 
-_TYPES = {"int": (int,), "float": (int, float), "str": (str,), "bool": (bool,)}
+_SCALARS = {int: "int", float: "float", str: "str", bool: "bool"}
+#: keys a custom scene file must give (the defaults of the others are a complete scene)
+_CUSTOM_REQUIRED = ("dimension", "spacing", "domain", "fluid")
 
 
 def scene_name(config: object) -> str:
@@ -43,40 +74,97 @@ def scene_name(config: object) -> str:
     raise ValueError(f"not a scene config: {type(config).__name__}")
 
 
-def _coerce(owner: str, f: dataclasses.Field, value: Any) -> Any:
-    spec = str(f.type).replace(" ", "")
-    optional = spec.endswith("|None")
-    base = spec[: -len("|None")] if optional else spec
-    allowed = _TYPES.get(base)
-    if allowed is None:
-        raise ValueError(f"{owner}.{f.name}: unsupported field type {f.type}")
+def _join(path: str, name: str) -> str:
+    return f"{path}.{name}" if path else name
+
+
+def _type_name(hint: Any) -> str:
+    """``float``, ``list of float``, ``table``, ``array of tables``: what a file should hold."""
+    if hint in _SCALARS:
+        return _SCALARS[hint]
+    if dataclasses.is_dataclass(hint):
+        return "a table"
+    args = typing.get_args(hint)
+    if typing.get_origin(hint) is tuple and dataclasses.is_dataclass(args[0]):
+        return "an array of tables"
+    if typing.get_origin(hint) is tuple:
+        return f"a list of {_type_name(args[0])}"
+    return str(hint)
+
+
+def _optional(hint: Any) -> tuple[Any, bool]:
+    """``(T, True)`` for ``T | None``, else ``(hint, False)``."""
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if len(args) == 1 and len(typing.get_args(hint)) == 2:
+            return args[0], True
+    return hint, False
+
+
+def _coerce(key: str, hint: Any, value: Any) -> Any:
+    """``value`` as the field type ``hint`` (scalars, ``T | None``, ``tuple[T, ...]``, dataclasses)."""
+    base, optional = _optional(hint)
     if value is None and optional:
         return None
-    if isinstance(value, bool) and base != "bool" or not isinstance(value, allowed):
-        kind = f"{base} or unset" if optional else base
-        raise ValueError(f"{owner}.{f.name} must be {kind}, got {value!r} ({type(value).__name__})")
-    if base == "float":
+    if dataclasses.is_dataclass(base):
+        if isinstance(value, base):
+            return value
+        if not isinstance(value, dict):
+            raise ValueError(f"{key} must be a table, got {value!r} ({type(value).__name__})")
+        return _build(base, key, value)
+    origin, args = typing.get_origin(base), typing.get_args(base)
+    if origin is tuple:
+        if len(args) != 2 or args[1] is not Ellipsis:
+            raise ValueError(f"{key}: unsupported field type {hint}")
+        if not isinstance(value, (list, tuple)):
+            kind = f"{_type_name(base)} or unset" if optional else _type_name(base)
+            raise ValueError(f"{key} must be {kind}, got {value!r} ({type(value).__name__})")
+        return tuple(_coerce(f"{key}[{i}]", args[0], v) for i, v in enumerate(value))
+    if base not in _SCALARS:
+        raise ValueError(f"{key}: unsupported field type {hint}")
+    allowed = (int, float) if base is float else (base,)
+    if isinstance(value, bool) and base is not bool or not isinstance(value, allowed):
+        kind = f"{_SCALARS[base]} or unset" if optional else _SCALARS[base]
+        raise ValueError(f"{key} must be {kind}, got {value!r} ({type(value).__name__})")
+    if base is float:
         value = float(value)
         if not math.isfinite(value):
-            raise ValueError(f"{owner}.{f.name} must be finite, got {value!r}")
+            raise ValueError(f"{key} must be finite, got {value!r}")
     return value
 
 
-def _build(cls: type, owner: str, data: dict) -> object:
+def _build(cls: type, path: str, data: dict, *, label: str | None = None) -> object:
+    """``cls(**data)`` with every value checked against its field type.
+
+    ``path`` is the table's key path (``""`` at the top of a file, ``fluid[1]``); ``label`` names the
+    top-level keys of a built-in scene (``dam-break.resolution``) as their own checks do.
+    """
     fields = {f.name: f for f in dataclasses.fields(cls)}
+    hints = typing.get_type_hints(cls)
     unknown = sorted(set(data) - set(fields))
+    where = (f"in [{label}]" if label else f"in [{path}]" if path and "[" not in path else f"in {path}" if path
+             else "at the top level")
     if unknown:
-        raise ValueError(f"unknown key(s) {', '.join(unknown)} in [{owner}]; valid keys: {', '.join(fields)}")
+        raise ValueError(f"unknown key(s) {', '.join(unknown)} {where}; valid keys: {', '.join(fields)}")
+    missing = [name for name, f in fields.items() if name not in data and f.default is dataclasses.MISSING
+               and f.default_factory is dataclasses.MISSING]
+    if missing:
+        raise ValueError(f"missing key(s) {', '.join(missing)} {where}")
     kwargs = {}
     for name, value in data.items():
-        f = fields[name]
-        if f.name == "solver":
-            if not isinstance(value, dict):
-                raise ValueError(f"{owner}.solver must be a table of solver settings")
-            kwargs[name] = _build(SolverSettings, "solver", value)
-        else:
-            kwargs[name] = _coerce(owner, f, value)
-    return cls(**kwargs)
+        table = dataclasses.is_dataclass(_optional(hints[name])[0])
+        # Tables sit at the top of a file whatever the scene: [solver], not [dam-break.solver].
+        key = _join(path, name) if table or not label else f"{label}.{name}"
+        kwargs[name] = _coerce(key, hints[name], value)
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:
+        # Blocks check themselves under their generic name (``fluid.radius``); name the entry instead.
+        generic = getattr(cls, "KEY", None)
+        message = str(exc)
+        if generic and path != generic and message.startswith(generic + "."):
+            raise ValueError(path + message[len(generic):]) from None
+        raise
 
 
 def config_from_dict(data: dict) -> object:
@@ -93,7 +181,15 @@ def config_from_dict(data: dict) -> object:
         if unknown:
             raise ValueError(f"unknown key(s) {', '.join(unknown)} in [solver]; valid keys: {', '.join(defaults)}")
         data["solver"] = {**defaults, **data["solver"]}
-    return _build(cls, name, data)
+    if cls is CustomSceneConfig:
+        # A custom file describes the whole case: its geometry never comes from the default scene.
+        missing = [key for key in _CUSTOM_REQUIRED if key not in data]
+        if missing:
+            raise ValueError(f"a custom scene needs the key(s) {', '.join(missing)} (dimension, spacing, a "
+                             "[domain] table and at least one [[fluid]] block)")
+        data.setdefault("wall", [])
+        return _build(cls, "", data)
+    return _build(cls, "", data, label=name)
 
 
 def load_scene_file(path: str | Path) -> object:
@@ -131,23 +227,55 @@ def _toml_value(value: Any) -> str:
         return "true" if value else "false"
     if isinstance(value, str):
         return json.dumps(value)
+    if isinstance(value, (tuple, list)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     return repr(value)
 
 
+def _kind(cls: type, name: str) -> str:
+    """``table``, ``array`` (of tables) or ``key``: how field ``name`` of ``cls`` is written."""
+    base = _optional(typing.get_type_hints(cls)[name])[0]
+    if dataclasses.is_dataclass(base):
+        return "table"
+    args = typing.get_args(base)
+    if typing.get_origin(base) is tuple and args and dataclasses.is_dataclass(args[0]):
+        return "array"
+    return "key"
+
+
+def _key_lines(obj: object, *, unset: str, show_unset: bool = True) -> list[str]:
+    """``key = value`` lines of a dataclass's plain fields; unset ones commented out (or left out)."""
+    lines = []
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if _kind(type(obj), f.name) != "key":
+            continue
+        if value is None:
+            if show_unset:
+                lines.append(f"# {f.name} =   # unset: {f.metadata.get('unset', unset)}")
+        else:
+            lines.append(f"{f.name} = {_toml_value(value)}")
+    return lines
+
+
 def config_to_toml(config: object) -> str:
-    """A complete TOML scene file for ``config`` (unset optional keys appear commented out)."""
+    """A complete TOML scene file for ``config`` (unset optional keys appear commented out).
+
+    Loading the text gives back an equal config (``load_scene_file``).
+    """
     cls = type(config)
     doc = (cls.__doc__ or "").strip().splitlines()[0]
-    lines = [f"# torchsph scene file: {doc}", f"# keys and units: help(torchsph.scene.scenes.{cls.__name__})",
+    lines = [f"# torchsph scene file: {doc}", f"# keys and units: help({cls.__module__}.{cls.__name__})",
              f'scene = "{scene_name(config)}"']
-    for f in dataclasses.fields(config):
-        if f.name == "solver":
-            continue
-        value = getattr(config, f.name)
-        lines.append(f"# {f.name} =   # unset: derived default" if value is None
-                     else f"{f.name} = {_toml_value(value)}")
-    lines += ["", "[solver]"]
-    for f in dataclasses.fields(config.solver):
-        value = getattr(config.solver, f.name)
-        lines.append(f"# {f.name} =   # unset: adaptive" if value is None else f"{f.name} = {_toml_value(value)}")
+    lines += _key_lines(config, unset="derived default")
+    tables = [f.name for f in dataclasses.fields(config) if _kind(cls, f.name) == "table"]
+    for name in tables:
+        lines += ["", f"[{name}]"]
+        lines += _key_lines(getattr(config, name), unset="adaptive" if name == "solver" else "default")
+    # Arrays of tables last: a key after [[wall]] would belong to the last wall. An empty array is
+    # left out (a custom file without [[wall]] has no walls).
+    for name in (f.name for f in dataclasses.fields(config) if _kind(cls, f.name) == "array"):
+        for block in getattr(config, name):
+            # A block's unset keys are another shape's: left out rather than listed.
+            lines += ["", f"[[{name}]]"] + _key_lines(block, unset="", show_unset=False)
     return "\n".join(lines) + "\n"

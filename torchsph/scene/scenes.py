@@ -21,6 +21,7 @@ from torchsph.eisph.step import EISPHStep
 from torchsph.neighbours.domain import Domain
 from torchsph.particles.kinds import ParticleKind
 from torchsph.particles.state import ParticleState
+from torchsph.scene.map_walls import WallModel, map_boundary, open_tank, tank_map_bounds
 from torchsph.scene.sampling import lattice_block, wall_layers_around
 from torchsph.sph.kernels import KERNELS, kernel_from_name
 
@@ -136,11 +137,22 @@ def _assemble(fluid: Tensor, walls: list[tuple[Tensor, ParticleKind, tuple[float
 
 
 def _make_step(solver: SolverSettings, spacing: float, dim: int, eisph: EISPHConfig,
-               body_force: BodyForce | tuple[float, ...] | None) -> EISPHStep:
+               body_force: BodyForce | tuple[float, ...] | None,
+               tank: tuple[WallModel, float, float] | None = None) -> EISPHStep:
+    """The scene's step; ``tank = (model, length, wall_height)`` [m] adds an open tank as a map boundary."""
     kernel = kernel_from_name(solver.kernel, solver.smoothing_length_ratio * spacing, dim)
     eisph = dataclasses.replace(eisph, viscosity_form=ViscosityForm(solver.viscosity_form),
                                 artificial_viscosity=solver.artificial_viscosity)
-    return EISPHStep(eisph, kernel, body_force=body_force)
+    boundaries = ()
+    if tank is not None and tank[0] is not WallModel.PARTICLES:
+        model, length, height = tank
+        boundaries = (map_boundary(open_tank(length, dim), kernel, model, spacing=spacing,
+                                   bounds=tank_map_bounds(length, height, kernel, spacing), slip=eisph.wall_slip),)
+    return EISPHStep(eisph, kernel, body_force=body_force, boundaries=boundaries)
+
+
+def _check_walls(owner: str, walls: str) -> None:
+    _require(walls in {m.value for m in WallModel}, owner, "walls", "particles, density-map or volume-map", walls)
 
 
 def _wall_layers(solver: SolverSettings) -> int:
@@ -160,6 +172,8 @@ class HydrostaticConfig:
         depth: H [m]. width: tank width [m].
         gravity: g [m/s^2] (acts along -y). rest_density: [kg/m^3]. viscosity: nu [m^2/s].
         t_end: [s]; default 20 sqrt(H / g).
+        walls: ``particles`` (Adami et al. 2012), ``density-map`` (Koschier & Bender 2017) or
+            ``volume-map`` (Bender et al. 2019); see ``torchsph.scene.map_walls``.
     """
 
     resolution: int = 40
@@ -169,6 +183,7 @@ class HydrostaticConfig:
     rest_density: float = 1000.0
     viscosity: float = 1e-6
     t_end: float | None = None
+    walls: str = "particles"
     # A tank at rest has nothing to damp its acoustic and particle-scale noise but the numerics:
     # alpha = 0.5 settles it to max|u| < 0.005 sqrt(gH) (benchmarks/validation.py).
     solver: SolverSettings = field(default_factory=lambda: SolverSettings(artificial_viscosity=0.5))
@@ -177,18 +192,22 @@ class HydrostaticConfig:
         _require(self.resolution >= 4, "hydrostatic", "resolution", "an integer >= 4", self.resolution)
         for name in ("depth", "width", "gravity", "rest_density"):
             _require(getattr(self, name) > 0, "hydrostatic", name, "> 0", getattr(self, name))
+        _check_walls("hydrostatic", self.walls)
 
 
 def build_hydrostatic(cfg: HydrostaticConfig) -> Scene:
     dtype = cfg.solver.torch_dtype
     dx = cfg.depth / cfg.resolution
     fluid = lattice_block([0.0, 0.0], [cfg.width, cfg.depth], dx, dtype=dtype)
-    walls = wall_layers_around([0.0, 0.0], [cfg.width, 1.25 * cfg.depth], dx, _wall_layers(cfg.solver), dtype=dtype)
+    model = WallModel(cfg.walls)
+    walls = []
+    if model is WallModel.PARTICLES:
+        walls = [(wall_layers_around([0.0, 0.0], [cfg.width, 1.25 * cfg.depth], dx, _wall_layers(cfg.solver),
+                                     dtype=dtype), ParticleKind.WALL, (0.0, 0.0))]
     p0 = cfg.rest_density * cfg.gravity * (cfg.depth - fluid[:, 1])
-    state = _assemble(fluid, [(walls, ParticleKind.WALL, (0.0, 0.0))], rest_density=cfg.rest_density, spacing=dx,
-                      fluid_pressure=p0)
+    state = _assemble(fluid, walls, rest_density=cfg.rest_density, spacing=dx, fluid_pressure=p0)
     eisph = EISPHConfig(rest_density=cfg.rest_density, viscosity=cfg.viscosity)
-    step = _make_step(cfg.solver, dx, 2, eisph, (0.0, -cfg.gravity))
+    step = _make_step(cfg.solver, dx, 2, eisph, (0.0, -cfg.gravity), tank=(model, cfg.width, 1.25 * cfg.depth))
     t_end = cfg.t_end if cfg.t_end is not None else 20.0 * math.sqrt(cfg.depth / cfg.gravity)
     return Scene("hydrostatic", cfg, state, step, None, ((0.0, 0.0), (cfg.width, 1.25 * cfg.depth)), dx,
                  math.sqrt(2.0 * cfg.gravity * cfg.depth), cfg.gravity, t_end, cfg.solver)
@@ -208,6 +227,7 @@ class DamBreakConfig:
         tank_length: [m]; default 5.366 a. tank_height: wall height [m]; default 3 a.
         gravity, rest_density, viscosity: as in the other scenes (SI).
         t_end: [s]; default T = t sqrt(2 g / a) = 8.
+        walls: ``particles``, ``density-map`` or ``volume-map`` (as ``HydrostaticConfig.walls``).
     """
 
     resolution: int = 25
@@ -219,6 +239,7 @@ class DamBreakConfig:
     rest_density: float = 1000.0
     viscosity: float = 1e-6
     t_end: float | None = None
+    walls: str = "particles"
     # alpha = 0.1 puts the surge front on Martin & Moyce's data (RMS 0.07 at 25 particles across,
     # 0.20 without: the front then runs ahead, see benchmarks/validation.py).
     solver: SolverSettings = field(default_factory=lambda: SolverSettings(artificial_viscosity=0.1))
@@ -229,6 +250,7 @@ class DamBreakConfig:
         if self.tank_length is not None:
             _require(self.tank_length >= self.column_width, "dam-break", "tank_length", ">= column_width",
                      self.tank_length)
+        _check_walls("dam-break", self.walls)
 
     @property
     def height(self) -> float:
@@ -253,12 +275,15 @@ def build_dam_break(cfg: DamBreakConfig) -> Scene:
     a = cfg.column_width
     dx = a / cfg.resolution
     fluid = lattice_block([0.0, 0.0], [a, cfg.height], dx, dtype=dtype)
-    walls = wall_layers_around([0.0, 0.0], [cfg.length, cfg.wall_height], dx, _wall_layers(cfg.solver), dtype=dtype)
+    model = WallModel(cfg.walls)
+    walls = []
+    if model is WallModel.PARTICLES:
+        walls = [(wall_layers_around([0.0, 0.0], [cfg.length, cfg.wall_height], dx, _wall_layers(cfg.solver),
+                                     dtype=dtype), ParticleKind.WALL, (0.0, 0.0))]
     p0 = cfg.rest_density * cfg.gravity * (cfg.height - fluid[:, 1])
-    state = _assemble(fluid, [(walls, ParticleKind.WALL, (0.0, 0.0))], rest_density=cfg.rest_density, spacing=dx,
-                      fluid_pressure=p0)
+    state = _assemble(fluid, walls, rest_density=cfg.rest_density, spacing=dx, fluid_pressure=p0)
     eisph = EISPHConfig(rest_density=cfg.rest_density, viscosity=cfg.viscosity)
-    step = _make_step(cfg.solver, dx, 2, eisph, (0.0, -cfg.gravity))
+    step = _make_step(cfg.solver, dx, 2, eisph, (0.0, -cfg.gravity), tank=(model, cfg.length, cfg.wall_height))
     t_end = cfg.t_end if cfg.t_end is not None else 8.0 * cfg.time_scale
     return Scene("dam-break", cfg, state, step, None, ((0.0, 0.0), (cfg.length, math.inf)), dx,
                  2.0 * math.sqrt(cfg.gravity * cfg.height), cfg.gravity, t_end, cfg.solver)
@@ -443,6 +468,11 @@ SCENES: dict[str, tuple[type, Callable[[object], Scene]]] = {
 from torchsph.scene.dataset_scenes import DATASET_SCENES  # noqa: E402
 
 SCENES.update(DATASET_SCENES)
+
+# The general scene described by a file (fluid blocks and walls as shapes): torchsph/scene/custom.py.
+from torchsph.scene.custom import CUSTOM_SCENES  # noqa: E402
+
+SCENES.update(CUSTOM_SCENES)
 
 
 def default_config(name: str) -> object:
