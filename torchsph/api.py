@@ -107,6 +107,7 @@ def run(
     checkpoint: LoopCheckpoint | None = None
     save_checkpoint = None
     if out is not None:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
         kinds = built.state.kind[built.state.particle_id.argsort()]
         config_dict = config_to_dict(config)
         if resume:
