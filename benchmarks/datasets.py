@@ -92,12 +92,12 @@ def markdown(e2e: list[dict], rates: list[dict], quick: bool) -> str:
     lines = [f"# Dataset generation ({'quick' if quick else 'full'} run)", "",
              f"Machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
              f"{os.cpu_count()} cores, one torch thread per run; CPU shared with other jobs.", "",
-             "## End to end (relax, simulate, export, commit, merge; 3 trajectories)", "",
+             "#### End to end (relax, simulate, export, commit, merge; 3 trajectories)", "",
              "| recipe | frames/traj | wall s | frames/s | particle-steps/s | solver share |", "|---|---|---|---|---|---|"]
     for r in e2e:
         lines.append(f"| {r['recipe']} | {r['frames_per_trajectory']} | {r['wall_time_s']:.1f} | "
                      f"{r['frames_per_s']:.2f} | {r['particle_steps_per_s']:.3g} | {r['solver_share']:.0%} |")
-    lines += ["", "## Solver throughput and projected full-recipe time (one process)", "",
+    lines += ["", "#### Solver throughput and projected full-recipe time (one process)", "",
               "| recipe | d | N simulated | dt | runs | steps/run | ms/step | particle-steps/s | projected h | "
               "parallel |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rates:

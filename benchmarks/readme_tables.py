@@ -15,7 +15,8 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-TABLES = ("neighbours", "validation", "gradients", "batching", "datasets")
+TABLES = ("neighbours", "validation", "gradients", "batching", "datasets", "runtime_vs_error", "stress", "peers",
+          "compile", "boundaries")
 
 
 def main() -> int:

@@ -7,7 +7,7 @@ Writes ``benchmarks/results/runtime_vs_error.{json,md}`` and one log–log Paret
 (``runtime_vs_error_<case>.png``: error against wall time, the non-dominated runs joined, the scene's
 default settings starred).
 
-    .venv/bin/python benchmarks/runtime_vs_error.py             # full sweep (about an hour on 2 cores)
+    .venv/bin/python benchmarks/runtime_vs_error.py             # full sweep (144 runs, about half an hour)
     .venv/bin/python benchmarks/runtime_vs_error.py --quick     # two resolutions, a few minutes
     .venv/bin/python benchmarks/runtime_vs_error.py --cases taylor-green dam-break
 
@@ -53,13 +53,13 @@ class Case:
 
 
 CASES = {
-    "dam-break": Case("dam-break", dam_break, (10, 20, 30), (8, 12), "error", "RMS(Z - Z_MM), T <= 2.5",
+    "dam-break": Case("dam-break", dam_break, (12, 25), (8, 12), "error", "RMS(Z - Z_MM), T <= 2.5",
                       (("t_end_nd", 2.6),)),
-    "taylor-green": Case("taylor-green", taylor_green, (16, 32, 50), (12, 16), "error",
+    "taylor-green": Case("taylor-green", taylor_green, (16, 32), (12, 16), "error",
                          "max |E/E0 - e^(2bt)| / e^(2bt), t <= 1"),
-    "poiseuille": Case("poiseuille", poiseuille, (10, 20, 30), (8, 12), "transient_error",
+    "poiseuille": Case("poiseuille", poiseuille, (10, 20), (8, 12), "transient_error",
                        "max |u - u_series| / u_max, t <= 0.45 s", (("t_end", 0.5),)),
-    "hydrostatic": Case("hydrostatic", hydrostatic, (10, 20, 30), (8, 12), "error",
+    "hydrostatic": Case("hydrostatic", hydrostatic, (10, 20), (8, 12), "error",
                         "max L2(p)/(rho g H), t >= 5 sqrt(H/g)"),
 }
 

@@ -6,8 +6,6 @@
 import argparse
 import math
 
-import torch
-
 import torchsph
 
 parser = argparse.ArgumentParser()

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import torch
 
@@ -105,7 +104,7 @@ def run(
     frames: list[Frame] = []
     writer = None
     checkpoint: LoopCheckpoint | None = None
-    save_checkpoint = None
+    save_checkpoint: Callable[[LoopCheckpoint], None] | None = None
     if out is not None:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         kinds = built.state.kind[built.state.particle_id.argsort()]
@@ -116,12 +115,7 @@ def run(
             # A stale checkpoint must never be paired with the new partial file.
             checkpoint_path(out).unlink(missing_ok=True)
             writer = RunFileWriter(out, particle_type=kinds, config=config_dict)
-
-        def save_checkpoint(loop_checkpoint: LoopCheckpoint) -> None:
-            # The frame reaches the disk before the checkpoint that counts it: a crash in between
-            # leaves one frame more in the partial file than the checkpoint, which a resume drops.
-            writer.sync()
-            loop_checkpoint.save(checkpoint_path(out))
+        save_checkpoint = _checkpoint_saver(writer, checkpoint_path(out))
     try:
         for frame in simulate(built, frame_interval=frame_interval, progress=progress, max_steps=max_steps,
                               stats=stats, resume_from=checkpoint, on_checkpoint=save_checkpoint):
@@ -169,6 +163,16 @@ def run(
             logger.warning("no XDMF index written: %s", exc)
         _save_pictures(built, frames, path)
     return RunResult(built, frames, summary, path)
+
+
+def _checkpoint_saver(writer: RunFileWriter, path: Path) -> Callable[[LoopCheckpoint], None]:
+    def save(loop_checkpoint: LoopCheckpoint) -> None:
+        # The frame reaches the disk before the checkpoint that counts it: a crash in between
+        # leaves one frame more in the partial file than the checkpoint, which a resume drops.
+        writer.sync()
+        loop_checkpoint.save(path)
+
+    return save
 
 
 def checkpoint_path(out: str | Path) -> Path:

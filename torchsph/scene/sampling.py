@@ -32,7 +32,6 @@ def wall_layers_around(lower: Sequence[float], upper: Sequence[float], spacing: 
     The walls cover every face of the box except, with ``open_top``, the top face of the last axis
     (a tank open to the air). The lattice continues the one of ``lattice_block`` on the same box.
     """
-    d = len(lower)
     thick = layers * spacing
     outer_lo = [lo - thick for lo in lower]
     outer_hi = [hi + thick for hi in upper]

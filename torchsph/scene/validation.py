@@ -24,7 +24,6 @@ from torchsph.scene.scenes import (
     HydrostaticConfig,
     PoiseuilleConfig,
     Scene,
-    SolverSettings,
     TaylorGreenConfig,
     build_scene,
 )
