@@ -148,3 +148,21 @@ def test_shape_mismatch():
     vl = build_verlet_list(torch.rand(10, 2, generator=_gen(15), dtype=F64), cutoff=0.1, skin=0.02)
     with pytest.raises(ValueError, match="shape"):
         vl.needs_rebuild(torch.zeros(9, 2, dtype=F64))
+
+
+@pytest.mark.parametrize("periodic", [(False, False), (True, False)])
+def test_within_equals_a_fresh_search_at_the_smaller_radius(periodic):
+    """``within`` keeps exactly the pairs a search at ``radius`` finds (list order, same geometry)."""
+    domain = Domain((0.0, 0.0), (8.0, 8.0), periodic)
+    x = 8.0 * torch.rand(300, 2, generator=_gen(3), dtype=F64)
+    verlet = build_verlet_list(x, cutoff=1.0, skin=0.4, domain=domain)
+    moved = _move(x, 0.1, seed=4)
+    moved = torch.stack([moved[:, 0].remainder(8.0) if periodic[0] else moved[:, 0].clamp(0.0, 8.0),
+                         moved[:, 1].clamp(0.0, 8.0)], dim=1)
+    pairs = verlet.within(moved, 1.2)
+    fresh = find_pairs(moved, cutoff=1.2, domain=domain)
+    assert _pair_set(pairs.receiver, pairs.sender) == _pair_set(fresh.receiver, fresh.sender)
+    key = pairs.receiver * 300 + pairs.sender
+    assert bool((key[1:] > key[:-1]).all())  # still sorted by receiver, then sender
+    assert torch.allclose(pairs.dist, pairs.r_ij.norm(dim=1), rtol=0, atol=1e-12)
+    assert pairs.cutoff == 1.2 and bool((pairs.dist < 1.2).all())

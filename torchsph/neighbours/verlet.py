@@ -60,6 +60,20 @@ class VerletList:
         """The build's index lists with geometry at ``position`` ``[N, d]``."""
         return self.pairs.at(position)
 
+    def within(self, position: Tensor, radius: float) -> NeighbourPairs:
+        """The pairs of the list closer than ``radius`` [m] at ``position`` ``[N, d]``, in list order.
+
+        The skin holds about (1 + skin / cutoff)^d times the pairs within the cutoff (twice as many
+        at skin = 0.4 cutoff in 2D); every pair pass of a step pays for them although the kernel
+        gives them zero weight. A step whose particles move by at most ``delta`` needs the pairs
+        within ``cutoff + 2 delta``: compacting to those once per step halves the pair passes.
+        """
+        pairs = self.pairs.at(position)
+        keep = (pairs.dist < radius).nonzero().squeeze(1)
+        return NeighbourPairs(pairs.receiver.index_select(0, keep), pairs.sender.index_select(0, keep),
+                              pairs.r_ij.index_select(0, keep), pairs.dist.index_select(0, keep),
+                              pairs.num_particles, float(radius), pairs.domain)
+
 
 def build_verlet_list(position: Tensor, *, cutoff: float, skin: float, domain: Domain | None = None,
                       batch: Tensor | None = None) -> VerletList:
