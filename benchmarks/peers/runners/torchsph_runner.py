@@ -1,0 +1,82 @@
+"""torchsph runner: the built-in dam-break and taylor-green scenes, as ``torchsph run`` builds them.
+
+Run by run.py with the project's own venv (.venv). The scene is torchsph's default config with
+only the resolution, t_end and (optionally) the dtype changed, so the numerics are the shipped
+defaults (kernel, h/dx, integrator, CFL, artificial viscosity, shifting).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import numpy as np  # noqa: E402
+
+from common import Recorder, read_spec, run_guarded  # noqa: E402
+
+
+def main() -> int:
+    spec, out = read_spec()
+    holder: dict = {"meta": {"code": "torchsph", "scheme": spec.get("scheme", "eisph")}}
+
+    def body() -> dict:
+        t0 = time.perf_counter()
+        import torch
+
+        import torchsph
+        from torchsph.integrate.loop import RunStats, SimulationError, simulate
+        from torchsph.scene.scenes import DamBreakConfig, TaylorGreenConfig, build_scene
+
+        torch.set_num_threads(int(spec["threads"]))
+        if spec["case"] == "dam-break":
+            cfg = DamBreakConfig(resolution=int(spec["resolution"]), t_end=float(spec["t_end"]))
+        else:
+            cfg = TaylorGreenConfig(resolution=int(spec["resolution"]), t_end=float(spec["t_end"]))
+        if spec.get("dtype"):
+            cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, dtype=spec["dtype"]))
+        scene = build_scene(cfg)
+        fluid = (scene.state.kind.index_select(0, torch.argsort(scene.state.particle_id)) == 0).numpy()
+        with_velocity = spec["case"] == "taylor-green"
+        rec = Recorder(spec, with_velocity=with_velocity)
+        holder["rec"] = rec
+        rec.meta = holder["meta"]
+        meta = holder["meta"]
+        meta.update({
+            "version": getattr(torchsph, "__version__", "?"), "dtype": cfg.solver.dtype,
+            "support_radius": float(scene.step.kernel.support_radius),
+            "kernel": f"{cfg.solver.kernel}, h = {cfg.solver.smoothing_length_ratio} dx",
+            "integrator": cfg.solver.integrator, "n_fluid": int(fluid.sum()),
+            "n_total": int(scene.state.position.shape[0]), "torch": torch.__version__,
+        })
+        stats = RunStats()
+        meta["setup_s"] = time.perf_counter() - t0
+        rec.start()
+        try:
+            for frame in simulate(scene, t_end=float(spec["t_end"]), frame_interval=float(spec["frame_interval"]),
+                                  progress=False, stats=stats):
+                t = float(frame.time)
+                if rec.wants(t) or t >= rec.t_end - rec.eps:
+                    pos = frame.position.numpy()[fluid]
+                    vel = frame.velocity.numpy()[fluid] if with_velocity else None
+                    rec.record(t, pos, vel)
+                rec.steps = stats.steps
+                if rec.done(t):
+                    break
+        except SimulationError as exc:
+            meta["error"] = str(exc)
+            rec.t = float(exc.time)
+        rec.stop()
+        rec.steps = stats.steps
+        meta["rebuilds"] = stats.rebuilds
+        meta["min_dt"], meta["max_dt"] = stats.min_dt, stats.max_dt
+        meta["finite"] = bool(np.isfinite(rec.positions[-1]).all()) if rec.positions else False
+        return meta
+
+    return run_guarded(out, holder, body)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
