@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from torchsph.boundary.maps import boundary_values_by_quadrature, build_map
-from torchsph.boundary.sdf import HalfSpace
+from torchsph.boundary.sdf import Box, HalfSpace
 from torchsph.eisph import EISPHConfig, EISPHStep, WallSlip
 from torchsph.eisph.forces import viscous_acceleration
 from torchsph.eisph.map_boundaries import (MapBoundaries, MapBoundary, boundary_position_divergence,
@@ -300,6 +300,24 @@ def test_dam_break_builds_with_maps_and_runs(tmp_path):
         assert float(frames[-1].position[:, 1].min()) > 0.0
 
 
+def test_particle_walls_and_a_map_obstacle_together():
+    # The dam break's particle tank plus a density-map block on its floor, in the path of the surge:
+    # both boundary models in one step, and no fluid particle enters the block.
+    cfg = DamBreakConfig(resolution=6)
+    scene = build_scene(cfg)
+    kernel = scene.step.kernel
+    dx = scene.particle_spacing
+    a = cfg.column_width
+    block = Box((1.6 * a, -0.5 * a), (2.1 * a, 0.4 * a))
+    obstacle = MapBoundary(build_map(block, kernel, kind="density", spacing=0.5 * dx), clearance=0.05 * dx)
+    step = scene.step.replace(boundaries=(obstacle,))
+    scene = dataclasses.replace(scene, step=step)
+    frames = list(simulate(scene, t_end=1.6 * cfg.time_scale, progress=False))
+    fluid = scene.state.in_id_order().is_fluid
+    closest = min(float(block(f.position[fluid]).min()) for f in frames)
+    assert 0.0 < closest < dx  # the surge hit the block and stayed out of it
+
+
 def test_scene_map_is_cached(tmp_path, monkeypatch):
     monkeypatch.setenv("TORCHSPH_MAP_CACHE", str(tmp_path / "cache"))
     build_scene(HydrostaticConfig(resolution=6, walls="volume-map"))
@@ -323,7 +341,8 @@ def test_validation(kernel, floor_maps):
     with pytest.raises(ValueError, match="velocity"):
         MapBoundary(floor_maps["density"], velocity=(1.0, 0.0, 0.0))
     with pytest.raises(ValueError, match="shifting"):
-        EISPHStep(EISPHConfig(free_surface=False, shifting=1.0), kernel, boundaries=(MapBoundary(floor_maps["volume"]),))
+        EISPHStep(EISPHConfig(free_surface=False, shifting=1.0), kernel,
+                  boundaries=(MapBoundary(floor_maps["volume"]),))
     step = _step(kernel, (MapBoundary(floor_maps["density"]),))
     assert step.replace(config=dataclasses.replace(step.config, viscosity=1e-3)).boundaries == step.boundaries
 

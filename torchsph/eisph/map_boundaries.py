@@ -55,6 +55,9 @@ How the two maps give the sums (all exact for a plane for the density map):
   The virtual particle is Bender et al.'s approximation; with the sharp indicator of our maps it
   over-weights the near wall (``V_b W'(phi)`` is 4.6x ``∇ρ̃_b`` at the first layer of a flat wall,
   Wendland C2, h = 1.3 dx), and it has no tangential moment (a side wall gives no buoyancy).
+  Measured (benchmarks/boundaries.py, hydrostatic tank at 16 particles over H): the fluid settles
+  about 1.3 dx above a volume-map floor, which carries the lowest rows directly, so the bottom
+  pressure is 26 % below ρ_0 g H (density map: +1.1 %, particle walls: +1.9 %).
 
 Everything is linear in the per-map terms, so the maps are summed into one ``MapContact``; a step
 without map boundaries has no ``map_boundaries`` stage and runs the exact code it ran before.
@@ -353,8 +356,9 @@ def boundary_weighted_pressure(pressure: Tensor, body_acceleration: Tensor, rest
 
 def boundary_pressure_acceleration(pressure: Tensor, density: Tensor, body_acceleration: Tensor, rest_density,
                                    contact: MapContact, *, clamp: bool) -> Tensor:
-    """``-Σ_b m_b (p_i / ρ_i^2 + p_b / ρ_0^2) ∇_i W_ib`` [m/s^2], ``[N, d]``, with ``p_b(ξ) = p_i + ρ_0 g·(ξ - x_i)``,
+    """The boundary pressure force ``-Σ_b m_b (p_i / ρ_i^2 + p_b / ρ_0^2) ∇_i W_ib`` [m/s^2], ``[N, d]``.
 
+    With ``p_b(ξ) = p_i + ρ_0 g·(ξ - x_i)`` it is
     ``-ρ_0 (p_i / ρ_i^2 + p_i / ρ_0^2) G + M g`` (``Σ_b V_b (g·r_ib) ∇_i W_ib = M g``). The first
     term is Koschier & Bender's (2017) boundary pressure force (Bender et al. 2019 with
     ``G = V_b ∇W(x_i - x_b)``); the second is the hydrostatic head of the mirror (Adami et al. 2012).

@@ -17,7 +17,11 @@ from __future__ import annotations
 
 import enum
 import os
+from dataclasses import dataclass
 from pathlib import Path
+
+import torch
+from torch import Tensor
 
 from torchsph.boundary.maps import MapKind, build_map
 from torchsph.boundary.sdf import HalfSpace, SignedDistance, Union
@@ -26,10 +30,12 @@ from torchsph.eisph.map_boundaries import MapBoundary
 from torchsph.sph.kernels import Kernel
 
 __all__ = ["WallModel", "MAP_SPACING_RATIO", "MAP_CLEARANCE_RATIO", "map_cache_dir", "open_tank",
-           "tank_map_bounds", "map_boundary"]
+           "RoundBottomTank", "tank_map_bounds", "map_boundary"]
 
-#: Map grid spacing / dx. At dx / 2 the cubic interpolant's error of the boundary density of a flat
-#: wall is below the lattice's own 2 % near-wall error (measured in tests/eisph/test_map_boundaries.py).
+#: Map grid spacing / dx. Measured on the tank floor (benchmarks/boundaries.py, map against the exact
+#: plane integral, / full value): 2.8e-2 at dx (interpolation-bound), 2.3e-3 at dx / 2, where it is down
+#: to the ray quadrature's own 2.6e-3, and 2.1e-3 at dx / 4 for 3.4x the nodes and build time. Both are
+#: far below the lattice's own 2 % near-wall density error.
 MAP_SPACING_RATIO = 0.5
 #: Anti-penetration clearance / dx: SPlisHSPlasH projects at phi <= 0.1 r_p = 0.05 dx; the first lattice
 #: layer sits at 0.5 dx, so this never touches a particle that a wall force holds.
@@ -68,6 +74,49 @@ def open_tank(length: float, dim: int = 2) -> SignedDistance:
         raise ValueError(f"open_tank is 2D, got dim = {dim}")
     return Union((HalfSpace((0.0, 0.0), (0.0, 1.0)), HalfSpace((0.0, 0.0), (1.0, 0.0)),
                   HalfSpace((length, 0.0), (-1.0, 0.0))))
+
+
+@dataclass(frozen=True)
+class RoundBottomTank(SignedDistance):
+    """An open 2D tank ``0 <= x <= width`` with a half-circle floor (a U): vertical side walls tangent to a
+    semicircle of radius ``R = width / 2`` whose lowest point is ``(width / 2, bottom)``; no top.
+
+    Exact signed distance, positive in the fluid: at or above the circle's centre line
+    (``y >= c_y = bottom + R``) ``phi = min(x, width - x)`` (the nearer side wall; negative beyond it);
+    below it ``phi = R - |x - c|``. The side walls end at ``(0, c_y)`` and ``(width, c_y)``, on the
+    circle, so no point below the line is nearer a side wall than the arc, and no point above it nearer
+    the arc than a side wall. Continuous across the line and 1-Lipschitz, as the maps need.
+
+    Args:
+        width: tank width [m] (twice the floor's radius), > 0.
+        bottom: height of the floor's lowest point [m].
+    """
+
+    width: float
+    bottom: float = 0.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "width", float(self.width))
+        object.__setattr__(self, "bottom", float(self.bottom))
+        if not self.width > 0:
+            raise ValueError(f"width must be > 0 [m], got {self.width!r}")
+
+    @property
+    def dim(self) -> int:
+        return 2
+
+    @property
+    def radius(self) -> float:
+        return 0.5 * self.width
+
+    def _distance(self, position: Tensor) -> Tensor:
+        x, y = position[:, 0], position[:, 1]
+        cx, cy = 0.5 * self.width, self.bottom + self.radius
+        sq = (x - cx) ** 2 + (y - cy) ** 2
+        # clamped so that autograd stays finite at the centre (far from the surface, never used there)
+        arc = self.radius - torch.sqrt(sq.clamp_min(torch.finfo(position.dtype).tiny))
+        walls = torch.minimum(x, self.width - x)
+        return torch.where(y >= cy, walls, arc)
 
 
 def tank_map_bounds(length: float, wall_height: float, kernel: Kernel, spacing: float
