@@ -3,7 +3,9 @@
 Times each stage submodule of ``EISPHStep`` (walls, non-pressure, learned acceleration, map
 boundaries, pressure, pressure gradient) with forward pre/post hooks, and the whole step, over the
 same steps of several scenes: the rest of the step (pair geometry at the current positions,
-divergences, the position update) is the difference. A stage a scene does not use is not called
+divergences, shifting, the position update) is the difference. The pairs are those ``simulate``
+hands the step (the Verlet list's pairs within reach during the step); one row shows the whole skin
+list for comparison. A stage a scene does not use is not called
 (its cell says "—"): no wall pass without walls, no viscous pass without viscosity (ν = 0 and no
 artificial viscosity), no hook without a hook, no map pass without maps, no periodic minimum image
 without periodic axes (the pair geometry of the periodic case includes it).
@@ -49,19 +51,20 @@ def _inviscid(cfg):
     return dataclasses.replace(cfg, viscosity=0.0, solver=dataclasses.replace(cfg.solver, artificial_viscosity=0.0))
 
 
-def cases() -> list[tuple[str, object, bool]]:
-    """(label, config, with a learned hook)."""
+def cases() -> list[tuple[str, object, bool, bool]]:
+    """(label, config, with a learned hook, pairs compacted to the support as ``simulate`` does)."""
     return [
-        ("dam break 25 (walls, viscosity)", DamBreakConfig(), False),
-        ("dam break 25, nu = 0, alpha = 0", _inviscid(DamBreakConfig()), False),
-        ("dam break 25 + learned hook", DamBreakConfig(), True),
-        ("dam break 25, density map walls", DamBreakConfig(walls="density-map"), False),
-        ("hydrostatic 40 (walls)", HydrostaticConfig(), False),
-        ("taylor-green 50 (periodic, no walls)", TaylorGreenConfig(resolution=50), False),
+        ("dam break 25 (walls, viscosity)", DamBreakConfig(), False, True),
+        ("dam break 25, whole skin list", DamBreakConfig(), False, False),
+        ("dam break 25, nu = 0, alpha = 0", _inviscid(DamBreakConfig()), False, True),
+        ("dam break 25 + learned hook", DamBreakConfig(), True, True),
+        ("dam break 25, density map walls", DamBreakConfig(walls="density-map"), False, True),
+        ("hydrostatic 40 (walls)", HydrostaticConfig(), False, True),
+        ("taylor-green 50 (periodic, no walls, shifting)", TaylorGreenConfig(resolution=50), False, True),
     ]
 
 
-def time_case(config, hook: bool, steps: int) -> dict:
+def time_case(config, hook: bool, steps: int, compact: bool = True) -> dict:
     scene = build_scene(config)
     step = scene.step.replace(learned_acceleration=ZeroCorrection(scene.state.dim)) if hook else scene.step
     integrator = integrator_from_name("symplectic-euler", step)
@@ -84,20 +87,22 @@ def time_case(config, hook: bool, steps: int) -> dict:
         handles.append(module.register_forward_hook(done))
     dt = 0.1 * scene.particle_spacing * 1.3 / scene.reference_speed
     state = scene.state
+    # simulate() hands the step the list's pairs within support + 2 x the step's displacement.
+    pairs = verlet.within(state.position, support + 3.0 * dt * scene.reference_speed) if compact else verlet.pairs
     with torch.no_grad():
-        integrator(state, verlet.pairs, dt)  # warm-up
+        integrator(state, pairs, dt)  # warm-up
         for name in STAGES:
             spent[name], calls[name] = 0.0, 0
         total = time.perf_counter()
         for _ in range(steps):
-            state = integrator(state, verlet.pairs, dt).state
+            state = integrator(state, pairs, dt).state
         total = time.perf_counter() - total
     for h in handles:
         h.remove()
     n = scene.state.num_particles
     per = {name: (spent[name] / steps * 1e3 if calls[name] else None) for name in STAGES}
     staged = sum(v for v in per.values() if v is not None)
-    return {"particles": n, "pairs_per_particle": verlet.pairs.num_pairs / n, "step_ms": total / steps * 1e3,
+    return {"particles": n, "pairs_per_particle": pairs.num_pairs / n, "step_ms": total / steps * 1e3,
             "stages_ms": per, "other_ms": total / steps * 1e3 - staged,
             "us_per_particle_step": total / steps / n * 1e6}
 
@@ -125,8 +130,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"warning: load average {load:.2f}: timings are unreliable", file=sys.stderr)
     runs: dict[str, list[dict]] = {}
     for _ in range(args.repeats):  # rounds alternate the scenes, so a busy moment hits all of them
-        for label, config, hook in cases():
-            runs.setdefault(label, []).append(time_case(config, hook, args.steps))
+        for label, config, hook, compact in cases():
+            runs.setdefault(label, []).append(time_case(config, hook, args.steps, compact))
     rows = []
     for label, results in runs.items():
         median = lambda key: statistics.median(r[key] for r in results)  # noqa: E731
