@@ -5,6 +5,7 @@ Data flow: scene -> particles -> neighbour pairs -> EISPH step -> integrator -> 
 
 from torchsph._version import __version__
 from torchsph.api import RunResult, run
+from torchsph.compile import CompiledStep, compile_step
 from torchsph.eisph import EISPHConfig, EISPHStep, StepResult, ViscosityForm, WallSlip
 from torchsph.integrate.integrators import RK4, Heun, SymplecticEuler, integrator_from_name
 from torchsph.integrate.loop import SimulationError, simulate
@@ -28,6 +29,8 @@ __all__ = [
     "run",
     "RunResult",
     "simulate",
+    "compile_step",
+    "CompiledStep",
     "rollout",
     "PhysicalParameters",
     "SimulationError",

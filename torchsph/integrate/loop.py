@@ -14,6 +14,7 @@ from typing import Callable, Iterator
 import torch
 from tqdm.auto import tqdm
 
+from torchsph.compile import CompiledStep, compile_step
 from torchsph.integrate.integrators import Integrator, integrator_from_name
 from torchsph.integrate.timestep import check_time_step, time_step_limits
 from torchsph.io.atomic import fsync_path
@@ -190,6 +191,7 @@ def simulate(
     state: ParticleState | None = None,
     resume_from: LoopCheckpoint | None = None,
     on_checkpoint: Callable[[LoopCheckpoint], None] | None = None,
+    compile: bool = False,
 ) -> Iterator[Frame]:
     """Run ``scene`` and yield frames (rows in ``particle_id`` order), the first at t = 0.
 
@@ -214,6 +216,8 @@ def simulate(
             ``frame_interval`` must be the checkpoint's.
         on_checkpoint: called with a ``LoopCheckpoint`` after each frame, once the consumer has taken
             it (the generator only resumes then), e.g. to save it for a resume.
+        compile: run the integrator under ``torch.compile`` (``torchsph.compile.compile_step``: one
+            graph, no recompiles across steps or list rebuilds; equal to eager within rounding).
 
     Raises:
         ValueError: ``t_end`` not after the start time, ``frame_interval <= 0``, ``state`` together with
@@ -233,6 +237,8 @@ def simulate(
         integrator = scene.solver.integrator
     if isinstance(integrator, str):
         integrator = integrator_from_name(integrator, scene.step)
+    if compile and not isinstance(integrator, CompiledStep):
+        integrator = compile_step(integrator)
     fixed_dt = dt if dt is not None else scene.solver.dt
     stats = stats if stats is not None else RunStats()
     kernel = scene.step.kernel
@@ -311,7 +317,9 @@ def simulate(
                     state = state.permute(order)
                     verlet = build_verlet_list(state.position, cutoff=support, skin=skin, domain=scene.domain)
                     stats.rebuilds += 1
-                result = integrator(state, verlet.pairs, step_dt)
+                # Only pairs that can come within the support during this step (each particle moves
+                # less than `margin`): half the skin list, and the sums see exactly the same terms.
+                result = integrator(state, verlet.within(state.position, support + 2.0 * margin), step_dt)
                 state = result.state
                 step_index += 1
                 stats.steps = step_index
