@@ -176,7 +176,9 @@ class CompiledStep(nn.Module):
         module: an ``Integrator``, an ``EISPHStep`` or any module ``(state, pairs, dt) -> StepResult``
             that accepts ``dt`` as a 0-d tensor.
         pairs: ``"dynamic"`` (the pair count is a dynamic dimension) or ``"padded"`` (a
-            ``PairBuffer``, static shapes).
+            ``PairBuffer``, static shapes). With ``"padded"``, plugged-in modules that read the pairs
+            themselves (a ``learned_acceleration``, a custom pressure stage) see the padding self pairs
+            (``receiver == sender``, ``r_ij = 0``) and must give them zero weight; use ``"dynamic"`` otherwise.
         capacity: initial capacity of the padded buffer (``None``: sized by the first list).
         capacity_factor: head room of a (re)grown capacity.
         backend, mode, fullgraph, options: passed to ``torch.compile`` (``fullgraph=True`` makes any
