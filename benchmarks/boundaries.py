@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from torchsph.io.atomic import atomic_write_text
 from torchsph.boundary.maps import boundary_values_by_quadrature, build_map
 from torchsph.boundary.sdf import HalfSpace, Polygon2D, SignedDistance, Union
 from torchsph.eisph.config import EISPHConfig, ViscosityForm
@@ -870,10 +871,7 @@ def _save(rows: list[dict], machine: dict, out: Path, name: str, previous: dict 
                    "reruns": base.get("reruns", []) + [rerun]}
     for suffix, text in ((".json", json.dumps({"machine": machine, "rows": rows}, indent=1)),
                          (".md", _table(rows, machine) + "\n")):
-        target = out / f"{name}{suffix}"
-        tmp = target.with_suffix(suffix + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, target)
+        atomic_write_text(out / f"{name}{suffix}", text)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -28,7 +28,6 @@ import datetime as _dt
 import json
 import os
 import platform
-import resource
 import statistics
 import sys
 import tempfile
@@ -36,6 +35,7 @@ import time
 from pathlib import Path
 
 import torch
+from neighbours import ForeignLoad  # the same /proc/stat measurement as the neighbour benchmark
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
@@ -43,6 +43,7 @@ if str(ROOT) not in sys.path:
 
 from torch._dynamo.utils import counters  # noqa: E402
 
+from torchsph.io.atomic import atomic_write_text
 from torchsph.compile import CompiledStep  # noqa: E402
 from torchsph.integrate.integrators import integrator_from_name  # noqa: E402
 from torchsph.integrate.timestep import time_step_limits  # noqa: E402
@@ -66,35 +67,6 @@ def load_average() -> float:
         return os.getloadavg()[0]
     except OSError:
         return float("nan")
-
-
-class ForeignLoad:
-    """Cores used by other processes over a stretch of this process's work (``/proc/stat`` minus own CPU)."""
-
-    def __enter__(self) -> "ForeignLoad":
-        self.value = float("nan")
-        self._start = self._sample()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        end = self._sample()
-        if self._start is None or end is None:
-            return
-        (busy0, total0, own0, t0), (busy1, total1, own1, t1) = self._start, end
-        ncpu = os.cpu_count() or 1
-        all_busy = ncpu * (busy1 - busy0) / max(total1 - total0, 1)
-        self.value = max(all_busy - (own1 - own0) / max(t1 - t0, 1e-9), 0.0)
-
-    @staticmethod
-    def _sample():
-        try:
-            with open("/proc/stat") as fh:
-                fields = [int(v) for v in fh.readline().split()[1:]]
-        except (OSError, ValueError):
-            return None
-        idle = fields[3] + (fields[4] if len(fields) > 4 else 0)
-        me = resource.getrusage(resource.RUSAGE_SELF)
-        return sum(fields[:8]) - idle, sum(fields[:8]), me.ru_utime + me.ru_stime, time.perf_counter()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -279,12 +251,6 @@ def markdown(results: list[dict], info: dict, load_start: float, args) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="~2k particles, float64, fewer steps")
@@ -331,8 +297,8 @@ def main(argv: list[str] | None = None) -> int:
     payload = {"machine": info, "load_start": load_start, "integrator": args.integrator, "threads": args.threads,
                "repeats": args.repeats, "rebuild_every": args.rebuild_every, "warm_cache": args.warm_cache,
                "results": results}
-    write_atomic(args.out / f"{name}.json", json.dumps(payload, indent=1))
-    write_atomic(args.out / f"{name}.md", table)
+    atomic_write_text(args.out / f"{name}.json", json.dumps(payload, indent=1))
+    atomic_write_text(args.out / f"{name}.md", table)
     return 0
 
 

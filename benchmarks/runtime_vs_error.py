@@ -30,6 +30,7 @@ from typing import Callable
 
 import torch
 
+from torchsph.io.atomic import atomic_write_text
 from torchsph.integrate.loop import SimulationError
 from torchsph.scene.scenes import default_config
 from torchsph.scene.validation import dam_break, hydrostatic, poiseuille, taylor_green
@@ -194,10 +195,7 @@ def _save(rows: list[dict], out: Path, name: str) -> None:
                "torch": torch.__version__, "date": time.strftime("%Y-%m-%d")}
     for suffix, text in ((".json", json.dumps({"machine": machine, "rows": rows}, indent=1)),
                          (".md", _summary(rows) + "\n" + _table(rows) + "\n")):
-        target = out / f"{name}{suffix}"
-        tmp = target.with_suffix(suffix + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, target)
+        atomic_write_text(out / f"{name}{suffix}", text)
 
 
 def main(argv: list[str] | None = None) -> int:

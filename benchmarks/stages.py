@@ -29,6 +29,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from torchsph.io.atomic import atomic_write_text
 from torchsph.integrate.integrators import integrator_from_name
 from torchsph.neighbours.verlet import build_verlet_list
 from torchsph.scene.scenes import DamBreakConfig, HydrostaticConfig, TaylorGreenConfig, build_scene
@@ -149,10 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
     for suffix, body in ((".md", text), (".json", json.dumps({"rows": rows, "load": load}, indent=1))):
-        target = args.out / f"stages{suffix}"
-        tmp = target.with_suffix(suffix + ".tmp")
-        tmp.write_text(body)
-        os.replace(tmp, target)
+        atomic_write_text(args.out / f"stages{suffix}", body)
     return 0
 
 

@@ -37,6 +37,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from torchsph.io.atomic import atomic_write_text
 from torchsph.integrate.loop import RunStats, SimulationError, simulate
 from torchsph.integrate.timestep import time_step_limits
 from torchsph.io.runfile import Frame, RunFileWriter, read_run_file
@@ -422,10 +423,7 @@ def _save(rows: list[dict], args: argparse.Namespace, started: float) -> None:
         rows = kept + rows
     payload = {"machine": machine, "summary": sweep_summary(rows), "rows": rows}
     for suffix, text in ((".json", json.dumps(payload, indent=1, default=float)), (".md", _tables(rows) + "\n")):
-        target = args.out / f"{name}{suffix}"
-        tmp = target.with_name(f"{target.name}.tmp-{os.getpid()}")
-        tmp.write_text(text)
-        os.replace(tmp, target)  # atomic: an interrupted run never leaves half a table
+        atomic_write_text(args.out / f"{name}{suffix}", text)  # an interrupted run never leaves half a table
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from torchsph.io.atomic import atomic_write_text
 from torchsph.scene import metrics
 from torchsph.scene.scenes import TaylorGreenConfig
 from torchsph.scene.validation import dam_break, hydrostatic, poiseuille, taylor_green
@@ -110,10 +111,7 @@ def _save(rows: list[dict], args: argparse.Namespace) -> None:
         rows = kept + rows
     for suffix, text in ((".json", json.dumps({"machine": machine, "rows": rows}, indent=1)),
                          (".md", _table(rows) + "\n")):
-        target = args.out / f"{name}{suffix}"
-        tmp = target.with_suffix(suffix + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, target)
+        atomic_write_text(args.out / f"{name}{suffix}", text)
 
 
 if __name__ == "__main__":

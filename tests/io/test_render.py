@@ -9,7 +9,6 @@ import sys
 import pytest
 import torch
 
-pytest.importorskip("matplotlib")
 from PIL import Image  # noqa: E402  (a matplotlib dependency)
 
 import torchsph  # noqa: E402
@@ -79,7 +78,7 @@ def test_3d_run_renders_a_projection(tmp_path):
 
 
 def test_mp4(runs, tmp_path):
-    imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
+    import imageio_ffmpeg  # viz extra
     try:
         imageio_ffmpeg.get_ffmpeg_exe()
     except RuntimeError:

@@ -167,7 +167,7 @@ def test_api_run_writes_the_xdmf_beside_the_run_file(tmp_path):
 
 
 def test_vtu_export_reads_back_with_meshio(tmp_path):
-    meshio = pytest.importorskip("meshio")
+    import meshio  # test extra
     run_path = _make_run(tmp_path / "v.h5", 2)
     paths = write_vtu(run_path, tmp_path / "vtk")
     run = read_run_file(run_path)
@@ -189,7 +189,7 @@ def test_vtu_export_reads_back_with_meshio(tmp_path):
 
 def test_vtk_xdmf_reader_reads_every_frame(tmp_path):
     """ParaView's "XDMF Reader" (VTK's vtkXdmfReader), where the vtk package is installed."""
-    xdmf2 = pytest.importorskip("vtkmodules.vtkIOXdmf2")
+    import vtkmodules.vtkIOXdmf2 as xdmf2  # test extra: ParaView's XDMF reader
     from vtkmodules.util.numpy_support import vtk_to_numpy
     from vtkmodules.vtkCommonExecutionModel import vtkStreamingDemandDrivenPipeline
 

@@ -48,7 +48,7 @@ segment boundary whether or not it was interrupted, so a resumed run equals an u
 
 **Resume**: rerunning the same command skips every committed trajectory and every recorded
 failure and finishes the rest; files reach their final names only through
-:mod:`torchsph.datasets._atomic`. Blown-up seeds are replaced by the next seeds (at most
+:mod:`torchsph.io.atomic`. Blown-up seeds are replaced by the next seeds (at most
 ``max_extra_seeds``); the splits take the first successful seeds in seed order, so the result
 does not depend on which process finished first. ``metadata.json`` lists ``seeds`` (split
 order) and ``failed_seeds``.
@@ -83,7 +83,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from torchsph.datasets._atomic import atomic_write_text, building
+from torchsph.io.atomic import atomic_write_text, building
 from torchsph.datasets.bulk import FrameSegments, prepare_positions, write_lagrangebench_split, write_trajectory_file
 from torchsph.datasets.cases import CaseExport, case_export, randomised_state
 from torchsph.datasets.frames import wrap_into_box

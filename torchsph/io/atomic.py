@@ -1,12 +1,20 @@
-"""Durable renames: flush a file or a directory to disk (best effort)."""
+"""Atomic file replacement: the one way finished files (run indexes, datasets, tables) reach their path.
+
+A writer builds the new file under a temporary name in the *same directory* (so the final
+:func:`os.replace` is a rename on one filesystem, which POSIX and Windows perform atomically),
+flushes it with :func:`os.fsync`, renames it onto the target and fsyncs the directory so the
+rename itself survives a power cut. A crash at any point leaves at the target either the complete
+old file or the complete new one, never a mix.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import os
 from pathlib import Path
+from typing import Iterator
 
-__all__ = ["fsync_path"]
+__all__ = ["fsync_path", "temporary_sibling", "commit_temporary", "building", "atomic_write_text"]
 
 
 def fsync_path(path: str | os.PathLike[str]) -> None:
@@ -23,3 +31,50 @@ def fsync_path(path: str | os.PathLike[str]) -> None:
             os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def temporary_sibling(target: Path) -> Path:
+    """Return the temporary path used while ``target`` is being rebuilt.
+
+    The name starts with a dot and carries the process id, so two processes never
+    share a temporary file and a leftover (from a killed process) is recognisable:
+    ``.train.h5.tmp-1234`` can be deleted by hand, it never holds the only copy of
+    finished data.
+    """
+    return target.with_name(f".{target.name}.tmp-{os.getpid()}")
+
+
+def _fsync_file(path: Path) -> None:
+    with open(path, "rb") as fh:
+        os.fsync(fh.fileno())
+
+
+def commit_temporary(temporary: Path, target: Path) -> None:
+    """fsync ``temporary``, rename it onto ``target`` and fsync the directory."""
+    _fsync_file(temporary)
+    os.replace(temporary, target)
+    fsync_path(target.parent)
+
+
+@contextlib.contextmanager
+def building(target: Path) -> Iterator[Path]:
+    """Context manager yielding a temporary sibling of ``target`` to write into.
+
+    On a clean exit the temporary file is committed onto ``target``; on an
+    exception it is removed and ``target`` is left untouched.
+    """
+    temporary = temporary_sibling(target)
+    try:
+        yield temporary
+        commit_temporary(temporary, target)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            temporary.unlink()
+        raise
+
+
+def atomic_write_text(target: str | os.PathLike[str], text: str) -> None:
+    """Write ``text`` (UTF-8) to ``target`` atomically."""
+    with building(Path(target)) as temporary:
+        with open(temporary, "w", encoding="utf-8", newline="\n") as fh:
+            fh.write(text)

@@ -36,7 +36,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from torchsph.io.atomic import fsync_path
+from torchsph.io.atomic import building
 
 __all__ = ["write_xdmf", "write_vtu"]
 
@@ -159,19 +159,12 @@ def write_xdmf(run_file_path: str | os.PathLike[str]) -> Path:
             _hdf_item(attr, h5_name, f["particle_type"])
 
     ET.indent(root, space=" ")
-    tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
-    try:
+    with building(out) as tmp:
         with open(tmp, "wb") as fh:
             fh.write(b'<?xml version="1.0" encoding="utf-8"?>\n')
             fh.write(b'<!DOCTYPE Xdmf SYSTEM "Xdmf.dtd" []>\n')
             ET.ElementTree(root).write(fh, encoding="utf-8", xml_declaration=False)
             fh.write(b"\n")
-        fsync_path(tmp)
-        os.replace(tmp, out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    fsync_path(out.parent)
     logger.info("wrote XDMF index %s (%d frames, N=%d, d=%d)", out, num_frames, n, dim)
     return out
 
