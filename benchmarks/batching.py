@@ -26,6 +26,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from torchsph.io.atomic import atomic_write_text  # noqa: E402
 from torchsph.integrate.batch import run_batched  # noqa: E402
 from torchsph.integrate.integrators import integrator_from_name  # noqa: E402
 from torchsph.scene.scenes import TaylorGreenConfig, build_scene  # noqa: E402
@@ -80,9 +81,9 @@ def main(argv: list[str] | None = None) -> int:
     print(table)
     args.out.mkdir(parents=True, exist_ok=True)
     name = "batching_quick" if args.quick else "batching"
-    (args.out / f"{name}.json").write_text(json.dumps({"machine": machine, "load": load, "rows": rows,
+    atomic_write_text(args.out / f"{name}.json", json.dumps({"machine": machine, "load": load, "rows": rows,
                                                         "speedup": speedup}, indent=1))
-    (args.out / f"{name}.md").write_text(table + "\n")
+    atomic_write_text(args.out / f"{name}.md", table + "\n")
     return 0
 
 

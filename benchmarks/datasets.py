@@ -31,6 +31,7 @@ import torch
 
 from torchsph.datasets.generate import _prepare_run, generate_dataset, load_recipe, trajectory_path
 from torchsph.integrate.loop import RunStats, simulate
+from torchsph.io.atomic import atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -122,8 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     stem = "datasets_quick" if args.quick else "datasets"
     payload = {"quick": args.quick, "machine": platform.platform(), "torch": torch.__version__,
                "end_to_end": e2e, "solver": rates}
-    (RESULTS / f"{stem}.json").write_text(json.dumps(payload, indent=2) + "\n")
-    (RESULTS / f"{stem}.md").write_text(markdown(e2e, rates, args.quick))
+    atomic_write_text(RESULTS / f"{stem}.json", json.dumps(payload, indent=2) + "\n")
+    atomic_write_text(RESULTS / f"{stem}.md", markdown(e2e, rates, args.quick))
     sys.stdout.write(markdown(e2e, rates, args.quick))
     return 0
 

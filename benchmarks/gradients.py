@@ -7,7 +7,8 @@ respect to the initial positions, the initial velocities and the viscosity (a ``
 tensor). For every T in 1, 10, 100, 1000 it runs
 
 * ``plain``: ``rollout(...)`` with the whole graph kept;
-* ``checkpoint``: ``rollout(..., checkpoint_every=round(√T))`` (non-reentrant ``torch.utils.checkpoint``);
+* ``checkpoint``: ``rollout(..., checkpoint_every=round(√T))`` (segments run without a graph and
+  recomputed during backward; ``torchsph.learning.rollout``);
 
 each in a fresh subprocess (one thread), and reports the wall time of forward + backward and the
 peak resident memory above the resident memory just before the rollout (``VmHWM`` after resetting
@@ -41,6 +42,8 @@ import time
 from pathlib import Path
 
 import torch
+
+from torchsph.io.atomic import atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -169,9 +172,9 @@ def main(argv: list[str] | None = None) -> int:
                "rows": rows, "comparisons": comparisons}
     stem = "gradients_quick" if args.quick else "gradients"
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / f"{stem}.json").write_text(json.dumps(payload, indent=2) + "\n")
+    atomic_write_text(RESULTS / f"{stem}.json", json.dumps(payload, indent=2) + "\n")
     text = markdown(payload)
-    (RESULTS / f"{stem}.md").write_text(text)
+    atomic_write_text(RESULTS / f"{stem}.md", text)
     sys.stdout.write(text)
     return 0
 
@@ -189,11 +192,15 @@ def markdown(payload: dict) -> str:
         k = row["checkpoint_every"] if row["checkpoint_every"] is not None else "-"
         lines.append(f"| {row['steps']} | {row['mode']}{mark} | {k} | {row['seconds']:.2f} | "
                      f"{row['peak_memory_mib']:.1f} |")
-    lines += ["", "| T | checkpoint / plain memory | max abs gradient difference |", "|---:|---:|---:|"]
+    lines += ["", "| T | checkpoint / plain memory | max abs gradient difference | relative to the largest gradient |",
+              "|---:|---:|---:|---:|"]
     for c in payload["comparisons"]:
-        diff = "n/a (plain not run)" if c["max_abs_grad_difference"] is None else (
-            f"{c['max_abs_grad_difference']:.2e} (of {c['max_abs_grad']:.2e})")
-        lines.append(f"| {c['steps']} | {100 * c['memory_ratio']:.1f} % | {diff} |")
+        if c["max_abs_grad_difference"] is None:
+            diff, relative = "n/a (plain not run)", "n/a"
+        else:
+            diff = f"{c['max_abs_grad_difference']:.2e} (of {c['max_abs_grad']:.2e})"
+            relative = f"{c['max_abs_grad_difference'] / c['max_abs_grad']:.1e}"
+        lines.append(f"| {c['steps']} | {100 * c['memory_ratio']:.1f} % | {diff} | {relative} |")
     return "\n".join(lines) + "\n"
 
 

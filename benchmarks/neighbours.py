@@ -62,6 +62,8 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from torchsph.io.atomic import atomic_write_text  # noqa: E402
+
 DX = 1.0
 CUTOFF = 2.6 * DX
 JITTER = 0.1 * DX
@@ -558,8 +560,8 @@ def main(argv: list[str] | None = None) -> int:
                                              "dtype": "float64", "domain": None,
                                              "rows_per_cutoff": ROWS_PER_CUTOFF},
                "results": results}
-    (out / f"{stem}.json").write_text(json.dumps(payload, indent=2) + "\n")
-    (out / f"{stem}.md").write_text(table)
+    atomic_write_text(out / f"{stem}.json", json.dumps(payload, indent=2) + "\n")
+    atomic_write_text(out / f"{stem}.md", table)
     print(f"wrote {out / (stem + '.json')} and {out / (stem + '.md')}  ({info['wall_s']:.0f} s)")
     return 0
 

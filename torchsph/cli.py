@@ -49,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     dataset.add_argument("recipe", type=Path, help="a TOML recipe (scene keys plus a [dataset] table), "
                                                    "e.g. datasets/tgv2d/recipe.toml")
     dataset.add_argument("--out", type=Path, required=True,
-                         help="dataset directory (name it like 2D_TGV_2500_10kevery16 for LagrangeBench)")
+                         help="dataset directory (name it like 2D_TGV_2500_1kevery10 for LagrangeBench)")
     dataset.add_argument("--trajectories", type=int, help="total trajectories, spread over the splits in the "
                                                          "recipe's proportions (>= 3)")
     dataset.add_argument("--seed", type=int, help="base seed (trajectory k uses seed + k)")

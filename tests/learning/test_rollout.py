@@ -52,6 +52,76 @@ def test_checkpointing_a_runge_kutta_integrator(tiny) -> None:
         torch.testing.assert_close(g_c, g, rtol=0.0, atol=1e-10)
 
 
+def _graph_nodes(tensor: torch.Tensor) -> int:
+    seen, stack = set(), [tensor.grad_fn]
+    while stack:
+        node = stack.pop()
+        if node is None or id(node) in seen:
+            continue
+        seen.add(id(node))
+        stack.extend(n for n, _ in node.next_functions)
+    return len(seen)
+
+
+def test_checkpointed_forward_records_one_node_per_segment(tiny) -> None:
+    # The memory bound rests on this: a checkpointed forward keeps the segments' inputs, not their
+    # graphs, so the graph reachable from the result grows with T / k, not with T.
+    position, velocity, viscosity = _leaves(tiny)
+    step = tiny.step.replace(physical_parameters=PhysicalParameters(viscosity=viscosity))
+    start = tiny.state.replace(position=position, velocity=velocity)
+    plain = rollout(step, start, 6, dt=tiny.dt).state.position
+    ckpt = rollout(step, start, 6, dt=tiny.dt, checkpoint_every=3).state.position
+    assert _graph_nodes(plain) > 100
+    # two segment nodes, the leaves' accumulators and the viscosity's
+    assert _graph_nodes(ckpt) <= 6
+
+
+def test_checkpointing_reaches_parameters_with_history_and_module_weights(tiny) -> None:
+    # A viscosity computed from another leaf (a model's output) and a learned closure's weights:
+    # both held by the step's modules, both reached through the recomputed segments.
+    class Drag(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.rate = torch.nn.Parameter(torch.tensor(0.3, dtype=F64))
+
+        def forward(self, state, pairs):
+            return -self.rate * state.velocity
+
+    def grads(**options):
+        log_nu = torch.tensor(-9.0, dtype=F64, requires_grad=True)
+        drag = Drag()
+        step = tiny.step.replace(physical_parameters=PhysicalParameters(viscosity=log_nu.exp()),
+                                 learned_acceleration=drag)
+        out = rollout(step, tiny.state, 6, dt=tiny.dt, **options)
+        loss = (out.state.velocity / tiny.speed).square().sum() + (out.state.position / tiny.spacing).square().sum()
+        loss.backward()
+        return log_nu.grad, drag.rate.grad
+
+    plain, ckpt = grads(), grads(checkpoint_every=4)
+    for a, b in zip(plain, ckpt):
+        assert float(a.abs()) > 0
+        torch.testing.assert_close(b, a, rtol=0.0, atol=1e-10)
+
+
+def test_checkpointing_refuses_to_drop_a_captured_gradient(tiny) -> None:
+    # ``observe`` reads a tensor requiring grad that no module holds: named in ``parameters`` it
+    # gets the plain gradient; left out, backward raises instead of returning a wrong (zero) one.
+    def loss_and_grad(**options):
+        weight = torch.tensor(2.0, dtype=F64, requires_grad=True)
+        out = rollout(tiny.step, tiny.state, 4, dt=tiny.dt, observe=lambda s: weight * s.position, **options)
+        return torch.autograd.grad(out.observations.square().sum(), weight)[0]
+
+    plain = loss_and_grad()
+    weight = torch.tensor(2.0, dtype=F64, requires_grad=True)
+    out = rollout(tiny.step, tiny.state, 4, dt=tiny.dt, observe=lambda s: weight * s.position, checkpoint_every=2,
+                  parameters=[weight])
+    (given,) = torch.autograd.grad(out.observations.square().sum(), weight)
+    torch.testing.assert_close(given, plain, rtol=1e-12, atol=0.0)
+    out = rollout(tiny.step, tiny.state, 4, dt=tiny.dt, observe=lambda s: weight * s.position, checkpoint_every=2)
+    with pytest.raises(RuntimeError, match="parameters="):
+        (out.observations.square().sum() + weight).backward()
+
+
 def test_truncated_backprop_matches_manual_windows(tiny) -> None:
     # detach_every = 3 over 7 steps: windows [0, 3), [3, 6), [6, 7). The initial state sees the
     # first window's loss terms only; the viscosity sees every window.

@@ -4,7 +4,7 @@ A **recipe** is a TOML scene file (``scene = "taylor-green"``, scene keys, ``[so
 ``[dataset]`` table::
 
     [dataset]
-    name = "2D_TGV_2500_10kevery16"   # suggested directory name (LagrangeBench infers the case from it)
+    name = "2D_TGV_2500_1kevery10"   # suggested directory name (LagrangeBench infers the case from it)
     dt = 0.0025                        # solver step [s]
     write_every = 16                   # steps per frame: frame spacing dt * write_every = 0.04 s
     frame_spacing = 0.04               # optional, checked against dt * write_every

@@ -98,11 +98,6 @@ class EISPHConfig:
 
     def surface_threshold(self, dim: int) -> float:
         """The ``∇·r`` threshold for dimension ``dim``."""
-        _check(self.artificial_viscosity >= 0, "artificial_viscosity", ">= 0", self.artificial_viscosity)
-        _check(self.shifting >= 0, "shifting", ">= 0", self.shifting)
-        if self.shifting > 0 and self.free_surface:
-            raise ValueError("EISPHConfig.shifting needs free_surface=False: shifting without the normal "
-                             "correction at a free surface spreads the surface")
         if self.free_surface_threshold is not None:
             if not self.free_surface_threshold < dim:
                 raise ValueError(f"free_surface_threshold must be < d = {dim}, got {self.free_surface_threshold}")

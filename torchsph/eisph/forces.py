@@ -61,7 +61,8 @@ def viscous_acceleration(
         sender_velocity: ``[N, d]`` velocities used for senders (wall ghost velocities for no-slip).
         volume: ``[N]`` particle volumes m_j / rho_j [m^d].
         geometry: pair geometry at the current positions.
-        viscosity: kinematic viscosity nu [m^2/s] (a float, or a scalar tensor to differentiate).
+        viscosity: kinematic viscosity nu [m^2/s]: a float, a scalar tensor to differentiate, or an
+            ``[N]`` tensor per receiver (a batch whose scenes differ in it).
         form: ``ViscosityForm.CLEARY`` (design notes; factor 2(d+2)), ``MORRIS`` or ``NORMALISED``.
         sender_weight: optional ``[N]`` 0/1 weights of senders (free-slip walls drop out).
 
@@ -73,6 +74,8 @@ def viscous_acceleration(
     """
     pairs = geometry.pairs
     n, d = velocity.shape
+    if isinstance(viscosity, Tensor) and viscosity.dim() == 1:
+        viscosity = viscosity.index_select(0, pairs.receiver)
     u_ij = velocity.index_select(0, pairs.receiver) - sender_velocity.index_select(0, pairs.sender)
     v_j = volume.index_select(0, pairs.sender)
     if sender_weight is not None:

@@ -307,7 +307,7 @@ def virtual_particle_distance(sample: MapSample, floor: float) -> Tensor:
 # Terms of the EISPH chain (pure functions of a MapContact)
 # ----------------------------------------------------------------------------------------------
 
-def boundary_velocity_divergence(velocity_star: Tensor, body_acceleration: Tensor, dt: float,
+def boundary_velocity_divergence(velocity_star: Tensor, body_acceleration: Tensor, dt: float | Tensor,
                                  contact: MapContact) -> Tensor:
     """``Σ_b V_b (u*_b - u*_i)·∇_i W_ib``, ``u*_b = u_w + dt g``: ``wall_flux - (u*_i - dt g)·G`` [1/s], ``[N]``.
 
@@ -378,6 +378,8 @@ def boundary_viscous_acceleration(velocity: Tensor, contact: MapContact, viscosi
 
     The Morris et al. (1997) viscous term against a wall with the linear velocity extension.
     """
+    if isinstance(viscosity, Tensor) and viscosity.dim() == 1:  # per particle, in a batch
+        viscosity = viscosity.unsqueeze(1)
     return (2.0 * viscosity) * (contact.friction_weight.unsqueeze(1) * velocity - contact.friction_velocity)
 
 

@@ -38,7 +38,7 @@ def explicit_pressure(
     geometry: PairGeometry,
     *,
     rest_density: float | Tensor,
-    dt: float,
+    dt: float | Tensor,
     boundary_weight: Tensor | None = None,
     boundary_pressure_sum: Tensor | None = None,
 ) -> Tensor:

@@ -128,7 +128,7 @@ class PressureInputs:
     velocity_divergence: Tensor
     position_divergence: Tensor
     rest_density: Scalar
-    dt: float
+    dt: float | Tensor
     boundary: MapContact | None = None
     body_acceleration: Tensor | None = None
 

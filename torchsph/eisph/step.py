@@ -23,7 +23,10 @@ from torchsph.particles.state import ParticleState
 from torchsph.sph.kernels import Kernel
 from torchsph.sph.operators import pair_geometry
 
-__all__ = ["EISPHStep", "EISPHFields", "Acceleration", "StepResult"]
+__all__ = ["EISPHStep", "EISPHFields", "Acceleration", "StepResult", "TimeStep", "particle_time_step"]
+
+TimeStep = Union[float, Tensor]
+"""A time step [s]: a float, or a ``[B]`` tensor with one time step per scene of a batched state."""
 
 
 @dataclass(frozen=True)
@@ -216,8 +219,10 @@ class EISPHStep(nn.Module):
         """Support radius of the kernel in use [m] (the cutoff a neighbour search needs)."""
         return self.effective_kernel().support_radius
 
-    def acceleration(self, state: ParticleState, pairs: NeighbourPairs, dt: float) -> Acceleration:
+    def acceleration(self, state: ParticleState, pairs: NeighbourPairs, dt: TimeStep) -> Acceleration:
         """Evaluate the EISPH chain at ``state``: ``du/dt`` and the new pressure."""
+        dt = particle_time_step(dt, state)
+        dt_col = _column(dt)
         cfg = self.config
         params = self.physical_parameters
         like = state.position
@@ -257,7 +262,8 @@ class EISPHStep(nn.Module):
 
         # 1. provisional velocity u* (walls keep their prescribed velocity).
         nu = _resolve(params, "viscosity", cfg.viscosity, like)
-        viscosity = nu + cfg.artificial_viscosity * h * h / (4.0 * (state.dim + 2) * dt)
+        viscosity = nu + cfg.artificial_viscosity * h * h / (4.0 * (state.dim + 2) * dt) \
+            if cfg.artificial_viscosity > 0 else nu
         non_pressure = self.non_pressure(state, geometry, wall, g, volume, viscosity)
         if contact is not None and (isinstance(viscosity, Tensor) or viscosity > 0):
             non_pressure = non_pressure + boundary_viscous_acceleration(state.velocity, contact, viscosity)
@@ -267,13 +273,13 @@ class EISPHStep(nn.Module):
         # rho (g - a_w) that holds them at their prescribed velocity, so in the divergence of u*
         # they move with u_w + dt g, and a fluid at rest next to a wall sees no false source.
         non_pressure = torch.where(fluid_col, non_pressure, g)
-        velocity_star = state.velocity + dt * non_pressure
+        velocity_star = state.velocity + dt_col * non_pressure
         non_pressure = torch.where(fluid_col, non_pressure, torch.zeros_like(non_pressure))
 
         # 2. intermediate density from the continuity equation with u*.
         div_u, div_r = velocity_and_position_divergence(velocity_star, volume, geometry)
         if contact is not None:
-            div_u = div_u + boundary_velocity_divergence(velocity_star, g, dt, contact)
+            div_u = div_u + boundary_velocity_divergence(velocity_star, g, dt_col, contact)
             div_r = div_r + boundary_position_divergence(contact)
         density_star = torch.where(fluid, rho0 * (1.0 - dt * div_u), density0)
 
@@ -309,7 +315,7 @@ class EISPHStep(nn.Module):
         )
         return Acceleration(du_dt=non_pressure + a_p, pressure=pressure, fields=fields)
 
-    def forward(self, state: ParticleState, pairs: NeighbourPairs, dt: float) -> StepResult:
+    def forward(self, state: ParticleState, pairs: NeighbourPairs, dt: TimeStep) -> StepResult:
         """One projection step (symplectic Euler): ``u^{n+1} = u* + dt a_p``, ``x^{n+1} = x + dt u^{n+1}``."""
         acc = self.acceleration(state, pairs, dt)
         new_state = self.constrain(advance(state, pairs, dt, acc.du_dt, None, acc), previous=state,
@@ -327,10 +333,35 @@ def _resolve(params: PhysicalParameters | None, name: str, default: float, like:
     return default if value is None else _like(value, like)
 
 
+def _column(dt: float | Tensor) -> float | Tensor:
+    """A per-particle ``[N]`` time step as ``[N, 1]``, to scale ``[N, d]`` rates; scalars as they are."""
+    return dt.unsqueeze(1) if isinstance(dt, Tensor) and dt.dim() == 1 else dt
+
+
+def particle_time_step(dt: TimeStep, state: ParticleState) -> float | Tensor:
+    """The time step of every particle [s]: ``dt`` itself, or ``dt[state.batch]`` ``[N]`` for a batch.
+
+    ``dt`` is a float (or a 0-d tensor) shared by all particles, or a ``[B]`` tensor with one time
+    step per scene of a batched state (``torchsph.integrate.batch``).
+
+    Raises:
+        ValueError: a ``[B]`` time step for a state without ``batch``, or of another shape.
+    """
+    if not isinstance(dt, Tensor):
+        return dt
+    dt = dt.to(dtype=state.position.dtype, device=state.position.device)
+    if dt.dim() == 0:
+        return dt
+    if dt.dim() != 1 or state.batch is None:
+        raise ValueError(f"dt must be a float, or a [B] tensor (one per scene) for a batched state; got shape "
+                         f"{list(dt.shape)} for a state {'with' if state.batch is not None else 'without'} batch")
+    return dt.index_select(0, state.batch)
+
+
 def advance(
     state: ParticleState,
     pairs: NeighbourPairs,
-    dt: float,
+    dt: TimeStep,
     du_dt: Tensor,
     dx_dt: Tensor | None,
     acc: Acceleration,
@@ -343,9 +374,10 @@ def advance(
     Periodic axes of ``pairs.domain`` wrap the new positions.
     """
     fluid_col = state.is_fluid.unsqueeze(1)
-    velocity = torch.where(fluid_col, state.velocity + dt * du_dt, state.velocity)
+    dt_col = _column(particle_time_step(dt, state))
+    velocity = torch.where(fluid_col, state.velocity + dt_col * du_dt, state.velocity)
     rate = velocity if dx_dt is None else dx_dt
-    position = state.position + dt * rate
+    position = state.position + dt_col * rate
     if acc.fields.shift is not None:
         position = position + acc.fields.shift
         velocity = velocity + acc.fields.shift_velocity
@@ -357,5 +389,5 @@ def advance(
         velocity=velocity,
         pressure=acc.pressure if pressure is None else pressure,
         density=acc.fields.density_star if density is None else density,
-        time=state.time + dt,
+        time=state.time + (dt.to(torch.float64) if isinstance(dt, Tensor) and dt.dim() else dt),
     )

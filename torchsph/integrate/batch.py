@@ -3,17 +3,23 @@
 One EISPH step then advances every scene at once. Pair sums never mix scenes (``find_pairs(...,
 batch=state.batch)`` joins no two scenes), and the only scene-wide reduction of the step, the pinned
 mean pressure of a closed or periodic box, is taken per scene. The scenes share the step module
-(scheme, kernel, body force), the domain and the time step.
+(scheme, kernel, body force) and the domain; the time step is shared (a float) or one per scene (a
+``[B]`` tensor ``dt``, each particle then advancing by its scene's; ``state.time`` becomes the
+``[B]`` tensor of the scenes' times).
 
     states = [torchsph.build_scene(cfg).state for cfg in configs]
     batch = concatenate_states(states)
     pairs = find_pairs(batch.position, cutoff=support, domain=domain, batch=batch.batch)
     batch = integrator(batch, pairs, dt).state
     scenes = split_states(batch)          # back to one state per scene, rows in particle_id order
+
+    dt = torch.tensor([1e-3, 5e-4, ...])  # or one time step per scene
+    batch = integrator(batch, pairs, dt).state
 """
 
 from __future__ import annotations
 
+import math
 from typing import Callable, Sequence
 
 import torch
@@ -27,8 +33,11 @@ __all__ = ["concatenate_states", "split_states", "run_batched"]
 def concatenate_states(states: Sequence[ParticleState]) -> ParticleState:
     """One state holding ``states`` as scenes ``0 .. B-1`` (``batch`` set, ``particle_id`` offset).
 
+    The batch's ``time`` is the scenes' common time (a float), or the ``[B]`` float64 tensor of their
+    times when they differ.
+
     Raises:
-        ValueError: no states, states already batched, or differing dimension, dtype, device or time.
+        ValueError: no states, states already batched, or differing dimension, dtype or device.
     """
     if not states:
         raise ValueError("concatenate_states needs at least one state")
@@ -39,8 +48,6 @@ def concatenate_states(states: Sequence[ParticleState]) -> ParticleState:
         if (s.dim, s.position.dtype, s.position.device) != (first.dim, first.position.dtype, first.position.device):
             raise ValueError(f"states[{k}] has d = {s.dim}, {s.position.dtype} on {s.position.device}; "
                              f"states[0] has d = {first.dim}, {first.position.dtype} on {first.position.device}")
-        if s.time != first.time:
-            raise ValueError(f"states[{k}].time = {s.time} differs from states[0].time = {first.time}")
     offsets, total = [], 0
     for s in states:
         offsets.append(total)
@@ -52,9 +59,11 @@ def concatenate_states(states: Sequence[ParticleState]) -> ParticleState:
     ids = torch.cat([s.particle_id + off for s, off in zip(states, offsets)])
     batch = torch.cat([torch.full((s.num_particles,), k, dtype=torch.int64, device=first.position.device)
                        for k, s in enumerate(states)])
+    times = [float(s.time) for s in states]
+    time = times[0] if all(t == times[0] for t in times) else torch.tensor(times, dtype=torch.float64)
     return ParticleState(position=cat("position"), velocity=cat("velocity"), mass=cat("mass"),
                          density=cat("density"), pressure=cat("pressure"), kind=cat("kind"), particle_id=ids,
-                         time=first.time, batch=batch)
+                         time=time, batch=batch)
 
 
 def split_states(state: ParticleState) -> list[ParticleState]:
@@ -68,7 +77,8 @@ def split_states(state: ParticleState) -> list[ParticleState]:
         fields = {name: getattr(ordered, name).index_select(0, rows)
                   for name in ("position", "velocity", "mass", "density", "pressure", "kind", "particle_id")}
         fields["particle_id"] = fields["particle_id"] - fields["particle_id"].min()
-        scenes.append(ParticleState(**fields, time=ordered.time))
+        time = float(ordered.time[k]) if isinstance(ordered.time, torch.Tensor) else ordered.time
+        scenes.append(ParticleState(**fields, time=time))
     return scenes
 
 
@@ -77,17 +87,32 @@ def run_batched(
     states: Sequence[ParticleState],
     *,
     num_steps: int,
-    dt: float,
+    dt: float | Sequence[float],
     cutoff: float,
     domain: Domain | None = None,
 ) -> list[ParticleState]:
-    """Advance independent scenes ``num_steps`` steps of ``dt`` [s] together; one state per scene back.
+    """Advance independent scenes ``num_steps`` steps together; one state per scene back.
 
     ``step`` is an integrator or ``EISPHStep`` (``step(state, pairs, dt).state``); pairs are searched
-    every step within ``cutoff`` [m] (the kernel support). Equal to running each scene alone with
-    the same ``dt`` (to round-off: the per-scene mean pressure sums in another order).
+    every step within ``cutoff`` [m] (the kernel support). ``dt`` [s] is shared, or one per scene.
+    Equal to running each scene alone with its ``dt`` (to round-off: the per-scene mean pressure
+    sums in another order).
+
+    Raises:
+        ValueError: ``dt`` not positive and finite, or not one per scene.
     """
+    if isinstance(dt, (int, float)):
+        values = [float(dt)]
+    else:
+        values = [float(v) for v in dt]
+        if len(values) != len(states):
+            raise ValueError(f"dt must be a float or one time step per scene ({len(states)}), got {len(values)}")
+    bad = [v for v in values if not (v > 0 and math.isfinite(v))]
+    if bad:
+        raise ValueError(f"dt must be positive and finite, got {bad[0]!r}")
     state = concatenate_states(states)
+    if not isinstance(dt, (int, float)):
+        dt = torch.tensor(values, dtype=state.position.dtype, device=state.position.device)
     with torch.no_grad():
         for _ in range(num_steps):
             pairs = find_pairs(state.position, cutoff=cutoff, domain=domain, batch=state.batch)

@@ -16,7 +16,7 @@ from typing import Sequence
 import torch
 from torch import Tensor, nn
 
-from torchsph.eisph.step import Acceleration, EISPHStep, StepResult, advance
+from torchsph.eisph.step import Acceleration, EISPHStep, StepResult, TimeStep, advance, particle_time_step
 from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.particles.state import ParticleState
 
@@ -39,12 +39,15 @@ class SymplecticEuler(Integrator):
 
     stages = 1
 
-    def forward(self, state: ParticleState, pairs: NeighbourPairs, dt: float) -> StepResult:
+    def forward(self, state: ParticleState, pairs: NeighbourPairs, dt: TimeStep) -> StepResult:
         return self.step(state, pairs, dt)
 
 
-def _stage_state(state: ParticleState, pairs: NeighbourPairs, c_dt: float, dx: Tensor, du: Tensor) -> ParticleState:
-    """``x + c dt dx``, ``u + c dt du`` on fluid particles; pressure stays at p^n."""
+def _stage_state(state: ParticleState, pairs: NeighbourPairs, dt: TimeStep, dx: Tensor, du: Tensor) -> ParticleState:
+    """``x + dt dx``, ``u + dt du`` on fluid particles (the tableau's c is in dx, du); pressure stays at p^n."""
+    c_dt = particle_time_step(dt, state)
+    if isinstance(c_dt, Tensor) and c_dt.dim() == 1:
+        c_dt = c_dt.unsqueeze(1)
     fluid_col = state.is_fluid.unsqueeze(1)
     position = torch.where(fluid_col, state.position + c_dt * dx, state.position)
     if pairs.domain is not None:
@@ -63,7 +66,7 @@ class _ExplicitRungeKutta(Integrator):
     a: Sequence[Sequence[float]] = ()
     b: Sequence[float] = ()
 
-    def forward(self, state: ParticleState, pairs: NeighbourPairs, dt: float) -> StepResult:
+    def forward(self, state: ParticleState, pairs: NeighbourPairs, dt: TimeStep) -> StepResult:
         dx_stages: list[Tensor] = []
         du_stages: list[Tensor] = []
         evaluations: list[Acceleration] = []

@@ -29,7 +29,8 @@ class ParticleState:
             pressure is one Jacobi sweep from the previous one).
         kind: ``[N]`` int64 ``ParticleKind`` codes.
         particle_id: ``[N]`` int64 stable identity (the order rows are written in).
-        time: simulated time [s].
+        time: simulated time [s]; for a batch whose scenes advance by their own time steps, a ``[B]``
+            tensor of the scenes' times.
         batch: optional ``[N]`` int64 scene index when independent scenes are concatenated
             (``torchsph.integrate.batch.concatenate_states``); ``None`` for one scene.
     """
@@ -41,7 +42,7 @@ class ParticleState:
     pressure: Tensor
     kind: Tensor
     particle_id: Tensor
-    time: float = 0.0
+    time: float | Tensor = 0.0
     batch: Tensor | None = None
 
     def __post_init__(self) -> None:
@@ -149,7 +150,7 @@ class ParticleState:
         if order.shape != (self.num_particles,):
             raise ValueError(f"order must have shape [{self.num_particles}], got {list(order.shape)}")
         changes = {f.name: getattr(self, f.name).index_select(0, order)
-                   for f in dataclasses.fields(self) if isinstance(getattr(self, f.name), Tensor)}
+                   for f in dataclasses.fields(self) if f.name != "time" and isinstance(getattr(self, f.name), Tensor)}
         return self.replace(**changes)
 
     def in_id_order(self) -> "ParticleState":
