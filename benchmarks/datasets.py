@@ -30,7 +30,7 @@ import h5py
 import torch
 
 from torchsph.datasets.generate import _prepare_run, generate_dataset, load_recipe, trajectory_path
-from torchsph.integrate.loop import RunStats, simulate
+from torchsph.integrate.loop import RunStats, SimulationError, simulate
 from torchsph.io.atomic import atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -73,9 +73,13 @@ def solver_rate(name: str, steps: int) -> dict:
                           progress=False):
             pass  # warm-up: first neighbour build, allocator
         stats = RunStats()
-        for _ in simulate(scene, state=state, t_end=1e9, frame_interval=1e9, dt=recipe.dt, max_steps=steps,
-                          progress=False, stats=stats):
-            pass
+        outcome = "ok"
+        try:
+            for _ in simulate(scene, state=state, t_end=1e9, frame_interval=1e9, dt=recipe.dt, max_steps=steps,
+                              progress=False, stats=stats):
+                pass
+        except SimulationError as exc:  # reported in the table: the recipe itself is unstable
+            outcome = f"blew up at step {exc.step}: {exc.cause}"
     rate = stats.particle_steps_per_second
     n = scene.state.num_particles
     runs = recipe.needed_runs
@@ -84,7 +88,7 @@ def solver_rate(name: str, steps: int) -> dict:
     projected = runs * steps_per_run * n / rate
     return {"recipe": name, "dim": scene.state.dim, "num_particles_simulated": n, "dt": recipe.dt,
             "write_every": recipe.write_every, "runs": runs, "steps_per_run": steps_per_run,
-            "timed_steps": stats.steps, "particle_steps_per_s": rate, "ms_per_step": 1e3 * stats.wall_time / stats.steps,
+            "timed_steps": stats.steps, "outcome": outcome, "particle_steps_per_s": rate, "ms_per_step": 1e3 * stats.wall_time / stats.steps,
             "projected_hours_one_process": projected / 3600.0,
             "parallel": "per trajectory" if recipe.time_split is None else "serial (one long run)"}
 
@@ -99,12 +103,13 @@ def markdown(e2e: list[dict], rates: list[dict], quick: bool) -> str:
         lines.append(f"| {r['recipe']} | {r['frames_per_trajectory']} | {r['wall_time_s']:.1f} | "
                      f"{r['frames_per_s']:.2f} | {r['particle_steps_per_s']:.3g} | {r['solver_share']:.0%} |")
     lines += ["", "#### Solver throughput and projected full-recipe time (one process)", "",
-              "| recipe | d | N simulated | dt | runs | steps/run | ms/step | particle-steps/s | projected h | "
-              "parallel |", "|---|---|---|---|---|---|---|---|---|---|"]
+              "| recipe | d | N simulated | dt | runs | steps/run | timed steps | ms/step | particle-steps/s | "
+              "projected h | parallel | timed run |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rates:
         lines.append(f"| {r['recipe']} | {r['dim']} | {r['num_particles_simulated']} | {r['dt']:g} | {r['runs']} | "
-                     f"{r['steps_per_run']} | {r['ms_per_step']:.1f} | {r['particle_steps_per_s']:.3g} | "
-                     f"{r['projected_hours_one_process']:.1f} | {r['parallel']} |")
+                     f"{r['steps_per_run']} | {r['timed_steps']} | {r['ms_per_step']:.1f} | "
+                     f"{r['particle_steps_per_s']:.3g} | {r['projected_hours_one_process']:.1f} | {r['parallel']} | "
+                     f"{r.get('outcome', 'ok')} |")
     lines += ["", "Projected hours divide by about K with `--workers K` or K torchrun ranks for the per-trajectory "
               "recipes; the time-split ones are one serial run.", ""]
     return "\n".join(lines)

@@ -13,6 +13,7 @@ import torch
 from torchsph.integrate.loop import LoopCheckpoint, RunStats, SimulationError, simulate
 from torchsph.io.runfile import Frame, RunFileWriter, partial_path
 from torchsph.io.xdmf import write_xdmf
+from torchsph.scene.custom import OutputSettings
 from torchsph.scene.files import config_to_dict, load_scene_file, with_overrides
 from torchsph.scene.scenes import SCENES, Scene, build_scene, default_config
 from torchsph.scene.validation import dam_break_front, scene_metrics
@@ -79,7 +80,9 @@ def run(
         out: write the run file (HDF5) there, atomically, plus beside it ``<out stem>.xdmf`` (ParaView
             opens that; ``torchsph.io.xdmf``) and a PNG.
         t_end: end time [s] (default: the scene's).
-        frame_interval: simulated time between frames [s].
+        frame_interval: simulated time between frames [s] (default: ``t_end / frames`` of a scene
+            file's ``[output]`` table, else the loop's default). The file's ``[output] path`` is
+            used by ``torchsph run`` only; here nothing is written without ``out``.
         progress: show a progress bar.
         max_steps: stop after this many steps in all (smoke tests).
         resume: continue the interrupted run at ``out`` (needs ``out``). The config, ``t_end`` and
@@ -98,6 +101,9 @@ def run(
     """
     config = resolve_config(scene, t_end=t_end, **overrides)
     built = build_scene(config)
+    output = getattr(config, "output", None)
+    if frame_interval is None and isinstance(output, OutputSettings):
+        frame_interval = built.t_end / output.frames
     if resume and out is None:
         raise ValueError("resume=True needs out=, the run file of the interrupted run")
     stats = RunStats()

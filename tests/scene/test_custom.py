@@ -79,6 +79,9 @@ def test_cli_honours_the_output_table(tmp_path, monkeypatch):
     # The command line wins over the file.
     assert main(["run", str(scene), "--quiet", "--frames", "1", "--out", "cli.h5"]) == 0
     assert read_run_file(tmp_path / "cli.h5").num_frames == 2
+    # The Python API takes the file's frame count too (and writes nothing without out=).
+    assert len(torchsph.run(scene).frames) == 3
+    assert len(torchsph.run(scene, frame_interval=0.002).frames) == 2
 
 
 # --------------------------------------------------------------------------------------------- sampling
