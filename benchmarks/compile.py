@@ -35,7 +35,7 @@ import time
 from pathlib import Path
 
 import torch
-from neighbours import ForeignLoad  # the same /proc/stat measurement as the neighbour benchmark
+from neighbours import ForeignLoad, cpu_model  # the same /proc measurements as the neighbour benchmark
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
@@ -197,15 +197,7 @@ def measure(resolution: int, dtype: torch.dtype, args) -> dict:
 
 
 def machine_info(threads: int) -> dict:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
+    cpu = cpu_model()
     return {"date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), "cpu": cpu,
             "cpu_count": os.cpu_count(), "threads": threads, "python": platform.python_version(),
             "torch": torch.__version__, "platform": platform.platform()}

@@ -19,7 +19,7 @@ def fickian_shift(
     geometry: PairGeometry,
     kernel: Kernel,
     *,
-    dt: float | Tensor,
+    dt: float | Tensor,  # a float, or [N, 1] per particle (a batch with one dt per scene)
     coefficient: float,
     tensile_r: float = 0.2,
     tensile_n: int = 4,
@@ -43,8 +43,7 @@ def fickian_shift(
     weight = volume.index_select(0, pairs.sender) * (1.0 + tensile_r * ratio**tensile_n)
     grad_c = velocity.new_zeros((n, d)).index_add(0, pairs.receiver, weight.unsqueeze(1) * geometry.grad_w_ij)
     speed = pair_distance(velocity)  # |u| with a finite gradient at rest
-    step = dt.unsqueeze(1) if isinstance(dt, Tensor) and dt.dim() == 1 else dt  # [N] in a batch
-    shift = -(coefficient * h * step) * speed.unsqueeze(1) * grad_c
+    shift = -(coefficient * h * dt) * speed.unsqueeze(1) * grad_c
     length = torch.sqrt((shift * shift).sum(dim=1)).clamp_min(1e-300)
     shift = shift * (0.2 * h / length).clamp(max=1.0).unsqueeze(1)
     return torch.where(is_fluid.unsqueeze(1), shift, torch.zeros_like(shift))

@@ -222,7 +222,7 @@ class EISPHStep(nn.Module):
     def acceleration(self, state: ParticleState, pairs: NeighbourPairs, dt: TimeStep) -> Acceleration:
         """Evaluate the EISPH chain at ``state``: ``du/dt`` and the new pressure."""
         dt = particle_time_step(dt, state)
-        dt_col = _column(dt)
+        dt_col = time_step_column(dt)
         cfg = self.config
         params = self.physical_parameters
         like = state.position
@@ -298,7 +298,7 @@ class EISPHStep(nn.Module):
             a_p = a_p + boundary_pressure_acceleration(pressure, density_star, g, rho0, contact,
                                                        clamp=cfg.free_surface)
         a_p = torch.where(fluid_col, a_p, torch.zeros_like(a_p))
-        shift = (fickian_shift(state.velocity, volume, fluid, geometry, kernel, dt=dt, coefficient=cfg.shifting)
+        shift = (fickian_shift(state.velocity, volume, fluid, geometry, kernel, dt=dt_col, coefficient=cfg.shifting)
                  if cfg.shifting > 0 else None)
         fields = EISPHFields(
             velocity_star=velocity_star,
@@ -333,7 +333,7 @@ def _resolve(params: PhysicalParameters | None, name: str, default: float, like:
     return default if value is None else _like(value, like)
 
 
-def _column(dt: float | Tensor) -> float | Tensor:
+def time_step_column(dt: float | Tensor) -> float | Tensor:
     """A per-particle ``[N]`` time step as ``[N, 1]``, to scale ``[N, d]`` rates; scalars as they are."""
     return dt.unsqueeze(1) if isinstance(dt, Tensor) and dt.dim() == 1 else dt
 
@@ -374,7 +374,7 @@ def advance(
     Periodic axes of ``pairs.domain`` wrap the new positions.
     """
     fluid_col = state.is_fluid.unsqueeze(1)
-    dt_col = _column(particle_time_step(dt, state))
+    dt_col = time_step_column(particle_time_step(dt, state))
     velocity = torch.where(fluid_col, state.velocity + dt_col * du_dt, state.velocity)
     rate = velocity if dx_dt is None else dx_dt
     position = state.position + dt_col * rate

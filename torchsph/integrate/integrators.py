@@ -16,7 +16,7 @@ from typing import Sequence
 import torch
 from torch import Tensor, nn
 
-from torchsph.eisph.step import Acceleration, EISPHStep, StepResult, TimeStep, advance, particle_time_step
+from torchsph.eisph.step import Acceleration, EISPHStep, StepResult, TimeStep, advance, particle_time_step, time_step_column
 from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.particles.state import ParticleState
 
@@ -45,9 +45,7 @@ class SymplecticEuler(Integrator):
 
 def _stage_state(state: ParticleState, pairs: NeighbourPairs, dt: TimeStep, dx: Tensor, du: Tensor) -> ParticleState:
     """``x + dt dx``, ``u + dt du`` on fluid particles (the tableau's c is in dx, du); pressure stays at p^n."""
-    c_dt = particle_time_step(dt, state)
-    if isinstance(c_dt, Tensor) and c_dt.dim() == 1:
-        c_dt = c_dt.unsqueeze(1)
+    c_dt = time_step_column(particle_time_step(dt, state))
     fluid_col = state.is_fluid.unsqueeze(1)
     position = torch.where(fluid_col, state.position + c_dt * dx, state.position)
     if pairs.domain is not None:
