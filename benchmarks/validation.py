@@ -1,8 +1,8 @@
 """Validation of the EISPH solver against analytic solutions and experiment.
 
 Cases: the hydrostatic tank (p = rho g (H - y)), Taylor–Green (kinetic-energy decay e^{2bt}),
-transient Poiseuille (Morris et al. 1997 series) and the Martin & Moyce (1952) dam break (surge
-front). Writes ``benchmarks/results/validation.{json,md}`` and PNG plots.
+transient Poiseuille (Morris et al. 1997 series), the Martin & Moyce (1952) dam break (surge
+front) and the lid-driven cavity at Re = 100 (Ghia, Ghia & Shin 1982 centrelines). Writes ``benchmarks/results/validation.{json,md}`` and PNG plots.
 
     .venv/bin/python benchmarks/validation.py            # full resolution (tens of minutes)
     .venv/bin/python benchmarks/validation.py --quick    # small versions (about a minute)
@@ -24,7 +24,7 @@ import torch
 from torchsph.io.atomic import atomic_write_text
 from torchsph.scene import metrics
 from torchsph.scene.scenes import TaylorGreenConfig
-from torchsph.scene.validation import dam_break, hydrostatic, poiseuille, taylor_green
+from torchsph.scene.validation import dam_break, hydrostatic, lid_driven_cavity, poiseuille, taylor_green
 
 def _table(rows: list[dict]) -> str:
     lines = ["| case | resolution | integrator | kernel, h/dx | metric | error | other | steps | wall s | "
@@ -33,7 +33,7 @@ def _table(rows: list[dict]) -> str:
         metric = r["metric"].replace("|", "\\|")  # a bare | would split the Markdown cell
         other = ", ".join(f"{k} = {v:.4g}" for k, v in r.items()
                           if k in ("max_speed_over_sqrt_gH", "bottom_force_over_weight", "transient_error",
-                                   "fluid_inside_walls_max", "T_end"))
+                                   "fluid_inside_walls_max", "T_end", "max_error"))
         lines.append(f"| {r['case']} | {r['resolution']} | {r['integrator']} | {r['kernel']}, {r['h_over_dx']:g} | "
                      f"{metric} | {r['error']:.4f} | {other} | {r['steps']} | {r['wall_time_s']:.1f} | "
                      f"{r['particle_steps_per_s']:.3g} |")
@@ -55,6 +55,15 @@ def _plots(rows: list[dict], out: Path) -> None:
             plot_curves([("torchsph", t, e, "o-"), ("analytic e^{2bt}", t, np.exp(2 * b * t), "k--")],
                         out / f"validation_taylor_green_{r['resolution']}.png", xlabel="t [s]",
                         ylabel="E / E0", title="Taylor–Green, Re = 100", logy=True)
+        if r["case"] == "lid-driven-cavity":
+            curves = []
+            for i, (name, (c, sph, ghia)) in enumerate(sorted(r["profiles"].items())):
+                label = "u(x = 0.5, y)" if name.startswith("u") else "v(x, y = 0.5)"
+                curves.append((f"{label}, SPH", c, sph, {"marker": "o", "ls": "-", "ms": 3, "color": f"C{i}"}))
+                curves.append((f"{label}, Ghia et al.", c, ghia, {"marker": "s", "ls": "", "color": "k"}))
+            plot_curves(curves, out / f"validation_lid_driven_cavity_{r['resolution']}.png",
+                        xlabel="y (u) or x (v) / L", ylabel="velocity / U",
+                        title="Lid-driven cavity, Re = 100: centrelines against Ghia, Ghia & Shin (1982)")
         if r["case"] == "poiseuille":
             curves = []
             for i, (label, (y, u)) in enumerate(sorted(r["profiles"].items(), key=lambda kv: float(kv[0]))):
@@ -74,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="small resolutions")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
-    parser.add_argument("--cases", nargs="*", default=["hydrostatic", "taylor-green", "poiseuille", "dam-break"])
+    parser.add_argument("--cases", nargs="*", default=["hydrostatic", "taylor-green", "poiseuille", "dam-break",
+                                                      "lid-driven-cavity"])
     args = parser.parse_args(argv)
     torch.set_num_threads(2)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -85,6 +95,7 @@ def main(argv: list[str] | None = None) -> int:
         "taylor-green": [(taylor_green, 16 if args.quick else 50)] + ([] if args.quick else [(taylor_green, 100)]),
         "poiseuille": [(poiseuille, 10 if args.quick else 40)],
         "dam-break": [(dam_break, 10 if args.quick else 50)],
+        "lid-driven-cavity": [(lid_driven_cavity, 30 if args.quick else 50)],
     }
     rows = []
     for case in args.cases:

@@ -142,21 +142,33 @@ def test_lid_driven_cavity_with_a_moving_wall_equals_the_builtin_scene():
     ldc = LidDrivenCavityConfig(resolution=10)
     builtin = build_scene(ldc)
     t = 3 * 0.1
+    # The built-in lid slides over the cavity only; its ends over the side walls are at rest.
     cfg = CustomSceneConfig(
         spacing=0.1, domain=DomainSpec((0.0, 0.0), (1.0, 1.0)),
         fluid=(FluidBlock("box", lower=(0.0, 0.0), upper=(1.0, 1.0)),),
         wall=(WallBlock("tank", lower=(0.0, 0.0), upper=(1.0, 1.0), open_top=True),
-              WallBlock("box", lower=(-t, 1.0), upper=(1.0 + t, 1.0 + t), velocity=(ldc.lid_velocity, 0.0))),
+              WallBlock("box", lower=(0.0, 1.0), upper=(1.0, 1.0 + t), velocity=(ldc.lid_velocity, 0.0)),
+              WallBlock("box", lower=(-t, 1.0), upper=(0.0, 1.0 + t)),
+              WallBlock("box", lower=(1.0, 1.0), upper=(1.0 + t, 1.0 + t))),
         gravity=(0.0, 0.0), rest_density=ldc.rest_density, viscosity=ldc.lid_velocity / ldc.reynolds,
-        free_surface=False, t_end=ldc.t_end, solver=ldc.solver)
+        free_surface=False, background_pressure=ldc.rest_density * ldc.lid_velocity**2, t_end=ldc.t_end,
+        solver=ldc.solver)
     custom = build_scene(cfg)
-    assert kinds(custom) == kinds(builtin) == (100, 108, 48)
+    # The built-in scene keeps the resting lid ends as MOVING_WALL (exported as lid, type 2).
+    assert kinds(builtin) == (100, 108, 48) and kinds(custom) == (100, 108 + 18, 30)
     assert custom.reference_speed == builtin.reference_speed == 1.0  # from the lid's speed
-    for name in ("velocity", "kind"):
-        assert torch.equal(getattr(custom.state, name), getattr(builtin.state, name)), name
-    torch.testing.assert_close(custom.state.position, builtin.state.position, rtol=0, atol=1e-15)
+    assert builtin.step.config.background_pressure == custom.step.config.background_pressure == 1.0
+
+    def by_position(state):  # the same particles, listed in a different block order
+        key = state.position[:, 0] * 1e3 + state.position[:, 1]
+        return torch.argsort(key)
+
+    order = [by_position(s.state.in_id_order()) for s in (custom, builtin)]
+    for name in ("position", "velocity", "pressure"):
+        a, b = (getattr(s.state.in_id_order(), name)[o] for s, o in zip((custom, builtin), order))
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-15, msg=name)
     last = [list(simulate(s, max_steps=3, progress=False))[-1] for s in (custom, builtin)]
-    torch.testing.assert_close(last[0].velocity, last[1].velocity, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(last[0].velocity[order[0]], last[1].velocity[order[1]], rtol=1e-9, atol=1e-12)
 
 
 def test_periodic_channel_matches_the_builtin_poiseuille():

@@ -11,7 +11,7 @@ import math
 
 import pytest
 
-from torchsph.scene.validation import dam_break, hydrostatic, poiseuille, taylor_green
+from torchsph.scene.validation import dam_break, hydrostatic, lid_driven_cavity, poiseuille, taylor_green
 
 
 def test_hydrostatic_tank_settles_to_rho_g_h():
@@ -45,6 +45,15 @@ def test_poiseuille_profile_transient_and_steady():
     assert r["error"] <= 0.01
 
 
+def test_lid_driven_cavity_centrelines_match_ghia():
+    # 30 particles per side (the acceptance: 50) to t = 15 s, averaged over the last 5 s. SPH's
+    # no-slip walls sit half a spacing outside the fluid and smooth the boundary layers over a
+    # kernel width, so the centrelines deviate by O(dx / L) from Ghia's 129^2 solution: the tolerance.
+    r = lid_driven_cavity(30, t_end=15.0)
+    assert r["error"] <= 1.0 / 30
+    assert r["fluid_inside_walls_max"] == 0
+
+
 # ------------------------------------------------------------------------------------ full runs
 
 
@@ -76,4 +85,11 @@ def test_dam_break_full():
     r = dam_break(50)
     assert r["error"] <= 0.15
     assert r["T_end"] >= 8.0 - 1e-6
+    assert r["fluid_inside_walls_max"] == 0
+
+
+@pytest.mark.slow
+def test_lid_driven_cavity_full():
+    r = lid_driven_cavity(50)  # to t = 20 s
+    assert r["error"] <= 1.0 / 50  # O(dx / L), as in the short version
     assert r["fluid_inside_walls_max"] == 0

@@ -31,6 +31,8 @@ from torchsph.scene.scenes import (
     Scene,
     SolverSettings,
     _assemble,
+    cavity_background_pressure,
+    cavity_walls,
     _make_step,
     _require,
     _wall_layers,
@@ -277,7 +279,8 @@ class LidDrivenCavity3DConfig:
     Attributes:
         resolution: particles across the cavity (24). depth: periodic z length [m] (0.5).
         lid_velocity: [m/s] along +x at y = 1. reynolds: Re = U / nu (100). rest_density: [kg/m^3].
-        background_pressure: mean fluid pressure [Pa] (closed box: the level is free). t_end: [s].
+        background_pressure: mean fluid pressure [Pa]; unset: ``rho_0 U^2`` (see ``LidDrivenCavityConfig``).
+        t_end: [s]. The lid moves over the cavity only (``cavity_walls``).
     """
 
     resolution: int = 24
@@ -285,7 +288,7 @@ class LidDrivenCavity3DConfig:
     lid_velocity: float = 1.0
     reynolds: float = 100.0
     rest_density: float = 1.0
-    background_pressure: float = 0.0
+    background_pressure: float | None = None
     t_end: float = 10.0
     solver: SolverSettings = field(default_factory=lambda: SolverSettings(viscosity_form="morris"))
 
@@ -293,6 +296,8 @@ class LidDrivenCavity3DConfig:
         owner = "lid-driven-cavity-3d"
         _require(self.resolution >= 8, owner, "resolution", "an integer >= 8", self.resolution)
         _require(self.reynolds > 0, owner, "reynolds", "> 0", self.reynolds)
+        _require(self.background_pressure is None or self.background_pressure >= 0, owner, "background_pressure",
+                 ">= 0 (or unset)", self.background_pressure)
         cells = self.depth * self.resolution
         _require(self.depth > 0 and abs(cells - round(cells)) < 1e-6, owner, "depth",
                  "a whole number of particle spacings (1 / resolution)", self.depth)
@@ -307,12 +312,11 @@ def build_lid_driven_cavity_3d(cfg: LidDrivenCavity3DConfig) -> Scene:
     ring = wall_layers_around([0.0, 0.0], [1.0, 1.0], dx, layers, open_top=False, dtype=dtype)
     # Extrude the 2D wall ring along z, z varying slowest (as lattice_block).
     box = torch.cat([ring.repeat(z.shape[0], 1), z.repeat_interleave(ring.shape[0]).unsqueeze(1)], dim=1)
-    is_lid = box[:, 1] > 1.0
-    walls = [(box[~is_lid], ParticleKind.WALL, (0.0, 0.0, 0.0)),
-             (box[is_lid], ParticleKind.MOVING_WALL, (cfg.lid_velocity, 0.0, 0.0))]
-    state = _assemble(fluid, walls, rest_density=cfg.rest_density, spacing=dx)
+    p_bg = cavity_background_pressure(cfg)
+    state = _assemble(fluid, cavity_walls(box, cfg.lid_velocity), rest_density=cfg.rest_density, spacing=dx,
+                      fluid_pressure=torch.full((fluid.shape[0],), p_bg, dtype=dtype))
     eisph = EISPHConfig(rest_density=cfg.rest_density, viscosity=cfg.lid_velocity / cfg.reynolds, free_surface=False,
-                        background_pressure=cfg.background_pressure)
+                        background_pressure=p_bg)
     step = _make_step(cfg.solver, dx, 3, eisph, None)
     thick = layers * dx
     domain = Domain((-thick, -thick, 0.0), (1.0 + thick, 1.0 + thick, cfg.depth), (False, False, True))

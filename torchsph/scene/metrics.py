@@ -18,7 +18,8 @@ from torchsph.sph.operators import pair_geometry
 
 __all__ = [
     "reference_table", "martin_moyce_front", "surge_front", "front_rms_error", "poiseuille_velocity",
-    "hydrostatic_errors", "wall_force", "kinetic_energy",
+    "hydrostatic_errors", "wall_force", "kinetic_energy", "ghia_centrelines", "shepard_velocity",
+    "cavity_centreline_errors",
 ]
 
 
@@ -107,3 +108,67 @@ def hydrostatic_errors(state: ParticleState, *, depth: float, gravity: float, re
     l2 = float(((state.pressure[f] - exact) ** 2).mean().sqrt() / scale)
     umax = float(state.velocity[f].norm(dim=1).max() / math.sqrt(gravity * depth))
     return {"pressure_l2": l2, "max_speed": umax}
+
+
+def ghia_centrelines() -> dict[str, np.ndarray]:
+    """Ghia, Ghia & Shin (1982) cavity centrelines at Re = 100, in units of L and U.
+
+    Returns ``{"u_at_x_0.5": [K, 2] (y, u), "v_at_y_0.5": [K, 2] (x, v)}`` from
+    ``ref_ghia1982_re100.csv`` (their Tables I and II), sorted by the coordinate.
+    """
+    header, rows = reference_table("ref_ghia1982_re100.csv")
+    col = {k: i for i, k in enumerate(header)}
+    out = {}
+    for name in ("u_at_x_0.5", "v_at_y_0.5"):
+        data = [(float(r[col["coordinate"]]), float(r[col["velocity"]])) for r in rows if r[col["profile"]] == name]
+        out[name] = np.array(sorted(data))
+    return out
+
+
+def shepard_velocity(points: Tensor, position: Tensor, velocity: Tensor, kernel: Kernel) -> Tensor:
+    """Kernel-weighted velocity at ``points`` ``[P, d]``: ``sum_j u_j W_pj / sum_j W_pj`` [m/s], ``[P, d]``.
+
+    The Shepard-normalised interpolation (Shepard 1968; Randles & Libersky 1996) over the particles
+    ``position`` ``[N, d]`` with ``velocity`` ``[N, d]``; a point with no particle in reach gets NaN.
+    """
+    p = points.shape[0]
+    pairs = find_pairs(torch.cat([points, position]), cutoff=kernel.support_radius)
+    use = (pairs.receiver < p) & (pairs.sender >= p)
+    receiver, sender = pairs.receiver[use], pairs.sender[use] - p
+    w = kernel.w(pairs.dist[use])
+    weight = torch.zeros(p, dtype=position.dtype).index_add_(0, receiver, w)
+    total = torch.zeros(p, velocity.shape[1], dtype=position.dtype).index_add_(
+        0, receiver, w.unsqueeze(1) * velocity[sender])
+    return total / weight.unsqueeze(1)
+
+
+def cavity_centreline_errors(frames_position: list[Tensor], frames_velocity: list[Tensor], kernel: Kernel, *,
+                             lid_velocity: float) -> dict:
+    """Time-averaged centreline velocities of the unit cavity against Ghia et al. (1982), Re = 100.
+
+    Each frame's fluid velocity is interpolated (``shepard_velocity``) at Ghia's interior points
+    (the walls' 0 and 1 excluded), averaged over the frames, and compared in units of the lid speed.
+
+    Returns:
+        ``rms`` and ``max`` of the deviation over both profiles, ``u_rms`` / ``v_rms`` per profile,
+        and the profiles ``{name: (coordinate, sph, ghia)}``.
+    """
+    reference = ghia_centrelines()
+    out: dict = {"profiles": {}}
+    deviations = []
+    for name, axis, component in (("u_at_x_0.5", 1, 0), ("v_at_y_0.5", 0, 1)):
+        ref = reference[name]
+        ref = ref[(ref[:, 0] > 0.0) & (ref[:, 0] < 1.0)]
+        dtype = frames_position[0].dtype
+        points = torch.full((ref.shape[0], 2), 0.5, dtype=dtype)
+        points[:, axis] = torch.as_tensor(ref[:, 0], dtype=dtype)
+        mean = sum(shepard_velocity(points, x, u, kernel)[:, component]
+                   for x, u in zip(frames_position, frames_velocity)) / len(frames_position)
+        sph = mean.numpy() / lid_velocity
+        deviations.append(sph - ref[:, 1])
+        out[f"{name[0]}_rms"] = float(np.sqrt(np.mean(deviations[-1] ** 2)))
+        out["profiles"][name] = (ref[:, 0].tolist(), sph.tolist(), ref[:, 1].tolist())
+    both = np.concatenate(deviations)
+    out["rms"] = float(np.sqrt(np.mean(both**2)))
+    out["max"] = float(np.abs(both).max())
+    return out

@@ -425,19 +425,51 @@ class LidDrivenCavityConfig:
 
     Attributes:
         resolution: particles per side. lid_velocity: [m/s]. reynolds: Re = U L / nu.
-        rest_density: [kg/m^3]. t_end: [s].
+        rest_density: [kg/m^3].
+        background_pressure: mean fluid pressure [Pa] (a closed box leaves the level free); unset:
+            ``rho_0 U^2``, about the pressure range of the flow, so the pressure stays positive. At 0 the
+            negative pressure under the lid opens voids there (tensile instability) within 1.5 s.
+        t_end: [s].
     """
 
     resolution: int = 50
     lid_velocity: float = 1.0
     reynolds: float = 100.0
     rest_density: float = 1.0
+    background_pressure: float | None = None
     t_end: float = 10.0
     solver: SolverSettings = field(default_factory=lambda: SolverSettings(viscosity_form="morris"))
 
     def __post_init__(self) -> None:
         _require(self.resolution >= 8, "lid-driven-cavity", "resolution", "an integer >= 8", self.resolution)
         _require(self.reynolds > 0, "lid-driven-cavity", "reynolds", "> 0", self.reynolds)
+        _require(self.background_pressure is None or self.background_pressure >= 0, "lid-driven-cavity",
+                 "background_pressure", ">= 0 (or unset)", self.background_pressure)
+
+
+def cavity_background_pressure(cfg: "LidDrivenCavityConfig") -> float:
+    """A cavity config's mean fluid pressure [Pa]: its ``background_pressure``, unset ``rho_0 U^2``."""
+    if cfg.background_pressure is None:
+        return cfg.rest_density * cfg.lid_velocity**2
+    return cfg.background_pressure
+
+
+def cavity_walls(box: Tensor, lid_velocity: float) -> list[tuple[Tensor, ParticleKind, tuple[float, ...]]]:
+    """The wall blocks of the unit cavity from its closed wall ring ``box`` ``[M, d]``: walls and lid.
+
+    The lid is every wall particle above ``y = 1``: the full width of the box, as jax-sph lays it out
+    (the dataset export keeps that row). Only its part over the cavity, ``0 < x < 1``, slides at
+    ``lid_velocity`` along +x; its ends over the side walls are ``MOVING_WALL`` at rest. A lid that
+    also slides over the side walls drags the fluid in the downstream corner into the wall (in the
+    LDC 2D recipe a particle left the cavity at step 43).
+    """
+    d = box.shape[1]
+    is_lid = box[:, 1] > 1.0
+    over_cavity = (box[:, 0] > 0.0) & (box[:, 0] < 1.0)
+    moving = tuple([lid_velocity] + [0.0] * (d - 1))
+    return [(box[~is_lid], ParticleKind.WALL, (0.0,) * d),
+            (box[is_lid & over_cavity], ParticleKind.MOVING_WALL, moving),
+            (box[is_lid & ~over_cavity], ParticleKind.MOVING_WALL, (0.0,) * d)]
 
 
 def build_lid_driven_cavity(cfg: LidDrivenCavityConfig) -> Scene:
@@ -446,11 +478,11 @@ def build_lid_driven_cavity(cfg: LidDrivenCavityConfig) -> Scene:
     layers = _wall_layers(cfg.solver)
     fluid = lattice_block([0.0, 0.0], [1.0, 1.0], dx, dtype=dtype)
     box = wall_layers_around([0.0, 0.0], [1.0, 1.0], dx, layers, open_top=False, dtype=dtype)
-    is_lid = box[:, 1] > 1.0
-    walls = [(box[~is_lid], ParticleKind.WALL, (0.0, 0.0)), (box[is_lid], ParticleKind.MOVING_WALL,
-                                                             (cfg.lid_velocity, 0.0))]
-    state = _assemble(fluid, walls, rest_density=cfg.rest_density, spacing=dx)
-    eisph = EISPHConfig(rest_density=cfg.rest_density, viscosity=cfg.lid_velocity / cfg.reynolds, free_surface=False)
+    p_bg = cavity_background_pressure(cfg)
+    state = _assemble(fluid, cavity_walls(box, cfg.lid_velocity), rest_density=cfg.rest_density, spacing=dx,
+                      fluid_pressure=torch.full((fluid.shape[0],), p_bg, dtype=dtype))
+    eisph = EISPHConfig(rest_density=cfg.rest_density, viscosity=cfg.lid_velocity / cfg.reynolds, free_surface=False,
+                        background_pressure=p_bg)
     step = _make_step(cfg.solver, dx, 2, eisph, None)
     return Scene("lid-driven-cavity", cfg, state, step, None, ((0.0, 0.0), (1.0, 1.0)), dx, cfg.lid_velocity, 0.0,
                  cfg.t_end, cfg.solver)

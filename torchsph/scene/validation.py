@@ -1,6 +1,7 @@
 """Each built-in scene's validation metric, computed from its frames.
 
-The validation cases (``hydrostatic``, ``taylor_green``, ``poiseuille``, ``dam_break``) take the
+The validation cases (``hydrostatic``, ``taylor_green``, ``poiseuille``, ``dam_break``,
+``lid_driven_cavity``) take the
 resolution, an integrator and any other ``SolverSettings`` key as a keyword (``kernel=``, ``cfl=``);
 ``None`` keeps the scene's default.
 """
@@ -22,6 +23,7 @@ from torchsph.scene import metrics
 from torchsph.scene.scenes import (
     DamBreakConfig,
     HydrostaticConfig,
+    LidDrivenCavityConfig,
     PoiseuilleConfig,
     Scene,
     TaylorGreenConfig,
@@ -29,7 +31,7 @@ from torchsph.scene.scenes import (
 )
 
 __all__ = ["dam_break_front", "scene_metrics", "hydrostatic", "taylor_green", "poiseuille", "dam_break",
-           "POISEUILLE_TIMES"]
+           "lid_driven_cavity", "POISEUILLE_TIMES"]
 
 
 def _kinds_in_id_order(scene: Scene) -> torch.Tensor:
@@ -197,3 +199,26 @@ def dam_break(resolution: int, integrator: str | None = None, t_end_nd: float = 
     return _row("dam-break", resolution, scene, "RMS(Z - Z_MM), T <= 2.5", rms, stats,
                 {"fluid_inside_walls_max": inside, "T_end": float(times[-1]), "curve": list(zip(times.tolist(),
                                                                                                   front.tolist()))})
+
+
+def lid_driven_cavity(resolution: int, integrator: str | None = None, t_end: float = 20.0, average: float = 5.0,
+                      **solver: Any) -> dict:
+    """RMS of the centreline velocities against Ghia et al. (1982), Re = 100, in units of the lid speed.
+
+    Runs to ``t_end`` (20 s: about 20 lid transits, steady to the eye from about 10 s) and averages the
+    interpolated centrelines over the frames of the last ``average`` seconds (one every 0.25 s).
+    Also reports whether every fluid particle stayed inside the cavity.
+    """
+    cfg = LidDrivenCavityConfig(resolution=resolution, t_end=t_end)
+    cfg = _with_solver(cfg, integrator, solver)
+    scene = build_scene(cfg)
+    frames, stats = _run(scene, frame_interval=0.25)
+    fluid = _kinds_in_id_order(scene) == int(ParticleKind.FLUID)
+    late = [f for f in frames if f.time >= t_end - average - 1e-9]
+    errors = metrics.cavity_centreline_errors([f.position[fluid] for f in late], [f.velocity[fluid] for f in late],
+                                              scene.step.kernel, lid_velocity=cfg.lid_velocity)
+    inside = max(int(((f.position[fluid] < 0) | (f.position[fluid] > 1)).any(dim=1).sum()) for f in frames)
+    return _row("lid-driven-cavity", resolution, scene, "RMS(u, v - Ghia) / U on the centrelines, Re = 100",
+                errors["rms"], stats, {"max_error": errors["max"], "u_rms": errors["u_rms"],
+                                       "v_rms": errors["v_rms"], "profiles": errors["profiles"],
+                                       "fluid_inside_walls_max": inside, "T_end": float(frames[-1].time)})
