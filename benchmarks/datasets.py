@@ -11,6 +11,8 @@ Writes ``benchmarks/results/datasets.{json,md}`` (``datasets_quick.*`` with ``--
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/datasets.py --quick   # about a minute
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/datasets.py           # longer horizons
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/datasets.py --steps-2d 3000 --steps-3d 1500
+        # every recipe run thousands of steps from its seed-0 state: a stability check (about 40 min)
 """
 
 from __future__ import annotations
@@ -118,12 +120,17 @@ def markdown(e2e: list[dict], rates: list[dict], quick: bool) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="short horizons (about a minute)")
+    parser.add_argument("--steps-2d", type=int, default=None, metavar="N",
+                        help="timed steps of each 2D recipe (default 50; 5 with --quick): also a stability run")
+    parser.add_argument("--steps-3d", type=int, default=None, metavar="N",
+                        help="timed steps of each 3D recipe (default 10; 2 with --quick)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     frames = 3 if args.quick else 11
     e2e = [end_to_end(name, frames) for name in END_TO_END]
-    rates = [solver_rate(name, (5 if args.quick else 50) if "2d" in name else (2 if args.quick else 10))
-             for name in RECIPES]
+    steps_2d = args.steps_2d or (5 if args.quick else 50)
+    steps_3d = args.steps_3d or (2 if args.quick else 10)
+    rates = [solver_rate(name, steps_2d if "2d" in name else steps_3d) for name in RECIPES]
     RESULTS.mkdir(parents=True, exist_ok=True)
     stem = "datasets_quick" if args.quick else "datasets"
     payload = {"quick": args.quick, "machine": platform.platform(), "torch": torch.__version__,

@@ -16,11 +16,22 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from torchsph.neighbours import Domain, NeighbourPairs, brute_force_pairs, cell_order, find_pairs, pair_distance
+import torchsph.neighbours.pairs as pairs_module
 from torchsph.neighbours.pairs import _pairs_in_rank_order, _row_index
 
 F32, F64 = torch.float32, torch.float64
 DTYPES = pytest.mark.parametrize("dtype", [F32, F64], ids=["f32", "f64"])
 ROWS = pytest.mark.parametrize("rows_per_cutoff", [1, 2])
+
+
+# Every test runs twice: with the windows read from the dense table of x-bins (chosen wherever it
+# fits, so for most inputs here) and with the binary searches that serve sparse or huge domains.
+@pytest.fixture(autouse=True, params=["bins", "search"])
+def window_lookup(request, monkeypatch):
+    if request.param == "search":
+        monkeypatch.setattr(pairs_module, "_MAX_BINS_PER_PARTICLE", 0)
+        monkeypatch.setattr(pairs_module, "_MIN_BINS", 0)
+    return request.param
 
 
 # ----------------------------------------------------------------------------------------------

@@ -228,6 +228,20 @@ class _RowIndex:
     x_length: float
     periodic_x: bool
     sorted_batch_row: Tensor | None = None  # [N] int64 scene * rows-per-scene, or None (one scene)
+    bins: "_XBins | None" = None  # a dense table of x-bins per row, where it is small enough
+
+
+@dataclass(frozen=True)
+class _XBins:
+    """Every row cut into ``count`` bins of ``width`` along x, with each bin's first rank.
+
+    Particles are grouped by ``(row, bin)`` (not sorted by x inside a bin), so a search window is a
+    run of whole bins and its rank range is two lookups in ``start`` instead of two binary searches.
+    """
+
+    count: int
+    width: float
+    start: Tensor  # [rows * count + 1] int64 first rank of every bin, rows in row-id order
 
 
 def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_cutoff: int,
@@ -260,13 +274,52 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
     batch_row = batch * stride if batch is not None else None
     if batch_row is not None:
         row_id += batch_row
-    occupied, dense_row = torch.unique(row_id, sorted=True, return_inverse=True)
-    key = dense_row.to(torch.float64) * row_pitch + x_rel
-    order = torch.argsort(key, stable=True)
+    rows = stride * scenes
+    bins = _bin_count(x_length, cutoff, periodic_x, rows, n)
+    if bins is not None:
+        # Dense: every row id exists, each cut into x-bins; sort by bin (an integer key).
+        count, width = bins
+        x_bin = torch.floor(x_rel / width).to(torch.int64).clamp_(0, count - 1)
+        cell = row_id * count + x_bin
+        order = torch.argsort(cell, stable=True)
+        start = torch.zeros(rows * count + 1, dtype=torch.int64, device=position.device)
+        torch.cumsum(torch.bincount(cell, minlength=rows * count), 0, out=start[1:])
+        occupied = torch.arange(rows, device=position.device)
+        key = cell.to(torch.float64)
+        x_bins = _XBins(count, width, start)
+    else:
+        occupied, dense_row = torch.unique(row_id, sorted=True, return_inverse=True)
+        key = dense_row.to(torch.float64) * row_pitch + x_rel
+        order = torch.argsort(key, stable=True)
+        x_bins = None
     return _RowIndex(order, key.index_select(0, order), x_rel.index_select(0, order),
                      [c.index_select(0, order) for c in coords], occupied, axes, strides, row_pitch,
                      x_length, periodic_x,
-                     batch_row.index_select(0, order) if batch_row is not None else None)
+                     batch_row.index_select(0, order) if batch_row is not None else None, x_bins)
+
+
+# x-bins per cutoff of the dense table: finer bins trim the windows closer to the exact ones.
+_BINS_PER_CUTOFF = 8
+# The dense table may hold this many bins per particle, or _MIN_BINS (memory stays O(N)).
+_MAX_BINS_PER_PARTICLE = 4
+_MIN_BINS = 4096
+
+
+def _bin_count(x_length: float, cutoff: float, periodic_x: bool, rows: int, n: int) -> tuple[int, float] | None:
+    """``(bins per row, bin width)`` of a dense table no larger than ``_MAX_BINS_PER_PARTICLE * N``
+    (the width doubling from ``cutoff / _BINS_PER_CUTOFF`` up to ``cutoff``), or ``None``: search."""
+    budget = max(_MAX_BINS_PER_PARTICLE * n, _MIN_BINS)
+    width = cutoff / _BINS_PER_CUTOFF
+    while width <= cutoff * (1.0 + 1e-9):
+        if periodic_x:
+            count = max(int(x_length // (width * (1.0 + _WINDOW_SLACK))), 1)
+            bin_width = x_length / count
+        else:
+            count, bin_width = int(x_length // width) + 1, width
+        if rows * count <= budget:
+            return count, bin_width
+        width *= 2.0
+    return None
 
 
 def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
@@ -275,6 +328,8 @@ def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
     device = index.order.device
     slack = _WINDOW_SLACK * cutoff + 8.0 * float(index.sorted_key[-1].abs()) * torch.finfo(torch.float64).eps
     lows, highs = [], []
+    rank_lows: list[Tensor] = []
+    rank_highs: list[Tensor] = []
     for steps, half_width in _stencil(index.axes, cutoff):
         q = (torch.zeros(n, dtype=torch.int64, device=device) if index.sorted_batch_row is None
              else index.sorted_batch_row.clone())
@@ -286,6 +341,11 @@ def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
             else:
                 valid &= (cc >= 0) & (cc < axis.count)
             q += cc * st
+        if index.bins is not None:
+            lows_ranks, highs_ranks = _bin_windows(index, q, valid, half_width + slack)
+            rank_lows.extend(lows_ranks)
+            rank_highs.extend(highs_ranks)
+            continue
         slot = torch.searchsorted(index.occupied, q).clamp_(max=index.occupied.numel() - 1)
         valid &= index.occupied.index_select(0, slot) == q
         base = slot.to(torch.float64) * index.row_pitch
@@ -305,9 +365,13 @@ def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
         for low, high in windows:
             lows.append(torch.where(valid, low, base - 2.0 * cutoff))
             highs.append(torch.where(valid, high, base - 3.0 * cutoff))
-    # [S, N]: each segment's queries ascend with rank, which keeps searchsorted in cache.
-    starts = torch.searchsorted(index.sorted_key, torch.stack(lows), side="left").t().contiguous()
-    ends = torch.searchsorted(index.sorted_key, torch.stack(highs), side="right").t().contiguous()
+    if index.bins is not None:
+        starts = torch.stack(rank_lows, dim=1)
+        ends = torch.stack(rank_highs, dim=1)
+    else:
+        # [S, N]: each segment's queries ascend with rank, which keeps searchsorted in cache.
+        starts = torch.searchsorted(index.sorted_key, torch.stack(lows), side="left").t().contiguous()
+        ends = torch.searchsorted(index.sorted_key, torch.stack(highs), side="right").t().contiguous()
     ends = torch.maximum(ends, starts)
     periodic = index.periodic_x or any(a.periodic for a in index.axes)
     if periodic and starts.shape[1] > 1:
@@ -315,6 +379,39 @@ def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
         starts, perm = torch.sort(starts, dim=1)
         ends = torch.gather(ends, 1, perm)
     return starts, ends
+
+
+def _bin_windows(index: _RowIndex, row: Tensor, valid: Tensor, reach: float) -> tuple[list[Tensor], list[Tensor]]:
+    """Rank ranges ``[start, end)`` of the bins of ``row`` ``[N]`` within ``reach`` of each particle's x.
+
+    One range, or two where a periodic x wraps (disjoint: a window as wide as the row is the row).
+    Rows that do not exist (``valid`` false) give empty ranges.
+    """
+    bins = index.bins
+    count, start = bins.count, bins.start
+    x = index.sorted_x
+    lo = torch.floor((x - reach) / bins.width).to(torch.int64)
+    hi = torch.floor((x + reach) / bins.width).to(torch.int64)
+    base = torch.where(valid, row, 0) * count
+    if not index.periodic_x:
+        lo.clamp_(min=0)
+        hi.clamp_(max=count - 1)
+        first = start.index_select(0, base + lo)
+        last = start.index_select(0, base + hi + 1)
+        last = torch.where(valid, last, first)
+        return [first], [last]
+    whole = (hi - lo + 1) >= count
+    below, above = (lo < 0) & ~whole, (hi >= count) & ~whole
+    # Main window [lo, hi] cut to the row; the wrapped remainder at the other end of the row.
+    lo1 = torch.where(whole, 0, lo.clamp(min=0))
+    hi1 = torch.where(whole, count - 1, hi.clamp(max=count - 1))
+    lo2 = torch.where(below, lo + count, 0)
+    hi2 = torch.where(below, count - 1, torch.where(above, hi - count, -1))
+    first1, last1 = start.index_select(0, base + lo1), start.index_select(0, base + hi1 + 1)
+    first2, last2 = start.index_select(0, base + lo2), start.index_select(0, base + hi2 + 1)
+    last1 = torch.where(valid, last1, first1)
+    last2 = torch.where(valid & (below | above), last2, first2)
+    return [first1, first2], [last1, last2]
 
 
 def _distance_sq_threshold(cutoff: float, dtype: torch.dtype) -> Tensor:
