@@ -487,7 +487,14 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         marks = torch.arange(_BLOCK_CANDIDATES, total, _BLOCK_CANDIDATES, device=running.device)
         cuts = torch.unique(torch.searchsorted(running, marks, right=True)).tolist()
     bounds = [0] + [c for c in cuts if 0 < c < n] + [n]
-    out_recv, out_send, out_r, out_sq = [], [], [], []
+    # Outputs sized for every candidate and filled block by block: the pages past the kept pairs
+    # are never written, so they cost address space but no memory, and no final concatenation.
+    device = position.device
+    out_recv = torch.empty(total, dtype=torch.int64, device=device)
+    out_send = torch.empty(total, dtype=torch.int64, device=device)
+    out_r = position.new_empty(total, d)
+    out_sq = position.new_empty(total)
+    kept = 0
     for a, b in zip(bounds[:-1], bounds[1:]):
         recv, cand = _candidate_ranks(starts[a:b], ends[a:b], a)
         columns = []
@@ -504,11 +511,14 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         keep = dist_sq <= threshold
         keep &= cand != recv
         flat = keep.nonzero().squeeze(1)
-        out_recv.append(recv.index_select(0, flat))
-        out_send.append(cand.index_select(0, flat))
-        out_r.append(torch.stack([c.index_select(0, flat) for c in columns], dim=1))
-        out_sq.append(dist_sq.index_select(0, flat))
-    return (torch.cat(out_recv).long(), torch.cat(out_send).long(), torch.cat(out_r), torch.cat(out_sq))
+        stop = kept + flat.shape[0]
+        out_recv[kept:stop] = recv.index_select(0, flat)
+        out_send[kept:stop] = cand.index_select(0, flat)
+        for axis, c in enumerate(columns):
+            out_r[kept:stop, axis] = c.index_select(0, flat)
+        torch.index_select(dist_sq, 0, flat, out=out_sq[kept:stop])
+        kept = stop
+    return out_recv[:kept], out_send[:kept], out_r[:kept], out_sq[:kept]
 
 
 def _caller_order(order: Tensor, recv: Tensor, send: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -568,7 +578,10 @@ def find_pairs(
         rows_per_cutoff: 1 or 2; the row height is ``cutoff / rows_per_cutoff`` (a tuning knob).
 
     Returns:
-        ``NeighbourPairs`` with both directions, no self pairs, ``r_ij = x_i - x_j``.
+        ``NeighbourPairs`` with both directions, no self pairs, ``r_ij = x_i - x_j``. In search order
+        the tensors are views of buffers sized for every candidate, of which only the kept part was
+        ever written (resident memory O(E)); ``torch.save`` writes a view's whole buffer, so save
+        ``.clone()`` copies.
 
     Raises:
         ValueError: wrong shape or dtype, non-finite positions, ``cutoff <= 0``, a particle outside a
