@@ -38,6 +38,7 @@ def runs(tmp_path_factory):
         "poiseuille": dict(resolution=8, t_end=0.05, frame_interval=0.0225),
         "hydrostatic": dict(resolution=6, t_end=0.02, frame_interval=0.01),
         "lid-driven-cavity": dict(resolution=8, t_end=0.002, frame_interval=0.001),
+        "reverse-poiseuille": dict(particle_spacing=0.125, t_end=0.002, frame_interval=0.001),
     }
     out = {}
     for name, kwargs in cases.items():
@@ -121,7 +122,7 @@ def test_bad_suffix_and_missing_file(runs, tmp_path):
         render_run(tmp_path / "nope.h5", tmp_path / "m.gif", progress=False)
 
 
-@pytest.mark.parametrize("scene", ["dam-break", "taylor-green", "poiseuille", "hydrostatic"])
+@pytest.mark.parametrize("scene", ["dam-break", "taylor-green", "poiseuille", "hydrostatic", "lid-driven-cavity"])
 def test_plot_validation_png(runs, tmp_path, scene):
     out = plot_validation(runs[scene], tmp_path / "v.png", size=(4, 3), dpi=50)
     assert out.stat().st_size > 0
@@ -131,7 +132,7 @@ def test_plot_validation_png(runs, tmp_path, scene):
 
 def test_plot_validation_without_reference(runs, tmp_path):
     with pytest.raises(ValueError, match="no reference curve.*dam-break, poiseuille, taylor-green, hydrostatic"):
-        plot_validation(runs["lid-driven-cavity"], tmp_path / "v.png")
+        plot_validation(runs["reverse-poiseuille"], tmp_path / "v.png")
     assert not (tmp_path / "v.png").exists()
 
 
@@ -177,7 +178,7 @@ def test_cli_plot_default_out_json(runs, tmp_path, capsys):
     assert (tmp_path / "tg_validation.png").stat().st_size > 0
 
 
-@pytest.mark.parametrize("which", ["lid-driven-cavity", "missing"])
+@pytest.mark.parametrize("which", ["reverse-poiseuille", "missing"])
 def test_cli_plot_errors(runs, tmp_path, capsys, which):
     path = runs[which] if which in runs else tmp_path / "missing.h5"
     with pytest.raises(SystemExit) as exc:

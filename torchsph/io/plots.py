@@ -249,7 +249,7 @@ def plot_curves(
 
 
 #: Scenes whose run files :func:`plot_validation` can compare with a reference.
-VALIDATION_SCENES = ("dam-break", "poiseuille", "taylor-green", "hydrostatic")
+VALIDATION_SCENES = ("dam-break", "poiseuille", "taylor-green", "hydrostatic", "lid-driven-cavity")
 
 
 def plot_validation(
@@ -275,6 +275,9 @@ def plot_validation(
       ``exp(2 b t)``, ``b = -8 pi^2 nu`` [1/s], on a log axis;
     * ``hydrostatic``: pressure [Pa] of the fluid particles against height
       ``y`` [m] at the last frame, with ``rho g (H - y)``.
+    * ``lid-driven-cavity``: the centreline velocities ``u(0.5, y)`` and
+      ``v(x, 0.5)`` over the lid speed, averaged over the last quarter of
+      the run, against Ghia, Ghia & Shin (1982) (Re = 100 only).
 
     Args:
         run_file_path: A run file of one of :data:`VALIDATION_SCENES`.
@@ -297,7 +300,7 @@ def plot_validation(
     from torchsph.scene import metrics
     from torchsph.scene.files import config_from_dict
     from torchsph.scene.scenes import build_scene
-    from torchsph.scene.validation import POISEUILLE_TIMES, dam_break_front, scene_metrics
+    from torchsph.scene.validation import POISEUILLE_TIMES, cavity_errors, dam_break_front, scene_metrics
 
     run = read_run_file(run_file_path)
     name = run.config.get("scene")
@@ -349,6 +352,21 @@ def plot_validation(
         return plot_curves(curves, out, xlabel=r"$t$ [s]", ylabel=r"$E_k(t)\,/\,E_k(0)$", logy=True,
                            title=f"Taylor–Green: relative energy error {error:.3g} at t = {run.time[-1]:.4g} s",
                            size=size, dpi=dpi)
+
+    if name == "lid-driven-cavity":
+        errors = cavity_errors(scene, frames)
+        if errors is None:
+            raise ValueError(f"{run_file_path}: Ghia et al.'s centrelines are for Re = 100, the run has "
+                             f"Re = {cfg.reynolds:g}")
+        curves = []
+        for k, (key, label) in enumerate((("u_at_x_0.5", "u(x = 0.5, y) / U"), ("v_at_y_0.5", "v(x, y = 0.5) / U"))):
+            coordinate, sph, ghia = errors["profiles"][key]
+            curves.append((f"{label}, torchsph", coordinate, sph, {"marker": "o", "markersize": 3, "color": f"C{k}"}))
+            curves.append((f"{label}, Ghia et al. (1982)", coordinate, ghia,
+                           {"marker": "s", "linestyle": "none", "color": "k", "markersize": 3}))
+        return plot_curves(curves, out, xlabel="y (u) or x (v) / L", ylabel="velocity / U",
+                           title=f"cavity, Re = 100: RMS {errors['rms']:.3g} U, t = {errors['averaged_from']:.3g}"
+                                 f"–{run.time[-1]:.3g} s", size=size, dpi=dpi)
 
     # hydrostatic
     y = run.position[-1, fluid, 1]

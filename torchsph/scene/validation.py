@@ -31,7 +31,8 @@ from torchsph.scene.scenes import (
 )
 
 __all__ = ["dam_break_front", "scene_metrics", "hydrostatic", "taylor_green", "poiseuille", "dam_break",
-           "lid_driven_cavity", "POISEUILLE_TIMES"]
+           "lid_driven_cavity", "cavity_errors",
+           "POISEUILLE_TIMES"]
 
 
 def _kinds_in_id_order(scene: Scene) -> torch.Tensor:
@@ -76,6 +77,12 @@ def scene_metrics(scene: Scene, frames: list[Frame]) -> dict:
                                             viscosity=cfg.viscosity)
         return {"profile_max_error_over_umax": float(np.abs(u - exact).max() / cfg.max_velocity),
                 "time": last.time}
+    if isinstance(cfg, LidDrivenCavityConfig):
+        errors = cavity_errors(scene, frames)
+        if errors is None:
+            return {}
+        return {"ghia_centreline_rms": errors["rms"], "ghia_centreline_max": errors["max"],
+                "averaged_from": errors["averaged_from"], "time": last.time}
     if isinstance(cfg, TaylorGreenConfig):
         def energy(f: Frame) -> float:
             return float((f.velocity[fluid] ** 2).sum())
@@ -84,6 +91,24 @@ def scene_metrics(scene: Scene, frames: list[Frame]) -> dict:
         return {"kinetic_energy_ratio": ratio, "analytic_ratio": exact,
                 "kinetic_energy_relative_error": abs(ratio - exact) / exact, "time": last.time}
     return {}
+
+
+def cavity_errors(scene: Scene, frames: list[Frame], *, average: float | None = None) -> dict | None:
+    """The cavity's centrelines against Ghia et al. (1982), averaged over the frames of the last
+    ``average`` seconds (default: the last quarter of the run); ``None`` unless Re = 100 (their table).
+
+    See :func:`torchsph.scene.metrics.cavity_centreline_errors`; adds ``averaged_from`` [s].
+    """
+    cfg = scene.config
+    if abs(cfg.reynolds - 100.0) > 1e-9:
+        return None
+    fluid = _kinds_in_id_order(scene) == int(ParticleKind.FLUID)
+    t_last = frames[-1].time
+    start = t_last - (0.25 * t_last if average is None else average) - 1e-9
+    late = [f for f in frames if f.time >= start] or frames[-1:]
+    errors = metrics.cavity_centreline_errors([f.position[fluid] for f in late], [f.velocity[fluid] for f in late],
+                                              scene.step.kernel, lid_velocity=cfg.lid_velocity)
+    return {**errors, "averaged_from": late[0].time}
 
 
 # ----------------------------------------------------------------------------- validation cases
@@ -214,9 +239,7 @@ def lid_driven_cavity(resolution: int, integrator: str | None = None, t_end: flo
     scene = build_scene(cfg)
     frames, stats = _run(scene, frame_interval=0.25)
     fluid = _kinds_in_id_order(scene) == int(ParticleKind.FLUID)
-    late = [f for f in frames if f.time >= t_end - average - 1e-9]
-    errors = metrics.cavity_centreline_errors([f.position[fluid] for f in late], [f.velocity[fluid] for f in late],
-                                              scene.step.kernel, lid_velocity=cfg.lid_velocity)
+    errors = cavity_errors(scene, frames, average=average)
     inside = max(int(((f.position[fluid] < 0) | (f.position[fluid] > 1)).any(dim=1).sum()) for f in frames)
     return _row("lid-driven-cavity", resolution, scene, "RMS(u, v - Ghia) / U on the centrelines, Re = 100",
                 errors["rms"], stats, {"max_error": errors["max"], "u_rms": errors["u_rms"],
