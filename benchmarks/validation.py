@@ -63,7 +63,7 @@ def _plots(rows: list[dict], out: Path) -> None:
                 curves.append((f"{label}, Ghia et al.", c, ghia, {"marker": "s", "ls": "", "color": "k"}))
             plot_curves(curves, out / f"validation_lid_driven_cavity_{r['resolution']}.png",
                         xlabel="y (u) or x (v) / L", ylabel="velocity / U",
-                        title="Lid-driven cavity, Re = 100: centrelines against Ghia, Ghia & Shin (1982)")
+                        title="Cavity, Re = 100: centrelines vs Ghia et al. (1982)")
         if r["case"] == "poiseuille":
             curves = []
             for i, (label, (y, u)) in enumerate(sorted(r["profiles"].items(), key=lambda kv: float(kv[0]))):
