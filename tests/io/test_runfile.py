@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from torchsph.io import Frame, RunFile, RunFileWriter, plot_curves, plot_frame, plot_front, read_run_file
+from torchsph.io.runfile import partial_path
 
 N, D = 7, 2
 CONFIG = {
@@ -80,6 +81,25 @@ def test_round_trip(tmp_path):
         assert "torchsph_version" in f.attrs
         assert f["position"].compression == "gzip" and f["position"].compression_opts == 4
         assert f["position"].maxshape[0] is None
+
+
+def test_appending_a_frame_never_rewrites_a_flushed_one(tmp_path):
+    # Compressed chunks hold one frame each, so an append writes new chunks only: a process killed
+    # mid-append cannot damage the frames already flushed (with several frames to a chunk, a kill
+    # during its rewrite left "filter returned failure" on resume). The byte offsets of the first
+    # frames' chunks stay where they were while later frames are appended.
+    gen = torch.Generator().manual_seed(0)
+    path = tmp_path / "run.h5"
+    with RunFileWriter(path, particle_type=_particle_type(), config=CONFIG) as writer:
+        offsets = []
+        for k in range(4):
+            writer.append(_frame(0.01 * k, k, gen))
+            with h5py.File(partial_path(path), "r") as f:
+                for name in ("position", "velocity", "pressure", "density"):
+                    assert f[name].chunks[0] == 1, name
+                offsets.append([f["position"].id.get_chunk_info_by_coord((t, 0, 0)).byte_offset for t in range(k + 1)])
+    for k in range(1, 4):
+        assert offsets[k][:k] == offsets[k - 1]
 
 
 def test_float64_storage_and_no_summary(tmp_path):

@@ -53,11 +53,10 @@ logger = logging.getLogger(__name__)
 #: Fields stored per frame with the float storage dtype, with their rank per frame.
 _FIELD_NDIM: dict[str, int] = {"position": 2, "velocity": 2, "pressure": 1, "density": 1}
 _GZIP_LEVEL = 4
-#: Target compressed-chunk budget: small frames are grouped several to a chunk,
-#: large frames are split along the particle axis.
-_CHUNK_BYTES_SMALL = 16 * 1024
+#: Compressed chunks hold one frame each (large frames split along the particle axis): appending
+#: a frame then writes new chunks only. A chunk shared by several frames is rewritten, compressed,
+#: at every append, and a process killed during that write damaged frames already flushed.
 _CHUNK_BYTES_MAX = 1024 * 1024
-_MAX_FRAMES_PER_CHUNK = 64
 _TIME_CHUNK = 1024
 
 
@@ -547,19 +546,13 @@ class RunFileWriter:
         for name, ndim in _FIELD_NDIM.items():
             row = (dim,) if ndim == 2 else ()
             row_bytes = item * (dim if ndim == 2 else 1)
-            frame_bytes = max(1, row_bytes * self._n)
-            if frame_bytes <= _CHUNK_BYTES_SMALL:
-                frames_per_chunk = max(1, min(_MAX_FRAMES_PER_CHUNK, _CHUNK_BYTES_SMALL // frame_bytes))
-                rows_per_chunk = max(1, self._n)
-            else:
-                frames_per_chunk = 1
-                rows_per_chunk = max(1, min(self._n, _CHUNK_BYTES_MAX // row_bytes))
+            rows_per_chunk = max(1, min(self._n, _CHUNK_BYTES_MAX // row_bytes))
             f.create_dataset(
                 name,
                 shape=(0, self._n, *row),
                 maxshape=(None, self._n, *row),
                 dtype=self._dtype,
-                chunks=(frames_per_chunk, rows_per_chunk, *row),
+                chunks=(1, rows_per_chunk, *row),
                 compression="gzip",
                 compression_opts=_GZIP_LEVEL,
                 shuffle=True,
