@@ -6,10 +6,15 @@ receiver then sender. The search (all vectorised torch ops, memory O(N + E)):
 1. Integer cell coordinates on the *row axes* (every axis but the first), a linear hash of those
    coordinates (the *row id*), and a stable sort of the particles by ``(row, x)``: one ``argsort``
    of a float64 key ``dense_row * W + x``. Only occupied rows exist in the key (``torch.unique``),
-   so memory never grows with the volume of the domain.
+   so memory never grows with the volume of the domain (the dense table of step 2 is used only
+   where it stays O(N)).
 2. Inside a row the particles are sorted along the first axis, so the 3 neighbouring cells of a row
    (and any window ``[x - w, x + w]``) are one contiguous run found by ``searchsorted``: the 3^d
    cell stencil collapses to 3^(d-1) rows, each trimmed to the exact window the cutoff allows.
+   Where the rows fit a dense table of at most 4 x-bins per particle (``_XBins``), the particles
+   are grouped by ``(row, x-bin)`` instead (an integer sort key, every row id present) and a
+   window is the run of whole bins it touches, two lookups in the bins' first ranks: no binary
+   search, and about 0.5 % more candidates with bins ``cutoff / 8`` wide.
 3. Every range is expanded into candidates with one cumulative sum (ranges are disjoint and
    ascending, so the candidates come out in (receiver, sender) rank order), then one squared
    distance filter against the largest ``s`` with ``sqrt(s) < cutoff`` (exactly ``|r_ij| < cutoff``).
