@@ -335,7 +335,10 @@ def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
     lows, highs = [], []
     rank_lows: list[Tensor] = []
     rank_highs: list[Tensor] = []
+    own = 0  # the column of the particle's own row (its first window): it holds the particle itself
     for steps, half_width in _stencil(index.axes, cutoff):
+        if not any(steps):
+            own = len(rank_lows) + len(lows)
         q = (torch.zeros(n, dtype=torch.int64, device=device) if index.sorted_batch_row is None
              else index.sorted_batch_row.clone())
         valid = torch.ones(n, dtype=torch.bool, device=device)
@@ -377,6 +380,13 @@ def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
         # [S, N]: each segment's queries ascend with rank, which keeps searchsorted in cache.
         starts = torch.searchsorted(index.sorted_key, torch.stack(lows), side="left").t().contiguous()
         ends = torch.searchsorted(index.sorted_key, torch.stack(highs), side="right").t().contiguous()
+    # No self pairs: the own-row window [s, e) becomes [s, i) and [i + 1, e) (i = the rank itself).
+    # The new range goes right after the own one, so the ranges stay ascending.
+    rank = torch.arange(n, device=device)
+    own_start, own_end = starts[:, own], ends[:, own]
+    starts = torch.cat([starts[:, : own + 1], torch.maximum(rank + 1, own_start).unsqueeze(1),
+                        starts[:, own + 1:]], dim=1)
+    ends = torch.cat([ends[:, :own], torch.minimum(rank, own_end).unsqueeze(1), ends[:, own:]], dim=1)
     ends = torch.maximum(ends, starts)
     periodic = index.periodic_x or any(a.periodic for a in index.axes)
     if periodic and starts.shape[1] > 1:
@@ -513,8 +523,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
             columns.append(r)
             # Same association as pair_distance, so dist_sq <= threshold is its |r| < cutoff.
             dist_sq = r * r if dist_sq is None else dist_sq + r * r
-        keep = dist_sq <= threshold
-        keep &= cand != recv
+        keep = dist_sq <= threshold  # self pairs are never candidates (_segments)
         flat = keep.nonzero().squeeze(1)
         stop = kept + flat.shape[0]
         out_recv[kept:stop] = recv.index_select(0, flat)
