@@ -181,6 +181,23 @@ def test_a_damaged_partial_file_is_refused(tmp_path, monkeypatch) -> None:
     assert partial_path(out).exists() and checkpoint_path(out).exists()
 
 
+def test_a_checkpoint_temporary_of_a_killed_process_is_removed(straight, tmp_path) -> None:
+    # A process killed while saving its checkpoint leaves <out>.resume.pt.tmp-<pid>; the next run
+    # (or resume) at that path removes it, but not the temporary of a process still running.
+    out = tmp_path / "run.h5"
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f"run.h5.resume.pt.tmp-{dead.pid}"
+    live = tmp_path / f"run.h5.resume.pt.tmp-{os.getppid()}"
+    stale.write_bytes(b"half a checkpoint")
+    live.write_bytes(b"someone else's")
+    torchsph.run("dam-break", out=out, resume=True, **CASE)
+    assert not stale.exists() and live.exists()
+    live.unlink()
+    assert _leftovers(tmp_path) == []
+    _assert_same_run_file(out, straight["dam-break"][0])
+
+
 def test_resume_needs_out() -> None:
     with pytest.raises(ValueError, match="resume=True needs out="):
         torchsph.run("dam-break", resume=True, **CASE)
