@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -12,6 +11,7 @@ from typing import Any, Callable
 import torch
 
 from torchsph.integrate.loop import LoopCheckpoint, RunStats, SimulationError, simulate
+from torchsph.io.atomic import remove_dead_temporaries
 from torchsph.io.runfile import Frame, RunFileWriter, partial_path
 from torchsph.io.xdmf import write_xdmf
 from torchsph.scene.custom import OutputSettings
@@ -114,7 +114,7 @@ def run(
     save_checkpoint: Callable[[LoopCheckpoint], None] | None = None
     if out is not None:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
-        _remove_dead_temporaries(checkpoint_path(out))
+        remove_dead_temporaries(checkpoint_path(out))  # of a run killed while checkpointing
         kinds = built.state.kind[built.state.particle_id.argsort()]
         config_dict = config_to_dict(config)
         if resume:
@@ -181,28 +181,6 @@ def _checkpoint_saver(writer: RunFileWriter, path: Path) -> Callable[[LoopCheckp
         loop_checkpoint.save(path)
 
     return save
-
-
-def _remove_dead_temporaries(target: Path) -> None:
-    """Delete ``<target>.tmp-<pid>`` files left by processes that no longer run.
-
-    ``LoopCheckpoint.save`` writes such a file and renames it; a process killed in between leaves it
-    behind. It never holds the only copy of anything (the checkpoint it was replacing is intact).
-    """
-    for leftover in target.parent.glob(f"{target.name}.tmp-*"):
-        pid = leftover.name.rsplit("-", 1)[1]
-        if pid.isdigit() and int(pid) != os.getpid() and not _process_alive(int(pid)):
-            leftover.unlink(missing_ok=True)
-
-
-def _process_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's process
-        return True
-    return True
 
 
 def checkpoint_path(out: str | Path) -> Path:

@@ -182,13 +182,13 @@ def test_a_damaged_partial_file_is_refused(tmp_path, monkeypatch) -> None:
 
 
 def test_a_checkpoint_temporary_of_a_killed_process_is_removed(straight, tmp_path) -> None:
-    # A process killed while saving its checkpoint leaves <out>.resume.pt.tmp-<pid>; the next run
+    # A process killed while saving its checkpoint leaves .<out>.resume.pt.tmp-<pid>; the next run
     # (or resume) at that path removes it, but not the temporary of a process still running.
     out = tmp_path / "run.h5"
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
-    stale = tmp_path / f"run.h5.resume.pt.tmp-{dead.pid}"
-    live = tmp_path / f"run.h5.resume.pt.tmp-{os.getppid()}"
+    stale = tmp_path / f".run.h5.resume.pt.tmp-{dead.pid}"
+    live = tmp_path / f".run.h5.resume.pt.tmp-{os.getppid()}"
     stale.write_bytes(b"half a checkpoint")
     live.write_bytes(b"someone else's")
     torchsph.run("dam-break", out=out, resume=True, **CASE)

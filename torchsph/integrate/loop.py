@@ -17,7 +17,7 @@ from tqdm.auto import tqdm
 from torchsph.compile import CompiledStep, compile_step
 from torchsph.integrate.integrators import Integrator, integrator_from_name
 from torchsph.integrate.timestep import check_time_step, time_step_limits
-from torchsph.io.atomic import fsync_path
+from torchsph.io.atomic import building
 from torchsph.io.runfile import Frame
 from torchsph.neighbours.pairs import cell_order
 from torchsph.neighbours.verlet import VerletList, build_verlet_list
@@ -118,15 +118,8 @@ class LoopCheckpoint:
             "frame_interval": float(self.frame_interval),
             "stats": dataclasses.asdict(self.stats),
         }
-        tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-        try:
-            torch.save(payload, tmp)
-            fsync_path(tmp)
-            os.replace(tmp, path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
-        fsync_path(path.parent)
+        with building(path) as temporary:
+            torch.save(payload, temporary)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str], device: torch.device | str | None = None) -> "LoopCheckpoint":

@@ -14,7 +14,8 @@ import os
 from pathlib import Path
 from typing import Iterator
 
-__all__ = ["fsync_path", "temporary_sibling", "commit_temporary", "building", "atomic_write_text"]
+__all__ = ["fsync_path", "temporary_sibling", "commit_temporary", "building", "atomic_write_text",
+           "remove_dead_temporaries"]
 
 
 def fsync_path(path: str | os.PathLike[str]) -> None:
@@ -42,6 +43,30 @@ def temporary_sibling(target: Path) -> Path:
     finished data.
     """
     return target.with_name(f".{target.name}.tmp-{os.getpid()}")
+
+
+def remove_dead_temporaries(target: Path) -> None:
+    """Delete the temporary siblings of ``target`` (``temporary_sibling``) whose process no longer runs.
+
+    A process killed between writing a temporary and renaming it leaves the file behind; it never
+    holds the only copy of anything (``target`` is the complete old version or absent). Those of
+    running processes, this one included, are kept.
+    """
+    target = Path(target)
+    for leftover in target.parent.glob(f".{target.name}.tmp-*"):
+        pid = leftover.name.rsplit("-", 1)[1]
+        if pid.isdigit() and int(pid) != os.getpid() and not _process_alive(int(pid)):
+            leftover.unlink(missing_ok=True)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
 
 
 def _fsync_file(path: Path) -> None:

@@ -223,10 +223,10 @@ class _RowIndex:
     """Particles sorted by ``(row, x)``: the search structure of one build."""
 
     order: Tensor  # [N] rank -> particle
-    sorted_key: Tensor  # [N] float64, ascending
+    sorted_key: Tensor | None  # [N] float64, ascending (binary-search path; None with ``bins``)
     sorted_x: Tensor  # [N] float64, x relative to the row start
     sorted_coords: list[Tensor]  # per row axis, [N] int64
-    occupied: Tensor  # [R] int64 sorted ids of the occupied rows
+    occupied: Tensor | None  # [R] int64 sorted ids of the occupied rows (None with ``bins``: all exist)
     axes: list[_Axis]
     strides: list[int]
     row_pitch: float
@@ -289,15 +289,15 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
         order = torch.argsort(cell, stable=True)
         start = torch.zeros(rows * count + 1, dtype=torch.int64, device=position.device)
         torch.cumsum(torch.bincount(cell, minlength=rows * count), 0, out=start[1:])
-        occupied = torch.arange(rows, device=position.device)
-        key = cell.to(torch.float64)
+        occupied = sorted_key = None
         x_bins = _XBins(count, width, start)
     else:
         occupied, dense_row = torch.unique(row_id, sorted=True, return_inverse=True)
         key = dense_row.to(torch.float64) * row_pitch + x_rel
         order = torch.argsort(key, stable=True)
+        sorted_key = key.index_select(0, order)
         x_bins = None
-    return _RowIndex(order, key.index_select(0, order), x_rel.index_select(0, order),
+    return _RowIndex(order, sorted_key, x_rel.index_select(0, order),
                      [c.index_select(0, order) for c in coords], occupied, axes, strides, row_pitch,
                      x_length, periodic_x,
                      batch_row.index_select(0, order) if batch_row is not None else None, x_bins)
@@ -331,7 +331,9 @@ def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
     """``[N, S]`` rank ranges ``[start, end)`` holding every candidate neighbour, ascending per row."""
     n = index.order.shape[0]
     device = index.order.device
-    slack = _WINDOW_SLACK * cutoff + 8.0 * float(index.sorted_key[-1].abs()) * torch.finfo(torch.float64).eps
+    # Rounding of the float64 key (binary searches) or of x (bins), with a relative margin on top.
+    largest = index.x_length if index.sorted_key is None else float(index.sorted_key[-1].abs())
+    slack = _WINDOW_SLACK * cutoff + 8.0 * largest * torch.finfo(torch.float64).eps
     lows, highs = [], []
     rank_lows: list[Tensor] = []
     rank_highs: list[Tensor] = []

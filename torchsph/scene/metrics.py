@@ -136,9 +136,8 @@ def shepard_velocity(points: Tensor, position: Tensor, velocity: Tensor, kernel:
     use = (pairs.receiver < p) & (pairs.sender >= p)
     receiver, sender = pairs.receiver[use], pairs.sender[use] - p
     w = kernel.w(pairs.dist[use])
-    weight = torch.zeros(p, dtype=position.dtype).index_add_(0, receiver, w)
-    total = torch.zeros(p, velocity.shape[1], dtype=position.dtype).index_add_(
-        0, receiver, w.unsqueeze(1) * velocity[sender])
+    weight = position.new_zeros(p).index_add_(0, receiver, w)
+    total = position.new_zeros(p, velocity.shape[1]).index_add_(0, receiver, w.unsqueeze(1) * velocity[sender])
     return total / weight.unsqueeze(1)
 
 
@@ -154,17 +153,24 @@ def cavity_centreline_errors(frames_position: list[Tensor], frames_velocity: lis
         and the profiles ``{name: (coordinate, sph, ghia)}``.
     """
     reference = ghia_centrelines()
+    profiles = (("u_at_x_0.5", 1, 0), ("v_at_y_0.5", 0, 1))  # (name, axis along the line, component)
+    dtype = frames_position[0].dtype
+    refs, points = [], []
+    for name, axis, _ in profiles:
+        ref = reference[name]
+        refs.append(ref[(ref[:, 0] > 0.0) & (ref[:, 0] < 1.0)])
+        line = torch.full((refs[-1].shape[0], 2), 0.5, dtype=dtype)
+        line[:, axis] = torch.as_tensor(refs[-1][:, 0], dtype=dtype)
+        points.append(line)
+    # Both lines in one interpolation per frame.
+    mean = sum(shepard_velocity(torch.cat(points), x, u, kernel)
+               for x, u in zip(frames_position, frames_velocity)) / len(frames_position)
     out: dict = {"profiles": {}}
     deviations = []
-    for name, axis, component in (("u_at_x_0.5", 1, 0), ("v_at_y_0.5", 0, 1)):
-        ref = reference[name]
-        ref = ref[(ref[:, 0] > 0.0) & (ref[:, 0] < 1.0)]
-        dtype = frames_position[0].dtype
-        points = torch.full((ref.shape[0], 2), 0.5, dtype=dtype)
-        points[:, axis] = torch.as_tensor(ref[:, 0], dtype=dtype)
-        mean = sum(shepard_velocity(points, x, u, kernel)[:, component]
-                   for x, u in zip(frames_position, frames_velocity)) / len(frames_position)
-        sph = mean.numpy() / lid_velocity
+    first = 0
+    for (name, _, component), ref in zip(profiles, refs):
+        sph = mean[first:first + ref.shape[0], component].numpy() / lid_velocity
+        first += ref.shape[0]
         deviations.append(sph - ref[:, 1])
         out[f"{name[0]}_rms"] = float(np.sqrt(np.mean(deviations[-1] ** 2)))
         out["profiles"][name] = (ref[:, 0].tolist(), sph.tolist(), ref[:, 1].tolist())
