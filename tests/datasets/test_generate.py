@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from torchsph.datasets import generate as gen
-from torchsph.datasets.cases import case_export
+from torchsph.datasets.cases import case_export, randomised_state
 from torchsph.datasets.frames import frame_velocities
 from torchsph.datasets.generate import (
     DatasetRecipe,
@@ -311,6 +311,20 @@ def test_recipes_match_the_lagrangebench_cases(name):
         assert dataclasses.astuple(recipe.time_split) == split[1:]
     assert getattr(scene.step.config, "shifting") == 0.0
     assert (REPO / "datasets" / name / "README.md").exists()
+
+
+@pytest.mark.parametrize("name", ["ldc2d", "ldc3d"])
+def test_randomised_cavity_starts_at_the_pinned_mean_pressure(name):
+    # The cavity pins its mean fluid pressure at rho U^2 (background_pressure): a seed's jittered start
+    # begins there, as the scene's lattice does, not at 0 (its first wall pressures are extrapolated
+    # from it).
+    recipe = load_recipe(REPO / "datasets" / name / "recipe.toml")
+    scene = build_scene(recipe.scene)
+    state = randomised_state(scene, generator=torch.Generator().manual_seed(0), jitter=0.25, relax_iterations=2)
+    level = torch.full((int(state.is_fluid.sum()),), scene.step.config.background_pressure, dtype=state.pressure.dtype)
+    lattice = scene.state.in_id_order()
+    assert torch.equal(lattice.pressure[lattice.is_fluid], level)
+    assert torch.equal(state.pressure[state.is_fluid], level)
 
 
 # ------------------------------------------------------------------------------------------- torch.distributed
