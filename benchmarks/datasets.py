@@ -13,6 +13,8 @@ Writes ``benchmarks/results/datasets.{json,md}`` (``datasets_quick.*`` with ``--
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/datasets.py           # longer horizons
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/datasets.py --steps-2d 3000 --steps-3d 1500
         # every recipe run thousands of steps from its seed-0 state: a stability check (about 40 min)
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/datasets.py --steps-3d 1500 --recipes ldc3d
+        # one recipe again; the saved table keeps the other rows
 """
 
 from __future__ import annotations
@@ -117,6 +119,12 @@ def markdown(e2e: list[dict], rates: list[dict], quick: bool) -> str:
     return "\n".join(lines)
 
 
+def _merged(old: list[dict], new: list[dict]) -> list[dict]:
+    rows = {r["recipe"]: r for r in old}
+    rows.update({r["recipe"]: r for r in new})
+    return [rows[name] for name in RECIPES if name in rows]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="short horizons (about a minute)")
@@ -124,15 +132,22 @@ def main(argv: list[str] | None = None) -> int:
                         help="timed steps of each 2D recipe (default 50; 5 with --quick): also a stability run")
     parser.add_argument("--steps-3d", type=int, default=None, metavar="N",
                         help="timed steps of each 3D recipe (default 10; 2 with --quick)")
+    parser.add_argument("--recipes", nargs="*", choices=RECIPES, default=list(RECIPES),
+                        help="recipes to run (default all); the saved table keeps the earlier rows of the others")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     frames = 3 if args.quick else 11
-    e2e = [end_to_end(name, frames) for name in END_TO_END]
+    e2e = [end_to_end(name, frames) for name in END_TO_END if name in args.recipes]
     steps_2d = args.steps_2d or (5 if args.quick else 50)
     steps_3d = args.steps_3d or (2 if args.quick else 10)
-    rates = [solver_rate(name, steps_2d if "2d" in name else steps_3d) for name in RECIPES]
+    rates = [solver_rate(name, steps_2d if "2d" in name else steps_3d) for name in RECIPES if name in args.recipes]
     RESULTS.mkdir(parents=True, exist_ok=True)
     stem = "datasets_quick" if args.quick else "datasets"
+    previous = RESULTS / f"{stem}.json"
+    if previous.exists():  # keep the rows of the recipes this run did not repeat, in recipe order
+        old = json.loads(previous.read_text())
+        e2e = _merged(old.get("end_to_end", []), e2e)
+        rates = _merged(old.get("solver", []), rates)
     payload = {"quick": args.quick, "machine": platform.platform(), "torch": torch.__version__,
                "end_to_end": e2e, "solver": rates}
     atomic_write_text(RESULTS / f"{stem}.json", json.dumps(payload, indent=2) + "\n")

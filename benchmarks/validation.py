@@ -2,7 +2,8 @@
 
 Cases: the hydrostatic tank (p = rho g (H - y)), Taylor–Green (kinetic-energy decay e^{2bt}),
 transient Poiseuille (Morris et al. 1997 series), the Martin & Moyce (1952) dam break (surge
-front) and the lid-driven cavity at Re = 100 (Ghia, Ghia & Shin 1982 centrelines). Writes ``benchmarks/results/validation.{json,md}`` and PNG plots.
+front) and the lid-driven cavity at Re = 100 (Ghia, Ghia & Shin 1982 centrelines), also extruded along a
+periodic z (LDC 3D, its z-averaged centrelines). Writes ``benchmarks/results/validation.{json,md}`` and PNG plots.
 
     .venv/bin/python benchmarks/validation.py            # full resolution (tens of minutes)
     .venv/bin/python benchmarks/validation.py --quick    # small versions (about a minute)
@@ -24,7 +25,8 @@ import torch
 from torchsph.io.atomic import atomic_write_text
 from torchsph.scene import metrics
 from torchsph.scene.scenes import TaylorGreenConfig
-from torchsph.scene.validation import dam_break, hydrostatic, lid_driven_cavity, poiseuille, taylor_green
+from torchsph.scene.validation import (dam_break, hydrostatic, lid_driven_cavity, lid_driven_cavity_3d, poiseuille,
+                                      taylor_green)
 
 def _table(rows: list[dict]) -> str:
     lines = ["| case | resolution | integrator | kernel, h/dx | metric | error | other | steps | wall s | "
@@ -55,15 +57,16 @@ def _plots(rows: list[dict], out: Path) -> None:
             plot_curves([("torchsph", t, e, "o-"), ("analytic e^{2bt}", t, np.exp(2 * b * t), "k--")],
                         out / f"validation_taylor_green_{r['resolution']}.png", xlabel="t [s]",
                         ylabel="E / E0", title="Taylor–Green, Re = 100", logy=True)
-        if r["case"] == "lid-driven-cavity":
+        if r["case"] in ("lid-driven-cavity", "lid-driven-cavity-3d"):
             curves = []
             for i, (name, (c, sph, ghia)) in enumerate(sorted(r["profiles"].items())):
                 label = "u(x = 0.5, y)" if name.startswith("u") else "v(x, y = 0.5)"
                 curves.append((f"{label}, SPH", c, sph, {"marker": "o", "ls": "-", "ms": 3, "color": f"C{i}"}))
                 curves.append((f"{label}, Ghia et al.", c, ghia, {"marker": "s", "ls": "", "color": "k"}))
-            plot_curves(curves, out / f"validation_lid_driven_cavity_{r['resolution']}.png",
+            three_d = r["case"].endswith("3d")
+            plot_curves(curves, out / f"validation_lid_driven_cavity{'_3d' if three_d else ''}_{r['resolution']}.png",
                         xlabel="y (u) or x (v) / L", ylabel="velocity / U",
-                        title="Cavity, Re = 100: centrelines vs Ghia et al. (1982)")
+                        title=f"Cavity{' 3D (z-averaged)' if three_d else ''}, Re = 100: centrelines vs Ghia et al. (1982)")
         if r["case"] == "poiseuille":
             curves = []
             for i, (label, (y, u)) in enumerate(sorted(r["profiles"].items(), key=lambda kv: float(kv[0]))):
@@ -84,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="small resolutions")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     parser.add_argument("--cases", nargs="*", default=["hydrostatic", "taylor-green", "poiseuille", "dam-break",
-                                                      "lid-driven-cavity"])
+                                                      "lid-driven-cavity", "lid-driven-cavity-3d"])
     args = parser.parse_args(argv)
     torch.set_num_threads(2)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -96,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         "poiseuille": [(poiseuille, 10 if args.quick else 40)],
         "dam-break": [(dam_break, 10 if args.quick else 50)],
         "lid-driven-cavity": [(lid_driven_cavity, 30 if args.quick else 50)],
+        "lid-driven-cavity-3d": [(lid_driven_cavity_3d, 24)],
     }
     rows = []
     for case in args.cases:

@@ -11,7 +11,8 @@ import math
 
 import pytest
 
-from torchsph.scene.validation import dam_break, hydrostatic, lid_driven_cavity, poiseuille, taylor_green
+from torchsph.scene.validation import (dam_break, hydrostatic, lid_driven_cavity, lid_driven_cavity_3d, poiseuille,
+                                      taylor_green)
 
 
 def test_hydrostatic_tank_settles_to_rho_g_h():
@@ -92,4 +93,13 @@ def test_dam_break_full():
 def test_lid_driven_cavity_full():
     r = lid_driven_cavity(50)  # to t = 20 s
     assert r["error"] <= 1.0 / 50  # O(dx / L), as in the short version
+    assert r["fluid_inside_walls_max"] == 0
+
+
+@pytest.mark.slow
+def test_lid_driven_cavity_3d_full():
+    # The LDC 3D dataset cavity (24 across, periodic z, h = dx) to t = 20 s: its flow is the 2D one,
+    # so the z-averaged centrelines meet Ghia's to O(dx / L), and no fluid enters the walls.
+    r = lid_driven_cavity_3d(24)
+    assert r["error"] <= 1.0 / 24
     assert r["fluid_inside_walls_max"] == 0

@@ -75,6 +75,16 @@ class ReversePoiseuilleAcceleration:
         return f"ReversePoiseuilleAcceleration(magnitude={self.magnitude}, interface_y={self.interface_y})"
 
 
+#: jax-sph's wall thickness in particle layers. The export's bounds (the outer wall corner moved to
+#: 0) and the full-width lid row follow from it, so a kernel of shorter reach keeps all three.
+JAX_SPH_WALL_LAYERS = 3
+
+
+def _dataset_wall_layers(solver: SolverSettings) -> int:
+    """Wall layers of a LagrangeBench scene: jax-sph's three, or more when the kernel reaches further."""
+    return max(JAX_SPH_WALL_LAYERS, _wall_layers(solver))
+
+
 @dataclass(frozen=True)
 class ReversePoiseuilleConfig:
     """Reverse Poiseuille flow in a fully periodic box (LagrangeBench RPF 2D / 3D).
@@ -192,7 +202,7 @@ def build_dam_break_tank(cfg: DamBreakTankConfig) -> Scene:
     dtype = cfg.solver.torch_dtype
     dx = cfg.particle_spacing
     fluid = lattice_block([0.0, 0.0], [cfg.column_length, cfg.column_height], dx, dtype=dtype)
-    walls = wall_layers_around([0.0, 0.0], [cfg.tank_length, cfg.tank_height], dx, _wall_layers(cfg.solver),
+    walls = wall_layers_around([0.0, 0.0], [cfg.tank_length, cfg.tank_height], dx, _dataset_wall_layers(cfg.solver),
                                open_top=False, dtype=dtype)
     p0 = cfg.rest_density * cfg.gravity * (cfg.column_height - fluid[:, 1])
     state = _assemble(fluid, [(walls, ParticleKind.WALL, (0.0, 0.0))], rest_density=cfg.rest_density, spacing=dx,
@@ -281,6 +291,9 @@ class LidDrivenCavity3DConfig:
         lid_velocity: [m/s] along +x at y = 1. reynolds: Re = U / nu (100). rest_density: [kg/m^3].
         background_pressure: mean fluid pressure [Pa]; unset: ``rho_0 U^2`` (see ``LidDrivenCavityConfig``).
         t_end: [s]. The lid moves over the cavity only (``cavity_walls``).
+        solver: h = dx by default (support 2 dx, about 33 neighbours): at 24 particles across and the
+            2D cavity's 2.6 dx the lid's corners let fluid into the walls within a few seconds
+            (``datasets/ldc3d/README.md``). The walls keep jax-sph's three layers.
     """
 
     resolution: int = 24
@@ -290,7 +303,8 @@ class LidDrivenCavity3DConfig:
     rest_density: float = 1.0
     background_pressure: float | None = None
     t_end: float = 10.0
-    solver: SolverSettings = field(default_factory=lambda: SolverSettings(viscosity_form="morris"))
+    solver: SolverSettings = field(default_factory=lambda: SolverSettings(viscosity_form="morris",
+                                                                         smoothing_length_ratio=1.0))
 
     def __post_init__(self) -> None:
         owner = "lid-driven-cavity-3d"
@@ -306,7 +320,7 @@ class LidDrivenCavity3DConfig:
 def build_lid_driven_cavity_3d(cfg: LidDrivenCavity3DConfig) -> Scene:
     dtype = cfg.solver.torch_dtype
     dx = 1.0 / cfg.resolution
-    layers = _wall_layers(cfg.solver)
+    layers = _dataset_wall_layers(cfg.solver)
     z = lattice_block([0.0], [cfg.depth], dx, dtype=dtype)[:, 0]
     fluid = lattice_block([0.0, 0.0, 0.0], [1.0, 1.0, cfg.depth], dx, dtype=dtype)
     ring = wall_layers_around([0.0, 0.0], [1.0, 1.0], dx, layers, open_top=False, dtype=dtype)

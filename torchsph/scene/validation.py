@@ -20,6 +20,7 @@ from torchsph.io.runfile import Frame
 from torchsph.particles.kinds import ParticleKind
 from torchsph.particles.state import ParticleState
 from torchsph.scene import metrics
+from torchsph.scene.dataset_scenes import LidDrivenCavity3DConfig
 from torchsph.scene.scenes import (
     DamBreakConfig,
     HydrostaticConfig,
@@ -31,7 +32,7 @@ from torchsph.scene.scenes import (
 )
 
 __all__ = ["dam_break_front", "scene_metrics", "hydrostatic", "taylor_green", "poiseuille", "dam_break",
-           "lid_driven_cavity", "cavity_errors",
+           "lid_driven_cavity", "lid_driven_cavity_3d", "cavity_errors",
            "POISEUILLE_TIMES"]
 
 
@@ -77,7 +78,7 @@ def scene_metrics(scene: Scene, frames: list[Frame]) -> dict:
                                             viscosity=cfg.viscosity)
         return {"profile_max_error_over_umax": float(np.abs(u - exact).max() / cfg.max_velocity),
                 "time": last.time}
-    if isinstance(cfg, LidDrivenCavityConfig):
+    if isinstance(cfg, (LidDrivenCavityConfig, LidDrivenCavity3DConfig)):
         errors = cavity_errors(scene, frames)
         if errors is None:
             return {}
@@ -106,8 +107,14 @@ def cavity_errors(scene: Scene, frames: list[Frame], *, average: float | None = 
     t_last = frames[-1].time
     start = t_last - (0.25 * t_last if average is None else average) - 1e-9
     late = [f for f in frames if f.time >= start] or frames[-1:]
-    errors = metrics.cavity_centreline_errors([f.position[fluid] for f in late], [f.velocity[fluid] for f in late],
-                                              scene.step.kernel, lid_velocity=cfg.lid_velocity)
+    kernel = scene.step.kernel
+    if scene.state.dim == 3:
+        # The cavity extruded along a periodic z: its flow is the 2D one, so the centrelines are
+        # interpolated over the particles projected onto the x-y plane (a z average), 2D kernel.
+        kernel = type(kernel)(kernel.smoothing_length, 2)
+    errors = metrics.cavity_centreline_errors([f.position[fluid][:, :2] for f in late],
+                                              [f.velocity[fluid][:, :2] for f in late], kernel,
+                                              lid_velocity=cfg.lid_velocity)
     return {**errors, "averaged_from": late[0].time}
 
 
@@ -242,6 +249,26 @@ def lid_driven_cavity(resolution: int, integrator: str | None = None, t_end: flo
     errors = cavity_errors(scene, frames, average=average)
     inside = max(int(((f.position[fluid] < 0) | (f.position[fluid] > 1)).any(dim=1).sum()) for f in frames)
     return _row("lid-driven-cavity", resolution, scene, "RMS(u, v - Ghia) / U on the centrelines, Re = 100",
+                errors["rms"], stats, {"max_error": errors["max"], "u_rms": errors["u_rms"],
+                                       "v_rms": errors["v_rms"], "profiles": errors["profiles"],
+                                       "fluid_inside_walls_max": inside, "T_end": float(frames[-1].time)})
+
+
+def lid_driven_cavity_3d(resolution: int = 24, integrator: str | None = None, t_end: float = 20.0,
+                         average: float = 5.0, **solver: Any) -> dict:
+    """The LDC 3D cavity (periodic z) against Ghia et al. (1982), Re = 100: its z-averaged centrelines.
+
+    As :func:`lid_driven_cavity`, for ``lid-driven-cavity-3d`` with its default solver (h = dx). At
+    Re = 100 the spanwise-periodic flow stays two-dimensional, so the 2D reference holds.
+    """
+    cfg = _with_solver(LidDrivenCavity3DConfig(resolution=resolution, t_end=t_end), integrator, solver)
+    scene = build_scene(cfg)
+    frames, stats = _run(scene, frame_interval=0.25)
+    fluid = _kinds_in_id_order(scene) == int(ParticleKind.FLUID)
+    errors = cavity_errors(scene, frames, average=average)
+    inside = max(int(((f.position[fluid][:, :2] < 0) | (f.position[fluid][:, :2] > 1)).any(dim=1).sum())
+                 for f in frames)
+    return _row("lid-driven-cavity-3d", resolution, scene, "RMS(u, v - Ghia) / U on the z-averaged centrelines",
                 errors["rms"], stats, {"max_error": errors["max"], "u_rms": errors["u_rms"],
                                        "v_rms": errors["v_rms"], "profiles": errors["profiles"],
                                        "fluid_inside_walls_max": inside, "T_end": float(frames[-1].time)})
