@@ -64,7 +64,7 @@ def _plots(rows: list[dict], out: Path) -> None:
                 curves.append((f"{label}, SPH", c, sph, {"marker": "o", "ls": "-", "ms": 3, "color": f"C{i}"}))
                 curves.append((f"{label}, Ghia et al.", c, ghia, {"marker": "s", "ls": "", "color": "k"}))
             three_d = r["case"].endswith("3d")
-            plot_curves(curves, out / f"validation_lid_driven_cavity{'_3d' if three_d else ''}_{r['resolution']}.png",
+            plot_curves(curves, out / f"validation_{r['case'].replace('-', '_')}_{r['resolution']}.png",
                         xlabel="y (u) or x (v) / L", ylabel="velocity / U",
                         title=f"Cavity{' 3D (z-averaged)' if three_d else ''}, Re = 100: centrelines vs Ghia et al. (1982)")
         if r["case"] == "poiseuille":

@@ -32,8 +32,7 @@ from torchsph.scene.dataset_scenes import (
     taylor_green_3d_fields,
 )
 from torchsph.scene.sampling import lattice_block
-from torchsph.scene.scenes import (LidDrivenCavityConfig, Scene, TaylorGreenConfig, cavity_background_pressure,
-                                   taylor_green_velocity)
+from torchsph.scene.scenes import LidDrivenCavityConfig, Scene, TaylorGreenConfig, taylor_green_velocity
 from torchsph.sph.operators import pair_geometry
 
 __all__ = ["CaseExport", "case_export", "supported_scenes", "randomised_state", "relax_positions",
@@ -169,9 +168,12 @@ def _initial_fields(scene: Scene, fluid_position: Tensor) -> tuple[Tensor, Tenso
     if isinstance(cfg, DamBreakTankConfig):
         pressure = cfg.rest_density * cfg.gravity * (cfg.column_height - fluid_position[:, 1]).clamp_min(0.0)
         return torch.zeros_like(fluid_position), pressure
-    # The cavity starts at its pinned mean pressure, as the scene's own lattice does.
-    level = cavity_background_pressure(cfg) if isinstance(cfg, (LidDrivenCavityConfig, LidDrivenCavity3DConfig)) else 0.0
-    return torch.zeros_like(fluid_position), fluid_position.new_full((fluid_position.shape[0],), level)
+    # The other scenes start at rest at one pressure level (the cavity's pinned mean): the lattice's.
+    lattice = scene.state
+    level = lattice.pressure[lattice.is_fluid]
+    if not bool((level == level[0]).all()):
+        raise NotImplementedError(f"scene {scene.name!r}: no initial pressure field for a jittered start")
+    return torch.zeros_like(fluid_position), torch.full_like(fluid_position[:, 0], float(level[0]))
 
 
 def _temporary_walls(lower: Tensor, upper: Tensor, spacing: float, layers: int, periodic: tuple[bool, ...],

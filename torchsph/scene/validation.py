@@ -241,17 +241,9 @@ def lid_driven_cavity(resolution: int, integrator: str | None = None, t_end: flo
     interpolated centrelines over the frames of the last ``average`` seconds (one every 0.25 s).
     Also reports whether every fluid particle stayed inside the cavity.
     """
-    cfg = LidDrivenCavityConfig(resolution=resolution, t_end=t_end)
-    cfg = _with_solver(cfg, integrator, solver)
-    scene = build_scene(cfg)
-    frames, stats = _run(scene, frame_interval=0.25)
-    fluid = _kinds_in_id_order(scene) == int(ParticleKind.FLUID)
-    errors = cavity_errors(scene, frames, average=average)
-    inside = max(int(((f.position[fluid] < 0) | (f.position[fluid] > 1)).any(dim=1).sum()) for f in frames)
-    return _row("lid-driven-cavity", resolution, scene, "RMS(u, v - Ghia) / U on the centrelines, Re = 100",
-                errors["rms"], stats, {"max_error": errors["max"], "u_rms": errors["u_rms"],
-                                       "v_rms": errors["v_rms"], "profiles": errors["profiles"],
-                                       "fluid_inside_walls_max": inside, "T_end": float(frames[-1].time)})
+    return _cavity_row("lid-driven-cavity", _with_solver(LidDrivenCavityConfig(resolution=resolution, t_end=t_end),
+                                                        integrator, solver),
+                       "RMS(u, v - Ghia) / U on the centrelines, Re = 100", average)
 
 
 def lid_driven_cavity_3d(resolution: int = 24, integrator: str | None = None, t_end: float = 20.0,
@@ -261,14 +253,19 @@ def lid_driven_cavity_3d(resolution: int = 24, integrator: str | None = None, t_
     As :func:`lid_driven_cavity`, for ``lid-driven-cavity-3d`` with its default solver (h = dx). At
     Re = 100 the spanwise-periodic flow stays two-dimensional, so the 2D reference holds.
     """
-    cfg = _with_solver(LidDrivenCavity3DConfig(resolution=resolution, t_end=t_end), integrator, solver)
+    return _cavity_row("lid-driven-cavity-3d", _with_solver(LidDrivenCavity3DConfig(resolution=resolution,
+                                                                                    t_end=t_end), integrator, solver),
+                       "RMS(u, v - Ghia) / U on the z-averaged centrelines", average)
+
+
+def _cavity_row(case: str, cfg, metric: str, average: float) -> dict:
+    """Run a cavity config, frames every 0.25 s: its Ghia errors and whether fluid stayed in the cavity."""
     scene = build_scene(cfg)
     frames, stats = _run(scene, frame_interval=0.25)
     fluid = _kinds_in_id_order(scene) == int(ParticleKind.FLUID)
     errors = cavity_errors(scene, frames, average=average)
-    inside = max(int(((f.position[fluid][:, :2] < 0) | (f.position[fluid][:, :2] > 1)).any(dim=1).sum())
-                 for f in frames)
-    return _row("lid-driven-cavity-3d", resolution, scene, "RMS(u, v - Ghia) / U on the z-averaged centrelines",
-                errors["rms"], stats, {"max_error": errors["max"], "u_rms": errors["u_rms"],
-                                       "v_rms": errors["v_rms"], "profiles": errors["profiles"],
-                                       "fluid_inside_walls_max": inside, "T_end": float(frames[-1].time)})
+    in_plane = [f.position[fluid][:, :2] for f in frames]  # z of the 3D cavity is periodic
+    inside = max(int(((x < 0) | (x > 1)).any(dim=1).sum()) for x in in_plane)
+    return _row(case, cfg.resolution, scene, metric, errors["rms"], stats,
+                {"max_error": errors["max"], "u_rms": errors["u_rms"], "v_rms": errors["v_rms"],
+                 "profiles": errors["profiles"], "fluid_inside_walls_max": inside, "T_end": float(frames[-1].time)})
