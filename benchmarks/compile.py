@@ -77,6 +77,14 @@ def _graphs() -> int:
     return int(counters["stats"]["unique_graphs"])
 
 
+def start_time_step(scene) -> float:
+    """The scene's time-step limit with the fluid at rest [s] (reference speed, viscosity, body force)."""
+    kernel = scene.step.kernel
+    return time_step_limits(smoothing_length=kernel.smoothing_length, max_speed=0.0,
+                            reference_speed=scene.reference_speed, viscosity=scene.step.config.viscosity,
+                            max_body_acceleration=scene.max_body_acceleration, cfl=scene.solver.cfl).dt
+
+
 class Workload:
     """One scene in one dtype: the start state, dt, and the Verlet-list settings of ``simulate``."""
 
@@ -85,14 +93,9 @@ class Workload:
         self.state = self.scene.state.to(dtype=dtype)
         self.steps = steps
         self.rebuild_every = rebuild_every
-        kernel = self.scene.step.kernel
-        self.support = kernel.support_radius
+        self.support = self.scene.step.kernel.support_radius
         self.skin = self.scene.solver.skin_ratio * self.support
-        self.dt = time_step_limits(smoothing_length=kernel.smoothing_length, max_speed=0.0,
-                                   reference_speed=self.scene.reference_speed,
-                                   viscosity=self.scene.step.config.viscosity,
-                                   max_body_acceleration=self.scene.max_body_acceleration,
-                                   cfl=self.scene.solver.cfl).dt
+        self.dt = start_time_step(self.scene)
         self.integrator = integrator_from_name(integrator, self.scene.step)
 
     @property

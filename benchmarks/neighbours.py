@@ -293,8 +293,10 @@ def time_methods(work: Workload, repeats: int, methods: list[str]) -> tuple[dict
     pairs_sorted = work.run("torchsph_sorted")
     num_pairs = pairs_sorted.num_pairs
     tasks = {m: (lambda m=m: work.run(m)) for m in methods}
-    tasks["at"] = lambda: pairs.at(work.x)
-    tasks["at_sorted"] = lambda: pairs_sorted.at(work.xs)
+    # Copies: at() given the very tensor a list was built from reuses its geometry (nothing to time).
+    x, xs = work.x.clone(), work.xs.clone()
+    tasks["at"] = lambda: pairs.at(x)
+    tasks["at_sorted"] = lambda: pairs_sorted.at(xs)
     for name, task in tasks.items():
         if name not in ("torchsph", "torchsph_sorted"):
             task()

@@ -16,7 +16,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 TABLES = ("neighbours", "validation", "gradients", "batching", "datasets", "runtime_vs_error", "stress", "peers",
-          "compile", "boundaries", "stages")
+          "compile", "boundaries", "stages", "scaling")
 
 
 def main() -> int:

@@ -35,6 +35,7 @@ Speed-ups against eager are measured by ``benchmarks/compile.py`` (table in the 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Literal
@@ -235,7 +236,8 @@ class CompiledStep(nn.Module):
             self.stats.capacity = self.buffer.capacity
             self.stats.capacities = list(self.buffer.capacities)
         else:
-            prepared = pairs
+            # Without the eager reuse cache (NeighbourPairs.at): its version counter would be a guard.
+            prepared = dataclasses.replace(pairs, evaluated_at=None, evaluated_version=-1)
             if prepared.num_pairs >= 2:  # dynamo specialises sizes 0 and 1 whatever the marks
                 for t in (prepared.receiver, prepared.sender, prepared.r_ij, prepared.dist):
                     torch._dynamo.mark_dynamic(t, 0)

@@ -7,6 +7,8 @@ import json
 import math
 import os
 import socket
+import subprocess
+import sys
 from pathlib import Path
 
 import h5py
@@ -350,3 +352,29 @@ def test_two_ranks_with_torch_distributed_equal_one_process(reference, tmp_path)
     assert_same_dataset(reference, out)
     with h5py.File(trajectory_path(out, 8), "r") as f:
         assert f["position"].dtype == np.float32
+
+
+def test_a_killed_workers_temporaries_are_swept_on_resume(reference, tmp_path, counting):
+    # A worker killed while writing seed 9's trajectory or the merged split left temporaries behind;
+    # the resumed run removes those of dead processes of this machine and finishes the dataset.
+    from torchsph.io import atomic
+
+    out = tmp_path / "2D_TGV_64_tiny"
+    counting.fail = {9: KeyboardInterrupt()}
+    with pytest.raises(KeyboardInterrupt):
+        generate_dataset(tiny_recipe(), out, progress=False)
+    counting.fail = {}
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    host = atomic._host()
+    trajectory = trajectory_path(out, 9)
+    stale = [trajectory.with_name(f".{trajectory.name}.tmp-{host}-{dead.pid}"),
+             out / f".train.h5.tmp-{host}-{dead.pid}"]
+    elsewhere = out / f".test.h5.tmp-{host}_elsewhere-{dead.pid}"
+    for path in stale + [elsewhere]:
+        path.write_bytes(b"half written")
+    generate_dataset(tiny_recipe(), out, progress=False)
+    assert not any(p.exists() for p in stale)
+    assert elsewhere.exists(), "a temporary of another machine is never judged dead"
+    elsewhere.unlink()
+    assert_same_dataset(reference, out)

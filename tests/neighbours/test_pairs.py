@@ -638,6 +638,35 @@ def test_at_reevaluates_geometry():
     assert q.domain is domain and q.cutoff == p.cutoff and q.num_particles == p.num_particles
 
 
+
+def test_at_the_same_unchanged_positions_reuses_the_geometry():
+    x = _uniform(200, (0.0, 0.0), (1.0, 1.0), seed=152)
+    p = find_pairs(x, cutoff=0.15)
+    assert p.at(x) is p  # the tensor it was computed from: nothing to compute
+    twin = x.clone()  # equal values, another tensor: evaluated afresh
+    q = p.at(twin)
+    assert q is not p and q.at(twin) is q
+    torch.testing.assert_close(q.r_ij, p.r_ij, rtol=0, atol=0)
+    x[:, 0] += 0.01  # changed in place: its version moved on, so the old geometry is stale
+    moved = p.at(x)
+    assert moved is not p
+    torch.testing.assert_close(moved.r_ij, x[p.receiver] - x[p.sender], rtol=0, atol=0)
+
+
+def test_at_never_reuses_a_geometry_with_a_graph():
+    # A graph may have been freed by a backward pass: each call with gradients builds its own.
+    x = _uniform(100, (0.0, 0.0), (1.0, 1.0), seed=153).requires_grad_(True)
+    p = find_pairs(x, cutoff=0.2)
+    for _ in range(2):
+        q = p.at(x)
+        assert q is not p and q.dist.requires_grad
+        q.dist.sum().backward()
+    assert x.grad is not None and bool(torch.isfinite(x.grad).all())
+    with torch.no_grad():
+        cold = p.at(x)
+        assert cold.at(x) is cold  # without autograd the geometry is reused
+
+
 # ----------------------------------------------------------------------------------------------
 # batches of scenes and the solver's order
 

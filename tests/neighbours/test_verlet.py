@@ -117,6 +117,15 @@ def test_at_is_differentiable():
     assert y.grad is not None and bool(torch.isfinite(y.grad).all())
 
 
+def test_a_step_on_within_pairs_reuses_their_geometry():
+    x = torch.rand(300, 2, generator=_gen(10), dtype=F64)
+    vl = build_verlet_list(x, cutoff=0.1, skin=0.04)
+    y = x + 0.001
+    near = vl.within(y, 0.11)
+    assert near.at(y) is near  # evaluated at y already (what EISPHStep.acceleration asks for)
+    fresh = find_pairs(y, cutoff=0.11)
+    assert near.num_pairs == fresh.num_pairs
+
 def test_reference_position_is_a_copy():
     x = torch.rand(20, 2, generator=_gen(11), dtype=F64)
     vl = build_verlet_list(x, cutoff=0.3, skin=0.05)

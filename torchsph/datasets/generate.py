@@ -83,13 +83,14 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from torchsph.io.atomic import atomic_write_text, building
+from torchsph.io.atomic import atomic_write_text, building, remove_dead_temporaries, remove_dead_temporaries_in
 from torchsph.datasets.bulk import FrameSegments, prepare_positions, write_lagrangebench_split, write_trajectory_file
 from torchsph.datasets.cases import CaseExport, case_export, randomised_state
 from torchsph.datasets.frames import wrap_into_box
 from torchsph.datasets.lagrangebench import SPLITS, LagrangeBenchWriter, lagrangebench_name
 from torchsph.datasets.metadata import METADATA_FILENAME, DatasetMetadata, default_connectivity_radius
 from torchsph.integrate.loop import RunStats, SimulationError, simulate
+from torchsph.memory import retain_freed_memory
 from torchsph.particles.state import ParticleState
 from torchsph.scene.files import config_from_dict, config_to_dict, with_overrides
 from torchsph.scene.scenes import Scene, build_scene
@@ -603,6 +604,11 @@ def _run_seed(recipe: DatasetRecipe, directory: Path, seed: int, progress: bool,
         return RunOutcome(seed, "skipped")
     if failure_path(directory, seed).exists():
         return RunOutcome(seed, "failed", json.loads(failure_path(directory, seed).read_text()).get("message", ""))
+    # Temporaries of this seed's files left by a killed worker of this machine (never another's).
+    remove_dead_temporaries(trajectory_path(directory, seed))
+    remove_dead_temporaries(failure_path(directory, seed))
+    if _run_dir(directory, seed).is_dir():
+        remove_dead_temporaries_in(_run_dir(directory, seed))
     with _reproducible():
         if recipe.time_split is None:
             return _generate_trajectory(recipe, directory, seed, progress=progress, slot=slot)
@@ -617,6 +623,7 @@ _WORKER_SLOT = 0
 def _init_worker(counter: Any) -> None:
     global _WORKER_SLOT
     torch.set_num_threads(1)
+    retain_freed_memory()  # torchsph's own process: freed step temporaries are reused (torchsph.memory)
     with counter.get_lock():
         _WORKER_SLOT = counter.value
         counter.value += 1
@@ -750,6 +757,7 @@ def _merge(directory: Path, recipe: DatasetRecipe, split_seeds: dict[str, tuple[
            failed: Sequence[int]) -> DatasetMetadata:
     """Rank 0: the split files in one go each, then ``force.py`` and ``metadata.json``."""
     (directory / METADATA_FILENAME).unlink(missing_ok=True)  # a half-merged directory never looks finished
+    remove_dead_temporaries_in(directory)  # of a merge killed before its renames
     if recipe.time_split is None:
         for split in SPLITS:
             write_lagrangebench_split(directory, split, [trajectory_path(directory, s) for s in split_seeds[split]])

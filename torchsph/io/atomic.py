@@ -10,12 +10,15 @@ old file or the complete new one, never a mix.
 from __future__ import annotations
 
 import contextlib
+import glob
 import os
+import re
+import socket
 from pathlib import Path
 from typing import Iterator
 
 __all__ = ["fsync_path", "temporary_sibling", "commit_temporary", "building", "atomic_write_text",
-           "remove_dead_temporaries"]
+           "remove_dead_temporaries", "remove_dead_temporaries_in"]
 
 
 def fsync_path(path: str | os.PathLike[str]) -> None:
@@ -34,15 +37,30 @@ def fsync_path(path: str | os.PathLike[str]) -> None:
         os.close(fd)
 
 
+def _host() -> str:
+    """This machine's name as it appears in temporary names (characters other than ``[A-Za-z0-9._]`` as ``_``)."""
+    return re.sub(r"[^A-Za-z0-9._]", "_", socket.gethostname()) or "host"
+
+
 def temporary_sibling(target: Path) -> Path:
     """Return the temporary path used while ``target`` is being rebuilt.
 
-    The name starts with a dot and carries the process id, so two processes never
-    share a temporary file and a leftover (from a killed process) is recognisable:
-    ``.train.h5.tmp-1234`` can be deleted by hand, it never holds the only copy of
-    finished data.
+    The name starts with a dot and carries the host name and the process id, so two processes
+    never share a temporary file, also on a filesystem shared by several machines, and a leftover
+    (from a killed process) is recognisable: ``.train.h5.tmp-node07-1234`` can be deleted by hand,
+    it never holds the only copy of finished data.
     """
-    return target.with_name(f".{target.name}.tmp-{os.getpid()}")
+    return target.with_name(f".{target.name}.tmp-{_host()}-{os.getpid()}")
+
+
+def _dead_temporary(path: Path, prefix: str, host: str) -> bool:
+    """Whether ``path`` (named ``prefix`` + ``host-pid`` or, from older versions, ``pid``) belongs to a
+    process of this machine that no longer runs. Other machines' temporaries are never judged."""
+    rest = path.name[len(prefix):]
+    owner, _, pid = rest.rpartition("-")
+    if owner not in (host, ""):
+        return False
+    return pid.isdigit() and int(pid) != os.getpid() and not _process_alive(int(pid))
 
 
 def remove_dead_temporaries(target: Path) -> None:
@@ -50,12 +68,23 @@ def remove_dead_temporaries(target: Path) -> None:
 
     A process killed between writing a temporary and renaming it leaves the file behind; it never
     holds the only copy of anything (``target`` is the complete old version or absent). Those of
-    running processes, this one included, are kept.
+    running processes, this one included, are kept, and so are those of other machines (a shared
+    filesystem under a multi-node launch): their processes cannot be checked from here.
     """
     target = Path(target)
-    for leftover in target.parent.glob(f".{target.name}.tmp-*"):
-        pid = leftover.name.rsplit("-", 1)[1]
-        if pid.isdigit() and int(pid) != os.getpid() and not _process_alive(int(pid)):
+    prefix = f".{target.name}.tmp-"
+    host = _host()
+    for leftover in target.parent.glob(f"{glob.escape(prefix)}*"):
+        if _dead_temporary(leftover, prefix, host):
+            leftover.unlink(missing_ok=True)
+
+
+def remove_dead_temporaries_in(directory: Path) -> None:
+    """``remove_dead_temporaries`` for every target in ``directory`` (not its subdirectories)."""
+    host = _host()
+    for leftover in Path(directory).glob(".*.tmp-*"):
+        prefix = leftover.name[: leftover.name.rindex(".tmp-") + len(".tmp-")]
+        if leftover.is_file() and _dead_temporary(leftover, prefix, host):
             leftover.unlink(missing_ok=True)
 
 

@@ -29,8 +29,9 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -63,6 +64,11 @@ class NeighbourPairs:
         num_particles: ``N``, the number of particles the indices refer to.
         cutoff: the search radius the list was built with [m] (it may include a skin).
         domain: the domain used for the minimum image, or ``None`` for free space.
+        evaluated_at: the ``[N, d]`` position tensor ``r_ij`` and ``dist`` were computed from
+            (``find_pairs``, ``at``), or ``None``: ``at`` given that same tensor, unchanged since
+            (its ``_version``), returns these pairs instead of computing them again (without
+            autograd; see ``at``).
+        evaluated_version: ``evaluated_at._version`` when the geometry was computed.
     """
 
     receiver: Tensor
@@ -72,6 +78,8 @@ class NeighbourPairs:
     num_particles: int
     cutoff: float
     domain: Domain | None = None
+    evaluated_at: Tensor | None = field(default=None, compare=False, repr=False)
+    evaluated_version: int = field(default=-1, compare=False, repr=False)
 
     @property
     def num_pairs(self) -> int:
@@ -81,12 +89,26 @@ class NeighbourPairs:
         """The same index lists with ``r_ij`` and ``dist`` re-evaluated at ``position`` ``[N, d]``.
 
         Differentiable with respect to ``position``; the indices are data, not part of the graph.
+        Given the very tensor the geometry was computed from, unchanged since, and no gradient to
+        track, it returns ``self``: a step handed the list ``VerletList.within`` just evaluated
+        computes nothing twice.
         """
+        if self._evaluated_at(position):
+            return self
         x_i = position.index_select(0, self.receiver)
         x_j = position.index_select(0, self.sender)
         r_ij = x_i - x_j if self.domain is None else self.domain.displacement(x_i, x_j)
         return NeighbourPairs(self.receiver, self.sender, r_ij, pair_distance(r_ij),
-                              self.num_particles, self.cutoff, self.domain)
+                              self.num_particles, self.cutoff, self.domain, position, position._version)
+
+    def _evaluated_at(self, position: Tensor) -> bool:
+        if self.evaluated_at is not position or torch.compiler.is_compiling():
+            return False
+        if position._version != self.evaluated_version:
+            return False  # changed in place since
+        # Only a geometry without a graph is reused: one with a graph may have been freed by a
+        # backward pass since, and a caller that needs gradients gets a fresh graph.
+        return not self.r_ij.requires_grad and not (position.requires_grad and torch.is_grad_enabled())
 
     def to_edge_index(self) -> Tensor:
         """``[2, E]`` ``(sender, receiver)``: PyG's ``source_to_target`` convention."""
@@ -447,34 +469,55 @@ def _distance_sq_threshold(cutoff: float, dtype: torch.dtype) -> Tensor:
     return s
 
 
-def _candidate_ranks(starts: Tensor, ends: Tensor, first_receiver: int) -> tuple[Tensor, Tensor]:
-    """Expand the rank ranges ``[n, S]`` into ``(receiver rank, candidate rank)``, both ``[T]``.
+def _expansion_jumps(starts: Tensor, ends: Tensor) -> Tensor:
+    """The ``[N * S]`` jumps that expand the rank ranges ``[N, S]`` into candidates by one cumulative sum.
 
-    ``candidate = cumsum(delta)`` with ``delta = 1`` inside a range and a jump to the next range's
-    start at each boundary: two passes over the candidates, no gather.
+    With ``delta = 1`` everywhere and ``start_s - end_{s-1}`` added at each range's first candidate,
+    ``cumsum(delta) - 1`` runs through every range in turn. Empty ranges need no filtering: their
+    jumps land on the next range's first candidate and telescope (an empty range's start is its end).
     """
-    n = starts.shape[0]
-    counts = (ends - starts).reshape(-1)
-    nonempty = (counts > 0).nonzero().squeeze(1)
-    seg_start = starts.reshape(-1).index_select(0, nonempty)
-    seg_count = counts.index_select(0, nonempty)
-    total = int(seg_count.sum())
-    first = torch.cumsum(seg_count, 0) - seg_count
-    jump = seg_start.clone()
-    jump[1:] -= seg_start[:-1] + seg_count[:-1] - 1
-    delta = torch.ones(total, dtype=_INDEX_DTYPE, device=starts.device)
-    delta.index_copy_(0, first, jump.to(_INDEX_DTYPE))
-    candidate = torch.cumsum(delta, 0, dtype=_INDEX_DTYPE)
-    receiver = torch.repeat_interleave(
-        torch.arange(first_receiver, first_receiver + n, dtype=_INDEX_DTYPE, device=starts.device),
-        (ends - starts).sum(dim=1), output_size=total)
-    return receiver, candidate
+    flat_starts = starts.reshape(-1)
+    previous_end = torch.cat([flat_starts.new_zeros(1), ends.reshape(-1)[:-1]])
+    return (flat_starts - previous_end).to(_INDEX_DTYPE)
 
 
 # Candidates per block: the block's temporaries (a few arrays of this length) stay in cache.
 _BLOCK_CANDIDATES = 1 << 18
 # int32 ranks while expanding (half the memory traffic of int64); outputs are int64.
 _INDEX_DTYPE = torch.int32
+# Buffers at least this large are allocated by numpy, which asks Linux for transparent huge pages:
+# a fresh torch buffer is faulted in 4 KiB pages, which costs more than filling it (48 MB on this
+# project's benchmark machine: 12 ms against 4.6 ms). The tensor shares numpy's memory, no copy.
+_HUGE_PAGE_BYTES = 4 << 20
+
+
+def _fresh_bytes(nbytes: int, device: torch.device) -> Tensor:
+    """An uninitialised ``[nbytes]`` uint8 buffer; large CPU buffers come from numpy (huge pages)."""
+    if device.type == "cpu" and nbytes >= _HUGE_PAGE_BYTES:
+        return torch.from_numpy(np.empty(nbytes, dtype=np.uint8))
+    return torch.empty(nbytes, dtype=torch.uint8, device=device)
+
+
+def _fresh_buffer(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device) -> Tensor:
+    """An uninitialised ``shape`` buffer of ``dtype`` (see ``_fresh_bytes``)."""
+    itemsize = torch.empty(0, dtype=dtype).element_size()
+    return _fresh_bytes(math.prod(shape) * itemsize, device).view(dtype).view(shape)
+
+
+class _Scratch:
+    """Scratch tensors carved out of one fresh buffer: one page-fault pass for all of them."""
+
+    def __init__(self, specs: list[tuple[int, torch.dtype]], device: torch.device) -> None:
+        self._offsets, offset = [], 0
+        for count, dtype in specs:
+            itemsize = torch.empty(0, dtype=dtype).element_size()
+            offset = -(-offset // 8) * 8  # every view 8-byte aligned
+            self._offsets.append((offset, count, dtype, itemsize))
+            offset += count * itemsize
+        self._memory = _fresh_bytes(max(offset, 1), device)
+
+    def tensors(self) -> list[Tensor]:
+        return [self._memory[o: o + c * size].view(dtype) for o, c, dtype, size in self._offsets]
 
 
 def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, domain: Domain | None):
@@ -482,56 +525,93 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
 
     The candidates of each receiver are disjoint ascending rank ranges, so the expanded list is
     already in (receiver, sender) order and the filter keeps that order. Receivers are processed in
-    blocks of about ``_BLOCK_CANDIDATES`` candidates: peak memory is the output plus one block.
+    blocks of about ``_BLOCK_CANDIDATES`` candidates, all through the same scratch buffers: peak
+    memory is the output plus one block, and no block allocates (fresh pages cost a fault each).
     """
     n, d = position.shape
     if n >= 2**31 - 1:
         raise ValueError(f"find_pairs handles fewer than 2^31 - 1 particles, got {n}")
     starts, ends = _segments(index, cutoff)
-    per_receiver = (ends - starts).sum(dim=1)
-    if int(per_receiver.sum()) == 0:
+    counts = ends - starts
+    per_receiver = counts.sum(dim=1)
+    running = torch.cumsum(per_receiver, 0)
+    total = int(running[-1])
+    if total == 0:
         empty = starts.new_zeros(0)
         return empty, empty, position.new_zeros(0, d), position.new_zeros(0)
+    device = position.device
     sorted_pos = position.index_select(0, index.order)
     coords = [sorted_pos[:, axis].contiguous() for axis in range(d)]
     lengths = [domain.size[axis] if domain is not None and domain.periodic[axis] else None for axis in range(d)]
     threshold = _distance_sq_threshold(cutoff, position.dtype)
     # Receiver blocks: cut the running candidate count every _BLOCK_CANDIDATES.
-    running = torch.cumsum(per_receiver, 0)
-    total = int(running[-1])
     cuts = []
     if total > _BLOCK_CANDIDATES:
-        marks = torch.arange(_BLOCK_CANDIDATES, total, _BLOCK_CANDIDATES, device=running.device)
+        marks = torch.arange(_BLOCK_CANDIDATES, total, _BLOCK_CANDIDATES, device=device)
         cuts = torch.unique(torch.searchsorted(running, marks, right=True)).tolist()
     bounds = [0] + [c for c in cuts if 0 < c < n] + [n]
+    receiver_first = running - per_receiver  # each receiver's first candidate
+    block_first = receiver_first.index_select(0, torch.tensor(bounds[:-1], device=device)).tolist()
+    block_end = running.index_select(0, torch.tensor(bounds[1:], device=device) - 1).tolist()
+    size = max(e - f for f, e in zip(block_first, block_end))
+    num_ranges = starts.shape[1]
+    range_first = (receiver_first.unsqueeze(1) + torch.cumsum(counts, 1) - counts).reshape(-1)
+    jumps = _expansion_jumps(starts, ends)
     # Outputs sized for every candidate and filled block by block: the pages past the kept pairs
     # are never written, so they cost address space but no memory, and no final concatenation.
-    device = position.device
-    out_recv = torch.empty(total, dtype=torch.int64, device=device)
-    out_send = torch.empty(total, dtype=torch.int64, device=device)
-    out_r = position.new_empty(total, d)
-    out_sq = position.new_empty(total)
+    out_recv = _fresh_buffer((total,), torch.int64, device)
+    out_send = _fresh_buffer((total,), torch.int64, device)
+    out_r = _fresh_buffer((total, d), position.dtype, device)
+    out_sq = _fresh_buffer((total,), position.dtype, device)
+    # Scratch, one block long, shared by all blocks.
+    f, i = position.dtype, _INDEX_DTYPE
+    delta, candidate_buf, receiver_buf, rank_buf, work_buf, dist_sq_buf, keep_buf, *column_bufs = _Scratch(
+        [(size + 1, i), (size, i), (size, i), (size, i), (size, f), (size, f), (size, torch.bool)] + [(size, f)] * d,
+        device).tensors()
+    kept_buf = torch.empty(0, dtype=torch.int64, device=device)
+    ones = torch.ones(n, dtype=_INDEX_DTYPE, device=device)
     kept = 0
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        recv, cand = _candidate_ranks(starts[a:b], ends[a:b], a)
-        columns = []
-        dist_sq = None
-        for x, length in zip(coords, lengths):
+    for a, b, first, end in zip(bounds[:-1], bounds[1:], block_first, block_end):
+        t = end - first
+        # Candidate ranks; the block restarts the telescoping sum at its first range's start.
+        step = delta[: t + 1]
+        step.fill_(1)
+        block_jumps = jumps[a * num_ranges: b * num_ranges].clone()
+        block_jumps[0] = starts[a, 0]
+        step.index_add_(0, range_first[a * num_ranges: b * num_ranges] - first, block_jumps)
+        step[0] -= 1
+        candidate = torch.cumsum(step[:t], 0, dtype=_INDEX_DTYPE, out=candidate_buf[:t])
+        # Receiver ranks: +1 at each receiver's first candidate (receivers without any telescope).
+        step.zero_()
+        step.index_add_(0, receiver_first[a + 1: b] - first, ones[a + 1: b])
+        step[0] += a
+        receiver = torch.cumsum(step[:t], 0, dtype=_INDEX_DTYPE, out=receiver_buf[:t])
+        dist_sq = dist_sq_buf[:t]
+        work = work_buf[:t]
+        for axis, (x, length) in enumerate(zip(coords, lengths)):
             # 1-D gathers per axis: much faster than gathering [T, d] rows.
-            r = x.index_select(0, recv)
-            r -= x.index_select(0, cand)
+            r = column_bufs[axis][:t]
+            torch.index_select(x, 0, receiver, out=r)
+            r.sub_(torch.index_select(x, 0, candidate, out=work))
             if length is not None:
-                r -= length * torch.round(r * (1.0 / length))
-            columns.append(r)
-            # Same association as pair_distance, so dist_sq <= threshold is its |r| < cutoff.
-            dist_sq = r * r if dist_sq is None else dist_sq + r * r
-        keep = dist_sq <= threshold  # self pairs are never candidates (_segments)
-        flat = keep.nonzero().squeeze(1)
+                torch.mul(r, 1.0 / length, out=work)
+                r.sub_(work.round_(), alpha=length)
+            # Same association as pair_distance (no fused multiply-add), so dist_sq <= threshold is
+            # its |r| < cutoff.
+            if axis == 0:
+                torch.mul(r, r, out=dist_sq)
+            else:
+                dist_sq.add_(torch.mul(r, r, out=work))
+        keep = torch.le(dist_sq, threshold, out=keep_buf[:t])  # self pairs are never candidates (_segments)
+        torch.nonzero(keep, out=kept_buf.resize_(0))
+        flat = kept_buf.view(-1)
         stop = kept + flat.shape[0]
-        out_recv[kept:stop] = recv.index_select(0, flat)
-        out_send[kept:stop] = cand.index_select(0, flat)
-        for axis, c in enumerate(columns):
-            out_r[kept:stop, axis] = c.index_select(0, flat)
+        ranks = rank_buf[: flat.shape[0]]
+        out_recv[kept:stop].copy_(torch.index_select(receiver, 0, flat, out=ranks))
+        out_send[kept:stop].copy_(torch.index_select(candidate, 0, flat, out=ranks))
+        for axis in range(d):
+            out_r[kept:stop, axis].copy_(torch.index_select(column_bufs[axis][:t], 0, flat,
+                                                             out=work_buf[: flat.shape[0]]))
         torch.index_select(dist_sq, 0, flat, out=out_sq[kept:stop])
         kept = stop
     return out_recv[:kept], out_send[:kept], out_r[:kept], out_sq[:kept]
@@ -620,7 +700,8 @@ def find_pairs(
             recv, send, perm = _caller_order(order, recv, send)
             r_ij = r_ij.index_select(0, perm)
             dist_sq = dist_sq.index_select(0, perm)
-    pairs = NeighbourPairs(recv, send, r_ij, torch.sqrt(dist_sq), n, cutoff, domain)
+    pairs = NeighbourPairs(recv, send, r_ij, dist_sq.sqrt_(), n, cutoff, domain,  # dist_sq is ours
+                           position, position._version)
     # Geometry stays differentiable: re-evaluate it on the final index lists.
     return pairs.at(position) if position.requires_grad else pairs
 

@@ -72,7 +72,8 @@ class VerletList:
         keep = (pairs.dist < radius).nonzero().squeeze(1)
         return NeighbourPairs(pairs.receiver.index_select(0, keep), pairs.sender.index_select(0, keep),
                               pairs.r_ij.index_select(0, keep), pairs.dist.index_select(0, keep),
-                              pairs.num_particles, float(radius), pairs.domain)
+                              pairs.num_particles, float(radius), pairs.domain, pairs.evaluated_at,
+                              pairs.evaluated_version)
 
 
 def build_verlet_list(position: Tensor, *, cutoff: float, skin: float, domain: Domain | None = None,
