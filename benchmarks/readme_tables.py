@@ -16,7 +16,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 TABLES = ("neighbours", "validation", "gradients", "batching", "datasets", "runtime_vs_error", "stress", "peers",
-          "compile", "boundaries", "stages", "scaling")
+          "compile", "boundaries", "stages", "scaling",
+          "scaling_default_allocator")
 
 
 def main() -> int:

@@ -16,17 +16,19 @@ Each size takes ``--steps`` symplectic-Euler steps of a fixed dt (the scene's ad
 the solver's default dtype, float32, with the Verlet list (skin 0.4 of the support, cell order)
 rebuilt every 10 steps and, as in ``simulate``, each step given the list compacted to the pairs
 that can reach the support (``VerletList.within``, timed with the step). The rebuilds are timed
-apart and reported per particle too. Sizes alternate (A B C A B C ...) over ``--repeats`` rounds
-and the table quotes medians. Linearity: each size's µs per particle-step against the median over
-the sizes of that dimension, the target being within ±20 % (issue 7).
+apart and reported per particle too. Every (size, round) runs in a fresh process, as a run of
+``torchsph run`` would (one scene per process: a 10⁶-particle run leaves a heap behind that slows
+a small one in the same process), sizes alternating (A B C A B C ...) over ``--repeats`` rounds;
+the table quotes medians. Linearity: each size's µs per particle-step against the median over the
+sizes of that dimension, the target being within ±20 % (issue 7).
 
-Allocator: by default the process first calls ``torchsph.retain_freed_memory()``, as the ``torchsph``
-command line does (freed temporaries are reused instead of faulted in again every step);
-``--allocator default`` leaves glibc's ``malloc`` as it is, as in a script that does not call it.
+Allocator: by default each process first calls ``torchsph.retain_freed_memory()``, as the
+``torchsph`` command line does (freed temporaries are reused instead of faulted in again every
+step); ``--allocator default`` leaves glibc's ``malloc`` as it is, as in a script that does not.
 
-Peak memory: every size once more in a fresh process (as ``benchmarks/neighbours.py`` does): the
-scene is built, a small warm-up runs, the kernel's RSS high-water mark is reset, then one rebuild
-and ``--memory-steps`` steps run; reported is the extra resident memory at the peak, per particle.
+Peak memory, in the same processes: once the scene is built, the kernel's RSS high-water mark is
+reset; reported is the extra resident memory at the peak of the two warm-up steps and the timed
+run (their rebuilds and steps), per particle, the median over the rounds.
 
 Writes ``benchmarks/results/scaling.{json,md}`` (``scaling_default_allocator.*`` with ``--allocator
 default``, ``..._quick`` with ``--quick``), atomically.
@@ -118,31 +120,37 @@ class Workload:
 
 
 # ----------------------------------------------------------------------------------------------
-# peak memory in a fresh process
+# one timed run in a fresh process
 
 
-def memory_worker(dim: int, resolution: int, steps: int, threads: int, allocator: str) -> None:
+def run_worker(dim: int, resolution: int, steps: int, threads: int, allocator: str) -> None:
+    """Build, warm up, reset the RSS high-water mark, time one run; print it as JSON."""
     torch.set_num_threads(threads)
-    if allocator == "retain":
-        torchsph.retain_freed_memory()
-    Workload(dim, QUICK_SIZES[dim][0] // 2, 2).run()  # lazy initialisation off the books
+    if allocator == "retain" and not torchsph.retain_freed_memory():
+        raise SystemExit("retain_freed_memory() is not available here (not glibc); use --allocator default")
     work = Workload(dim, resolution, steps)
     gc.collect()
+    # The baseline before the warm-up: with retain_freed_memory the timed run reuses the warm-up's
+    # memory, so its own high-water mark would not show the working set.
     baseline = _status_kib("VmRSS")
     exact = _reset_peak() and baseline is not None
-    work.run()
+    work.run(2)  # warm-up: lazy initialisation, the first rebuild's allocations
+    with ForeignLoad() as foreign:
+        step_s, rebuild_s, pairs = work.run()
     peak = _status_kib("VmHWM")
-    print(json.dumps({"dim": dim, "resolution": resolution, "n": work.num_particles,
+    print(json.dumps({"dim": dim, "resolution": resolution, "scene": work.scene.name, "n": work.num_particles,
+                      "dt": work.dt, "steps": steps, "step_s": step_s, "rebuild_s": rebuild_s,
+                      "pairs_per_particle": pairs, "foreign_load": foreign.value,
                       "extra_mib": (peak - baseline) / 1024 if peak and baseline else None, "exact": exact}))
 
 
-def measure_memory(dim: int, resolution: int, steps: int, threads: int, allocator: str) -> dict:
+def timed_run(dim: int, resolution: int, steps: int, threads: int, allocator: str) -> dict:
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(dim), str(resolution), str(steps),
            "--threads", str(threads), "--allocator", allocator]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=str(ROOT))
     if proc.returncode != 0:
-        return {"crashed": f"exit status {proc.returncode}", "stderr": proc.stderr[-2000:]}
+        raise RuntimeError(f"{dim}D resolution {resolution}: exit status {proc.returncode}\n{proc.stderr[-2000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
@@ -160,20 +168,19 @@ def markdown(rows: list[dict], info: dict, args) -> str:
         f"(periodic). {args.steps} steps per run, Verlet list rebuilt every {REBUILD_EVERY} steps, each step "
         f"on `VerletList.within`; medians of {args.repeats} alternating rounds. µs per particle-step counts "
         "every particle (fluid and walls). vs median: µs per particle-step over the median of that "
-        "dimension's sizes (target ±20 %). Peak: extra resident memory of one run (rebuild + "
-        f"{args.memory_steps} steps) in a fresh process, per particle.",
+        "dimension's sizes (target ±20 %). One fresh process per size and round. Peak: extra resident "
+        "memory of the run (rebuilds and steps, warm-up included) over the built scene, per particle.",
         "",
         "| d | scene | N | pairs/particle | step µs/particle-step | vs median | rebuild µs/particle | "
         "peak MiB | peak bytes/particle | other cores |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
-        mem = r.get("memory", {})
-        if "extra_mib" in mem and mem["extra_mib"] is not None:
-            peak = f"{mem['extra_mib']:.0f}{'' if mem.get('exact') else ' ~'}"
-            per = f"{mem['extra_mib'] * 2**20 / r['n']:.0f}"
+        if r["extra_mib"] is not None:
+            peak = f"{r['extra_mib']:.0f}{'' if r['exact'] else ' ~'}"
+            per = f"{r['extra_mib'] * 2**20 / r['n']:.0f}"
         else:
-            peak = per = mem.get("crashed", "–")
+            peak = per = "–"
         lines.append(f"| {r['dim']} | {r['scene']} | {r['n']} | {r['pairs_per_particle']:.1f} | "
                      f"{r['us_per_particle_step']:.3f} | {r['vs_median']:+.0%} | {r['rebuild_us_per_particle']:.3f} | "
                      f"{peak} | {per} | {r['foreign_load']:.2f} |")
@@ -192,58 +199,48 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--steps", type=int, default=None, help="steps per timed run (default 20; quick 10)")
     parser.add_argument("--repeats", type=int, default=None, help="alternating rounds (default 3; quick 2)")
-    parser.add_argument("--memory-steps", type=int, default=3)
-    parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
     parser.add_argument("--allocator", choices=sorted(ALLOCATORS), default="retain",
                         help="retain: call torchsph.retain_freed_memory() first, as the CLI does (default)")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
     parser.add_argument("--worker", nargs=3, type=int, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
-        memory_worker(*args.worker, threads=args.threads, allocator=args.allocator)
+        run_worker(*args.worker, threads=args.threads, allocator=args.allocator)
         return 0
-    busy_start = busy_cores()
-    if args.allocator == "retain" and not torchsph.retain_freed_memory():
-        print("retain_freed_memory() is not available here (not glibc): timing the default allocator", flush=True)
     args.steps = args.steps or (10 if args.quick else 20)
     args.repeats = args.repeats or (2 if args.quick else 3)
-    torch.set_num_threads(args.threads)
     sizes = QUICK_SIZES if args.quick else SIZES
     info = {"date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), "cpu": cpu_model(),
             "cpu_count": os.cpu_count(), "threads": args.threads, "python": platform.python_version(),
-            "torch": torch.__version__, "busy_start": busy_start, "allocator": args.allocator}
-    works = [Workload(dim, res, args.steps) for dim in sorted(sizes) for res in sizes[dim]]
-    for w in works:
-        print(f"{w.dim}D resolution {w.resolution}: N = {w.num_particles}, dt = {w.dt:.3g} s", flush=True)
-        w.run(2)  # warm-up
-    samples = {id(w): [] for w in works}
-    with ForeignLoad() as foreign:
-        for round_ in range(args.repeats):
-            for w in works:
-                step_s, rebuild_s, pairs = w.run()
-                samples[id(w)].append((step_s, rebuild_s, pairs))
-                print(f"  round {round_ + 1}: {w.dim}D N = {w.num_particles}: "
-                      f"{step_s / (w.steps * w.num_particles) * 1e6:.3f} µs/particle-step", flush=True)
+            "torch": torch.__version__, "busy_start": busy_cores(), "allocator": args.allocator}
+    keys = [(dim, res) for dim in sorted(sizes) for res in sizes[dim]]
+    samples: dict[tuple[int, int], list[dict]] = {key: [] for key in keys}
+    for round_ in range(args.repeats):
+        for dim, res in keys:
+            run = timed_run(dim, res, args.steps, args.threads, args.allocator)
+            samples[(dim, res)].append(run)
+            print(f"  round {round_ + 1}: {dim}D N = {run['n']}: "
+                  f"{run['step_s'] / (run['steps'] * run['n']) * 1e6:.3f} µs/particle-step, "
+                  f"peak {run['extra_mib']:.0f} MiB", flush=True)
     rows = []
-    for w in works:
-        s = samples[id(w)]
-        rebuilds = -(-w.steps // REBUILD_EVERY)
-        rows.append({"dim": w.dim, "scene": w.scene.name, "resolution": w.resolution, "n": w.num_particles,
-                     "dt": w.dt, "pairs_per_particle": s[0][2],
-                     "us_per_particle_step": statistics.median(x[0] for x in s) / (w.steps * w.num_particles) * 1e6,
-                     "rebuild_us_per_particle": statistics.median(x[1] for x in s) / (rebuilds * w.num_particles) * 1e6,
-                     "samples_step_s": [x[0] for x in s], "foreign_load": foreign.value})
+    for dim, res in keys:
+        runs = samples[(dim, res)]
+        first = runs[0]
+        rebuilds = -(-args.steps // REBUILD_EVERY)
+        peaks = [r["extra_mib"] for r in runs if r["extra_mib"] is not None]
+        rows.append({"dim": dim, "scene": first["scene"], "resolution": res, "n": first["n"], "dt": first["dt"],
+                     "pairs_per_particle": first["pairs_per_particle"],
+                     "us_per_particle_step": statistics.median(r["step_s"] for r in runs) / (args.steps * first["n"]) * 1e6,
+                     "rebuild_us_per_particle": statistics.median(r["rebuild_s"] for r in runs) / (rebuilds * first["n"]) * 1e6,
+                     "samples_step_s": [r["step_s"] for r in runs],
+                     "foreign_load": max(r["foreign_load"] for r in runs),
+                     "extra_mib": statistics.median(peaks) if peaks else None,
+                     "exact": all(r["exact"] for r in runs)})
     for dim in sorted(sizes):
         median = statistics.median(r["us_per_particle_step"] for r in rows if r["dim"] == dim)
         for r in rows:
             if r["dim"] == dim:
                 r["vs_median"] = r["us_per_particle_step"] / median - 1.0
-    del works
-    gc.collect()
-    if not args.no_memory:
-        for r in rows:
-            r["memory"] = measure_memory(r["dim"], r["resolution"], args.memory_steps, args.threads, args.allocator)
-            print(f"  peak memory {r['dim']}D N = {r['n']}: {r['memory']}", flush=True)
     table = markdown(rows, info, args)
     print("\n" + table)
     args.out.mkdir(parents=True, exist_ok=True)
