@@ -86,10 +86,13 @@ def start_time_step(scene) -> float:
 
 
 class Workload:
-    """One scene in one dtype: the start state, dt, and the Verlet-list settings of ``simulate``."""
+    """One scene in one dtype: the start state, dt, and the Verlet-list settings of ``simulate``.
 
-    def __init__(self, resolution: int, dtype: torch.dtype, steps: int, rebuild_every: int, integrator: str):
-        self.scene = build_scene(DamBreakConfig(resolution=resolution))
+    Also ``benchmarks/scaling.py``'s workload (a dam break or a Taylor–Green box at any size).
+    """
+
+    def __init__(self, config, dtype: torch.dtype, steps: int, rebuild_every: int, integrator: str):
+        self.scene = build_scene(config)
         self.state = self.scene.state.to(dtype=dtype)
         self.steps = steps
         self.rebuild_every = rebuild_every
@@ -104,21 +107,25 @@ class Workload:
 
     def verlet(self, state):
         """The state in cell order and its Verlet list (as ``simulate`` rebuilds it)."""
-        state = state.permute(cell_order(state.position, cell_size=self.support + self.skin))
-        return state, build_verlet_list(state.position, cutoff=self.support, skin=self.skin)
+        domain = self.scene.domain
+        state = state.permute(cell_order(state.position, cell_size=self.support + self.skin, domain=domain))
+        return state, build_verlet_list(state.position, cutoff=self.support, skin=self.skin, domain=domain)
 
-    def run(self, stepper, within: bool = True):
-        """Seconds spent per step (compaction ``within`` included), the end state, the pair counts seen.
+    def run(self, stepper, within: bool = True, steps: int | None = None):
+        """Seconds spent in the steps (compaction ``within`` included), the end state, the pair
+        counts seen, and the seconds spent in the rebuilds (``steps`` defaults to ``self.steps``).
 
         ``within``: as ``simulate``, pass each step only the list's pairs closer than the support plus
         twice the step's largest displacement (``VerletList.within``); else the whole skin list.
         """
-        state, seconds, counts, verlet = self.state, 0.0, [], None
+        state, seconds, rebuild_seconds, counts, verlet = self.state, 0.0, 0.0, [], None
         max_speed = float(state.velocity.norm(dim=1).max())
         with torch.no_grad():
-            for k in range(self.steps):
+            for k in range(self.steps if steps is None else steps):
                 if k % self.rebuild_every == 0:
+                    started = time.perf_counter()
                     state, verlet = self.verlet(state)
+                    rebuild_seconds += time.perf_counter() - started
                 margin = 1.5 * self.dt * max_speed
                 started = time.perf_counter()
                 pairs = verlet.within(state.position, self.support + 2.0 * margin) if within else verlet.pairs
@@ -126,7 +133,7 @@ class Workload:
                 seconds += time.perf_counter() - started
                 counts.append(pairs.num_pairs)
                 max_speed = float(state.velocity[state.is_fluid].norm(dim=1).max())
-        return seconds, state.in_id_order(), counts
+        return seconds, state.in_id_order(), counts, rebuild_seconds
 
 
 def relative_difference(a, b) -> float:
@@ -136,7 +143,7 @@ def relative_difference(a, b) -> float:
 
 def measure(resolution: int, dtype: torch.dtype, args) -> dict:
     torch._dynamo.reset()
-    work = Workload(resolution, dtype, args.steps_small if resolution == args.small else args.steps_large,
+    work = Workload(DamBreakConfig(resolution=resolution), dtype, args.steps_small if resolution == args.small else args.steps_large,
                     args.rebuild_every, args.integrator)
     n = work.num_particles
     print(f"\n== dam break, resolution {resolution}: N = {n}, {str(dtype).replace('torch.', '')}, "
@@ -168,7 +175,7 @@ def measure(resolution: int, dtype: torch.dtype, args) -> dict:
     with ForeignLoad() as foreign:
         for _ in range(args.repeats):
             for key, (name, mode) in zip(keys, METHODS):
-                seconds, end, counts[key] = work.run(steppers[name], within=mode == "within")
+                seconds, end, counts[key], _ = work.run(steppers[name], within=mode == "within")
                 samples[key].append(seconds / (work.steps * n) * 1e6)
                 ends.setdefault(key, end)
     recompiles = _graphs() - graphs_after_warmup

@@ -45,7 +45,6 @@ import platform
 import statistics
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import torch
@@ -54,17 +53,14 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from compile import start_time_step  # noqa: E402
+from compile import Workload  # noqa: E402
 from neighbours import ForeignLoad, _reset_peak, _status_kib, busy_cores, cpu_model  # noqa: E402
 
 import torchsph  # noqa: E402
 
-from torchsph.integrate.integrators import integrator_from_name  # noqa: E402
 from torchsph.io.atomic import atomic_write_text  # noqa: E402
-from torchsph.neighbours.pairs import cell_order  # noqa: E402
-from torchsph.neighbours.verlet import build_verlet_list  # noqa: E402
 from torchsph.scene.dataset_scenes import TaylorGreen3DConfig  # noqa: E402
-from torchsph.scene.scenes import DamBreakConfig, build_scene  # noqa: E402
+from torchsph.scene.scenes import DamBreakConfig  # noqa: E402
 
 #: (dimension, resolution): dam-break resolution r gives about 2.05 r² particles (walls included), TGV 3D r³.
 SIZES = {2: (70, 221, 700), 3: (22, 46)}
@@ -78,45 +74,12 @@ def scene_config(dim: int, resolution: int):
     return DamBreakConfig(resolution=resolution) if dim == 2 else TaylorGreen3DConfig(resolution=resolution)
 
 
-class Workload:
-    """One scene in float32: its start state, a fixed dt, the Verlet-list settings of ``simulate``."""
-
-    def __init__(self, dim: int, resolution: int, steps: int):
-        self.dim, self.resolution, self.steps = dim, resolution, steps
-        self.scene = build_scene(scene_config(dim, resolution))
-        self.state = self.scene.state.to(dtype=torch.float32)
-        self.support = self.scene.step.kernel.support_radius
-        self.skin = self.scene.solver.skin_ratio * self.support
-        self.dt = start_time_step(self.scene)
-        self.integrator = integrator_from_name("symplectic-euler", self.scene.step)
-
-    @property
-    def num_particles(self) -> int:
-        return self.state.num_particles
-
-    def run(self, steps: int | None = None) -> tuple[float, float, float]:
-        """Seconds in steps, seconds in rebuilds, mean pairs per particle of the step lists."""
-        state, step_s, rebuild_s, pairs_seen = self.state, 0.0, 0.0, []
-        max_speed = float(state.velocity.norm(dim=1).max())
-        with torch.no_grad():
-            for k in range(self.steps if steps is None else steps):
-                if k % REBUILD_EVERY == 0:
-                    started = time.perf_counter()
-                    state = state.permute(cell_order(state.position, cell_size=self.support + self.skin,
-                                                     domain=self.scene.domain))
-                    verlet = build_verlet_list(state.position, cutoff=self.support, skin=self.skin,
-                                               domain=self.scene.domain)
-                    rebuild_s += time.perf_counter() - started
-                margin = 1.5 * self.dt * max_speed
-                started = time.perf_counter()
-                pairs = verlet.within(state.position, self.support + 2.0 * margin)
-                state = self.integrator(state, pairs, self.dt).state
-                step_s += time.perf_counter() - started
-                pairs_seen.append(pairs.num_pairs / self.num_particles)
-                max_speed = float(state.velocity[state.is_fluid].norm(dim=1).max())
-        if not bool(torch.isfinite(state.position).all()):
-            raise RuntimeError(f"{self.dim}D resolution {self.resolution}: non-finite positions")
-        return step_s, rebuild_s, statistics.fmean(pairs_seen)
+def timed(work: Workload, steps: int | None = None) -> tuple[float, float, float]:
+    """Seconds in the steps, seconds in the rebuilds, mean pairs per particle of the step lists."""
+    step_s, end, counts, rebuild_s = work.run(work.integrator, steps=steps)
+    if not bool(torch.isfinite(end.position).all()):
+        raise RuntimeError(f"{work.scene.name} N = {work.num_particles}: non-finite positions")
+    return step_s, rebuild_s, statistics.fmean(counts) / work.num_particles
 
 
 # ----------------------------------------------------------------------------------------------
@@ -128,15 +91,15 @@ def run_worker(dim: int, resolution: int, steps: int, threads: int, allocator: s
     torch.set_num_threads(threads)
     if allocator == "retain" and not torchsph.retain_freed_memory():
         raise SystemExit("retain_freed_memory() is not available here (not glibc); use --allocator default")
-    work = Workload(dim, resolution, steps)
+    work = Workload(scene_config(dim, resolution), torch.float32, steps, REBUILD_EVERY, "symplectic-euler")
     gc.collect()
     # The baseline before the warm-up: with retain_freed_memory the timed run reuses the warm-up's
     # memory, so its own high-water mark would not show the working set.
     baseline = _status_kib("VmRSS")
     exact = _reset_peak() and baseline is not None
-    work.run(2)  # warm-up: lazy initialisation, the first rebuild's allocations
+    timed(work, 2)  # warm-up: lazy initialisation, the first rebuild's allocations
     with ForeignLoad() as foreign:
-        step_s, rebuild_s, pairs = work.run()
+        step_s, rebuild_s, pairs = timed(work)
     peak = _status_kib("VmHWM")
     print(json.dumps({"dim": dim, "resolution": resolution, "scene": work.scene.name, "n": work.num_particles,
                       "dt": work.dt, "steps": steps, "step_s": step_s, "rebuild_s": rebuild_s,

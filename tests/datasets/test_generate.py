@@ -29,6 +29,7 @@ from torchsph.datasets.generate import (
 )
 from torchsph.datasets.lagrangebench import SPLITS, read_lagrangebench
 from torchsph.integrate.loop import SimulationError
+from torchsph.io import atomic
 from torchsph.loader import TrajectoryDataset
 from torchsph.scene.scenes import build_scene
 
@@ -357,8 +358,6 @@ def test_two_ranks_with_torch_distributed_equal_one_process(reference, tmp_path)
 def test_a_killed_workers_temporaries_are_swept_on_resume(reference, tmp_path, counting):
     # A worker killed while writing seed 9's trajectory or the merged split left temporaries behind;
     # the resumed run removes those of dead processes of this machine and finishes the dataset.
-    from torchsph.io import atomic
-
     out = tmp_path / "2D_TGV_64_tiny"
     counting.fail = {9: KeyboardInterrupt()}
     with pytest.raises(KeyboardInterrupt):

@@ -172,7 +172,8 @@ def _initial_fields(scene: Scene, fluid_position: Tensor) -> tuple[Tensor, Tenso
     lattice = scene.state
     level = lattice.pressure[lattice.is_fluid]
     if not bool((level == level[0]).all()):
-        raise NotImplementedError(f"scene {scene.name!r}: no initial pressure field for a jittered start")
+        raise ValueError(f"scene {scene.name!r}: its lattice pressure is not uniform, and a jittered start "
+                         "needs the pressure field as a function of position; give it in _initial_fields")
     return torch.zeros_like(fluid_position), torch.full_like(fluid_position[:, 0], float(level[0]))
 
 

@@ -53,14 +53,16 @@ def temporary_sibling(target: Path) -> Path:
     return target.with_name(f".{target.name}.tmp-{_host()}-{os.getpid()}")
 
 
-def _dead_temporary(path: Path, prefix: str, host: str) -> bool:
-    """Whether ``path`` (named ``prefix`` + ``host-pid`` or, from older versions, ``pid``) belongs to a
-    process of this machine that no longer runs. Other machines' temporaries are never judged."""
-    rest = path.name[len(prefix):]
-    owner, _, pid = rest.rpartition("-")
-    if owner not in (host, ""):
-        return False
-    return pid.isdigit() and int(pid) != os.getpid() and not _process_alive(int(pid))
+def _remove_dead(directory: Path, pattern: str) -> None:
+    """Delete the temporaries matching ``pattern`` in ``directory`` whose process of this machine no
+    longer runs. Names are ``.<target>.tmp-<host>-<pid>``, or ``...tmp-<pid>`` from older versions
+    (taken as this machine's); other machines' temporaries are never judged."""
+    host = _host()
+    for leftover in Path(directory).glob(pattern):
+        owner, _, pid = leftover.name[leftover.name.rindex(".tmp-") + len(".tmp-"):].rpartition("-")
+        if (owner in (host, "") and pid.isdigit() and int(pid) != os.getpid() and not _process_alive(int(pid))
+                and leftover.is_file()):
+            leftover.unlink(missing_ok=True)
 
 
 def remove_dead_temporaries(target: Path) -> None:
@@ -72,20 +74,12 @@ def remove_dead_temporaries(target: Path) -> None:
     filesystem under a multi-node launch): their processes cannot be checked from here.
     """
     target = Path(target)
-    prefix = f".{target.name}.tmp-"
-    host = _host()
-    for leftover in target.parent.glob(f"{glob.escape(prefix)}*"):
-        if _dead_temporary(leftover, prefix, host):
-            leftover.unlink(missing_ok=True)
+    _remove_dead(target.parent, f"{glob.escape(f'.{target.name}.tmp-')}*")
 
 
 def remove_dead_temporaries_in(directory: Path) -> None:
     """``remove_dead_temporaries`` for every target in ``directory`` (not its subdirectories)."""
-    host = _host()
-    for leftover in Path(directory).glob(".*.tmp-*"):
-        prefix = leftover.name[: leftover.name.rindex(".tmp-") + len(".tmp-")]
-        if leftover.is_file() and _dead_temporary(leftover, prefix, host):
-            leftover.unlink(missing_ok=True)
+    _remove_dead(Path(directory), ".*.tmp-*")
 
 
 def _process_alive(pid: int) -> bool:

@@ -498,26 +498,16 @@ def _fresh_bytes(nbytes: int, device: torch.device) -> Tensor:
     return torch.empty(nbytes, dtype=torch.uint8, device=device)
 
 
-def _fresh_buffer(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device) -> Tensor:
-    """An uninitialised ``shape`` buffer of ``dtype`` (see ``_fresh_bytes``)."""
-    itemsize = torch.empty(0, dtype=dtype).element_size()
-    return _fresh_bytes(math.prod(shape) * itemsize, device).view(dtype).view(shape)
-
-
-class _Scratch:
-    """Scratch tensors carved out of one fresh buffer: one page-fault pass for all of them."""
-
-    def __init__(self, specs: list[tuple[int, torch.dtype]], device: torch.device) -> None:
-        self._offsets, offset = [], 0
-        for count, dtype in specs:
-            itemsize = torch.empty(0, dtype=dtype).element_size()
-            offset = -(-offset // 8) * 8  # every view 8-byte aligned
-            self._offsets.append((offset, count, dtype, itemsize))
-            offset += count * itemsize
-        self._memory = _fresh_bytes(max(offset, 1), device)
-
-    def tensors(self) -> list[Tensor]:
-        return [self._memory[o: o + c * size].view(dtype) for o, c, dtype, size in self._offsets]
+def _fresh_buffers(specs: list[tuple[int, torch.dtype]], device: torch.device) -> list[Tensor]:
+    """Uninitialised ``[count]`` tensors of each ``(count, dtype)``, carved out of one fresh buffer
+    (one allocation, one page-fault pass for all of them), each view 8-byte aligned."""
+    offsets, end = [], 0
+    for count, dtype in specs:
+        start = -(-end // 8) * 8
+        offsets.append(start)
+        end = start + count * dtype.itemsize
+    memory = _fresh_bytes(max(end, 1), device)
+    return [memory[o: o + count * dtype.itemsize].view(dtype) for o, (count, dtype) in zip(offsets, specs)]
 
 
 def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, domain: Domain | None):
@@ -559,15 +549,15 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     jumps = _expansion_jumps(starts, ends)
     # Outputs sized for every candidate and filled block by block: the pages past the kept pairs
     # are never written, so they cost address space but no memory, and no final concatenation.
-    out_recv = _fresh_buffer((total,), torch.int64, device)
-    out_send = _fresh_buffer((total,), torch.int64, device)
-    out_r = _fresh_buffer((total, d), position.dtype, device)
-    out_sq = _fresh_buffer((total,), position.dtype, device)
+    # One buffer each: an output may outlive the others.
+    out_recv, out_send = (_fresh_buffers([(total, torch.int64)], device)[0] for _ in range(2))
+    out_sq = _fresh_buffers([(total, position.dtype)], device)[0]
+    out_r = _fresh_buffers([(total * d, position.dtype)], device)[0].view(total, d)
     # Scratch, one block long, shared by all blocks.
     f, i = position.dtype, _INDEX_DTYPE
-    delta, candidate_buf, receiver_buf, rank_buf, work_buf, dist_sq_buf, keep_buf, *column_bufs = _Scratch(
+    delta, candidate_buf, receiver_buf, rank_buf, work_buf, dist_sq_buf, keep_buf, *column_bufs = _fresh_buffers(
         [(size + 1, i), (size, i), (size, i), (size, i), (size, f), (size, f), (size, torch.bool)] + [(size, f)] * d,
-        device).tensors()
+        device)
     kept_buf = torch.empty(0, dtype=torch.int64, device=device)
     ones = torch.ones(n, dtype=_INDEX_DTYPE, device=device)
     kept = 0
