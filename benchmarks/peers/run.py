@@ -60,13 +60,13 @@ import install  # noqa: E402
 CASES = ("dam-break", "taylor-green")
 #: schemes run by default per peer and case; ``peer:scheme`` on the command line picks others
 DEFAULT_SCHEMES = {
-    "torchsph": {"dam-break": ["eisph"], "taylor-green": ["eisph"]},
+    "torchsph": {"dam-break": ["eisph", "eisph-k8"], "taylor-green": ["eisph"]},
     "splishsplash": {"dam-break": ["dfsph", "wcsph"], "taylor-green": []},
     "pysph": {"dam-break": ["wcsph", "edac", "iisph"], "taylor-green": ["tvf", "edac"]},
     "jaxsph": {"dam-break": ["sph"], "taylor-green": ["tvf"]},
 }
 KNOWN_SCHEMES = {
-    "torchsph": {"eisph"},
+    "torchsph": {"eisph", "eisph-k8"},
     "splishsplash": {"dfsph", "wcsph", "iisph", "pcisph", "pbf"},
     "pysph": {"wcsph", "edac", "iisph", "tvf"},
     "jaxsph": {"sph", "tvf"},
@@ -75,6 +75,7 @@ CASE_SUPPORT = {  # (peer, case) -> why not, for the cases a peer cannot run
     ("splishsplash", "taylor-green"): "SPlisHSPlasH has no periodic boundaries",
 }
 SCHEME_CASES = {("pysph", "tvf"): {"taylor-green"}, ("jaxsph", "tvf"): {"taylor-green"}}
+TORCHSPH_LABELS = {"eisph": "torchsph EISPH", "eisph-k8": "torchsph EISPH, C = 0.4, 8 pressure sweeps"}
 LABELS = {"torchsph": "torchsph", "splishsplash": "SPlisHSPlasH", "pysph": "PySPH", "jaxsph": "JAX-SPH"}
 RUNNERS = {p: HERE / "runners" / f"{p}_runner.py" for p in DEFAULT_SCHEMES}
 #: per-peer default wall budget for one run [s] where the code cannot reach t_end in reasonable time
@@ -541,7 +542,7 @@ def main(argv: list[str] | None = None) -> int:
             info.update(n_fluid=spec["resolution"] ** 2)
         for (peer, scheme), runs in records[case].items():
             info["rows"].append({"peer": peer, "scheme": scheme, "label": f"{LABELS[peer]} {scheme.upper()}"
-                                 if peer != "torchsph" else "torchsph EISPH", "summary": summarise(runs), "runs": runs})
+                                 if peer != "torchsph" else TORCHSPH_LABELS[scheme], "summary": summarise(runs), "runs": runs})
         results["cases"][case] = info
     args.out.mkdir(parents=True, exist_ok=True)
     stem = "peers_quick" if q else "peers"

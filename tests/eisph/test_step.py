@@ -322,6 +322,62 @@ def test_explicit_pressure_rises_at_a_compressed_particle() -> None:
         assert float((out - p)[others].abs().max()) < 1e-8
 
 
+def _poisson_inputs(sweeps: int):
+    """A periodic 12 x 12 lattice with a zero-mean density error: the stage and the dense system."""
+    from torchsph.eisph.stages import ExplicitPressure, PressureInputs
+    from torchsph.eisph.pressure import poisson_system
+
+    x, kernel, pairs, volume = _periodic_lattice(12, 1.3)
+    rho0, dt = 1000.0, 1e-3
+    n = x.shape[0]
+    mass = volume * rho0
+    g = torch.Generator().manual_seed(3)
+    rho_star = rho0 + torch.randn(n, generator=g, dtype=F64)
+    rho_star = rho_star - rho_star.mean() + rho0  # a consistent (zero-mean) source on a periodic box
+    geometry = pair_geometry(pairs, kernel, eta_sq=0.01 * kernel.smoothing_length**2)
+    state = ParticleState.create(x, mass=float(mass[0]), density=rho0)
+    cfg = EISPHConfig(free_surface=False, pressure_sweeps=sweeps)
+    zeros = torch.zeros(n, dtype=F64)
+    inputs = PressureInputs(state=state, geometry=geometry, previous_pressure=zeros, density_star=rho_star,
+                            velocity_divergence=zeros, position_divergence=zeros + 2.0, rest_density=rho0, dt=dt)
+    system = poisson_system(rho_star, mass, geometry, rest_density=rho0, dt=dt)
+    return ExplicitPressure(cfg), inputs, system
+
+
+def _poisson_residual(system, p: torch.Tensor) -> float:
+    """max |B_i - sum_j A_ij (p_i - p_j)| / max |B|."""
+    pairs = system.pairs
+    lhs = torch.zeros_like(p).index_add(0, pairs.receiver, system.a_ij * (p[pairs.receiver] - p[pairs.sender]))
+    return float((system.source - lhs).abs().max() / system.source.abs().max())
+
+
+def test_pressure_sweeps_converge_to_the_solution_of_the_poisson_equation() -> None:
+    """k Jacobi sweeps on one system: the residual falls with k, and many sweeps give the dense solve."""
+    residuals = []
+    for k in (1, 2, 4, 8, 32):
+        stage, inputs, system = _poisson_inputs(k)
+        residuals.append(_poisson_residual(system, stage(inputs)))
+    assert all(later < earlier for earlier, later in zip(residuals, residuals[1:])), residuals
+    stage, inputs, system = _poisson_inputs(600)
+    p = stage(inputs)
+    pairs, n = system.pairs, p.shape[0]
+    laplacian = torch.zeros(n, n, dtype=F64)
+    laplacian.index_put_((pairs.receiver, pairs.sender), -system.a_ij, accumulate=True)
+    laplacian.diagonal().add_(system.a_sum)
+    # the mean is pinned (background pressure 0): add the constraint sum_i p_i = 0 as one more row
+    rows = torch.cat([laplacian, torch.ones(1, n, dtype=F64)])
+    exact = torch.linalg.lstsq(rows, torch.cat([system.source, torch.zeros(1, dtype=F64)]).unsqueeze(1)).solution[:, 0]
+    assert _poisson_residual(system, exact) < 1e-10
+    assert float((p - exact).abs().max() / exact.abs().max()) < 1e-6
+
+
+def test_one_pressure_sweep_is_the_explicit_pressure() -> None:
+    stage, inputs, system = _poisson_inputs(1)
+    swept = explicit_pressure(inputs.previous_pressure, inputs.density_star, inputs.state.mass, inputs.geometry,
+                              rest_density=inputs.rest_density, dt=inputs.dt)
+    torch.testing.assert_close(stage(inputs), swept - swept.mean(), rtol=0, atol=1e-9 * float(swept.abs().max()))
+
+
 def test_free_surface_of_a_fluid_block() -> None:
     """A 10 x 10 block without walls: the top row is on the free surface (p = 0), the interior is not."""
     dx = 0.1
@@ -386,6 +442,9 @@ def test_hydrostatic_start_is_nearly_at_rest() -> None:
         ("free_surface_threshold", 0.0),
         ("free_surface_threshold", 3.0),
         ("background_pressure", math.inf),
+        ("pressure_sweeps", 0),
+        ("pressure_sweeps", 2.0),
+        ("pressure_sweeps", True),
     ],
 )
 def test_config_validation_names_the_field(field: str, value: float) -> None:

@@ -32,6 +32,7 @@ from torchsph.compile import CompiledStep, PairBuffer, capacity_bucket, compile_
 from torchsph.eisph import PhysicalParameters
 from torchsph.integrate.integrators import Heun, SymplecticEuler
 from torchsph.neighbours import build_verlet_list
+from torchsph.sph import scatter
 
 F64 = torch.float64
 # inductor builds C++ kernels on CPU: without a compiler only the aot_eager tests can run.
@@ -127,7 +128,10 @@ def test_padded_buffer_overflow_regrows_and_matches_eager(tiny, backend) -> None
     _assert_close(compiled, eager)
 
 
-def test_padding_adds_exact_zeros_in_eager(tiny) -> None:
+def test_padding_adds_exact_zeros_in_eager(tiny, monkeypatch) -> None:
+    # Both lists through index_add (the padded one is not receiver-sorted, so it never takes the
+    # CSR product): the padding's terms then add exact zeros after the real ones.
+    monkeypatch.setattr(scatter, "_row_pointer", lambda *args: None)
     pairs = _pairs(tiny, 1)(tiny.state.position)
     buffer = PairBuffer(factor=1.5)
     padded = buffer.pack(pairs)

@@ -11,7 +11,7 @@ import pytest
 
 from torchsph.scene.custom import CustomSceneConfig, DomainSpec, FluidBlock, OutputSettings, WallBlock
 from torchsph.scene.files import config_from_dict, config_to_dict, config_to_toml, load_scene_file, with_overrides
-from torchsph.scene.scenes import SCENES, SolverSettings, default_config
+from torchsph.scene.scenes import SCENES, SolverSettings, build_scene, default_config
 
 SCENE_FILES = sorted((Path(__file__).parents[2] / "examples" / "scenes").glob("*.toml"))
 
@@ -122,6 +122,7 @@ BAD = [
     ("shifting", 1.0, "shifting must be 0 with free_surface = true"),
     ("solver.kernel", "gaussian", "solver.kernel must be one of"),
     ("solver.cfl", 2.0, "solver.cfl must be in (0, 1]"),
+    ("solver.pressure_sweeps", 0, "solver.pressure_sweeps must be an integer >= 1"),
     ("solver.dtype", "float16", "solver.dtype must be float32 or float64"),
     ("output.frames", 0, "output.frames must be an integer >= 1"),
     ("output.path", 3, "output.path must be str or unset"),
@@ -175,6 +176,9 @@ def test_builtin_scene_errors_keep_their_names():
         config_from_dict({"scene": "hydrostatic", "solver": {"kernel": "gaussian"}})
     # A built-in file keeps the scene's own solver defaults under a partial [solver].
     assert config_from_dict({"scene": "hydrostatic", "solver": {"cfl": 0.2}}).solver.artificial_viscosity == 0.5
+    # and the solver's pressure sweeps reach the step's config
+    sweeps = config_from_dict({"scene": "dam-break", "resolution": 8, "solver": {"pressure_sweeps": 3}})
+    assert build_scene(sweeps).step.config.pressure_sweeps == 3
 
 
 def _rich_config() -> CustomSceneConfig:

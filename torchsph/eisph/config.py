@@ -53,6 +53,12 @@ class EISPHConfig:
         min_pressure: clamp the explicit pressure from below [Pa]; ``None`` keeps negative values.
         wall_slip: ``WallSlip`` of particle walls.
         pressure_relaxation: omega in p <- (1 - omega) p^n + omega p^EISPH, 0 < omega <= 1.
+        pressure_sweeps: Jacobi sweeps of the pressure Poisson equation per step, an integer >= 1.
+            1 is EISPH as published: one sweep from p^n. More sweeps take the same equation (the
+            same rho*, the same coefficients) closer to its solution, so the fluid stays
+            incompressible at a larger time step. Each extra sweep costs one sparse product over
+            the pairs, a few per cent of a step (``benchmarks/runtime_vs_error.py`` measures the
+            trade-off). Wall particles keep the pressure extrapolated from p^n.
         artificial_viscosity: alpha of Monaghan's artificial viscosity, >= 0 (0: off). In EISPH the
             sound speed is implicit, c_eff ~ h / (2 dt); the term is added as the kinematic viscosity
             alpha h c_eff / (2 (d + 2)) = alpha h^2 / (4 (d + 2) dt) in the viscous pass. It damps the
@@ -74,6 +80,7 @@ class EISPHConfig:
     min_pressure: float | None = None
     wall_slip: WallSlip = WallSlip.NO_SLIP
     pressure_relaxation: float = 1.0
+    pressure_sweeps: int = 1
     artificial_viscosity: float = 0.0
     shifting: float = 0.0
 
@@ -87,6 +94,8 @@ class EISPHConfig:
         _check(0 < self.eta_sq_ratio < 1, "eta_sq_ratio", "0 < value < 1", self.eta_sq_ratio)
         _check(math.isfinite(self.background_pressure), "background_pressure", "finite", self.background_pressure)
         _check(0 < self.pressure_relaxation <= 1, "pressure_relaxation", "0 < value <= 1", self.pressure_relaxation)
+        _check(isinstance(self.pressure_sweeps, int) and not isinstance(self.pressure_sweeps, bool)
+               and self.pressure_sweeps >= 1, "pressure_sweeps", "an integer >= 1", self.pressure_sweeps)
         _check(self.artificial_viscosity >= 0, "artificial_viscosity", ">= 0", self.artificial_viscosity)
         _check(self.shifting >= 0, "shifting", ">= 0", self.shifting)
         if self.shifting > 0 and self.free_surface:

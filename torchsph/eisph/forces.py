@@ -9,6 +9,7 @@ from torch import Tensor
 
 from torchsph.eisph.config import ViscosityForm
 from torchsph.sph.operators import PairGeometry, rowwise_dot
+from torchsph.sph.scatter import sum_over_neighbours
 
 __all__ = ["BodyForce", "ConstantAcceleration", "as_body_force", "viscous_acceleration"]
 
@@ -91,8 +92,8 @@ def viscous_acceleration(
         # Morris weights times (c_i + c_j) / 2, c_i = -d / sum_j V_j F_ij r_ij^2 (all senders, walls
         # included, so a free-slip wall does not look like a truncated support).
         all_v_j = volume.index_select(0, pairs.sender)
-        moment = velocity.new_zeros(n).index_add(0, pairs.receiver, all_v_j * geometry.laplacian_ij * pairs.dist**2)
+        moment = sum_over_neighbours(all_v_j * geometry.laplacian_ij * pairs.dist**2, pairs, n)
         scale = torch.where(moment < 0, -d / torch.where(moment < 0, moment, -1.0), 1.0)
         c_ij = 0.5 * (scale.index_select(0, pairs.receiver) + scale.index_select(0, pairs.sender))
         values = ((2.0 * viscosity) * v_j * geometry.laplacian_ij * c_ij).unsqueeze(1) * u_ij
-    return velocity.new_zeros((n, d)).index_add(0, pairs.receiver, values)
+    return sum_over_neighbours(values, pairs, n)

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor
 
+from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.sph.operators import PairGeometry, rowwise_dot
+from torchsph.sph.scatter import sum_over_neighbours, sum_weighted_senders
 
-__all__ = ["velocity_and_position_divergence", "explicit_pressure", "pressure_acceleration"]
+__all__ = ["velocity_and_position_divergence", "PoissonSystem", "poisson_system", "jacobi_sweep",
+           "explicit_pressure", "pressure_acceleration"]
 
 
 def velocity_and_position_divergence(
@@ -27,8 +32,71 @@ def velocity_and_position_divergence(
     u_ji = velocity.index_select(0, pairs.sender) - velocity.index_select(0, pairs.receiver)
     div_u = v_j * rowwise_dot(u_ji, geometry.grad_w_ij)
     div_r = -v_j * rowwise_dot(pairs.r_ij, geometry.grad_w_ij)
-    sums = velocity.new_zeros((n, 2)).index_add(0, pairs.receiver, torch.stack([div_u, div_r], dim=1))
+    sums = sum_over_neighbours(torch.stack([div_u, div_r], dim=1), pairs, n)
     return sums[:, 0], sums[:, 1]
+
+
+@dataclass(frozen=True)
+class PoissonSystem:
+    """The pressure Poisson equation of one EISPH step, ``sum_j A_ij (p_i - p_j) = B_i``.
+
+    Attributes:
+        pairs: the pairs ``a_ij`` belongs to.
+        a_ij: ``[E]`` ``A_ij = 8 m_j / (rho*_i + rho*_j)^2 (r_ij·∇W_ij) / (r_ij^2 + eta^2)`` (<= 0).
+        a_sum: ``[N]`` ``sum_j A_ij`` (map boundaries' ``sum_b A_ib`` included).
+        source: ``[N]`` ``B_i = (rho_0 - rho*_i) / (rho_0 dt^2)``.
+    """
+
+    pairs: NeighbourPairs
+    a_ij: Tensor
+    a_sum: Tensor
+    source: Tensor
+
+
+def poisson_system(intermediate_density: Tensor, mass: Tensor, geometry: PairGeometry, *,
+                   rest_density: float | Tensor, dt: float | Tensor,
+                   boundary_weight: Tensor | None = None) -> PoissonSystem:
+    """The coefficients of the pressure Poisson equation at the intermediate density.
+
+    Args:
+        intermediate_density: ``[N]`` rho* from the continuity equation (walls: rho_0) [kg/m^3].
+        mass: ``[N]`` [kg].
+        geometry: pair geometry.
+        rest_density: rho_0 [kg/m^3] (a float, or a scalar tensor to differentiate).
+        dt: the time step [s].
+        boundary_weight: optional ``[N]`` ``sum_b A_ib`` (<= 0) of map boundaries, one more term of
+            ``sum_j A_ij`` (``torchsph.eisph.map_boundaries.boundary_pressure_sums``).
+
+    References:
+        Bui & Nguyen (2017), Int. J. Solids Struct. 125:244, eqs. (76)-(82); Laplacian of Shao & Lo
+        (2003), Adv. Water Resour. 26:787.
+    """
+    pairs = geometry.pairs
+    rho_i = intermediate_density.index_select(0, pairs.receiver)
+    rho_j = intermediate_density.index_select(0, pairs.sender)
+    a_ij = 8.0 * mass.index_select(0, pairs.sender) / (rho_i + rho_j) ** 2 * geometry.laplacian_ij
+    a_sum = sum_over_neighbours(a_ij, pairs, intermediate_density.shape[0])
+    if boundary_weight is not None:
+        # Koschier & Bender (2017) / Bender et al. (2019): the boundary as one more neighbour.
+        a_sum = a_sum + boundary_weight
+    source = (rest_density - intermediate_density) / (rest_density * dt * dt)
+    return PoissonSystem(pairs, a_ij, a_sum, source)
+
+
+def jacobi_sweep(system: PoissonSystem, pressure: Tensor, boundary_pressure_sum: Tensor | None = None) -> Tensor:
+    """``p_i = (B_i + sum_j A_ij p_j) / sum_j A_ij`` [Pa]: one Jacobi sweep from ``pressure`` ``[N]``.
+
+    ``boundary_pressure_sum``: ``[N]`` ``sum_b A_ib p_b`` of map boundaries, joining ``sum_j A_ij p_j``.
+    Particles without neighbours get p = 0.
+    """
+    a_sum = system.a_sum
+    ap_sum = sum_weighted_senders(system.a_ij, pressure, system.pairs)
+    if boundary_pressure_sum is not None:
+        ap_sum = ap_sum + boundary_pressure_sum
+    # sum_j A_ij ~ -S / rho_0 with S h^2 ~ 4.5 in the bulk; a tiny sum means no neighbours.
+    connected = a_sum < -1e-12 * a_sum.abs().max().clamp_min(1e-300)
+    safe = torch.where(connected, a_sum, -torch.ones_like(a_sum))
+    return torch.where(connected, (system.source + ap_sum) / safe, torch.zeros_like(a_sum))
 
 
 def explicit_pressure(
@@ -46,17 +114,12 @@ def explicit_pressure(
 
     ``p_i = (B_i + sum_j A_ij p_j^n) / sum_j A_ij`` with
     ``A_ij = 8 m_j / (rho*_i + rho*_j)^2 (r_ij·∇W_ij) / (r_ij^2 + eta^2)`` (<= 0) and
-    ``B_i = (rho_0 - rho*_i) / (rho_0 dt^2)``. Particles without neighbours get p = 0.
+    ``B_i = (rho_0 - rho*_i) / (rho_0 dt^2)`` (``poisson_system``, ``jacobi_sweep``). Particles
+    without neighbours get p = 0.
 
     Args:
         previous_pressure: ``[N]`` p^n of every particle (walls: their extrapolated pressure) [Pa].
-        intermediate_density: ``[N]`` rho* from the continuity equation (walls: rho_0) [kg/m^3].
-        mass: ``[N]`` [kg].
-        geometry: pair geometry.
-        rest_density: rho_0 [kg/m^3] (a float, or a scalar tensor to differentiate).
-        dt: the time step [s].
-        boundary_weight: optional ``[N]`` ``sum_b A_ib`` (<= 0) of map boundaries, one more term of
-            ``sum_j A_ij`` (``torchsph.eisph.map_boundaries.boundary_pressure_sums``).
+        intermediate_density, mass, geometry, rest_density, dt, boundary_weight: as ``poisson_system``.
         boundary_pressure_sum: ``[N]`` ``sum_b A_ib p_b``, joining ``sum_j A_ij p_j^n``;
             required with ``boundary_weight``.
 
@@ -65,23 +128,9 @@ def explicit_pressure(
         doi:10.1016/j.advwatres.2016.09.008; as written in Bui & Nguyen (2017), Int. J. Solids
         Struct. 125:244, eqs. (76)-(82); Laplacian of Shao & Lo (2003), Adv. Water Resour. 26:787.
     """
-    pairs = geometry.pairs
-    n = previous_pressure.shape[0]
-    rho_i = intermediate_density.index_select(0, pairs.receiver)
-    rho_j = intermediate_density.index_select(0, pairs.sender)
-    a_ij = 8.0 * mass.index_select(0, pairs.sender) / (rho_i + rho_j) ** 2 * geometry.laplacian_ij
-    values = torch.stack([a_ij, a_ij * previous_pressure.index_select(0, pairs.sender)], dim=1)
-    sums = previous_pressure.new_zeros((n, 2)).index_add(0, pairs.receiver, values)
-    a_sum, ap_sum = sums[:, 0], sums[:, 1]
-    if boundary_weight is not None:
-        # Koschier & Bender (2017) / Bender et al. (2019): the boundary as one more neighbour.
-        a_sum = a_sum + boundary_weight
-        ap_sum = ap_sum + boundary_pressure_sum
-    source = (rest_density - intermediate_density) / (rest_density * dt * dt)
-    # sum_j A_ij ~ -S / rho_0 with S h^2 ~ 4.5 in the bulk; a tiny sum means no neighbours.
-    connected = a_sum < -1e-12 * a_sum.abs().max().clamp_min(1e-300)
-    safe = torch.where(connected, a_sum, -torch.ones_like(a_sum))
-    return torch.where(connected, (source + ap_sum) / safe, torch.zeros_like(a_sum))
+    system = poisson_system(intermediate_density, mass, geometry, rest_density=rest_density, dt=dt,
+                            boundary_weight=boundary_weight)
+    return jacobi_sweep(system, previous_pressure, boundary_pressure_sum)
 
 
 def pressure_acceleration(pressure: Tensor, density: Tensor, mass: Tensor, geometry: PairGeometry) -> Tensor:
@@ -93,10 +142,8 @@ def pressure_acceleration(pressure: Tensor, density: Tensor, mass: Tensor, geome
         Monaghan (1992), Annu. Rev. Astron. Astrophys. 30:543, doi:10.1146/annurev.aa.30.090192.002551.
     """
     pairs = geometry.pairs
-    d = pairs.r_ij.shape[1]
     p_over_rho_sq = pressure / (density * density)
     coeff = -mass.index_select(0, pairs.sender) * (
         p_over_rho_sq.index_select(0, pairs.receiver) + p_over_rho_sq.index_select(0, pairs.sender)
     )
-    return pressure.new_zeros((pressure.shape[0], d)).index_add(0, pairs.receiver,
-                                                                 coeff.unsqueeze(1) * geometry.grad_w_ij)
+    return sum_over_neighbours(coeff.unsqueeze(1) * geometry.grad_w_ij, pairs, pressure.shape[0])

@@ -8,6 +8,7 @@ from torch import Tensor
 from torchsph.neighbours.pairs import pair_distance
 from torchsph.sph.kernels import Kernel
 from torchsph.sph.operators import PairGeometry
+from torchsph.sph.scatter import sum_over_neighbours
 
 __all__ = ["fickian_shift", "shifted_velocity_correction"]
 
@@ -41,7 +42,7 @@ def fickian_shift(
     w_dx = kernel.w(spacing)
     ratio = geometry.w_ij / w_dx.index_select(0, pairs.receiver)
     weight = volume.index_select(0, pairs.sender) * (1.0 + tensile_r * ratio**tensile_n)
-    grad_c = velocity.new_zeros((n, d)).index_add(0, pairs.receiver, weight.unsqueeze(1) * geometry.grad_w_ij)
+    grad_c = sum_over_neighbours(weight.unsqueeze(1) * geometry.grad_w_ij, pairs, n)
     speed = pair_distance(velocity)  # |u| with a finite gradient at rest
     shift = -(coefficient * h * dt) * speed.unsqueeze(1) * grad_c
     length = torch.sqrt((shift * shift).sum(dim=1)).clamp_min(1e-300)
@@ -66,4 +67,4 @@ def shifted_velocity_correction(velocity: Tensor, volume: Tensor, geometry: Pair
     v_j = volume.index_select(0, pairs.sender)
     # (δr_i · ∇) u_i = sum_j V_j (u_j - u_i) (δr_i · ∇_i W_ij): one [E] dot, no [E, d, d] tensor.
     projection = v_j * (shift.index_select(0, pairs.receiver) * geometry.grad_w_ij).sum(dim=1)
-    return velocity.new_zeros((n, d)).index_add(0, pairs.receiver, projection.unsqueeze(1) * u_ji)
+    return sum_over_neighbours(projection.unsqueeze(1) * u_ji, pairs, n)

@@ -33,7 +33,7 @@ from torchsph.eisph.boundary import WallState, adami_wall_state
 from torchsph.eisph.config import EISPHConfig, WallSlip
 from torchsph.eisph.forces import viscous_acceleration
 from torchsph.eisph.map_boundaries import MapContact, boundary_pressure_sums
-from torchsph.eisph.pressure import explicit_pressure, pressure_acceleration
+from torchsph.eisph.pressure import jacobi_sweep, poisson_system, pressure_acceleration
 from torchsph.particles.state import ParticleState
 from torchsph.sph.operators import PairGeometry
 
@@ -147,7 +147,9 @@ class PressureStage(Protocol):
 class ExplicitPressure(nn.Module):
     """The explicit EISPH pressure: one Jacobi sweep of the pressure Poisson equation from p^n.
 
-    Then, by ``EISPHConfig``: relaxation ``p <- (1 - omega) p^n + omega p``; with a free surface the
+    With ``EISPHConfig.pressure_sweeps = k`` there are k - 1 more sweeps, each from the last, on the
+    same equation (the same rho* and coefficients). After every sweep, by ``EISPHConfig``:
+    relaxation ``p <- (1 - omega) p_last + omega p``; with a free surface the
     pressure is faded to 0 across ``threshold ± 0.25`` in ∇·r (a smooth switch: particles near the
     threshold would otherwise flip between p = 0 and the bulk value from step to step), without one
     the mean fluid pressure is pinned at ``background_pressure``; finally the optional clamp at
@@ -166,29 +168,43 @@ class ExplicitPressure(nn.Module):
     def forward(self, inputs: PressureInputs) -> Tensor:
         cfg = self.config
         state = inputs.state
-        fluid = state.is_fluid
         previous = inputs.previous_pressure
-        if inputs.boundary is None:
-            pressure = explicit_pressure(previous, inputs.density_star, state.mass, inputs.geometry,
-                                         rest_density=inputs.rest_density, dt=inputs.dt)
-        else:
+        boundary = inputs.boundary
+        g = None
+        weight = None
+        if boundary is not None:
             # Map boundaries: one more neighbour whose pressure is the particle's own previous one plus
             # the hydrostatic head (torchsph.eisph.map_boundaries); held >= 0 with a free surface.
             g = (inputs.body_acceleration if inputs.body_acceleration is not None
                  else torch.zeros_like(state.position))
-            weight, weighted = boundary_pressure_sums(previous, inputs.density_star, g, inputs.rest_density,
-                                                      inputs.boundary, clamp=cfg.free_surface)
-            pressure = explicit_pressure(
-                previous, inputs.density_star, state.mass, inputs.geometry, rest_density=inputs.rest_density,
-                dt=inputs.dt, boundary_weight=weight, boundary_pressure_sum=weighted)
-        if cfg.pressure_relaxation < 1.0:
-            pressure = (1.0 - cfg.pressure_relaxation) * previous + cfg.pressure_relaxation * pressure
+            weight, _ = boundary_pressure_sums(previous, inputs.density_star, g, inputs.rest_density, boundary,
+                                               clamp=cfg.free_surface)
+        system = poisson_system(inputs.density_star, state.mass, inputs.geometry, rest_density=inputs.rest_density,
+                                dt=inputs.dt, boundary_weight=weight)
+        fade = None
         if cfg.free_surface:
             threshold = cfg.surface_threshold(state.dim)
-            weight = ((inputs.position_divergence - (threshold - 0.25)) / 0.5).clamp(0.0, 1.0)
-            pressure = pressure * weight
+            fade = ((inputs.position_divergence - (threshold - 0.25)) / 0.5).clamp(0.0, 1.0)
+        pressure = previous
+        for sweep in range(cfg.pressure_sweeps):
+            boundary_sum = None
+            if boundary is not None:
+                _, boundary_sum = boundary_pressure_sums(pressure, inputs.density_star, g, inputs.rest_density,
+                                                         boundary, clamp=cfg.free_surface)
+            swept = self._constrain(jacobi_sweep(system, pressure, boundary_sum), pressure, fade, state)
+            # Walls keep the pressure extrapolated from p^n through every sweep.
+            pressure = swept if sweep == cfg.pressure_sweeps - 1 else torch.where(state.is_fluid, swept, previous)
+        return pressure
+
+    def _constrain(self, pressure: Tensor, previous: Tensor, fade: Tensor | None, state: ParticleState) -> Tensor:
+        """Relaxation, the free-surface fade (or the pinned mean) and the clamp of one sweep."""
+        cfg = self.config
+        if cfg.pressure_relaxation < 1.0:
+            pressure = (1.0 - cfg.pressure_relaxation) * previous + cfg.pressure_relaxation * pressure
+        if fade is not None:
+            pressure = pressure * fade
         else:
-            fluid_f = fluid.to(pressure.dtype)
+            fluid_f = state.is_fluid.to(pressure.dtype)
             if state.batch is None:
                 mean = (pressure * fluid_f).sum() / fluid_f.sum().clamp_min(1.0)
             else:  # each scene of a batch pins its own mean

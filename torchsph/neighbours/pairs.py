@@ -37,7 +37,7 @@ from torch import Tensor
 
 from torchsph.neighbours.domain import Domain
 
-__all__ = ["NeighbourPairs", "find_pairs", "cell_order", "pair_distance"]
+__all__ = ["NeighbourPairs", "PairIndexCache", "find_pairs", "cell_order", "pair_distance"]
 
 # Relative slack on the search windows: the windows are supersets, the distance filter is exact.
 _WINDOW_SLACK = 1e-6
@@ -50,6 +50,24 @@ def pair_distance(r_ij: Tensor) -> Tensor:
         sq = sq + r_ij[..., k] * r_ij[..., k]
     positive = sq > 0
     return torch.where(positive, torch.sqrt(torch.where(positive, sq, torch.ones_like(sq))), torch.zeros_like(sq))
+
+
+class PairIndexCache:
+    """Structures derived from a pair list's index tensors alone, built on first use.
+
+    ``torchsph.sph.scatter`` keeps the receivers' CSR rows here (``row_pointer``, ``None`` until
+    built, ``False`` when the receivers are not sorted), the senders as CSR column indices, and the
+    receivers' incidence matrix. Every ``at`` re-evaluation of the same lists shares the cache, so a
+    Verlet list builds it once per rebuild. Never compared or printed; a new ``NeighbourPairs``
+    starts with an empty one.
+    """
+
+    __slots__ = ("row_pointer", "sender_columns", "row_sum_matrix")
+
+    def __init__(self) -> None:
+        self.row_pointer: Tensor | bool | None = None
+        self.sender_columns: Tensor | None = None
+        self.row_sum_matrix: Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -69,6 +87,8 @@ class NeighbourPairs:
             (its ``_version``), returns these pairs instead of computing them again (without
             autograd; see ``at``).
         evaluated_version: ``evaluated_at._version`` when the geometry was computed.
+        index_cache: structures derived from ``receiver`` and ``sender`` (``PairIndexCache``),
+            shared with every ``at`` re-evaluation.
     """
 
     receiver: Tensor
@@ -80,6 +100,7 @@ class NeighbourPairs:
     domain: Domain | None = None
     evaluated_at: Tensor | None = field(default=None, compare=False, repr=False)
     evaluated_version: int = field(default=-1, compare=False, repr=False)
+    index_cache: PairIndexCache = field(default_factory=PairIndexCache, compare=False, repr=False)
 
     @property
     def num_pairs(self) -> int:
@@ -99,7 +120,8 @@ class NeighbourPairs:
         x_j = position.index_select(0, self.sender)
         r_ij = x_i - x_j if self.domain is None else self.domain.displacement(x_i, x_j)
         return NeighbourPairs(self.receiver, self.sender, r_ij, pair_distance(r_ij),
-                              self.num_particles, self.cutoff, self.domain, position, position._version)
+                              self.num_particles, self.cutoff, self.domain, position, position._version,
+                              self.index_cache)
 
     def _evaluated_at(self, position: Tensor) -> bool:
         if self.evaluated_at is not position or torch.compiler.is_compiling():

@@ -53,6 +53,8 @@ class SolverSettings:
         dtype: ``float64`` or ``float32``.
         skin_ratio: Verlet skin / support radius, in [0, 1].
         artificial_viscosity: alpha of the artificial viscosity (``EISPHConfig.artificial_viscosity``), >= 0.
+        pressure_sweeps: Jacobi sweeps of the pressure equation per step (``EISPHConfig.pressure_sweeps``),
+            an integer >= 1; 1 is EISPH as published.
     """
 
     kernel: str = "wendland_c2"
@@ -64,9 +66,12 @@ class SolverSettings:
     dtype: str = "float64"
     skin_ratio: float = 0.4
     artificial_viscosity: float = 0.0
+    pressure_sweeps: int = 1
 
     def __post_init__(self) -> None:
         owner = "solver"
+        _require(isinstance(self.pressure_sweeps, int) and not isinstance(self.pressure_sweeps, bool)
+                 and self.pressure_sweeps >= 1, owner, "pressure_sweeps", "an integer >= 1", self.pressure_sweeps)
         _require(self.artificial_viscosity >= 0, owner, "artificial_viscosity", ">= 0", self.artificial_viscosity)
         _require(self.kernel in KERNELS, owner, "kernel", f"one of {sorted(KERNELS)}", self.kernel)
         _require(0.8 < self.smoothing_length_ratio <= 3.0, owner, "smoothing_length_ratio", "in (0.8, 3]",
@@ -142,7 +147,8 @@ def _make_step(solver: SolverSettings, spacing: float, dim: int, eisph: EISPHCon
     """The scene's step; ``tank = (model, length, wall_height)`` [m] adds an open tank as a map boundary."""
     kernel = kernel_from_name(solver.kernel, solver.smoothing_length_ratio * spacing, dim)
     eisph = dataclasses.replace(eisph, viscosity_form=ViscosityForm(solver.viscosity_form),
-                                artificial_viscosity=solver.artificial_viscosity)
+                                artificial_viscosity=solver.artificial_viscosity,
+                                pressure_sweeps=solver.pressure_sweeps)
     boundaries = ()
     if tank is not None and tank[0] is not WallModel.PARTICLES:
         model, length, height = tank

@@ -14,6 +14,7 @@ from torch import Tensor
 
 from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.sph.kernels import Kernel
+from torchsph.sph.scatter import sum_over_neighbours
 
 __all__ = ["PairGeometry", "pair_geometry", "summation_density", "rowwise_dot"]
 
@@ -82,4 +83,4 @@ def summation_density(mass: Tensor, geometry: PairGeometry, kernel: Kernel) -> T
     """
     pairs = geometry.pairs
     values = mass.index_select(0, pairs.sender) * geometry.w_ij
-    return (mass * kernel.w_zero).index_add(0, pairs.receiver, values)
+    return mass * kernel.w_zero + sum_over_neighbours(values, pairs, mass.shape[0])

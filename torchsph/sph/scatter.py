@@ -1,19 +1,173 @@
-"""The one reduction over neighbours."""
+"""The one reduction over neighbours, and its weighted form.
+
+``index_add`` is the reduction's definition and its path on every device but the CPU. On the CPU
+it runs serially, one row at a time (about 2.6 ns per value on the 2-core benchmark machine, four
+times the cost of the gather that produced the value). The pairs of ``find_pairs`` are sorted by
+receiver, so on the CPU the same sum is a product with a CSR matrix whose rows are the receivers:
+the incidence matrix (``N x E``, ones) for ``sum_over_neighbours``, the weights themselves
+(``N x N``, columns the senders) for ``sum_weighted_senders``. torch runs those products in
+parallel over rows, 3-7x faster than ``index_add`` (see the README's stage table). Every row is
+still summed in pair order by one thread, so results are deterministic; they equal
+``index_add``'s to rounding.
+"""
 
 from __future__ import annotations
 
+import warnings
+
+import torch
 from torch import Tensor
 
 from torchsph.neighbours.pairs import NeighbourPairs
 
-__all__ = ["sum_over_neighbours"]
+__all__ = ["sum_over_neighbours", "sum_weighted_senders"]
 
 
 def sum_over_neighbours(values_ij: Tensor, pairs: NeighbourPairs, num_particles: int) -> Tensor:
     """``out[i] = sum_j values_ij`` over the pairs with receiver ``i``. Shapes ``[E, ...] -> [N, ...]``.
 
-    Uses ``index_add`` (out of place, so autograd sees no in-place write). On CUDA, ``index_add`` is
+    Differentiable (the gradient of a sum over receivers is a gather). On CUDA, ``index_add`` is
     nondeterministic unless ``torch.use_deterministic_algorithms(True)`` is set.
     """
-    out = values_ij.new_zeros((num_particles, *values_ij.shape[1:]))
-    return out.index_add(0, pairs.receiver, values_ij)
+    matrix = _row_sum_matrix(values_ij, pairs, num_particles)
+    if matrix is None:
+        out = values_ij.new_zeros((num_particles, *values_ij.shape[1:]))
+        return out.index_add(0, pairs.receiver, values_ij)
+    flat = values_ij if values_ij.dim() <= 2 else values_ij.reshape(values_ij.shape[0], -1)
+    out = _ReceiverSum.apply(flat, matrix, pairs.receiver)
+    return out.view(num_particles, *values_ij.shape[1:])
+
+
+def sum_weighted_senders(weight_ij: Tensor, values: Tensor, pairs: NeighbourPairs) -> Tensor:
+    """``out[i] = sum_j weight_ij values[j]``: ``[E]`` weights, ``[N]`` or ``[N, C]`` values -> like ``values``.
+
+    A sparse matrix-vector product over the pairs, e.g. ``sum_j A_ij p_j`` of a Jacobi sweep.
+    Differentiable in both arguments.
+    """
+    rows = _row_pointer(weight_ij, pairs, values.shape[0])
+    if rows is None or values.dtype != weight_ij.dtype or values.device != weight_ij.device:
+        gathered = values.index_select(0, pairs.sender)
+        weights = weight_ij if values.dim() == 1 else weight_ij.unsqueeze(1)
+        return sum_over_neighbours(weights * gathered, pairs, values.shape[0])
+    return _WeightedSenderSum.apply(weight_ij, values, rows, _sender_columns(pairs, rows.dtype), pairs)
+
+
+def _row_pointer(values_ij: Tensor, pairs: NeighbourPairs, num_particles: int) -> Tensor | None:
+    """The receivers' CSR row pointer ``[N + 1]``, or ``None`` where a CSR product does not apply
+    (not the CPU, torch.compile, another dtype than float32/64, unsorted or no pairs)."""
+    if (values_ij.device.type != "cpu" or torch.compiler.is_compiling() or values_ij.dtype not in
+            (torch.float32, torch.float64) or num_particles != pairs.num_particles
+            or values_ij.shape[0] != pairs.num_pairs or pairs.num_pairs == 0):
+        return None
+    cache = pairs.index_cache
+    if cache.row_pointer is None:
+        cache.row_pointer = _receiver_rows(pairs.receiver, num_particles)
+    return cache.row_pointer if isinstance(cache.row_pointer, Tensor) else None
+
+
+def _receiver_rows(receiver: Tensor, num_particles: int) -> Tensor | bool:
+    """CSR row pointer of sorted receivers (int32 where it fits); ``False`` unless sorted and in range."""
+    with torch.no_grad():
+        e = receiver.shape[0]
+        if bool((receiver[1:] < receiver[:-1]).any()) or int(receiver[0]) < 0 or int(receiver[-1]) >= num_particles:
+            return False
+        index_dtype = torch.int32 if max(e, num_particles) < 2**31 - 1 else torch.int64
+        rows = torch.zeros(num_particles + 1, dtype=index_dtype)
+        rows[1:] = torch.cumsum(torch.bincount(receiver, minlength=num_particles), 0)
+        return rows
+
+
+def _sender_columns(pairs: NeighbourPairs, index_dtype: torch.dtype) -> Tensor:
+    cache = pairs.index_cache
+    if cache.sender_columns is None:
+        cache.sender_columns = pairs.sender.to(index_dtype)
+    return cache.sender_columns
+
+
+def _csr(rows: Tensor, columns: Tensor, values: Tensor, size: tuple[int, int]) -> Tensor:
+    with warnings.catch_warnings():
+        # torch marks CSR tensors as beta; the product used here is its core operation.
+        warnings.filterwarnings("ignore", message=".*[Ss]parse.*")
+        return torch.sparse_csr_tensor(rows, columns, values, size=size)
+
+
+def _row_sum_matrix(values_ij: Tensor, pairs: NeighbourPairs, num_particles: int) -> Tensor | None:
+    """The receivers' ``[N, E]`` CSR incidence matrix in ``values_ij``'s dtype, or ``None``."""
+    rows = _row_pointer(values_ij, pairs, num_particles)
+    if rows is None:
+        return None
+    cache = pairs.index_cache
+    matrix = cache.row_sum_matrix
+    if matrix is None or matrix.dtype != values_ij.dtype:
+        e = pairs.num_pairs
+        matrix = _csr(rows, torch.arange(e, dtype=rows.dtype), torch.ones(e, dtype=values_ij.dtype),
+                      (num_particles, e))
+        cache.row_sum_matrix = matrix
+    return matrix
+
+
+class _ReceiverSum(torch.autograd.Function):
+    """``matrix @ values`` with the receivers' incidence matrix; its adjoint is a gather."""
+
+    @staticmethod
+    def forward(values: Tensor, matrix: Tensor, receiver: Tensor) -> Tensor:
+        return matrix @ values
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        _, matrix, receiver = inputs
+        ctx.save_for_backward(receiver)
+        ctx.matrix = matrix
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        (receiver,) = ctx.saved_tensors
+        return grad.index_select(0, receiver), None, None
+
+    @staticmethod
+    def jvp(ctx, values_tangent: Tensor, *_):
+        return ctx.matrix @ values_tangent
+
+
+class _WeightedSenderSum(torch.autograd.Function):
+    """``W @ values`` with ``W[i, j] = weight_ij`` as a CSR matrix; the adjoints are index operations."""
+
+    @staticmethod
+    def forward(weight_ij: Tensor, values: Tensor, rows: Tensor, columns: Tensor, pairs: NeighbourPairs) -> Tensor:
+        n = values.shape[0]
+        return _csr(rows, columns, weight_ij, (n, n)) @ values
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        weight_ij, values, rows, columns, pairs = inputs
+        ctx.save_for_backward(weight_ij, values)
+        ctx.save_for_forward(weight_ij, values)
+        ctx.pairs = pairs
+        ctx.csr = (rows, columns)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        weight_ij, values = ctx.saved_tensors
+        pairs = ctx.pairs
+        grad_i = grad.index_select(0, pairs.receiver)
+        grad_weight = grad_values = None
+        if ctx.needs_input_grad[0]:
+            product = grad_i * values.index_select(0, pairs.sender)
+            grad_weight = product if product.dim() == 1 else product.sum(dim=1)
+        if ctx.needs_input_grad[1]:
+            weights = weight_ij if grad.dim() == 1 else weight_ij.unsqueeze(1)
+            grad_values = torch.zeros_like(values).index_add(0, pairs.sender, weights * grad_i)
+        return grad_weight, grad_values, None, None, None
+
+    @staticmethod
+    def jvp(ctx, weight_tangent, values_tangent, *_):
+        weight_ij, values = ctx.saved_tensors
+        rows, columns = ctx.csr
+        n = values.shape[0]
+        out = None
+        if weight_tangent is not None:
+            out = _csr(rows, columns, weight_tangent, (n, n)) @ values
+        if values_tangent is not None:
+            term = _csr(rows, columns, weight_ij, (n, n)) @ values_tangent
+            out = term if out is None else out + term
+        return out

@@ -2,7 +2,9 @@
 
 Run by run.py with the project's own venv (.venv). The scene is torchsph's default config with
 only the resolution, t_end and (optionally) the dtype changed, so the numerics are the shipped
-defaults (kernel, h/dx, integrator, CFL, artificial viscosity, shifting).
+defaults (kernel, h/dx, integrator, CFL, artificial viscosity, shifting). Scheme ``eisph`` is
+those defaults; ``eisph-k8`` changes two solver settings, ``SOLVER_CHANGES`` below: a Courant
+number of 0.4 instead of 0.1, with 8 Jacobi sweeps of the pressure equation per step instead of 1.
 """
 
 from __future__ import annotations
@@ -16,6 +18,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import numpy as np  # noqa: E402
 
 from common import Recorder, read_spec, run_guarded  # noqa: E402
+
+#: the solver settings each torchsph scheme changes from the scene's defaults
+SOLVER_CHANGES = {"eisph": {}, "eisph-k8": {"cfl": 0.4, "pressure_sweeps": 8}}
 
 
 def main() -> int:
@@ -35,8 +40,10 @@ def main() -> int:
             cfg = DamBreakConfig(resolution=int(spec["resolution"]), t_end=float(spec["t_end"]))
         else:
             cfg = TaylorGreenConfig(resolution=int(spec["resolution"]), t_end=float(spec["t_end"]))
+        changes = dict(SOLVER_CHANGES[spec.get("scheme", "eisph")])
         if spec.get("dtype"):
-            cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, dtype=spec["dtype"]))
+            changes["dtype"] = spec["dtype"]
+        cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, **changes))
         scene = build_scene(cfg)
         fluid = (scene.state.kind.index_select(0, torch.argsort(scene.state.particle_id)) == 0).numpy()
         with_velocity = spec["case"] == "taylor-green"
@@ -48,7 +55,8 @@ def main() -> int:
             "version": getattr(torchsph, "__version__", "?"), "dtype": cfg.solver.dtype,
             "support_radius": float(scene.step.kernel.support_radius),
             "kernel": f"{cfg.solver.kernel}, h = {cfg.solver.smoothing_length_ratio} dx",
-            "integrator": cfg.solver.integrator, "n_fluid": int(fluid.sum()),
+            "integrator": cfg.solver.integrator, "cfl": cfg.solver.cfl,
+            "pressure_sweeps": cfg.solver.pressure_sweeps, "n_fluid": int(fluid.sum()),
             "n_total": int(scene.state.position.shape[0]), "torch": torch.__version__,
         })
         stats = RunStats()

@@ -1,0 +1,78 @@
+"""sum_over_neighbours against a per-particle loop, on both of its paths."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from torchsph.neighbours import NeighbourPairs, find_pairs
+from torchsph.sph.scatter import sum_over_neighbours
+
+
+def _cloud(n=300, d=2, dtype=torch.float64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, d, generator=g, dtype=dtype) * 6.0
+    return find_pairs(x, cutoff=1.0)
+
+
+def _loop_sum(values, pairs, n):
+    out = torch.zeros((n, *values.shape[1:]), dtype=torch.float64)
+    for e in range(pairs.num_pairs):
+        out[int(pairs.receiver[e])] += values[e].double()
+    return out
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("trailing", [(), (2,), (3,), (2, 3)])
+def test_sum_equals_a_loop_over_pairs(dtype, trailing):
+    pairs = _cloud(dtype=dtype)
+    values = torch.randn(pairs.num_pairs, *trailing, dtype=dtype, generator=torch.Generator().manual_seed(1))
+    got = sum_over_neighbours(values, pairs, pairs.num_particles)
+    assert got.shape == (pairs.num_particles, *trailing) and got.dtype == dtype
+    # float32: each sum of ~30 terms of size 1 rounds to a few ulps
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(got.double(), _loop_sum(values, pairs, pairs.num_particles), rtol=0, atol=tol)
+    assert pairs.index_cache.row_sum_matrix is not None  # the CPU path was the CSR product
+
+
+def test_unsorted_pairs_fall_back_to_index_add():
+    pairs = _cloud()
+    perm = torch.randperm(pairs.num_pairs, generator=torch.Generator().manual_seed(2))
+    shuffled = NeighbourPairs(pairs.receiver[perm], pairs.sender[perm], pairs.r_ij[perm], pairs.dist[perm],
+                              pairs.num_particles, pairs.cutoff)
+    values = torch.randn(pairs.num_pairs, 2, dtype=torch.float64)
+    torch.testing.assert_close(sum_over_neighbours(values[perm], shuffled, pairs.num_particles),
+                               sum_over_neighbours(values, pairs, pairs.num_particles), rtol=0, atol=1e-12)
+    assert shuffled.index_cache.row_sum_matrix is None
+
+
+def test_the_cache_is_shared_by_reevaluations_and_follows_the_dtype():
+    pairs = _cloud()
+    sum_over_neighbours(pairs.dist, pairs, pairs.num_particles)
+    matrix = pairs.index_cache.row_sum_matrix
+    moved = pairs.at(torch.rand(pairs.num_particles, 2, dtype=torch.float64))
+    assert moved.index_cache is pairs.index_cache
+    sum_over_neighbours(moved.dist, moved, moved.num_particles)
+    assert moved.index_cache.row_sum_matrix is matrix
+    sum_over_neighbours(moved.dist.float(), moved, moved.num_particles)
+    assert moved.index_cache.row_sum_matrix.dtype == torch.float32
+
+
+def test_empty_and_single_particle():
+    x = torch.zeros(1, 2, dtype=torch.float64)
+    pairs = find_pairs(x, cutoff=1.0)
+    out = sum_over_neighbours(pairs.dist, pairs, 1)
+    assert out.shape == (1,) and float(out) == 0.0
+
+
+def test_gradients_first_second_and_forward_mode():
+    pairs = _cloud(n=40)
+    values = torch.randn(pairs.num_pairs, 2, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda v: sum_over_neighbours(v, pairs, pairs.num_particles), (values,))
+    assert torch.autograd.gradgradcheck(lambda v: sum_over_neighbours(v, pairs, pairs.num_particles) ** 2,
+                                        (values,))
+    tangent = torch.randn_like(values)
+    with torch.autograd.forward_ad.dual_level():
+        dual = torch.autograd.forward_ad.make_dual(values.detach(), tangent)
+        jvp = torch.autograd.forward_ad.unpack_dual(sum_over_neighbours(dual, pairs, pairs.num_particles)).tangent
+    torch.testing.assert_close(jvp, sum_over_neighbours(tangent, dataclasses.replace(pairs), pairs.num_particles))
