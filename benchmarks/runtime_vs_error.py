@@ -1,15 +1,17 @@
-"""Run time against error: resolution x integrator x kernel x time-step factor, per validation case.
+"""Run time against error: resolution x integrator x kernel x time-step factor x pressure sweeps.
 
 For the dam break (front against Martin & Moyce), Taylor–Green (kinetic-energy decay), transient
 Poiseuille (profile against the series) and the hydrostatic tank (pressure against rho g (H - y)),
 every combination of the sweep below is run once; a run that blows up is recorded with its cause.
 Writes ``benchmarks/results/runtime_vs_error.{json,md}`` and one log–log Pareto plot per case
 (``runtime_vs_error_<case>.png``: error against wall time, the non-dominated runs joined, the scene's
-default settings starred).
+default settings starred; runs with more than one Jacobi sweep of the pressure equation per step,
+``EISPHConfig.pressure_sweeps``, are drawn filled black-edged).
 
     .venv/bin/python benchmarks/runtime_vs_error.py             # full sweep (144 runs, about half an hour)
     .venv/bin/python benchmarks/runtime_vs_error.py --quick     # two resolutions, a few minutes
     .venv/bin/python benchmarks/runtime_vs_error.py --cases taylor-green dam-break
+    .venv/bin/python benchmarks/runtime_vs_error.py --cases dam-break --sweeps 1 8 --force
 
 The sweep resumes: runs already in the JSON are not repeated (``--force`` repeats them).
 """
@@ -38,6 +40,7 @@ from torchsph.scene.validation import dam_break, hydrostatic, poiseuille, taylor
 INTEGRATORS = ("symplectic-euler", "rk2", "rk4")
 KERNELS = ("wendland_c2", "cubic_spline")
 CFL_FACTORS = (1.0, 2.0, 4.0)  # times the scene's default Courant number
+PRESSURE_SWEEPS = (1,)  # Jacobi sweeps per step; --sweeps adds more
 
 
 @dataclass(frozen=True)
@@ -66,16 +69,17 @@ CASES = {
 
 
 def _key(row: dict) -> tuple:
-    return row["case"], row["resolution"], row["integrator"], row["kernel"], row["cfl"]
+    return (row["case"], row["resolution"], row["integrator"], row["kernel"], row["cfl"],
+            row.get("pressure_sweeps", 1))
 
 
 def _default_solver(scene: str):
     return default_config(scene).solver
 
 
-def run_one(case: Case, resolution: int, integrator: str, kernel: str, cfl: float) -> dict:
+def run_one(case: Case, resolution: int, integrator: str, kernel: str, cfl: float, sweeps: int = 1) -> dict:
     """One run of the sweep as a row; a blow-up gives a row with ``failed`` set to its cause."""
-    settings = dict(integrator=integrator, kernel=kernel, cfl=cfl)
+    settings = dict(integrator=integrator, kernel=kernel, cfl=cfl, pressure_sweeps=sweeps)
     load = os.getloadavg()[0]
     started = time.perf_counter()
     try:
@@ -86,7 +90,9 @@ def run_one(case: Case, resolution: int, integrator: str, kernel: str, cfl: floa
     default = _default_solver(case.scene)
     return {
         "case": case.scene, "resolution": resolution, "integrator": integrator, "kernel": kernel, "cfl": cfl,
-        "default_settings": (integrator, kernel, cfl) == (default.integrator, default.kernel, default.cfl),
+        "pressure_sweeps": sweeps,
+        "default_settings": (integrator, kernel, cfl, sweeps) == (default.integrator, default.kernel, default.cfl,
+                                                                  default.pressure_sweeps),
         "error": row.get(case.error_key, math.nan), "wall_time_s": row.get("wall_time_s",
                                                                            time.perf_counter() - started),
         "steps": row.get("steps", 0), "particles": row.get("particles", 0),
@@ -107,7 +113,8 @@ def pareto_front(rows: list[dict]) -> list[dict]:
 
 
 def _label(r: dict) -> str:
-    return f"{r['resolution']}, {r['integrator']}, {r['kernel']}, C={r['cfl']:g}"
+    return (f"{r['resolution']}, {r['integrator']}, {r['kernel']}, C={r['cfl']:g}"
+            + (f", {r['pressure_sweeps']} sweeps" if r.get("pressure_sweeps", 1) > 1 else ""))
 
 
 def _summary(rows: list[dict]) -> str:
@@ -139,13 +146,13 @@ def _summary(rows: list[dict]) -> str:
 
 
 def _table(rows: list[dict]) -> str:
-    lines = ["| case | resolution | integrator | kernel | C | error | wall s | steps | particle-steps/s | note |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| case | resolution | integrator | kernel | C | sweeps | error | wall s | steps | particle-steps/s | note |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(rows, key=lambda r: (list(CASES).index(r["case"]), r["resolution"], r["wall_time_s"])):
         note = "blew up" if r["failed"] else ("default" if r["default_settings"] else "")
         error = "—" if r["failed"] else f"{r['error']:.4g}"
         lines.append(f"| {r['case']} | {r['resolution']} | {r['integrator']} | {r['kernel']} | {r['cfl']:g} | "
-                     f"{error} | {r['wall_time_s']:.2f} | {r['steps']} | {r['particle_steps_per_s']:.3g} | "
+                     f"{r.get('pressure_sweeps', 1)} | {error} | {r['wall_time_s']:.2f} | {r['steps']} | {r['particle_steps_per_s']:.3g} | "
                      f"{note} |")
     return "\n".join(lines)
 
@@ -166,10 +173,13 @@ def _plot(rows: list[dict], out: Path) -> None:
         fig, ax = plt.subplots(figsize=(7, 4.5), dpi=120)
         for i, integrator in enumerate(INTEGRATORS):
             for kernel, marker in markers.items():
-                sel = [r for r in case_rows if r["integrator"] == integrator and r["kernel"] == kernel]
-                if sel:
-                    ax.scatter([r["wall_time_s"] for r in sel], [r["error"] for r in sel], marker=marker,
-                               color=f"C{i}", alpha=0.7, label=f"{integrator}, {kernel}")
+                for swept in (False, True):
+                    sel = [r for r in case_rows if r["integrator"] == integrator and r["kernel"] == kernel
+                           and (r.get("pressure_sweeps", 1) > 1) == swept]
+                    if sel:
+                        ax.scatter([r["wall_time_s"] for r in sel], [r["error"] for r in sel], marker=marker,
+                                   color=f"C{i}", alpha=0.7, edgecolor="k" if swept else "none",
+                                   label=f"{integrator}, {kernel}" + (", > 1 sweep" if swept else ""))
         front = pareto_front(case_rows)
         ax.plot([r["wall_time_s"] for r in front], [r["error"] for r in front], "k-", lw=1, label="Pareto front")
         defaults = [r for r in case_rows if r["default_settings"]]
@@ -205,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     parser.add_argument("--force", action="store_true", help="repeat runs already recorded")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--sweeps", nargs="*", type=int, default=list(PRESSURE_SWEEPS),
+                        help="pressure sweeps per step to run (default: 1)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -217,16 +229,16 @@ def main(argv: list[str] | None = None) -> int:
         case = CASES[case_name]
         default_cfl = _default_solver(case.scene).cfl
         resolutions = case.quick_resolutions if args.quick else case.resolutions
-        for resolution, integrator, kernel, factor in itertools.product(resolutions, INTEGRATORS, KERNELS,
-                                                                        CFL_FACTORS):
+        for resolution, integrator, kernel, factor, sweeps in itertools.product(resolutions, INTEGRATORS, KERNELS,
+                                                                                CFL_FACTORS, args.sweeps):
             cfl = min(default_cfl * factor, 1.0)
-            key = (case.scene, resolution, integrator, kernel, cfl)
+            key = (case.scene, resolution, integrator, kernel, cfl, sweeps)
             if any(_key(r) == key for r in rows) and not args.force:
                 continue
-            row = run_one(case, resolution, integrator, kernel, cfl)
+            row = run_one(case, resolution, integrator, kernel, cfl, sweeps)
             rows = [r for r in rows if _key(r) != key] + [row]
             status = f"blew up: {row['failed']}" if row["failed"] else f"error {row['error']:.4g}"
-            print(f"{case.scene} {resolution} {integrator} {kernel} C={cfl:g}: {status}, "
+            print(f"{case.scene} {resolution} {integrator} {kernel} C={cfl:g} sweeps={sweeps}: {status}, "
                   f"{row['wall_time_s']:.2f} s", flush=True)
             _save(rows, args.out, name)  # after every run: an interrupted sweep keeps what it finished
     _save(rows, args.out, name)

@@ -52,12 +52,18 @@ def _inviscid(cfg):
     return dataclasses.replace(cfg, viscosity=0.0, solver=dataclasses.replace(cfg.solver, artificial_viscosity=0.0))
 
 
+def _sweeps(cfg, sweeps: int):
+    return dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, pressure_sweeps=sweeps))
+
+
 def cases() -> list[tuple[str, object, bool, bool]]:
     """(label, config, with a learned hook, pairs compacted to the support as ``simulate`` does)."""
     return [
         ("dam break 25 (walls, viscosity)", DamBreakConfig(), False, True),
         ("dam break 25, whole skin list", DamBreakConfig(), False, False),
         ("dam break 25, nu = 0, alpha = 0", _inviscid(DamBreakConfig()), False, True),
+        ("dam break 25, 4 pressure sweeps", _sweeps(DamBreakConfig(), 4), False, True),
+        ("dam break 25, 8 pressure sweeps", _sweeps(DamBreakConfig(), 8), False, True),
         ("dam break 25 + learned hook", DamBreakConfig(), True, True),
         ("dam break 25, density map walls", DamBreakConfig(walls="density-map"), False, True),
         ("hydrostatic 40 (walls)", HydrostaticConfig(), False, True),

@@ -60,7 +60,7 @@ import install  # noqa: E402
 CASES = ("dam-break", "taylor-green")
 #: schemes run by default per peer and case; ``peer:scheme`` on the command line picks others
 DEFAULT_SCHEMES = {
-    "torchsph": {"dam-break": ["eisph", "eisph-k8"], "taylor-green": ["eisph"]},
+    "torchsph": {"dam-break": ["eisph"], "taylor-green": ["eisph"]},
     "splishsplash": {"dam-break": ["dfsph", "wcsph"], "taylor-green": []},
     "pysph": {"dam-break": ["wcsph", "edac", "iisph"], "taylor-green": ["tvf", "edac"]},
     "jaxsph": {"dam-break": ["sph"], "taylor-green": ["tvf"]},
