@@ -43,7 +43,7 @@ class PoissonSystem:
     Attributes:
         pairs: the pairs ``a_ij`` belongs to.
         a_ij: ``[E]`` ``A_ij = 8 m_j / (rho*_i + rho*_j)^2 (r_ij·∇W_ij) / (r_ij^2 + eta^2)`` (<= 0).
-        a_sum: ``[N]`` ``sum_j A_ij`` (map boundaries' ``sum_b A_ib`` included).
+        a_sum: ``[N]`` ``sum_j A_ij``.
         source: ``[N]`` ``B_i = (rho_0 - rho*_i) / (rho_0 dt^2)``.
     """
 
@@ -54,8 +54,7 @@ class PoissonSystem:
 
 
 def poisson_system(intermediate_density: Tensor, mass: Tensor, geometry: PairGeometry, *,
-                   rest_density: float | Tensor, dt: float | Tensor,
-                   boundary_weight: Tensor | None = None) -> PoissonSystem:
+                   rest_density: float | Tensor, dt: float | Tensor) -> PoissonSystem:
     """The coefficients of the pressure Poisson equation at the intermediate density.
 
     Args:
@@ -64,8 +63,6 @@ def poisson_system(intermediate_density: Tensor, mass: Tensor, geometry: PairGeo
         geometry: pair geometry.
         rest_density: rho_0 [kg/m^3] (a float, or a scalar tensor to differentiate).
         dt: the time step [s].
-        boundary_weight: optional ``[N]`` ``sum_b A_ib`` (<= 0) of map boundaries, one more term of
-            ``sum_j A_ij`` (``torchsph.eisph.map_boundaries.boundary_pressure_sums``).
 
     References:
         Bui & Nguyen (2017), Int. J. Solids Struct. 125:244, eqs. (76)-(82); Laplacian of Shao & Lo
@@ -76,22 +73,24 @@ def poisson_system(intermediate_density: Tensor, mass: Tensor, geometry: PairGeo
     rho_j = intermediate_density.index_select(0, pairs.sender)
     a_ij = 8.0 * mass.index_select(0, pairs.sender) / (rho_i + rho_j) ** 2 * geometry.laplacian_ij
     a_sum = sum_over_neighbours(a_ij, pairs, intermediate_density.shape[0])
-    if boundary_weight is not None:
-        # Koschier & Bender (2017) / Bender et al. (2019): the boundary as one more neighbour.
-        a_sum = a_sum + boundary_weight
     source = (rest_density - intermediate_density) / (rest_density * dt * dt)
     return PoissonSystem(pairs, a_ij, a_sum, source)
 
 
-def jacobi_sweep(system: PoissonSystem, pressure: Tensor, boundary_pressure_sum: Tensor | None = None) -> Tensor:
+def jacobi_sweep(system: PoissonSystem, pressure: Tensor, boundary_weight: Tensor | None = None,
+                 boundary_pressure_sum: Tensor | None = None) -> Tensor:
     """``p_i = (B_i + sum_j A_ij p_j) / sum_j A_ij`` [Pa]: one Jacobi sweep from ``pressure`` ``[N]``.
 
-    ``boundary_pressure_sum``: ``[N]`` ``sum_b A_ib p_b`` of map boundaries, joining ``sum_j A_ij p_j``.
+    Map boundaries are one more neighbour (Koschier & Bender 2017; Bender et al. 2019):
+    ``boundary_weight`` ``[N]`` ``sum_b A_ib`` (<= 0) joins ``sum_j A_ij``, and
+    ``boundary_pressure_sum`` ``[N]`` ``sum_b A_ib p_b`` joins ``sum_j A_ij p_j``
+    (``torchsph.eisph.map_boundaries.boundary_pressure_sums``; both or neither).
     Particles without neighbours get p = 0.
     """
     a_sum = system.a_sum
     ap_sum = sum_weighted_senders(system.a_ij, pressure, system.pairs)
-    if boundary_pressure_sum is not None:
+    if boundary_weight is not None:
+        a_sum = a_sum + boundary_weight
         ap_sum = ap_sum + boundary_pressure_sum
     # sum_j A_ij ~ -S / rho_0 with S h^2 ~ 4.5 in the bulk; a tiny sum means no neighbours.
     connected = a_sum < -1e-12 * a_sum.abs().max().clamp_min(1e-300)
@@ -119,18 +118,16 @@ def explicit_pressure(
 
     Args:
         previous_pressure: ``[N]`` p^n of every particle (walls: their extrapolated pressure) [Pa].
-        intermediate_density, mass, geometry, rest_density, dt, boundary_weight: as ``poisson_system``.
-        boundary_pressure_sum: ``[N]`` ``sum_b A_ib p_b``, joining ``sum_j A_ij p_j^n``;
-            required with ``boundary_weight``.
+        intermediate_density, mass, geometry, rest_density, dt: as ``poisson_system``.
+        boundary_weight, boundary_pressure_sum: the map boundaries' terms, as ``jacobi_sweep``.
 
     References:
         Nomeritae, Daly, Grimaldi & Bui (2016), Adv. Water Resour. 97:156,
         doi:10.1016/j.advwatres.2016.09.008; as written in Bui & Nguyen (2017), Int. J. Solids
         Struct. 125:244, eqs. (76)-(82); Laplacian of Shao & Lo (2003), Adv. Water Resour. 26:787.
     """
-    system = poisson_system(intermediate_density, mass, geometry, rest_density=rest_density, dt=dt,
-                            boundary_weight=boundary_weight)
-    return jacobi_sweep(system, previous_pressure, boundary_pressure_sum)
+    system = poisson_system(intermediate_density, mass, geometry, rest_density=rest_density, dt=dt)
+    return jacobi_sweep(system, previous_pressure, boundary_weight, boundary_pressure_sum)
 
 
 def pressure_acceleration(pressure: Tensor, density: Tensor, mass: Tensor, geometry: PairGeometry) -> Tensor:

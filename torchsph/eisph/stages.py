@@ -170,28 +170,23 @@ class ExplicitPressure(nn.Module):
         state = inputs.state
         previous = inputs.previous_pressure
         boundary = inputs.boundary
+        # Map boundaries: one more neighbour whose pressure is the particle's own current one plus
+        # the hydrostatic head (torchsph.eisph.map_boundaries); held >= 0 with a free surface.
         g = None
-        weight = None
         if boundary is not None:
-            # Map boundaries: one more neighbour whose pressure is the particle's own previous one plus
-            # the hydrostatic head (torchsph.eisph.map_boundaries); held >= 0 with a free surface.
             g = (inputs.body_acceleration if inputs.body_acceleration is not None
                  else torch.zeros_like(state.position))
-            weight, _ = boundary_pressure_sums(previous, inputs.density_star, g, inputs.rest_density, boundary,
-                                               clamp=cfg.free_surface)
         system = poisson_system(inputs.density_star, state.mass, inputs.geometry, rest_density=inputs.rest_density,
-                                dt=inputs.dt, boundary_weight=weight)
+                                dt=inputs.dt)
         fade = None
         if cfg.free_surface:
             threshold = cfg.surface_threshold(state.dim)
             fade = ((inputs.position_divergence - (threshold - 0.25)) / 0.5).clamp(0.0, 1.0)
         pressure = previous
         for sweep in range(cfg.pressure_sweeps):
-            boundary_sum = None
-            if boundary is not None:
-                _, boundary_sum = boundary_pressure_sums(pressure, inputs.density_star, g, inputs.rest_density,
-                                                         boundary, clamp=cfg.free_surface)
-            swept = self._constrain(jacobi_sweep(system, pressure, boundary_sum), pressure, fade, state)
+            terms = (boundary_pressure_sums(pressure, inputs.density_star, g, inputs.rest_density, boundary,
+                                            clamp=cfg.free_surface) if boundary is not None else (None, None))
+            swept = self._constrain(jacobi_sweep(system, pressure, *terms), pressure, fade, state)
             # Walls keep the pressure extrapolated from p^n through every sweep.
             pressure = swept if sweep == cfg.pressure_sweeps - 1 else torch.where(state.is_fluid, swept, previous)
         return pressure
