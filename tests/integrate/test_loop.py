@@ -9,8 +9,10 @@ import pytest
 import torch
 
 from torchsph.eisph import EISPHStep
+from torchsph.integrate.integrators import integrator_from_name
 from torchsph.integrate.loop import SPEED_LIMIT_FACTOR, RunStats, SimulationError, simulate
 from torchsph.neighbours import cell_order
+from torchsph.neighbours.brute_force import brute_force_pairs
 from torchsph.scene.scenes import DamBreakConfig, build_scene
 
 F64 = torch.float64
@@ -62,6 +64,35 @@ def test_frames_in_id_order_and_stats(scene) -> None:
     assert stats.particle_steps_per_second > 0
     assert 0 < stats.min_dt <= stats.max_dt
     assert sum(stats.limiting.values()) == stats.steps  # adaptive dt: each step records its limit
+
+
+@pytest.mark.parametrize("name", ["symplectic-euler", "rk2", "rk4"])
+def test_every_evaluation_sees_every_pair_within_the_support(name: str) -> None:
+    """The reused Verlet list holds, at every stage's positions, all pairs closer than the support
+    (brute force): the projection step evaluates at x^n only, so it needs no margin beyond the skin."""
+    base = build_scene(DamBreakConfig(resolution=8))
+    solver = dataclasses.replace(base.solver, cfl=0.5, skin_ratio=0.15)
+    scene = build_scene(dataclasses.replace(base.config, solver=solver))
+    integrator = integrator_from_name(name, scene.step)
+    support = scene.step.kernel.support_radius
+    evaluated = []
+    acceleration = scene.step.acceleration
+
+    def checked(state, pairs, dt):
+        exact = brute_force_pairs(state.position, cutoff=support)
+        have = set(zip(pairs.receiver.tolist(), pairs.sender.tolist()))
+        missing = set(zip(exact.receiver.tolist(), exact.sender.tolist())) - have
+        assert not missing, f"{len(missing)} pair(s) within the support missing at evaluation {len(evaluated)}"
+        evaluated.append(len(have))
+        return acceleration(state, pairs, dt)
+
+    scene.step.acceleration = checked
+    stats = RunStats()
+    list(simulate(scene, t_end=1.0, max_steps=40, integrator=integrator, progress=False, stats=stats))
+    assert len(evaluated) == 40 * integrator.stages
+    if name == "symplectic-euler":
+        assert integrator.stage_reach == 0.0
+        assert stats.rebuilds < stats.steps  # the list is reused between rebuilds
 
 
 def test_simulate_does_not_change_the_scene_state(scene) -> None:

@@ -28,6 +28,11 @@ class Integrator(nn.Module):
 
     #: number of EISPH evaluations per step
     stages: int = 1
+    #: how far from the start positions a stage evaluates the pairs, in units of ``dt`` times the
+    #: particle speed: 0 when every evaluation is at x^n. The run loop keeps pairs within
+    #: ``support + 2 * 1.5 * stage_reach * dt * max_speed``; a subclass that does not say is given
+    #: the most any stage of an explicit step can reach, a whole step.
+    stage_reach: float = 1.0
 
     def __init__(self, step: EISPHStep) -> None:
         super().__init__()
@@ -38,6 +43,7 @@ class SymplecticEuler(Integrator):
     """The plain projection step: ``u^{n+1} = u^n + dt a(x^n, u^n)``, ``x^{n+1} = x^n + dt u^{n+1}``."""
 
     stages = 1
+    stage_reach = 0.0  # one evaluation, at x^n
 
     def forward(self, state: ParticleState, pairs: NeighbourPairs, dt: TimeStep) -> StepResult:
         return self.step(state, pairs, dt)

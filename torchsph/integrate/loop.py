@@ -233,6 +233,7 @@ def simulate(
     if compile and not isinstance(integrator, CompiledStep):
         integrator = compile_step(integrator)
     fixed_dt = dt if dt is not None else scene.solver.dt
+    stage_reach = _stage_reach(integrator)
     stats = stats if stats is not None else RunStats()
     kernel = scene.step.kernel
     support = kernel.support_radius
@@ -302,8 +303,10 @@ def simulate(
                 remaining = min(next_frame, t_end) - state.time
                 if remaining > 0:
                     step_dt = remaining / max(math.ceil(remaining / step_dt - 1e-9), 1)
-                # Rebuild when the list might miss a pair within this step (RK stages included).
-                margin = 1.5 * step_dt * max_speed
+                # Rebuild when the list might miss a pair within this step: RK stages evaluate at
+                # positions up to about dt * speed away (1.5x for the speed-up within the step); the
+                # projection step evaluates at x^n only, so the skin alone decides.
+                margin = 1.5 * stage_reach * step_dt * max_speed
                 if verlet is None or verlet.max_displacement(state.position) + margin > 0.5 * skin:
                     # The search order of the list below: its build then skips the reorder.
                     order = cell_order(state.position, cell_size=support + skin, domain=scene.domain)
@@ -323,6 +326,13 @@ def simulate(
     finally:
         bar.close()
         stats.wall_time = earlier_wall_time + wall_clock.perf_counter() - started
+
+
+def _stage_reach(integrator: torch.nn.Module) -> float:
+    """``Integrator.stage_reach`` of ``integrator`` (or of the one a ``CompiledStep`` wraps); 1 when
+    it does not say (a whole step: safe for any explicit scheme)."""
+    inner = integrator.module if isinstance(integrator, CompiledStep) else integrator
+    return float(getattr(inner, "stage_reach", 1.0))
 
 
 def _check_resumable(checkpoint: LoopCheckpoint, scene: Scene, t_end: float, frame_interval: float) -> None:
