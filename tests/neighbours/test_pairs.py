@@ -555,6 +555,24 @@ def test_pair_distance_gradient_at_zero():
     torch.testing.assert_close(r.grad[1], torch.tensor([0.6, 0.8, 0.0], dtype=F64))
 
 
+def test_pair_distance_at_zero_in_every_derivative_mode():
+    """Without derivatives the plain root equals the guarded one bitwise; forward mode and
+    ``torch.func`` get the guarded one (a finite derivative at r = 0) too."""
+    r = torch.randn(50, 2, dtype=F64, generator=torch.Generator().manual_seed(5))
+    r[::7] = 0.0
+    guarded = pair_distance(r.clone().requires_grad_(True)).detach()
+    assert torch.equal(pair_distance(r), guarded)
+    tangent = torch.ones_like(r)
+    _, jvp = torch.func.jvp(pair_distance, (r,), (tangent,))
+    assert bool(torch.isfinite(jvp).all()) and bool((jvp[::7] == 0).all())
+    with torch.autograd.forward_ad.dual_level():
+        dual = torch.autograd.forward_ad.make_dual(r, tangent)
+        forward = torch.autograd.forward_ad.unpack_dual(pair_distance(dual)).tangent
+    torch.testing.assert_close(forward, jvp, rtol=0, atol=0)
+    grad = torch.func.grad(lambda z: pair_distance(z).sum())(r)
+    assert bool(torch.isfinite(grad).all()) and bool((grad[::7] == 0).all())
+
+
 def test_coincident_particles_finite_gradient():
     x = torch.tensor([[0.1, 0.1], [0.1, 0.1], [0.3, 0.1]], dtype=F64, requires_grad=True)
     p = find_pairs(x, cutoff=0.5)

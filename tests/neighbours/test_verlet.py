@@ -126,6 +126,26 @@ def test_a_step_on_within_pairs_reuses_their_geometry():
     fresh = find_pairs(y, cutoff=0.11)
     assert near.num_pairs == fresh.num_pairs
 
+def test_within_is_differentiable_and_equals_filtered_at():
+    """``within`` at positions that need a gradient: the same pairs, geometry and gradient as
+    filtering ``at`` by distance."""
+    x = torch.rand(200, 2, generator=_gen(16), dtype=F64)
+    vl = build_verlet_list(x, cutoff=0.1, skin=0.04)
+    y = (x + 0.003).requires_grad_(True)
+    near = vl.within(y, 0.11)
+    full = vl.at(y)
+    keep = full.dist < 0.11
+    assert torch.equal(near.receiver, full.receiver[keep]) and torch.equal(near.sender, full.sender[keep])
+    torch.testing.assert_close(near.dist, full.dist[keep], rtol=0, atol=0)
+    (g_near,) = torch.autograd.grad(near.dist.sum(), y)
+    (g_full,) = torch.autograd.grad(full.dist[keep].sum(), y)
+    torch.testing.assert_close(g_near, g_full)
+    # at the build's own positions the build's geometry is filtered
+    own = vl.within(vl.pairs.evaluated_at, 0.1)
+    keep0 = vl.pairs.dist < 0.1
+    assert torch.equal(own.dist, vl.pairs.dist[keep0]) and torch.equal(own.r_ij, vl.pairs.r_ij[keep0])
+
+
 def test_reference_position_is_a_copy():
     x = torch.rand(20, 2, generator=_gen(11), dtype=F64)
     vl = build_verlet_list(x, cutoff=0.3, skin=0.05)

@@ -27,6 +27,7 @@ cuts the candidates from about 1.9x to 1.5x the kept pairs in 2D (see ``benchmar
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from dataclasses import dataclass, field
@@ -34,22 +35,46 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 from torch import Tensor
+from torch.autograd import forward_ad
 
 from torchsph.neighbours.domain import Domain
 
-__all__ = ["NeighbourPairs", "PairIndexCache", "find_pairs", "cell_order", "pair_distance"]
+__all__ = ["NeighbourPairs", "PairIndexCache", "find_pairs", "cell_order", "pair_distance", "squared_pair_distance",
+           "distance_sq_threshold"]
 
 # Relative slack on the search windows: the windows are supersets, the distance filter is exact.
 _WINDOW_SLACK = 1e-6
 
 
-def pair_distance(r_ij: Tensor) -> Tensor:
-    """``|r_ij|`` over the last axis (``[E, d] -> [E]``) with a finite (zero) gradient at ``r_ij = 0``."""
+def squared_pair_distance(r_ij: Tensor) -> Tensor:
+    """``|r_ij|^2`` over the last axis (``[E, d] -> [E]``), summed axis by axis without fused
+    multiply-adds (``find_pairs`` and ``VerletList.within`` compare exactly this sum)."""
     sq = r_ij[..., 0] * r_ij[..., 0]
     for k in range(1, r_ij.shape[-1]):
         sq = sq + r_ij[..., k] * r_ij[..., k]
+    return sq
+
+
+def tracks_derivatives(tensor: Tensor) -> bool:
+    """Whether any autograd mode may differentiate through ``tensor``: reverse mode, a forward-mode
+    dual, a ``torch.func`` transform, or a graph being traced by ``torch.compile``."""
+    return (tensor.requires_grad or torch.compiler.is_compiling()
+            or torch._C._functorch.is_functorch_wrapped_tensor(tensor)
+            or forward_ad.unpack_dual(tensor).tangent is not None)
+
+
+def safe_sqrt(sq: Tensor) -> Tensor:
+    """``sqrt(sq)`` for ``sq >= 0`` with a finite (zero) derivative at 0 where derivatives are taken;
+    a plain square root otherwise (two masked selects fewer per pair, which cost more than the root)."""
+    if not tracks_derivatives(sq):
+        return torch.sqrt(sq)
     positive = sq > 0
     return torch.where(positive, torch.sqrt(torch.where(positive, sq, torch.ones_like(sq))), torch.zeros_like(sq))
+
+
+def pair_distance(r_ij: Tensor) -> Tensor:
+    """``|r_ij|`` over the last axis (``[E, d] -> [E]``) with a finite (zero) gradient at ``r_ij = 0``."""
+    return safe_sqrt(squared_pair_distance(r_ij))
 
 
 class PairIndexCache:
@@ -475,8 +500,10 @@ def _bin_windows(index: _RowIndex, row: Tensor, valid: Tensor, reach: float) -> 
     return [first1, first2], [last1, last2]
 
 
-def _distance_sq_threshold(cutoff: float, dtype: torch.dtype) -> Tensor:
-    """The largest ``s`` of ``dtype`` with ``sqrt(s) < cutoff``: ``dist_sq <= s`` is ``dist < cutoff`` exactly.
+@functools.lru_cache(maxsize=64)
+def distance_sq_threshold(cutoff: float, dtype: torch.dtype) -> Tensor:
+    """The largest ``s`` of ``dtype`` with ``sqrt(s) < cutoff``: ``dist_sq <= s`` is ``dist < cutoff`` exactly
+    (a 0-d CPU tensor; do not modify it, it is cached).
 
     ``sqrt`` is correctly rounded and monotone, so one comparison of squared distances decides the
     documented ``|r_ij| < cutoff`` without a square root per candidate.
@@ -555,7 +582,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     sorted_pos = position.index_select(0, index.order)
     coords = [sorted_pos[:, axis].contiguous() for axis in range(d)]
     lengths = [domain.size[axis] if domain is not None and domain.periodic[axis] else None for axis in range(d)]
-    threshold = _distance_sq_threshold(cutoff, position.dtype)
+    threshold = distance_sq_threshold(cutoff, position.dtype)
     # Receiver blocks: cut the running candidate count every _BLOCK_CANDIDATES.
     cuts = []
     if total > _BLOCK_CANDIDATES:

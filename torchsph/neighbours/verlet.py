@@ -7,7 +7,8 @@ from dataclasses import dataclass
 from torch import Tensor
 
 from torchsph.neighbours.domain import Domain
-from torchsph.neighbours.pairs import NeighbourPairs, find_pairs
+from torchsph.neighbours.pairs import (NeighbourPairs, distance_sq_threshold, find_pairs, pair_distance,
+                                      squared_pair_distance, tracks_derivatives)
 
 __all__ = ["VerletList", "build_verlet_list"]
 
@@ -68,12 +69,24 @@ class VerletList:
         gives them zero weight. A step whose particles move by at most ``delta`` needs the pairs
         within ``cutoff + 2 delta``: compacting to those once per step halves the pair passes.
         """
-        pairs = self.pairs.at(position)
-        keep = (pairs.dist < radius).nonzero().squeeze(1)
-        return NeighbourPairs(pairs.receiver.index_select(0, keep), pairs.sender.index_select(0, keep),
-                              pairs.r_ij.index_select(0, keep), pairs.dist.index_select(0, keep),
-                              pairs.num_particles, float(radius), pairs.domain, pairs.evaluated_at,
-                              pairs.evaluated_version)
+        listed = self.pairs
+        if listed._evaluated_at(position):  # the build's own positions: its distances hold
+            keep = (listed.dist < radius).nonzero().squeeze(1)
+            r_kept = listed.r_ij.index_select(0, keep)
+            dist = listed.dist.index_select(0, keep)
+        else:
+            x_i = position.index_select(0, listed.receiver)
+            x_j = position.index_select(0, listed.sender)
+            r_ij = x_i - x_j if listed.domain is None else listed.domain.displacement(x_i, x_j)
+            # Filter on |r|^2 (exactly |r| < radius, see distance_sq_threshold): the square root is
+            # taken for the kept pairs only.
+            sq = squared_pair_distance(r_ij)
+            keep = (sq <= distance_sq_threshold(float(radius), sq.dtype)).nonzero().squeeze(1)
+            r_kept = r_ij.index_select(0, keep)
+            dist = pair_distance(r_kept) if tracks_derivatives(r_kept) else sq.index_select(0, keep).sqrt_()
+        return NeighbourPairs(listed.receiver.index_select(0, keep), listed.sender.index_select(0, keep),
+                              r_kept, dist, listed.num_particles, float(radius), listed.domain, position,
+                              position._version)
 
 
 def build_verlet_list(position: Tensor, *, cutoff: float, skin: float, domain: Domain | None = None,
