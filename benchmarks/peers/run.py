@@ -66,7 +66,7 @@ DEFAULT_SCHEMES = {
     "jaxsph": {"dam-break": ["sph"], "taylor-green": ["tvf"]},
 }
 KNOWN_SCHEMES = {
-    "torchsph": {"eisph", "eisph-k8"},
+    "torchsph": {"eisph", "eisph-k8", "eisph-map"},
     "splishsplash": {"dfsph", "wcsph", "iisph", "pcisph", "pbf"},
     "pysph": {"wcsph", "edac", "iisph", "tvf"},
     "jaxsph": {"sph", "tvf"},
@@ -74,8 +74,10 @@ KNOWN_SCHEMES = {
 CASE_SUPPORT = {  # (peer, case) -> why not, for the cases a peer cannot run
     ("splishsplash", "taylor-green"): "SPlisHSPlasH has no periodic boundaries",
 }
-SCHEME_CASES = {("pysph", "tvf"): {"taylor-green"}, ("jaxsph", "tvf"): {"taylor-green"}}
-TORCHSPH_LABELS = {"eisph": "torchsph EISPH", "eisph-k8": "torchsph EISPH, C = 0.4, 8 pressure sweeps"}
+SCHEME_CASES = {("pysph", "tvf"): {"taylor-green"}, ("jaxsph", "tvf"): {"taylor-green"},
+                ("torchsph", "eisph-map"): {"dam-break"}}
+TORCHSPH_LABELS = {"eisph": "torchsph EISPH", "eisph-k8": "torchsph EISPH, C = 0.4, 8 pressure sweeps",
+                   "eisph-map": "torchsph EISPH, density-map walls, C = 0.3, 4 pressure sweeps"}
 LABELS = {"torchsph": "torchsph", "splishsplash": "SPlisHSPlasH", "pysph": "PySPH", "jaxsph": "JAX-SPH"}
 RUNNERS = {p: HERE / "runners" / f"{p}_runner.py" for p in DEFAULT_SCHEMES}
 #: per-peer default wall budget for one run [s] where the code cannot reach t_end in reasonable time

@@ -55,11 +55,15 @@ def squared_pair_distance(r_ij: Tensor) -> Tensor:
     return sq
 
 
+# torch.func's wrapper test is not public API; without it every tensor counts as possibly wrapped.
+_is_functorch_wrapped = getattr(getattr(torch._C, "_functorch", None), "is_functorch_wrapped_tensor",
+                                lambda tensor: True)
+
+
 def tracks_derivatives(tensor: Tensor) -> bool:
     """Whether any autograd mode may differentiate through ``tensor``: reverse mode, a forward-mode
     dual, a ``torch.func`` transform, or a graph being traced by ``torch.compile``."""
-    return (tensor.requires_grad or torch.compiler.is_compiling()
-            or torch._C._functorch.is_functorch_wrapped_tensor(tensor)
+    return (tensor.requires_grad or torch.compiler.is_compiling() or _is_functorch_wrapped(tensor)
             or forward_ad.unpack_dual(tensor).tangent is not None)
 
 

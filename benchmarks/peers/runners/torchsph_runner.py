@@ -5,6 +5,9 @@ only the resolution, t_end and (optionally) the dtype changed, so the numerics a
 defaults (kernel, h/dx, integrator, CFL, artificial viscosity, shifting). Scheme ``eisph`` is
 those defaults; ``eisph-k8`` changes two solver settings, ``SOLVER_CHANGES`` below: a Courant
 number of 0.4 instead of 0.1, with 8 Jacobi sweeps of the pressure equation per step instead of 1.
+``eisph-map`` has density-map walls (``SCENE_CHANGES``: the same tank as an analytic boundary, with
+its no-penetration projection) at a Courant number of 0.3 with 4 sweeps: particle walls let fluid
+through at that step.
 """
 
 from __future__ import annotations
@@ -20,7 +23,9 @@ import numpy as np  # noqa: E402
 from common import Recorder, read_spec, run_guarded  # noqa: E402
 
 #: the solver settings each torchsph scheme changes from the scene's defaults
-SOLVER_CHANGES = {"eisph": {}, "eisph-k8": {"cfl": 0.4, "pressure_sweeps": 8}}
+SOLVER_CHANGES = {"eisph": {}, "eisph-k8": {"cfl": 0.4, "pressure_sweeps": 8},
+                  "eisph-map": {"cfl": 0.3, "pressure_sweeps": 4}}
+SCENE_CHANGES = {"eisph-map": {"walls": "density-map"}}  # dam break only
 
 
 def main() -> int:
@@ -37,7 +42,8 @@ def main() -> int:
 
         torch.set_num_threads(int(spec["threads"]))
         if spec["case"] == "dam-break":
-            cfg = DamBreakConfig(resolution=int(spec["resolution"]), t_end=float(spec["t_end"]))
+            cfg = DamBreakConfig(resolution=int(spec["resolution"]), t_end=float(spec["t_end"]),
+                                 **SCENE_CHANGES.get(spec.get("scheme", "eisph"), {}))
         else:
             cfg = TaylorGreenConfig(resolution=int(spec["resolution"]), t_end=float(spec["t_end"]))
         changes = dict(SOLVER_CHANGES[spec.get("scheme", "eisph")])
@@ -56,7 +62,8 @@ def main() -> int:
             "support_radius": float(scene.step.kernel.support_radius),
             "kernel": f"{cfg.solver.kernel}, h = {cfg.solver.smoothing_length_ratio} dx",
             "integrator": cfg.solver.integrator, "cfl": cfg.solver.cfl,
-            "pressure_sweeps": cfg.solver.pressure_sweeps, "n_fluid": int(fluid.sum()),
+            "pressure_sweeps": cfg.solver.pressure_sweeps,
+            "walls": getattr(cfg, "walls", "none"), "n_fluid": int(fluid.sum()),
             "n_total": int(scene.state.position.shape[0]), "torch": torch.__version__,
         })
         stats = RunStats()
