@@ -126,6 +126,7 @@ def test_a_step_on_within_pairs_reuses_their_geometry():
     fresh = find_pairs(y, cutoff=0.11)
     assert near.num_pairs == fresh.num_pairs
 
+
 def test_within_is_differentiable_and_equals_filtered_at():
     """``within`` at positions that need a gradient: the same pairs, geometry and gradient as
     filtering ``at`` by distance."""

@@ -40,7 +40,7 @@ from torch.autograd import forward_ad
 from torchsph.neighbours.domain import Domain
 
 __all__ = ["NeighbourPairs", "PairIndexCache", "find_pairs", "cell_order", "pair_distance", "squared_pair_distance",
-           "distance_sq_threshold"]
+           "safe_sqrt", "distance_sq_threshold"]
 
 # Relative slack on the search windows: the windows are supersets, the distance filter is exact.
 _WINDOW_SLACK = 1e-6
@@ -60,7 +60,7 @@ _is_functorch_wrapped = getattr(getattr(torch._C, "_functorch", None), "is_funct
                                 lambda tensor: True)
 
 
-def tracks_derivatives(tensor: Tensor) -> bool:
+def _tracks_derivatives(tensor: Tensor) -> bool:
     """Whether any autograd mode may differentiate through ``tensor``: reverse mode, a forward-mode
     dual, a ``torch.func`` transform, or a graph being traced by ``torch.compile``."""
     return (tensor.requires_grad or torch.compiler.is_compiling() or _is_functorch_wrapped(tensor)
@@ -70,7 +70,7 @@ def tracks_derivatives(tensor: Tensor) -> bool:
 def safe_sqrt(sq: Tensor) -> Tensor:
     """``sqrt(sq)`` for ``sq >= 0`` with a finite (zero) derivative at 0 where derivatives are taken;
     a plain square root otherwise (two masked selects fewer per pair, which cost more than the root)."""
-    if not tracks_derivatives(sq):
+    if not _tracks_derivatives(sq):
         return torch.sqrt(sq)
     positive = sq > 0
     return torch.where(positive, torch.sqrt(torch.where(positive, sq, torch.ones_like(sq))), torch.zeros_like(sq))
@@ -145,12 +145,17 @@ class NeighbourPairs:
         """
         if self._evaluated_at(position):
             return self
-        x_i = position.index_select(0, self.receiver)
-        x_j = position.index_select(0, self.sender)
-        r_ij = x_i - x_j if self.domain is None else self.domain.displacement(x_i, x_j)
+        r_ij = self.displacement(position)
         return NeighbourPairs(self.receiver, self.sender, r_ij, pair_distance(r_ij),
                               self.num_particles, self.cutoff, self.domain, position, position._version,
                               self.index_cache)
+
+    def displacement(self, position: Tensor) -> Tensor:
+        """``[E, d]`` ``r_ij = x_i - x_j`` at ``position`` ``[N, d]`` on these index lists (minimum image
+        on periodic axes), differentiable with respect to ``position``."""
+        x_i = position.index_select(0, self.receiver)
+        x_j = position.index_select(0, self.sender)
+        return x_i - x_j if self.domain is None else self.domain.displacement(x_i, x_j)
 
     def _evaluated_at(self, position: Tensor) -> bool:
         if self.evaluated_at is not position or torch.compiler.is_compiling():

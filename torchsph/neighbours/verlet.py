@@ -7,8 +7,8 @@ from dataclasses import dataclass
 from torch import Tensor
 
 from torchsph.neighbours.domain import Domain
-from torchsph.neighbours.pairs import (NeighbourPairs, distance_sq_threshold, find_pairs, pair_distance,
-                                      squared_pair_distance, tracks_derivatives)
+from torchsph.neighbours.pairs import (NeighbourPairs, distance_sq_threshold, find_pairs, safe_sqrt,
+                                      squared_pair_distance)
 
 __all__ = ["VerletList", "build_verlet_list"]
 
@@ -75,15 +75,13 @@ class VerletList:
             r_kept = listed.r_ij.index_select(0, keep)
             dist = listed.dist.index_select(0, keep)
         else:
-            x_i = position.index_select(0, listed.receiver)
-            x_j = position.index_select(0, listed.sender)
-            r_ij = x_i - x_j if listed.domain is None else listed.domain.displacement(x_i, x_j)
+            r_ij = listed.displacement(position)
             # Filter on |r|^2 (exactly |r| < radius, see distance_sq_threshold): the square root is
             # taken for the kept pairs only.
             sq = squared_pair_distance(r_ij)
             keep = (sq <= distance_sq_threshold(float(radius), sq.dtype)).nonzero().squeeze(1)
             r_kept = r_ij.index_select(0, keep)
-            dist = pair_distance(r_kept) if tracks_derivatives(r_kept) else sq.index_select(0, keep).sqrt_()
+            dist = safe_sqrt(sq.index_select(0, keep))
         return NeighbourPairs(listed.receiver.index_select(0, keep), listed.sender.index_select(0, keep),
                               r_kept, dist, listed.num_particles, float(radius), listed.domain, position,
                               position._version)
