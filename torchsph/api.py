@@ -136,6 +136,7 @@ def run(
             "num_fluid": int(built.state.is_fluid.sum()),
             "steps": stats.steps,
             "rebuilds": stats.rebuilds,
+            "spilled": stats.spilled,
             "wall_time_s": stats.wall_time,
             "particle_steps_per_s": stats.particle_steps_per_second,
             "min_dt_s": stats.min_dt,

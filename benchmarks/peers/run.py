@@ -321,6 +321,7 @@ def summarise(row_runs: list[dict]) -> dict:
         "dtype": first.get("dtype"), "n_fluid": first.get("n_fluid"), "version": first.get("version"),
         "kernel": first.get("kernel"), "solver_iterations_per_step": med("solver_iterations_per_step"),
         "budget_hit": any(r.get("stopped_by_budget") for r in row_runs), "mean_dt": med("mean_dt"),
+        "spilled": max((r.get("spilled") or 0 for r in row_runs), default=0),
         "busy_runs": sum(1 for r in row_runs if not r.get("cores_before", {}).get("idle", True))}
 
 
@@ -361,6 +362,8 @@ def markdown(results: dict) -> str:
             notes = []
             if s["solver_iterations_per_step"]:
                 notes.append(f"{s['solver_iterations_per_step']:.1f} solver iterations per step")
+            if s.get("spilled"):
+                notes.append(f"{s['spilled']} fluid particle(s) thrown over the walls (taken out of the run)")
             if s["budget_hit"]:
                 notes.append("stopped by the wall-time budget")
             if s["busy_runs"]:

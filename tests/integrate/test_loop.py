@@ -197,3 +197,87 @@ def test_restart_from_a_later_time_keeps_frame_spacing_and_end_time(scene) -> No
     assert len(times) == 3  # t0, t0 + interval, t_end
     for a, b in zip(times, times[1:]):
         assert b - a == pytest.approx(interval, abs=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------- spills
+
+
+def _spray_over_the_left_wall(scene) -> tuple[torch.Tensor, int]:
+    """The scene's state with one fluid particle moved just inside the left wall, 3 dx above its top,
+    flying left at 2 m/s: isolated (the support is 2.6 dx), it crosses the wall's plane within ~6 steps."""
+    dx, top = scene.particle_spacing, scene.spill_height
+    i = _first_fluid(scene)
+    position, velocity = scene.state.position.clone(), scene.state.velocity.clone()
+    position[i] = torch.tensor([0.3 * dx, top + 3.0 * dx], dtype=F64)
+    velocity[i] = torch.tensor([-2.0, 0.0], dtype=F64)
+    return scene.state.replace(position=position, velocity=velocity), int(scene.state.particle_id[i])
+
+
+def test_spray_over_an_open_tank_wall_leaves_the_run(scene) -> None:
+    """Fluid that goes over the top of a wall is taken out, frozen where it left, and the rest of the
+    run does not see it: the other particles move as in a run without it (the spray particle had no
+    neighbours, so only the summation order differs)."""
+    assert scene.spill_height == scene.config.wall_height
+    state, spray = _spray_over_the_left_wall(scene)
+    stats = RunStats()
+    frames = list(simulate(scene, state=state, t_end=6e-3, frame_interval=1e-3, progress=False, stats=stats))
+    assert stats.spilled == 1
+    assert frames[-1].time == pytest.approx(6e-3)
+    dx = scene.particle_spacing
+    track = torch.stack([f.position[spray] for f in frames])
+    left = [k for k, f in enumerate(frames) if float(f.position[spray, 0]) < -0.5 * dx]
+    assert left and left[0] >= 2  # it flew for a while, then stopped where it left
+    first = left[0]
+    assert float(track[first, 1]) > scene.spill_height
+    assert float(track[first, 0]) > -0.5 * dx - 2.0 * stats.max_dt  # taken out at the step it crossed
+    assert torch.equal(track[first:], track[first].expand_as(track[first:]))
+    assert all(float(f.velocity[spray].abs().max()) == 0.0 for f in frames[first:])
+    assert float(frames[first - 1].velocity[spray, 0]) == pytest.approx(-2.0, rel=1e-6)
+
+    others = state.particle_id != spray
+    without = list(simulate(scene, state=state.select(others), t_end=6e-3, frame_interval=1e-3, progress=False))
+    assert [f.step for f in without] == [f.step for f in frames]
+    keep = torch.arange(state.num_particles) != spray
+    for a, b in zip(frames, without):
+        assert torch.allclose(a.position[keep], b.position, rtol=0.0, atol=1e-12)
+        assert torch.allclose(a.velocity[keep], b.velocity, rtol=0.0, atol=1e-9)
+
+
+def test_spray_over_a_wall_is_a_blow_up_in_a_closed_scene(scene) -> None:
+    state, _ = _spray_over_the_left_wall(scene)
+    closed = dataclasses.replace(scene, spill_height=None)
+    with pytest.raises(SimulationError, match="left the closed domain") as info:
+        list(simulate(closed, state=state, t_end=6e-3, frame_interval=1e-3, progress=False))
+    assert info.value.step >= 2
+
+
+def test_fluid_outside_the_bounds_below_the_wall_top_is_a_blow_up(scene) -> None:
+    """Only the region above the wall top is open: fluid beyond the far wall's plane at mid-height went
+    through the wall."""
+    i = _first_fluid(scene)
+    position = scene.state.position.clone()
+    position[i] = torch.tensor([scene.bounds[1][0] + 2.0 * scene.particle_spacing, 0.5 * scene.spill_height],
+                               dtype=F64)
+    with pytest.raises(SimulationError, match="left the closed domain"):
+        _run(scene, scene.state.replace(position=position))
+
+
+def test_resume_after_a_spill_continues_bitwise(scene, tmp_path) -> None:
+    from torchsph.integrate.loop import LoopCheckpoint
+
+    state, spray = _spray_over_the_left_wall(scene)
+    run = dict(state=state, t_end=6e-3, frame_interval=1e-3, progress=False)
+    checkpoints: list[LoopCheckpoint] = []
+    straight = list(simulate(scene, on_checkpoint=checkpoints.append, **run))
+    after = next(c for c in checkpoints if c.spilled is not None and c.frames < len(straight))
+    after.save(tmp_path / "loop.pt")
+    loaded = LoopCheckpoint.load(tmp_path / "loop.pt")
+    assert loaded.spilled is not None and loaded.stats.spilled == 1
+    assert loaded.spilled.particle_id.tolist() == [spray]
+    run.pop("state")
+    resumed = list(simulate(scene, resume_from=loaded, **run))
+    assert len(resumed) == len(straight) - after.frames
+    for a, b in zip(straight[after.frames:], resumed):
+        assert a.step == b.step and a.time == b.time
+        assert torch.equal(a.position, b.position) and torch.equal(a.velocity, b.velocity)
+        assert torch.equal(a.pressure, b.pressure)

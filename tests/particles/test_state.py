@@ -222,3 +222,25 @@ def test_state_is_frozen() -> None:
         s.position = torch.zeros_like(s.position)  # type: ignore[misc]
     with pytest.raises(dataclasses.FrozenInstanceError):
         s.time = 1.0  # type: ignore[misc]
+
+
+def test_select_by_mask_and_joined_restore_the_state() -> None:
+    s = _state(n=9)
+    mask = torch.tensor([True, False, True, True, False, False, True, False, True])
+    taken, rest = s.select(mask), s.select(~mask)
+    assert taken.particle_id.tolist() == [0, 2, 3, 6, 8]
+    assert taken.time == s.time
+    back = rest.joined(taken).in_id_order()
+    for name in TENSOR_FIELDS:
+        assert torch.equal(getattr(back, name), getattr(s, name)), name
+    assert s.select(torch.tensor([4, 1])).particle_id.tolist() == [4, 1]
+
+
+def test_select_and_joined_reject_mismatches() -> None:
+    s = _state(n=5)
+    with pytest.raises(ValueError, match="row mask"):
+        s.select(torch.ones(4, dtype=torch.bool))
+    with pytest.raises(ValueError, match="join"):
+        s.joined(s.to(dtype=F32))
+    with pytest.raises(ValueError, match="join"):
+        s.joined(_state(n=3, d=3))

@@ -54,6 +54,8 @@ class RunStats:
     min_dt: float = math.inf
     max_dt: float = 0.0
     limiting: dict[str, int] = field(default_factory=dict)
+    #: fluid particles taken out of the run over an open tank's walls (``Scene.spill_height``)
+    spilled: int = 0
 
     @property
     def particle_steps_per_second(self) -> float:
@@ -83,6 +85,8 @@ class LoopCheckpoint:
         t_end: the run's end time [s]; a resume must ask for the same.
         frame_interval: the run's time between frames [s]; a resume must ask for the same.
         stats: the run's counters so far (``stats.frames`` frames handed out, ``stats.wall_time`` [s]).
+        spilled: the fluid taken out of the run over an open tank's walls, frozen where it left; ``None``
+            while there is none. ``state`` and ``spilled`` together hold every particle of the scene.
     """
 
     state: ParticleState
@@ -92,6 +96,7 @@ class LoopCheckpoint:
     t_end: float
     frame_interval: float
     stats: RunStats
+    spilled: ParticleState | None = None
 
     @property
     def frames(self) -> int:
@@ -107,7 +112,7 @@ class LoopCheckpoint:
         s = self.state
         payload = {
             "format": _CHECKPOINT_FORMAT,
-            "state": {name: getattr(s, name).detach().cpu() for name in _STATE_TENSORS},
+            "state": _state_payload(s),
             "state_time": float(s.time),
             "state_batch": None if s.batch is None else s.batch.cpu(),
             "step": int(self.step),
@@ -117,6 +122,7 @@ class LoopCheckpoint:
             "t_end": float(self.t_end),
             "frame_interval": float(self.frame_interval),
             "stats": dataclasses.asdict(self.stats),
+            "spilled": None if self.spilled is None else _state_payload(self.spilled),
         }
         with building(path) as temporary:
             torch.save(payload, temporary)
@@ -136,39 +142,71 @@ class LoopCheckpoint:
             found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
             raise ValueError(f"{path}: loop checkpoint format must be {_CHECKPOINT_FORMAT}, got {found!r}")
         state = ParticleState(**payload["state"], time=payload["state_time"], batch=payload["state_batch"])
+        spilled = payload.get("spilled")  # absent from checkpoints written before spills were taken out
+        if spilled is not None:
+            spilled = ParticleState(**spilled, time=payload["state_time"])
         return cls(state=state, step=payload["step"], next_frame_time=payload["next_frame_time"],
                    verlet_reference_position=payload["verlet_reference_position"],
                    t_end=payload["t_end"], frame_interval=payload["frame_interval"],
-                   stats=RunStats(**payload["stats"]))
+                   stats=RunStats(**payload["stats"]), spilled=spilled)
 
 
-def _frame(state: ParticleState, step: int) -> Frame:
-    ordered = state.in_id_order()
+def _state_payload(state: ParticleState) -> dict[str, torch.Tensor]:
+    return {name: getattr(state, name).detach().cpu() for name in _STATE_TENSORS}
+
+
+def _frame(state: ParticleState, spilled: ParticleState | None, step: int) -> Frame:
+    ordered = (state if spilled is None else state.joined(spilled)).in_id_order()
     return Frame(time=state.time, step=step, position=ordered.position, velocity=ordered.velocity,
                  pressure=ordered.pressure, density=ordered.density)
 
 
-def _check(state: ParticleState, scene: Scene, step: int) -> float:
-    """Raise ``SimulationError`` on a blow-up; return the largest fluid speed [m/s]."""
-    fluid = state.is_fluid
-    speed = state.velocity[fluid].norm(dim=1) if bool(fluid.any()) else state.velocity.new_zeros(1)
-    max_speed = float(speed.max()) if speed.numel() else 0.0
-    if not math.isfinite(max_speed) or not bool(torch.isfinite(state.position).all()) \
-            or not bool(torch.isfinite(state.pressure).all()):
+def _check(state: ParticleState, scene: Scene, step: int) -> tuple[float, torch.Tensor | None]:
+    """Raise ``SimulationError`` on a blow-up.
+
+    Returns the largest speed [m/s] of the fluid that stays in the run, and the ``[N]`` mask of the
+    fluid that went over an open tank's walls (outside ``scene.bounds`` above ``scene.spill_height``),
+    or ``None`` where there is none.
+    """
+    if not (bool(torch.isfinite(state.position).all()) and bool(torch.isfinite(state.velocity).all())
+            and bool(torch.isfinite(state.pressure).all())):
         raise SimulationError(step, state.time, "non-finite position, velocity or pressure")
+    fluid = state.is_fluid
+    over_wall = None
+    if scene.bounds is not None:
+        x = state.position
+        lower = torch.tensor(scene.bounds[0], dtype=x.dtype, device=x.device)
+        upper = torch.tensor(scene.bounds[1], dtype=x.dtype, device=x.device)
+        slack = 0.5 * scene.particle_spacing
+        outside = fluid & ((x < lower - slack) | (x > upper + slack)).any(dim=1)
+        if bool(outside.any()):
+            if scene.spill_height is not None:
+                over_wall = outside & (x[:, -1] > scene.spill_height)
+                outside &= ~over_wall
+                fluid = fluid & ~over_wall
+                over_wall = over_wall if bool(over_wall.any()) else None
+            if bool(outside.any()):
+                raise SimulationError(step, state.time, f"{int(outside.sum())} fluid particle(s) left the closed "
+                                                        f"domain {scene.bounds}")
+    speed = state.velocity.norm(dim=1)
+    max_speed = float(torch.where(fluid, speed, 0.0).max()) if speed.numel() else 0.0
     if max_speed > SPEED_LIMIT_FACTOR * scene.reference_speed:
         raise SimulationError(step, state.time, f"fluid speed {max_speed:.3g} m/s exceeds {SPEED_LIMIT_FACTOR:g} x "
                                                 f"the reference speed {scene.reference_speed:.3g} m/s")
-    if scene.bounds is not None:
-        lower = torch.tensor(scene.bounds[0], dtype=state.position.dtype, device=state.position.device)
-        upper = torch.tensor(scene.bounds[1], dtype=state.position.dtype, device=state.position.device)
-        slack = 0.5 * scene.particle_spacing
-        x = state.position[fluid]
-        outside = ((x < lower - slack) | (x > upper + slack)).any(dim=1)
-        if bool(outside.any()):
-            raise SimulationError(step, state.time, f"{int(outside.sum())} fluid particle(s) left the closed domain "
-                                                    f"{scene.bounds}")
-    return max_speed
+    return max_speed, over_wall
+
+
+def _take_out(state: ParticleState, over_wall: torch.Tensor, spilled: ParticleState | None, step: int,
+              stats: RunStats) -> tuple[ParticleState, ParticleState]:
+    """Move the rows ``over_wall`` of ``state`` to ``spilled``, at rest where they left (as the fluid
+    a tank loses is gone for the flow in it; the frames keep every row)."""
+    gone = state.select(over_wall)
+    gone = gone.replace(velocity=torch.zeros_like(gone.velocity), pressure=torch.zeros_like(gone.pressure))
+    spilled = gone if spilled is None else spilled.joined(gone)
+    stats.spilled = spilled.num_particles
+    logger.warning("step %d (t = %.6g s): %d fluid particle(s) went over the tank's walls and left the run "
+                   "(%d in all)", step, float(state.time), gone.num_particles, spilled.num_particles)
+    return state.select(~over_wall), spilled
 
 
 def simulate(
@@ -192,7 +230,9 @@ def simulate(
     of it; particles are kept in cell order for memory locality (frames are written in id order).
     Runs without autograd. Raises ``SimulationError`` naming the step and cause on a blow-up
     (non-finite values, speeds beyond ``SPEED_LIMIT_FACTOR`` x the reference speed, fluid leaving
-    the scene's closed bounds).
+    the scene's closed bounds). Fluid that leaves the bounds above ``scene.spill_height`` (over the
+    walls of an open tank) is taken out of the run instead: the steps no longer see it, the frames
+    keep its row at rest where it left, and ``stats.spilled`` counts it.
 
     Args:
         scene: a built ``Scene``.
@@ -242,6 +282,7 @@ def simulate(
     viscosity = scene.step.config.viscosity
 
     verlet: VerletList | None = None
+    spilled: ParticleState | None = None  # fluid gone over the walls, frozen where it left
     if resume_from is None:
         state = scene.state if state is None else state
         stats.num_particles = state.num_particles
@@ -252,6 +293,7 @@ def simulate(
     else:
         device = scene.state.position.device
         state = resume_from.state.to(device=device)
+        spilled = None if resume_from.spilled is None else resume_from.spilled.to(device=device)
         for f in dataclasses.fields(RunStats):
             setattr(stats, f.name, getattr(resume_from.stats, f.name))
         stats.limiting = dict(resume_from.stats.limiting)
@@ -270,13 +312,15 @@ def simulate(
     try:
         with torch.no_grad():
             # On a resume this recomputes, bitwise, the speed the interrupted run had here.
-            max_speed = _check(state, scene, step_index)
+            max_speed, over_wall = _check(state, scene, step_index)
+            if over_wall is not None:
+                state, spilled = _take_out(state, over_wall, spilled, step_index, stats)
             while True:
                 done = state.time >= t_end * (1 - 1e-12) or (max_steps is not None and step_index >= max_steps)
                 if state.time >= next_frame - 1e-12 * max(1.0, t_end) or (done and last_frame_step != step_index):
                     stats.frames += 1
                     last_frame_step = step_index
-                    yield _frame(state, step_index)
+                    yield _frame(state, spilled, step_index)
                     while next_frame <= state.time + 1e-12 * max(1.0, t_end):
                         next_frame += frame_interval
                     if on_checkpoint is not None:
@@ -285,7 +329,7 @@ def simulate(
                         on_checkpoint(LoopCheckpoint(
                             state=state, step=step_index, next_frame_time=next_frame,
                             verlet_reference_position=None if verlet is None else verlet.reference_position,
-                            t_end=t_end, frame_interval=frame_interval, stats=counters))
+                            t_end=t_end, frame_interval=frame_interval, stats=counters, spilled=spilled))
                 if done:
                     break
                 limits = time_step_limits(smoothing_length=h, max_speed=max_speed,
@@ -321,7 +365,10 @@ def simulate(
                 stats.steps = step_index
                 stats.min_dt = min(stats.min_dt, step_dt)
                 stats.max_dt = max(stats.max_dt, step_dt)
-                max_speed = _check(state, scene, step_index)
+                max_speed, over_wall = _check(state, scene, step_index)
+                if over_wall is not None:
+                    state, spilled = _take_out(state, over_wall, spilled, step_index, stats)
+                    verlet = None  # its index lists name the rows taken out
                 bar.update(step_dt)
     finally:
         bar.close()
@@ -338,11 +385,13 @@ def _stage_reach(integrator: torch.nn.Module) -> float:
 def _check_resumable(checkpoint: LoopCheckpoint, scene: Scene, t_end: float, frame_interval: float) -> None:
     """Raise ``ValueError`` naming the field where ``checkpoint`` cannot continue a run of ``scene``."""
     s, ref = checkpoint.state, scene.state
-    if (s.num_particles, s.dim, s.position.dtype) != (ref.num_particles, ref.dim, ref.position.dtype):
-        raise ValueError(f"resume_from.state has {s.num_particles} particles in {s.dim}D ({s.position.dtype}), "
-                         f"the scene {ref.num_particles} in {ref.dim}D ({ref.position.dtype})")
-    if not torch.equal(torch.sort(s.particle_id.cpu()).values, torch.sort(ref.particle_id.cpu()).values):
-        raise ValueError("resume_from.state.particle_id must be a permutation of the scene's particle ids")
+    every = s if checkpoint.spilled is None else s.joined(checkpoint.spilled)
+    if (every.num_particles, s.dim, s.position.dtype) != (ref.num_particles, ref.dim, ref.position.dtype):
+        raise ValueError(f"resume_from.state and .spilled have {every.num_particles} particles in {s.dim}D "
+                         f"({s.position.dtype}), the scene {ref.num_particles} in {ref.dim}D ({ref.position.dtype})")
+    if not torch.equal(torch.sort(every.particle_id.cpu()).values, torch.sort(ref.particle_id.cpu()).values):
+        raise ValueError("resume_from.state and .spilled: their particle_id must be a permutation of the scene's "
+                         "particle ids")
     ref_pos = checkpoint.verlet_reference_position
     if ref_pos is not None and tuple(ref_pos.shape) != tuple(s.position.shape):
         raise ValueError(f"resume_from.verlet_reference_position must have shape {list(s.position.shape)}, "

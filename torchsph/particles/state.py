@@ -149,7 +149,29 @@ class ParticleState:
         """Reorder particles by ``order`` ``[N]`` (a permutation); ``particle_id`` goes along."""
         if order.shape != (self.num_particles,):
             raise ValueError(f"order must have shape [{self.num_particles}], got {list(order.shape)}")
-        changes = {f.name: getattr(self, f.name).index_select(0, order)
+        return self.select(order)
+
+    def select(self, rows: Tensor) -> "ParticleState":
+        """The particles at ``rows`` (int64 indices, or an ``[N]`` bool mask), in that order;
+        ``particle_id`` goes along."""
+        if rows.dtype == torch.bool:
+            if rows.shape != (self.num_particles,):
+                raise ValueError(f"a row mask must have shape [{self.num_particles}], got {list(rows.shape)}")
+            rows = rows.nonzero().squeeze(1)
+        changes = {f.name: getattr(self, f.name).index_select(0, rows)
+                   for f in dataclasses.fields(self) if f.name != "time" and isinstance(getattr(self, f.name), Tensor)}
+        return self.replace(**changes)
+
+    def joined(self, other: "ParticleState") -> "ParticleState":
+        """This state's rows followed by ``other``'s (same dimension, dtype, device and batching); this
+        state's time. ``particle_id`` is kept as it is: the two must not share ids."""
+        if (other.dim, other.position.dtype, other.position.device) != (self.dim, self.position.dtype,
+                                                                        self.position.device):
+            raise ValueError(f"cannot join a {other.dim}D {other.position.dtype} state on {other.position.device} to "
+                             f"a {self.dim}D {self.position.dtype} one on {self.position.device}")
+        if (self.batch is None) != (other.batch is None):
+            raise ValueError("cannot join a batched state to an unbatched one")
+        changes = {f.name: torch.cat([getattr(self, f.name), getattr(other, f.name)])
                    for f in dataclasses.fields(self) if f.name != "time" and isinstance(getattr(self, f.name), Tensor)}
         return self.replace(**changes)
 

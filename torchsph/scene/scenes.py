@@ -108,6 +108,10 @@ class Scene:
         max_body_acceleration: largest body-force magnitude [m/s^2].
         t_end: default end time [s].
         solver: numerical settings.
+        spill_height: the top [m] of an open tank's walls, along the last axis (up); ``None`` for a
+            closed scene. Fluid outside ``bounds`` above it went over a wall rather than through one:
+            the run takes it out (``simulate`` freezes it where it left and counts it in
+            ``RunStats.spilled``) instead of stopping. Below it, fluid outside ``bounds`` is a blow-up.
     """
 
     name: str
@@ -121,6 +125,7 @@ class Scene:
     max_body_acceleration: float
     t_end: float
     solver: SolverSettings
+    spill_height: float | None = None
 
 
 def _assemble(fluid: Tensor, walls: list[tuple[Tensor, ParticleKind, tuple[float, ...]]], *, rest_density: float,
@@ -291,8 +296,11 @@ def build_dam_break(cfg: DamBreakConfig) -> Scene:
     eisph = EISPHConfig(rest_density=cfg.rest_density, viscosity=cfg.viscosity)
     step = _make_step(cfg.solver, dx, 2, eisph, (0.0, -cfg.gravity), tank=(model, cfg.length, cfg.wall_height))
     t_end = cfg.t_end if cfg.t_end is not None else 8.0 * cfg.time_scale
+    # The tank is open: spray thrown over a wall top has left it (the backwash of a full-size run
+    # throws some over the left wall before t = 1 s), which is not a blow-up.
     return Scene("dam-break", cfg, state, step, None, ((0.0, 0.0), (cfg.length, math.inf)), dx,
-                 2.0 * math.sqrt(cfg.gravity * cfg.height), cfg.gravity, t_end, cfg.solver)
+                 2.0 * math.sqrt(cfg.gravity * cfg.height), cfg.gravity, t_end, cfg.solver,
+                 spill_height=cfg.wall_height)
 
 
 # --------------------------------------------------------------------------------------------- Poiseuille

@@ -86,6 +86,7 @@ def main() -> int:
         rec.stop()
         rec.steps = stats.steps
         meta["rebuilds"] = stats.rebuilds
+        meta["spilled"] = stats.spilled
         meta["min_dt"], meta["max_dt"] = stats.min_dt, stats.max_dt
         meta["finite"] = bool(np.isfinite(rec.positions[-1]).all()) if rec.positions else False
         return meta
