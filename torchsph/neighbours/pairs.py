@@ -453,21 +453,25 @@ def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
         for low, high in windows:
             lows.append(torch.where(valid, low, base - 2.0 * cutoff))
             highs.append(torch.where(valid, high, base - 3.0 * cutoff))
-    if index.bins is not None:
-        starts = torch.stack(rank_lows, dim=1)
-        ends = torch.stack(rank_highs, dim=1)
-    else:
+    if index.bins is None:
         # [S, N]: each segment's queries ascend with rank, which keeps searchsorted in cache.
-        starts = torch.searchsorted(index.sorted_key, torch.stack(lows), side="left").t().contiguous()
-        ends = torch.searchsorted(index.sorted_key, torch.stack(highs), side="right").t().contiguous()
+        rank_lows = list(torch.searchsorted(index.sorted_key, torch.stack(lows), side="left"))
+        rank_highs = list(torch.searchsorted(index.sorted_key, torch.stack(highs), side="right"))
     # No self pairs: the own-row window [s, e) becomes [s, i) and [i + 1, e) (i = the rank itself).
-    # The new range goes right after the own one, so the ranges stay ascending.
+    # The new range goes right after the own one, so the ranges stay ascending. Columns are
+    # written in place: stacking and splicing [N, S] tables costs a fresh table (page faults) each.
+    num = len(rank_lows) + 1
+    starts, ends = torch.empty(2, n, num, dtype=torch.int64, device=device).unbind(0)
+    for k, (low, high) in enumerate(zip(rank_lows, rank_highs)):
+        column = k + (k > own)
+        starts[:, column] = low
+        ends[:, column] = high
+        if k == own:
+            ends[:, own + 1] = high
     rank = torch.arange(n, device=device)
-    own_start, own_end = starts[:, own], ends[:, own]
-    starts = torch.cat([starts[:, : own + 1], torch.maximum(rank + 1, own_start).unsqueeze(1),
-                        starts[:, own + 1:]], dim=1)
-    ends = torch.cat([ends[:, :own], torch.minimum(rank, own_end).unsqueeze(1), ends[:, own:]], dim=1)
-    ends = torch.maximum(ends, starts)
+    torch.minimum(rank, ends[:, own], out=ends[:, own])
+    torch.maximum(rank + 1, starts[:, own], out=starts[:, own + 1])
+    torch.maximum(ends, starts, out=ends)
     periodic = index.periodic_x or any(a.periodic for a in index.axes)
     if periodic and starts.shape[1] > 1:
         # Disjoint ranges; ordering them by start makes each receiver's senders ascending.
@@ -558,10 +562,12 @@ def _fresh_bytes(nbytes: int, device: torch.device) -> Tensor:
 
 def _fresh_buffers(specs: list[tuple[int, torch.dtype]], device: torch.device) -> list[Tensor]:
     """Uninitialised ``[count]`` tensors of each ``(count, dtype)``, carved out of one fresh buffer
-    (one allocation, one page-fault pass for all of them), each view 8-byte aligned."""
+    (one allocation, one page-fault pass for all of them), each view aligned to 8 bytes or to its
+    element size (complex128: 16)."""
     offsets, end = [], 0
     for count, dtype in specs:
-        start = -(-end // 8) * 8
+        align = max(8, dtype.itemsize)
+        start = -(-end // align) * align
         offsets.append(start)
         end = start + count * dtype.itemsize
     memory = _fresh_bytes(max(end, 1), device)
@@ -569,12 +575,18 @@ def _fresh_buffers(specs: list[tuple[int, torch.dtype]], device: torch.device) -
 
 
 def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, domain: Domain | None):
-    """Pairs in rank space, sorted by (receiver rank, sender rank): ``(recv, send, r_ij, dist_sq)``.
+    """Pairs in rank space, sorted by (receiver rank, sender rank): ``(recv, send, r_ij, dist)``.
 
     The candidates of each receiver are disjoint ascending rank ranges, so the expanded list is
     already in (receiver, sender) order and the filter keeps that order. Receivers are processed in
     blocks of about ``_BLOCK_CANDIDATES`` candidates, all through the same scratch buffers: peak
     memory is the output plus one block, and no block allocates (fresh pages cost a fault each).
+
+    In 2D without periodic axes a position is one complex number ``x + iy``: one gather per index
+    and one subtraction give both components of ``r_ij``, and the kept rows of ``r_ij`` are one
+    gather of complex values straight into the ``[E, 2]`` output. The arithmetic is the same as per
+    axis (componentwise subtraction, ``x^2 + y^2`` as two products and a sum), so the pairs and their
+    geometry are bitwise those of the per-axis path.
     """
     n, d = position.shape
     if n >= 2**31 - 1:
@@ -592,6 +604,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     coords = [sorted_pos[:, axis].contiguous() for axis in range(d)]
     lengths = [domain.size[axis] if domain is not None and domain.periodic[axis] else None for axis in range(d)]
     threshold = distance_sq_threshold(cutoff, position.dtype)
+    planar = d == 2 and all(length is None for length in lengths)
     # Receiver blocks: cut the running candidate count every _BLOCK_CANDIDATES.
     cuts = []
     if total > _BLOCK_CANDIDATES:
@@ -609,13 +622,18 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     # are never written, so they cost address space but no memory, and no final concatenation.
     # One buffer each: an output may outlive the others.
     out_recv, out_send = (_fresh_buffers([(total, torch.int64)], device)[0] for _ in range(2))
-    out_sq = _fresh_buffers([(total, position.dtype)], device)[0]
+    out_dist = _fresh_buffers([(total, position.dtype)], device)[0]
     out_r = _fresh_buffers([(total * d, position.dtype)], device)[0].view(total, d)
     # Scratch, one block long, shared by all blocks.
     f, i = position.dtype, _INDEX_DTYPE
-    delta, candidate_buf, receiver_buf, rank_buf, work_buf, dist_sq_buf, keep_buf, *column_bufs = _fresh_buffers(
-        [(size + 1, i), (size, i), (size, i), (size, i), (size, f), (size, f), (size, torch.bool)] + [(size, f)] * d,
+    complex_dtype = torch.complex128 if f == torch.float64 else torch.complex64
+    geometry = [(size, complex_dtype)] * 2 if planar else [(size, f)] * d
+    delta, candidate_buf, receiver_buf, rank_buf, work_buf, dist_sq_buf, keep_buf, *geometry_bufs = _fresh_buffers(
+        [(size + 1, i), (size, i), (size, i), (size, i), (size, f), (size, f), (size, torch.bool)] + geometry,
         device)
+    if planar:
+        z = torch.view_as_complex(sorted_pos)  # [N] x + iy, a view
+        out_z = torch.view_as_complex(out_r)
     kept_buf = torch.empty(0, dtype=torch.int64, device=device)
     ones = torch.ones(n, dtype=_INDEX_DTYPE, device=device)
     kept = 0
@@ -636,20 +654,28 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         receiver = torch.cumsum(step[:t], 0, dtype=_INDEX_DTYPE, out=receiver_buf[:t])
         dist_sq = dist_sq_buf[:t]
         work = work_buf[:t]
-        for axis, (x, length) in enumerate(zip(coords, lengths)):
-            # 1-D gathers per axis: much faster than gathering [T, d] rows.
-            r = column_bufs[axis][:t]
-            torch.index_select(x, 0, receiver, out=r)
-            r.sub_(torch.index_select(x, 0, candidate, out=work))
-            if length is not None:
-                torch.mul(r, 1.0 / length, out=work)
-                r.sub_(work.round_(), alpha=length)
-            # Same association as pair_distance (no fused multiply-add), so dist_sq <= threshold is
-            # its |r| < cutoff.
-            if axis == 0:
-                torch.mul(r, r, out=dist_sq)
-            else:
-                dist_sq.add_(torch.mul(r, r, out=work))
+        if planar:
+            r_z, squares = geometry_bufs[0][:t], geometry_bufs[1][:t]
+            torch.index_select(z, 0, receiver, out=r_z)
+            r_z.sub_(torch.index_select(z, 0, candidate, out=squares))
+            squares = torch.view_as_real(squares)
+            torch.mul(torch.view_as_real(r_z), torch.view_as_real(r_z), out=squares)
+            torch.add(squares[:, 0], squares[:, 1], out=dist_sq)
+        else:
+            for axis, (x, length) in enumerate(zip(coords, lengths)):
+                # 1-D gathers per axis: much faster than gathering [T, d] rows.
+                r = geometry_bufs[axis][:t]
+                torch.index_select(x, 0, receiver, out=r)
+                r.sub_(torch.index_select(x, 0, candidate, out=work))
+                if length is not None:
+                    torch.mul(r, 1.0 / length, out=work)
+                    r.sub_(work.round_(), alpha=length)
+                # Same association as pair_distance (no fused multiply-add), so dist_sq <= threshold
+                # is its |r| < cutoff.
+                if axis == 0:
+                    torch.mul(r, r, out=dist_sq)
+                else:
+                    dist_sq.add_(torch.mul(r, r, out=work))
         keep = torch.le(dist_sq, threshold, out=keep_buf[:t])  # self pairs are never candidates (_segments)
         torch.nonzero(keep, out=kept_buf.resize_(0))
         flat = kept_buf.view(-1)
@@ -657,12 +683,16 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         ranks = rank_buf[: flat.shape[0]]
         out_recv[kept:stop].copy_(torch.index_select(receiver, 0, flat, out=ranks))
         out_send[kept:stop].copy_(torch.index_select(candidate, 0, flat, out=ranks))
-        for axis in range(d):
-            out_r[kept:stop, axis].copy_(torch.index_select(column_bufs[axis][:t], 0, flat,
-                                                             out=work_buf[: flat.shape[0]]))
-        torch.index_select(dist_sq, 0, flat, out=out_sq[kept:stop])
+        if planar:
+            torch.index_select(r_z, 0, flat, out=out_z[kept:stop])
+        else:
+            for axis in range(d):
+                out_r[kept:stop, axis].copy_(torch.index_select(geometry_bufs[axis][:t], 0, flat,
+                                                                 out=work_buf[: flat.shape[0]]))
+        # The root while the block is in cache.
+        torch.index_select(dist_sq, 0, flat, out=out_dist[kept:stop]).sqrt_()
         kept = stop
-    return out_recv[:kept], out_send[:kept], out_r[:kept], out_sq[:kept]
+    return out_recv[:kept], out_send[:kept], out_r[:kept], out_dist[:kept]
 
 
 def _caller_order(order: Tensor, recv: Tensor, send: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -741,15 +771,14 @@ def find_pairs(
         return _empty_pairs(position, cutoff, domain)
     with torch.no_grad():
         index = _row_index(position.detach(), cutoff, domain, rows_per_cutoff, batch)
-        recv, send, r_ij, dist_sq = _pairs_in_rank_order(position.detach(), cutoff, index, domain)
+        recv, send, r_ij, dist = _pairs_in_rank_order(position.detach(), cutoff, index, domain)
         order = index.order
         if not bool((order == torch.arange(n, device=order.device)).all()):
             # Back to the caller's indices. Particles kept in search order (the solver's) skip this.
             recv, send, perm = _caller_order(order, recv, send)
             r_ij = r_ij.index_select(0, perm)
-            dist_sq = dist_sq.index_select(0, perm)
-    pairs = NeighbourPairs(recv, send, r_ij, dist_sq.sqrt_(), n, cutoff, domain,  # dist_sq is ours
-                           position, position._version)
+            dist = dist.index_select(0, perm)
+    pairs = NeighbourPairs(recv, send, r_ij, dist, n, cutoff, domain, position, position._version)
     # Geometry stays differentiable: re-evaluate it on the final index lists.
     return pairs.at(position) if position.requires_grad else pairs
 
