@@ -330,6 +330,28 @@ def test_narrow_band_storage_is_smaller_than_the_dense_grid(disk_map):
     assert bool((dmap.values[:, 0].abs() < dmap.band).all())
 
 
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_dense_node_slot_table_finds_the_same_nodes_as_the_binary_search(dim):
+    kernel = CubicSpline(0.05, dim)
+    shape = Circle((0.0, 0.0), 0.2) if dim == 2 else Sphere((0.0, 0.0, 0.0), 0.2)
+    dmap = build_map(shape, kernel, kind="density", spacing=0.025, angular_points=16 if dim == 3 else None)
+    table = dmap.node_slot_table()
+    assert table.dtype == torch.int32 and table.shape == (math.prod(dmap.grid.shape),)
+    assert torch.equal(table[dmap.node_index].long(), torch.arange(dmap.num_nodes))
+    assert int((table >= 0).sum()) == dmap.num_nodes
+    assert dmap.node_slot_table(max_nodes=dmap.num_nodes) is None  # too large: binary search instead
+    # Points inside the band, far in the fluid, deep in the solid and beyond the grid on every side.
+    g = torch.Generator().manual_seed(5)
+    x = (torch.rand(4000, dim, generator=g, dtype=F64) - 0.5) * 1.6
+    for method in ("cubic", "trilinear"):
+        searched, looked_up = dmap.sample(x, interpolation=method), dmap.sample(x, interpolation=method, node_slot=table)
+        for field in ("sdf", "sdf_gradient", "value", "value_gradient", "in_band"):
+            assert torch.equal(getattr(looked_up, field), getattr(searched, field)), (method, field)
+    inside = dmap.sample(x).in_band
+    assert 0 < int(inside.sum()) < x.shape[0]
+
+
 # -- the particle deficiency maps remove -------------------------------------------------------
 
 @pytest.mark.parametrize("cls", [CubicSpline, WendlandC2, QuinticSpline], ids=lambda c: c.name)

@@ -510,6 +510,18 @@ def _linear(t: Tensor) -> Tuple[Tensor, Tensor]:
     return w, dw
 
 
+def _outer(factors: Sequence[Tensor]) -> Tensor:
+    """``[N, m]`` per-axis factors -> ``[N, m^d]`` products, first axis slowest, multiplied left to right."""
+    out = factors[0]
+    for f in factors[1:]:
+        out = (out.unsqueeze(-1) * f.unsqueeze(1)).flatten(1)
+    return out
+
+
+#: Largest grid for which ``MapBoundaries`` keeps a dense node-slot table (4 bytes per node).
+_DENSE_SLOT_NODES = 2**24
+
+
 @dataclass(frozen=True)
 class BoundaryMap:
     """A narrow-band map of one boundary shape in its body frame (see the module docstring).
@@ -551,12 +563,29 @@ class BoundaryMap:
         return dataclasses.replace(self, node_index=self.node_index.to(device=device),
                                    values=self.values.to(device=device, dtype=dtype))
 
+    def node_slot_table(self, max_nodes: int = _DENSE_SLOT_NODES) -> Optional[Tensor]:
+        """Dense ``[prod(grid.shape)]`` int32 table: the row of each grid node in ``values``, -1 where
+        the node is not stored; ``None`` when the grid has more than ``max_nodes`` nodes.
+
+        Passed to :meth:`sample` as ``node_slot``, one gather per stencil node replaces a binary
+        search in ``node_index`` (the slots found are the same). It costs 4 bytes per grid node, so
+        it is built once per map (``MapBoundaries`` keeps it as a buffer), for grids up to
+        ``max_nodes`` nodes (default 2^24, 64 MiB).
+        """
+        total = int(np.prod(self.grid.shape))
+        if total > max_nodes or total >= 2**31:
+            return None
+        table = torch.full((total,), -1, dtype=torch.int32, device=self.node_index.device)
+        table[self.node_index] = torch.arange(self.num_nodes, dtype=torch.int32, device=self.node_index.device)
+        return table
+
     def sample(
         self,
         position: Tensor,
         *,
         interpolation: TypingUnion[Interpolation, str] = Interpolation.CUBIC,
         pose: Optional[Posed] = None,
+        node_slot: Optional[Tensor] = None,
     ) -> MapSample:
         """Interpolate ``phi``, the map value and their gradients at ``position`` ``[N, d]`` [m].
 
@@ -566,6 +595,8 @@ class BoundaryMap:
             interpolation: ``"cubic"`` (Catmull–Rom, ``C^1``) or ``"trilinear"`` (``C^0``).
             pose: the body's pose (``RigidMotion.at(time)``); ``None`` for a static body given in
                 world coordinates. Gradients are returned in the world frame.
+            node_slot: this map's :meth:`node_slot_table` on ``position``'s device, or ``None`` to
+                binary-search ``node_index``; the result is the same.
 
         Returns:
             :class:`MapSample`.
@@ -597,7 +628,12 @@ class BoundaryMap:
         in_grid = ((idx >= 0) & (idx < shape)).all(-1)
         lin = self.grid.linear_index(idx.clamp_min(0))
         k = node_index.shape[0]
-        if k:
+        if k and node_slot is not None:
+            table_slot = node_slot.index_select(0, lin.view(-1).clamp_max(node_slot.shape[0] - 1)).view(lin.shape)
+            found = in_grid & (table_slot >= 0)
+            slot = table_slot.clamp_min(0)
+            gathered = values[slot]  # [N, S, 2]
+        elif k:
             slot = torch.searchsorted(node_index, lin).clamp_max(k - 1)
             found = in_grid & (node_index[slot] == lin)
             gathered = values[slot]  # [N, S, 2]
@@ -613,20 +649,11 @@ class BoundaryMap:
         fill_value = torch.where(solid_side, self.full_value, 0.0).to(x.dtype)
         fill = torch.stack(torch.broadcast_tensors(fill_phi, fill_value), dim=-1)  # [N, 1, 2]
         gathered = torch.where(found.unsqueeze(-1), gathered, fill)
-        # Tensor-product weights: per axis a, factor w[:, a, offs[:, a]] -> [N, S].
-        factors = [w[:, a, :][:, offs[:, a]] for a in range(d)]
-        dfactors = [dw[:, a, :][:, offs[:, a]] for a in range(d)]
-        weight = factors[0]
-        for f in factors[1:]:
-            weight = weight * f
-        grads = []
-        for a in range(d):
-            g = dfactors[a]
-            for b in range(d):
-                if b != a:
-                    g = g * factors[b]
-            grads.append(g)
-        grad_weight = torch.stack(grads, dim=-1) / self.grid.spacing  # [N, S, d]
+        # Tensor-product weights as outer products over the axes (the stencil's node order is
+        # cartesian_prod's, first axis slowest): weight = w_0 w_1 ..., d/dx_a puts dw_a in slot a.
+        weight = _outer([w[:, a] for a in range(d)])
+        grad_weight = torch.stack([_outer([dw[:, b] if b == a else w[:, b] for b in range(d)]) for a in range(d)],
+                                  dim=-1) / self.grid.spacing  # [N, S, d]
         interp = (weight.unsqueeze(-1) * gathered).sum(1)  # [N, 2]
         grad = torch.einsum("nsd,nsc->ncd", grad_weight, gathered)  # [N, 2, d]
         sdf_grad, value_grad = grad[:, 0], grad[:, 1]

@@ -458,6 +458,8 @@ class MapBoundaries(nn.Module):
             self.register_buffer(f"_node_index_{k}", b.map.node_index, persistent=False)
             self.register_buffer(f"_values_{k}", b.map.values, persistent=False)
             self.register_buffer(f"_near_{k}", _near_blocks(b.map), persistent=False)
+            # A gather per stencil node instead of a binary search (None for a grid too large).
+            self.register_buffer(f"_slot_{k}", b.map.node_slot_table(), persistent=False)
 
     def extra_repr(self) -> str:
         kinds = ", ".join(f"{b.kind.value}/{b.slip.value}" for b in self.boundaries)
@@ -485,7 +487,8 @@ class MapBoundaries(nn.Module):
             rows = (candidates & inside & marked).nonzero().squeeze(1)
             if rows.numel() == 0:
                 continue
-            yield b, rows, bmap.sample(position.index_select(0, rows), interpolation=b.interpolation, pose=pose)
+            yield b, rows, bmap.sample(position.index_select(0, rows), interpolation=b.interpolation, pose=pose,
+                                           node_slot=getattr(self, f"_slot_{k}"))
 
     @staticmethod
     def _wall_velocity(boundary: MapBoundary, contact_point: Tensor, time: float) -> Tensor | None:
