@@ -628,14 +628,14 @@ class BoundaryMap:
         in_grid = ((idx >= 0) & (idx < shape)).all(-1)
         lin = self.grid.linear_index(idx.clamp_min(0))
         k = node_index.shape[0]
-        if k and node_slot is not None:
-            table_slot = node_slot.index_select(0, lin.view(-1).clamp_max(node_slot.shape[0] - 1)).view(lin.shape)
-            found = in_grid & (table_slot >= 0)
-            slot = table_slot.clamp_min(0)
-            gathered = values[slot]  # [N, S, 2]
-        elif k:
-            slot = torch.searchsorted(node_index, lin).clamp_max(k - 1)
-            found = in_grid & (node_index[slot] == lin)
+        if k:
+            if node_slot is not None:
+                table_slot = node_slot.index_select(0, lin.view(-1).clamp_max(node_slot.shape[0] - 1)).view(lin.shape)
+                found = in_grid & (table_slot >= 0)
+                slot = table_slot.clamp_min(0)
+            else:
+                slot = torch.searchsorted(node_index, lin).clamp_max(k - 1)
+                found = in_grid & (node_index[slot] == lin)
             gathered = values[slot]  # [N, S, 2]
         else:
             slot = lin

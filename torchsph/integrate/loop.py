@@ -315,6 +315,7 @@ def simulate(
             max_speed, over_wall = _check(state, scene, step_index)
             if over_wall is not None:
                 state, spilled = _take_out(state, over_wall, spilled, step_index, stats)
+                verlet = None  # its index lists name the rows taken out
             while True:
                 done = state.time >= t_end * (1 - 1e-12) or (max_steps is not None and step_index >= max_steps)
                 if state.time >= next_frame - 1e-12 * max(1.0, t_end) or (done and last_frame_step != step_index):

@@ -601,10 +601,11 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         return empty, empty, position.new_zeros(0, d), position.new_zeros(0)
     device = position.device
     sorted_pos = position.index_select(0, index.order)
-    coords = [sorted_pos[:, axis].contiguous() for axis in range(d)]
     lengths = [domain.size[axis] if domain is not None and domain.periodic[axis] else None for axis in range(d)]
     threshold = distance_sq_threshold(cutoff, position.dtype)
     planar = d == 2 and all(length is None for length in lengths)
+    # Per-axis columns for the per-axis path; the planar one reads the rows as complex numbers.
+    coords = [] if planar else [sorted_pos[:, axis].contiguous() for axis in range(d)]
     # Receiver blocks: cut the running candidate count every _BLOCK_CANDIDATES.
     cuts = []
     if total > _BLOCK_CANDIDATES:
