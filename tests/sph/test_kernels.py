@@ -154,6 +154,22 @@ def test_dw_dr_matches_autograd(cls, dim):
 
 @all_kernels
 @all_dims
+def test_dw_dr_over_r_is_the_quotient_and_its_limit_at_zero(cls, dim):
+    k = cls(H, dim)
+    r = _radii(k)
+    r = r[r > 0]
+    quotient = k.dw_dr(r) / r
+    torch.testing.assert_close(k.dw_dr_over_r(r), quotient, rtol=1e-12, atol=1e-12 * quotient.abs().max().item())
+    at_zero = k.dw_dr_over_r(torch.zeros(1, dtype=F64))
+    assert torch.isfinite(at_zero).all()
+    # The Wendland closed forms give the limit r -> 0 (here from r = 1e-6 h); the default form gives 0.
+    near = k.dw_dr(torch.tensor([1e-6 * H], dtype=F64)) / (1e-6 * H)
+    expected = near if isinstance(k, (WendlandC2, WendlandC4)) else torch.zeros(1, dtype=F64)
+    torch.testing.assert_close(at_zero, expected, rtol=1e-5, atol=0.0)
+
+
+@all_kernels
+@all_dims
 def test_sign_and_compact_support(cls, dim):
     k = cls(H, dim)
     inside = torch.cat([torch.zeros(1, dtype=F64), _radii(k)])

@@ -7,9 +7,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from torchsph.neighbours.pairs import NeighbourPairs
+from torchsph.neighbours.rows import gather_rows, scaled_rows
 from torchsph.sph.operators import PairGeometry, rowwise_dot
+from torchsph.sph.scatter import receiver_row_pointer
 
-__all__ = ["WallState", "adami_wall_state"]
+__all__ = ["WallState", "adami_wall_state", "wall_fluid_pairs"]
 
 
 @dataclass(frozen=True)
@@ -54,24 +57,24 @@ def adami_wall_state(
     """
     pairs = geometry.pairs
     n, d = velocity.shape
-    use = (~is_fluid).index_select(0, pairs.receiver) & is_fluid.index_select(0, pairs.sender)
     if torch.compiler.is_compiling():
         # torch.compile: mask instead of selecting (nonzero's data-dependent size breaks the graph);
         # the other pairs add exact zeros, so the sums are the same.
+        use = (~is_fluid).index_select(0, pairs.receiver) & is_fluid.index_select(0, pairs.sender)
         recv, send, r_wf = pairs.receiver, pairs.sender, pairs.r_ij
         w = torch.where(use, geometry.w_ij, torch.zeros_like(geometry.w_ij))
     else:
-        idx = use.nonzero().squeeze(1)
+        idx = wall_fluid_pairs(pairs, is_fluid)
         recv = pairs.receiver.index_select(0, idx)
         send = pairs.sender.index_select(0, idx)
         w = geometry.w_ij.index_select(0, idx)
-        r_wf = pairs.r_ij.index_select(0, idx)
+        r_wf = gather_rows(pairs.r_ij, idx)
     values = torch.cat(
         [
             w.unsqueeze(1),
             (pressure.index_select(0, send) * w).unsqueeze(1),
-            (density.index_select(0, send) * w).unsqueeze(1) * r_wf,
-            velocity.index_select(0, send) * w.unsqueeze(1),
+            scaled_rows(density.index_select(0, send) * w, r_wf),
+            scaled_rows(w, gather_rows(velocity, send)),
         ],
         dim=1,
     )
@@ -84,3 +87,24 @@ def adami_wall_state(
     smoothed = sums[:, 2 + d:] / safe.unsqueeze(1)
     ghost = torch.where(has_fluid.unsqueeze(1), 2.0 * velocity - smoothed, velocity)
     return WallState(pressure=p_wall, ghost_velocity=ghost)
+
+
+def wall_fluid_pairs(pairs: NeighbourPairs, is_fluid: Tensor) -> Tensor:
+    """``[P]`` int64 indices, in pair order, of the pairs with a wall receiver and a fluid sender.
+
+    With the receivers' CSR rows (``torchsph.sph.scatter.receiver_row_pointer``) only the walls'
+    rows are read, O(wall pairs) instead of two gathers and a mask over all E pairs; the same
+    indices either way.
+    """
+    rows = receiver_row_pointer(pairs)
+    if rows is None:
+        use = (~is_fluid).index_select(0, pairs.receiver) & is_fluid.index_select(0, pairs.sender)
+        return use.nonzero().squeeze(1)
+    walls = (~is_fluid).nonzero().squeeze(1)
+    start = rows.index_select(0, walls).long()
+    count = rows.index_select(0, walls + 1).long() - start
+    total = int(count.sum())
+    # Each wall's row start, minus the pairs listed before it, repeated over its row: + arange.
+    first = start - (torch.cumsum(count, 0) - count)
+    idx = torch.repeat_interleave(first, count, output_size=total) + torch.arange(total, device=first.device)
+    return idx.index_select(0, is_fluid.index_select(0, pairs.sender.index_select(0, idx)).nonzero().squeeze(1))

@@ -8,6 +8,7 @@ import torch
 from torch import Tensor
 
 from torchsph.eisph.config import ViscosityForm
+from torchsph.neighbours.rows import gather_rows, scaled_rows
 from torchsph.sph.operators import PairGeometry, rowwise_dot
 from torchsph.sph.scatter import sum_over_neighbours
 
@@ -77,17 +78,17 @@ def viscous_acceleration(
     n, d = velocity.shape
     if isinstance(viscosity, Tensor) and viscosity.dim() == 1:
         viscosity = viscosity.index_select(0, pairs.receiver)
-    u_ij = velocity.index_select(0, pairs.receiver) - sender_velocity.index_select(0, pairs.sender)
+    u_ij = gather_rows(velocity, pairs.receiver) - gather_rows(sender_velocity, pairs.sender)
     v_j = volume.index_select(0, pairs.sender)
     if sender_weight is not None:
         v_j = v_j * sender_weight.index_select(0, pairs.sender)
     if form is ViscosityForm.CLEARY:
         # sum_j V_j 2(d+2) nu (u_ij . r_ij) / (r^2 + eta^2) ∇W_ij
         scale = (2.0 * (d + 2) * viscosity) * v_j * geometry.clipped_ij * rowwise_dot(u_ij, pairs.r_ij)
-        values = scale.unsqueeze(1) * pairs.r_ij
+        values = scaled_rows(scale, pairs.r_ij)
     elif form is ViscosityForm.MORRIS:
         # sum_j V_j 2 nu (r_ij . ∇W_ij) / (r^2 + eta^2) u_ij
-        values = ((2.0 * viscosity) * v_j * geometry.laplacian_ij).unsqueeze(1) * u_ij
+        values = scaled_rows((2.0 * viscosity) * v_j * geometry.laplacian_ij, u_ij)
     else:
         # Morris weights times (c_i + c_j) / 2, c_i = -d / sum_j V_j F_ij r_ij^2 (all senders, walls
         # included, so a free-slip wall does not look like a truncated support).
@@ -95,5 +96,5 @@ def viscous_acceleration(
         moment = sum_over_neighbours(all_v_j * geometry.laplacian_ij * pairs.dist**2, pairs, n)
         scale = torch.where(moment < 0, -d / torch.where(moment < 0, moment, -1.0), 1.0)
         c_ij = 0.5 * (scale.index_select(0, pairs.receiver) + scale.index_select(0, pairs.sender))
-        values = ((2.0 * viscosity) * v_j * geometry.laplacian_ij * c_ij).unsqueeze(1) * u_ij
+        values = scaled_rows((2.0 * viscosity) * v_j * geometry.laplacian_ij * c_ij, u_ij)
     return sum_over_neighbours(values, pairs, n)

@@ -191,6 +191,11 @@ class ScaledKernel:
         h = _like(self.smoothing_length, dist)
         return self.unit.dw_dr(dist / h) / h ** (self.dim + 1)
 
+    def dw_dr_over_r(self, dist: Tensor) -> Tensor:
+        """``(dW/dr) / r`` [m^-(d+2)], ``[E] -> [E]``, finite at ``r = 0``."""
+        h = _like(self.smoothing_length, dist)
+        return self.unit.dw_dr_over_r(dist / h) / h ** (self.dim + 2)
+
     def grad_w(self, r_ij: Tensor, dist: Tensor) -> Tensor:
         """``∇_i W_ij`` [m^-(d+1)], ``[E, d]``; zero (with a finite gradient) at ``r = 0``."""
         h = _like(self.smoothing_length, dist)

@@ -8,6 +8,7 @@ import torch
 from torch import Tensor
 
 from torchsph.neighbours.pairs import NeighbourPairs
+from torchsph.neighbours.rows import gather_rows, scaled_rows
 from torchsph.sph.operators import PairGeometry, rowwise_dot
 from torchsph.sph.scatter import sum_over_neighbours, sum_weighted_senders
 
@@ -29,7 +30,7 @@ def velocity_and_position_divergence(
     pairs = geometry.pairs
     n = velocity.shape[0]
     v_j = volume.index_select(0, pairs.sender)
-    u_ji = velocity.index_select(0, pairs.sender) - velocity.index_select(0, pairs.receiver)
+    u_ji = gather_rows(velocity, pairs.sender) - gather_rows(velocity, pairs.receiver)
     div_u = v_j * rowwise_dot(u_ji, geometry.grad_w_ij)
     div_r = -v_j * rowwise_dot(pairs.r_ij, geometry.grad_w_ij)
     sums = sum_over_neighbours(torch.stack([div_u, div_r], dim=1), pairs, n)
@@ -143,4 +144,4 @@ def pressure_acceleration(pressure: Tensor, density: Tensor, mass: Tensor, geome
     coeff = -mass.index_select(0, pairs.sender) * (
         p_over_rho_sq.index_select(0, pairs.receiver) + p_over_rho_sq.index_select(0, pairs.sender)
     )
-    return sum_over_neighbours(coeff.unsqueeze(1) * geometry.grad_w_ij, pairs, pressure.shape[0])
+    return sum_over_neighbours(scaled_rows(coeff, geometry.grad_w_ij), pairs, pressure.shape[0])

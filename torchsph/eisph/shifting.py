@@ -6,8 +6,9 @@ import torch
 from torch import Tensor
 
 from torchsph.neighbours.pairs import pair_distance
+from torchsph.neighbours.rows import gather_rows, scaled_rows
 from torchsph.sph.kernels import Kernel
-from torchsph.sph.operators import PairGeometry
+from torchsph.sph.operators import PairGeometry, rowwise_dot
 from torchsph.sph.scatter import sum_over_neighbours
 
 __all__ = ["fickian_shift", "shifted_velocity_correction"]
@@ -42,7 +43,7 @@ def fickian_shift(
     w_dx = kernel.w(spacing)
     ratio = geometry.w_ij / w_dx.index_select(0, pairs.receiver)
     weight = volume.index_select(0, pairs.sender) * (1.0 + tensile_r * ratio**tensile_n)
-    grad_c = sum_over_neighbours(weight.unsqueeze(1) * geometry.grad_w_ij, pairs, n)
+    grad_c = sum_over_neighbours(scaled_rows(weight, geometry.grad_w_ij), pairs, n)
     speed = pair_distance(velocity)  # |u| with a finite gradient at rest
     shift = -(coefficient * h * dt) * speed.unsqueeze(1) * grad_c
     length = torch.sqrt((shift * shift).sum(dim=1)).clamp_min(1e-300)
@@ -63,8 +64,8 @@ def shifted_velocity_correction(velocity: Tensor, volume: Tensor, geometry: Pair
     """
     pairs = geometry.pairs
     n, d = velocity.shape
-    u_ji = velocity.index_select(0, pairs.sender) - velocity.index_select(0, pairs.receiver)
+    u_ji = gather_rows(velocity, pairs.sender) - gather_rows(velocity, pairs.receiver)
     v_j = volume.index_select(0, pairs.sender)
     # (δr_i · ∇) u_i = sum_j V_j (u_j - u_i) (δr_i · ∇_i W_ij): one [E] dot, no [E, d, d] tensor.
-    projection = v_j * (shift.index_select(0, pairs.receiver) * geometry.grad_w_ij).sum(dim=1)
-    return sum_over_neighbours(projection.unsqueeze(1) * u_ji, pairs, n)
+    projection = v_j * rowwise_dot(gather_rows(shift, pairs.receiver), geometry.grad_w_ij)
+    return sum_over_neighbours(scaled_rows(projection, u_ji), pairs, n)

@@ -38,6 +38,7 @@ from torch import Tensor
 from torch.autograd import forward_ad
 
 from torchsph.neighbours.domain import Domain
+from torchsph.neighbours.rows import gather_rows
 
 __all__ = ["NeighbourPairs", "PairIndexCache", "find_pairs", "cell_order", "pair_distance", "squared_pair_distance",
            "safe_sqrt", "distance_sq_threshold"]
@@ -153,8 +154,8 @@ class NeighbourPairs:
     def displacement(self, position: Tensor) -> Tensor:
         """``[E, d]`` ``r_ij = x_i - x_j`` at ``position`` ``[N, d]`` on these index lists (minimum image
         on periodic axes), differentiable with respect to ``position``."""
-        x_i = position.index_select(0, self.receiver)
-        x_j = position.index_select(0, self.sender)
+        x_i = gather_rows(position, self.receiver)
+        x_j = gather_rows(position, self.sender)
         return x_i - x_j if self.domain is None else self.domain.displacement(x_i, x_j)
 
     def _evaluated_at(self, position: Tensor) -> bool:

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from torch import Tensor
 
 from torchsph.neighbours.domain import Domain
+from torchsph.neighbours.rows import gather_rows
 from torchsph.neighbours.pairs import (NeighbourPairs, distance_sq_threshold, find_pairs, safe_sqrt,
                                       squared_pair_distance)
 
@@ -72,7 +73,7 @@ class VerletList:
         listed = self.pairs
         if listed._evaluated_at(position):  # the build's own positions: its distances hold
             keep = (listed.dist < radius).nonzero().squeeze(1)
-            r_kept = listed.r_ij.index_select(0, keep)
+            r_kept = gather_rows(listed.r_ij, keep)
             dist = listed.dist.index_select(0, keep)
         else:
             r_ij = listed.displacement(position)
@@ -80,7 +81,7 @@ class VerletList:
             # taken for the kept pairs only.
             sq = squared_pair_distance(r_ij)
             keep = (sq <= distance_sq_threshold(float(radius), sq.dtype)).nonzero().squeeze(1)
-            r_kept = r_ij.index_select(0, keep)
+            r_kept = gather_rows(r_ij, keep)
             dist = safe_sqrt(sq.index_select(0, keep))
         return NeighbourPairs(listed.receiver.index_select(0, keep), listed.sender.index_select(0, keep),
                               r_kept, dist, listed.num_particles, float(radius), listed.domain, position,

@@ -43,6 +43,8 @@ from typing import ClassVar
 
 import torch
 
+from torchsph.neighbours.rows import scaled_rows
+
 __all__ = [
     "Kernel",
     "CubicSpline",
@@ -160,12 +162,16 @@ class Kernel:
         """Derivative ``f'(r/h)``; exactly 0 for ``r >= support_radius``."""
         raise NotImplementedError
 
-    def _dw_dr_over_r(self, dist: torch.Tensor) -> torch.Tensor:
-        """``(dW/dr) / r`` [m^-(d+2)], finite and zero-safe at ``r = 0``.
+    def dw_dr_over_r(self, dist: torch.Tensor) -> torch.Tensor:
+        """``(dW/dr) / r`` [m^-(d+2)], finite and zero-safe at ``r = 0``: ``∇_i W_ij`` is this times ``r_ij``.
 
         The default divides by a safe denominator; at ``r = 0`` the result
         is ``dW/dr(0) / 1 = 0`` for all kernels here (``f'(0) = 0``), and
-        ``torch.where`` keeps the backward pass finite.
+        ``torch.where`` keeps the backward pass finite. The Wendland kernels
+        evaluate it in closed form (its limit at ``r = 0``, no division).
+
+        Args:
+            dist: Distances ``r >= 0`` [m], shape ``[E]``.
         """
         dw = self.dw_dr(dist)
         safe = torch.where(dist > 0, dist, 1.0)
@@ -212,7 +218,9 @@ class Kernel:
         Returns:
             Gradient [m^-(d+1)], shape ``[E, d]``, dtype/device of ``r_ij``.
         """
-        return self._dw_dr_over_r(dist).unsqueeze(-1) * r_ij
+        if r_ij.dim() == 2:
+            return scaled_rows(self.dw_dr_over_r(dist), r_ij)
+        return self.dw_dr_over_r(dist).unsqueeze(-1) * r_ij
 
     def __repr__(self) -> str:
         return (
@@ -333,7 +341,7 @@ class _Wendland(Kernel):
     def _df(self, dist: torch.Tensor) -> torch.Tensor:
         return (dist * self._inv_h) * self._g(dist)
 
-    def _dw_dr_over_r(self, dist: torch.Tensor) -> torch.Tensor:
+    def dw_dr_over_r(self, dist: torch.Tensor) -> torch.Tensor:
         # (dW/dr)/r = sigma f'(q) / (h r) = sigma g(q) / h^2
         return (self._sigma_over_h * self._inv_h) * self._g(dist)
 

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import torch
 from torch import Tensor
 
 from torchsph.neighbours.pairs import NeighbourPairs
+from torchsph.neighbours.rows import scaled_rows
 from torchsph.sph.kernels import Kernel
 from torchsph.sph.scatter import sum_over_neighbours
 
@@ -61,15 +61,14 @@ def pair_geometry(pairs: NeighbourPairs, kernel: Kernel, *, eta_sq: float) -> Pa
         eta_sq: the clip ``η^2`` [m^2] that keeps ``1/(r^2 + η^2)`` finite.
     """
     dist = pairs.dist
-    dw_dr = kernel.dw_dr(dist)
-    safe = torch.where(dist > 0, dist, torch.ones_like(dist))
-    dw_dr_over_r = torch.where(dist > 0, dw_dr / safe, torch.zeros_like(dist))
+    # Finite at r = 0 (the kernel's closed form or limit); every use multiplies it by r_ij.
+    dw_dr_over_r = kernel.dw_dr_over_r(dist)
     dist_sq = dist * dist
     clipped = dw_dr_over_r / (dist_sq + eta_sq)
     return PairGeometry(
         pairs=pairs,
         w_ij=kernel.w(dist),
-        grad_w_ij=dw_dr_over_r.unsqueeze(1) * pairs.r_ij,
+        grad_w_ij=scaled_rows(dw_dr_over_r, pairs.r_ij),
         laplacian_ij=clipped * dist_sq,
         clipped_ij=clipped,
     )

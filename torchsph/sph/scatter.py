@@ -20,7 +20,7 @@ from torch import Tensor
 
 from torchsph.neighbours.pairs import NeighbourPairs
 
-__all__ = ["sum_over_neighbours", "sum_weighted_senders"]
+__all__ = ["sum_over_neighbours", "sum_weighted_senders", "receiver_row_pointer"]
 
 
 def sum_over_neighbours(values_ij: Tensor, pairs: NeighbourPairs, num_particles: int) -> Tensor:
@@ -52,17 +52,25 @@ def sum_weighted_senders(weight_ij: Tensor, values: Tensor, pairs: NeighbourPair
     return _WeightedSenderSum.apply(weight_ij, values, rows, _sender_columns(pairs, rows.dtype), pairs)
 
 
-def _row_pointer(values_ij: Tensor, pairs: NeighbourPairs, num_particles: int) -> Tensor | None:
-    """The receivers' CSR row pointer ``[N + 1]``, or ``None`` where a CSR product does not apply
-    (not the CPU, torch.compile, another dtype than float32/64, unsorted or no pairs)."""
-    if (values_ij.device.type != "cpu" or torch.compiler.is_compiling() or values_ij.dtype not in
-            (torch.float32, torch.float64) or num_particles != pairs.num_particles
-            or values_ij.shape[0] != pairs.num_pairs or pairs.num_pairs == 0):
+def receiver_row_pointer(pairs: NeighbourPairs) -> Tensor | None:
+    """The receivers' CSR row pointer ``[N + 1]``: the pairs of receiver ``i`` are
+    ``rows[i]:rows[i + 1]``. Cached with the index lists; ``None`` where it does not apply (not the
+    CPU, torch.compile, pairs not sorted by receiver, no pairs)."""
+    if pairs.receiver.device.type != "cpu" or torch.compiler.is_compiling() or pairs.num_pairs == 0:
         return None
     cache = pairs.index_cache
     if cache.row_pointer is None:
-        cache.row_pointer = _receiver_rows(pairs.receiver, num_particles)
+        cache.row_pointer = _receiver_rows(pairs.receiver, pairs.num_particles)
     return cache.row_pointer if isinstance(cache.row_pointer, Tensor) else None
+
+
+def _row_pointer(values_ij: Tensor, pairs: NeighbourPairs, num_particles: int) -> Tensor | None:
+    """The receivers' CSR row pointer ``[N + 1]``, or ``None`` where a CSR product does not apply
+    (not the CPU, torch.compile, another dtype than float32/64, unsorted or no pairs)."""
+    if (values_ij.device.type != "cpu" or values_ij.dtype not in (torch.float32, torch.float64)
+            or num_particles != pairs.num_particles or values_ij.shape[0] != pairs.num_pairs):
+        return None
+    return receiver_row_pointer(pairs)
 
 
 def _receiver_rows(receiver: Tensor, num_particles: int) -> Tensor | bool:

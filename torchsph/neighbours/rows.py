@@ -1,0 +1,55 @@
+"""Row gathers and row scalings of ``[N, 2]`` / ``[E, 2]`` tensors at the cost of ``[N]`` / ``[E]`` ones.
+
+On the CPU, torch moves and broadcasts short rows one row at a time: gathering ``[N, 2]`` rows
+costs about twice as much as gathering ``[N]`` values (AMD EPYC, 2 threads, 4.4e5 pairs: 0.68 ms
+against 0.31 ms), and ``scale[:, None] * vectors`` for ``[E, 2]`` float32 vectors about seven
+times as much as an elementwise product of the same size (1.1-1.3 ms against 0.18 ms). A 2D row
+of two floats is one complex number: viewed as such, the gather moves one 8- or 16-byte value per
+index and the scaling is one complex-by-real product per row. The arithmetic is the same
+(bitwise: complex-by-real multiplies each part by the real factor).
+
+Every SPH pair pass gathers velocities at the senders and receivers and scales ``[E, d]`` pair
+vectors by a per-pair factor, so these two functions are used wherever that happens.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["gather_rows", "scaled_rows"]
+
+
+def _as_complex(rows: Tensor, dtypes: tuple[torch.dtype, ...]) -> Tensor | None:
+    """``rows`` ``[M, 2]`` as ``[M]`` complex numbers (a view), or ``None`` where that does not apply
+    (not the CPU, torch.compile, another dtype or shape, a layout a complex view cannot take)."""
+    if (rows.dim() != 2 or rows.shape[1] != 2 or rows.dtype not in dtypes or rows.device.type != "cpu"
+            or torch.compiler.is_compiling() or rows.stride(1) != 1 or rows.stride(0) % 2
+            or rows.storage_offset() % 2):
+        return None
+    return torch.view_as_complex(rows)
+
+
+def gather_rows(values: Tensor, index: Tensor) -> Tensor:
+    """``values.index_select(0, index)``: ``[N, ...]`` values at ``[E]`` indices -> ``[E, ...]``.
+
+    ``[N, 2]`` float32 / float64 rows on the CPU are gathered as one complex value each (the same
+    numbers, about half the time). Differentiable with respect to ``values``.
+    """
+    z = _as_complex(values, (torch.float32, torch.float64))
+    if z is None:
+        return values.index_select(0, index)
+    return torch.view_as_real(z.index_select(0, index))
+
+
+def scaled_rows(scale: Tensor, vectors: Tensor) -> Tensor:
+    """``scale[:, None] * vectors``: each ``[E, d]`` row times its ``[E]`` factor -> ``[E, d]``.
+
+    2D float32 vectors on the CPU are scaled as complex numbers (the same products, about a sixth
+    of the time). float64 keeps the broadcast, which costs less there than a complex128-by-float64
+    product (measured 0.5-0.9 ms against 6 ms). Differentiable in both arguments.
+    """
+    z = _as_complex(vectors, (torch.float32,)) if scale.dtype == vectors.dtype and scale.dim() == 1 else None
+    if z is None:
+        return scale.unsqueeze(1) * vectors
+    return torch.view_as_real(z * scale)
