@@ -22,6 +22,11 @@ free of graph breaks and recompiles:
 * The step's own data-dependent branches take a static form under ``torch.compiler.is_compiling()``
   (the wall pass always runs; Adami's wall sums mask pairs instead of selecting them).
 
+With ``"dynamic"`` pairs on the CPU the sums over neighbours stay CSR products in the graph (the
+operators of ``torchsph.sph.scatter``, their indices built here before each new list), as in eager;
+inductor fuses the pair arithmetic between them. Padded pairs are not sorted by receiver and keep
+``index_add``, which inductor runs serially on the CPU.
+
 The number of particles ``N`` is static: a new N (another scene) compiles once more. Steps with
 map boundaries (``EISPHStep(boundaries=...)``) still break the graph in their projection, which
 branches on tensor data; the compiled step then runs in pieces (correct, less fast).
@@ -46,6 +51,7 @@ from torch import Tensor, nn
 from torchsph.eisph.step import StepResult
 from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.particles.state import ParticleState
+from torchsph.sph.scatter import prepare_compiled_sums
 
 __all__ = ["compile_step", "CompiledStep", "CompileStats", "PairBuffer", "capacity_bucket"]
 
@@ -238,8 +244,10 @@ class CompiledStep(nn.Module):
         else:
             # Without the eager reuse cache (NeighbourPairs.at): its version counter would be a guard.
             prepared = dataclasses.replace(pairs, evaluated_at=None, evaluated_version=-1)
+            # The CSR indices of the sums over neighbours (the receivers sorted): built here, eagerly.
+            csr = prepare_compiled_sums(prepared)
             if prepared.num_pairs >= 2:  # dynamo specialises sizes 0 and 1 whatever the marks
-                for t in (prepared.receiver, prepared.sender, prepared.r_ij, prepared.dist):
+                for t in (prepared.receiver, prepared.sender, prepared.r_ij, prepared.dist, *csr):
                     torch._dynamo.mark_dynamic(t, 0)
         self._source, self._prepared = pairs, prepared
         self.stats.pair_lists += 1

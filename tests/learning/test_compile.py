@@ -102,6 +102,9 @@ def test_compiled_equals_eager_without_recompiles(tiny, integrator) -> None:
     assert compiles[0] <= 1 and compiles[-1] == compiles[0], compiles
     assert _graph_breaks() == breaks
     assert compiled_step.stats.calls == STEPS and compiled_step.stats.pair_lists == STEPS // REBUILD_EVERY
+    # The sums ran as CSR products (torchsph::receiver_sum), not index_add: their indices were built.
+    cache = compiled_step.prepare_pairs(compiled_step._source).index_cache
+    assert cache.pair_columns is not None and cache.sender_columns is not None
     _assert_close(compiled, eager)
 
 

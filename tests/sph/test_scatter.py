@@ -76,3 +76,55 @@ def test_gradients_first_second_and_forward_mode():
         dual = torch.autograd.forward_ad.make_dual(values.detach(), tangent)
         jvp = torch.autograd.forward_ad.unpack_dual(sum_over_neighbours(dual, pairs, pairs.num_particles)).tangent
     torch.testing.assert_close(jvp, sum_over_neighbours(tangent, dataclasses.replace(pairs), pairs.num_particles))
+
+
+def test_the_compiled_sums_operators_equal_the_eager_sums_and_pass_opcheck():
+    from torchsph.sph.scatter import prepare_compiled_sums, sum_weighted_senders
+
+    pairs = _cloud()
+    n = pairs.num_particles
+    dynamic = prepare_compiled_sums(pairs)
+    assert [t.shape[0] for t in dynamic] == [pairs.num_pairs, pairs.num_pairs]
+    cache = pairs.index_cache
+    g = torch.Generator().manual_seed(3)
+    values = torch.randn(pairs.num_pairs, 3, dtype=torch.float64, generator=g)
+    weight = torch.randn(pairs.num_pairs, dtype=torch.float64, generator=g)
+    node = torch.randn(n, dtype=torch.float64, generator=g)
+    summed = torch.ops.torchsph.receiver_sum(values, cache.row_pointer, cache.pair_columns, pairs.receiver)
+    torch.testing.assert_close(summed, _loop_sum(values, pairs, n), rtol=0, atol=1e-12)
+    weighted = torch.ops.torchsph.weighted_sender_sum(weight, node, cache.row_pointer, cache.sender_columns,
+                                                      pairs.receiver, pairs.sender)
+    torch.testing.assert_close(weighted, sum_weighted_senders(weight, node, pairs), rtol=0, atol=1e-12)
+    # Fake (meta) shapes, autograd registration and schema, as torch.compile uses them.
+    torch.library.opcheck(torch.ops.torchsph.receiver_sum,
+                          (values.requires_grad_(), cache.row_pointer, cache.pair_columns, pairs.receiver))
+    torch.library.opcheck(torch.ops.torchsph.weighted_sender_sum,
+                          (weight.requires_grad_(), node.requires_grad_(), cache.row_pointer, cache.sender_columns,
+                           pairs.receiver, pairs.sender))
+
+
+def test_compiled_sums_gradients_equal_a_gather_and_its_adjoint():
+    from torchsph.sph.scatter import prepare_compiled_sums
+
+    pairs = _cloud(n=60)
+    prepare_compiled_sums(pairs)
+    cache = pairs.index_cache
+    g = torch.Generator().manual_seed(4)
+    values = torch.randn(pairs.num_pairs, 2, dtype=torch.float64, generator=g, requires_grad=True)
+    weight = torch.randn(pairs.num_pairs, dtype=torch.float64, generator=g, requires_grad=True)
+    node = torch.randn(pairs.num_particles, 2, dtype=torch.float64, generator=g, requires_grad=True)
+    assert torch.autograd.gradcheck(
+        lambda v: torch.ops.torchsph.receiver_sum(v, cache.row_pointer, cache.pair_columns, pairs.receiver), (values,))
+    assert torch.autograd.gradcheck(
+        lambda w, x: torch.ops.torchsph.weighted_sender_sum(w, x, cache.row_pointer, cache.sender_columns,
+                                                            pairs.receiver, pairs.sender), (weight, node))
+
+
+def test_unsorted_pairs_prepare_no_compiled_sums():
+    from torchsph.sph.scatter import prepare_compiled_sums
+
+    pairs = _cloud()
+    perm = torch.randperm(pairs.num_pairs, generator=torch.Generator().manual_seed(5))
+    shuffled = NeighbourPairs(pairs.receiver[perm], pairs.sender[perm], pairs.r_ij[perm], pairs.dist[perm],
+                              pairs.num_particles, pairs.cutoff)
+    assert prepare_compiled_sums(shuffled) == ()

@@ -10,7 +10,7 @@ from torch import Tensor
 from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.neighbours.rows import gather_rows, scaled_rows
 from torchsph.sph.operators import PairGeometry, rowwise_dot
-from torchsph.sph.scatter import receiver_row_pointer
+from torchsph.sph.scatter import receiver_row_pointer, sum_over_neighbours
 
 __all__ = ["WallState", "adami_wall_state", "wall_fluid_pairs"]
 
@@ -78,7 +78,9 @@ def adami_wall_state(
         ],
         dim=1,
     )
-    sums = velocity.new_zeros((n, 2 + 2 * d)).index_add(0, recv, values)
+    # Compiled: a sum over every pair (CSR where the compiled step prepared it); eager: the subset.
+    sums = (sum_over_neighbours(values, pairs, n) if torch.compiler.is_compiling()
+            else velocity.new_zeros((n, 2 + 2 * d)).index_add(0, recv, values))
     w_sum = sums[:, 0]
     has_fluid = w_sum > 0
     safe = torch.where(has_fluid, w_sum, torch.ones_like(w_sum))

@@ -86,18 +86,19 @@ class PairIndexCache:
     """Structures derived from a pair list's index tensors alone, built on first use.
 
     ``torchsph.sph.scatter`` keeps the receivers' CSR rows here (``row_pointer``, ``None`` until
-    built, ``False`` when the receivers are not sorted), the senders as CSR column indices, and the
-    receivers' incidence matrix. Every ``at`` re-evaluation of the same lists shares the cache, so a
+    built, ``False`` when the receivers are not sorted), the senders as CSR column indices, the
+    receivers' incidence matrix, and (for a compiled step) the pair indices as its columns. Every ``at`` re-evaluation of the same lists shares the cache, so a
     Verlet list builds it once per rebuild. Never compared or printed; a new ``NeighbourPairs``
     starts with an empty one.
     """
 
-    __slots__ = ("row_pointer", "sender_columns", "row_sum_matrix")
+    __slots__ = ("row_pointer", "sender_columns", "row_sum_matrix", "pair_columns")
 
     def __init__(self) -> None:
         self.row_pointer: Tensor | bool | None = None
         self.sender_columns: Tensor | None = None
         self.row_sum_matrix: Tensor | None = None
+        self.pair_columns: Tensor | None = None
 
 
 @dataclass(frozen=True)

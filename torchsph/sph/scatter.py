@@ -9,6 +9,10 @@ the incidence matrix (``N x E``, ones) for ``sum_over_neighbours``, the weights 
 parallel over rows, 3-7x faster than ``index_add`` (see the README's stage table). Every row is
 still summed in pair order by one thread, so results are deterministic; they equal
 ``index_add``'s to rounding.
+
+Under ``torch.compile`` the same products are the operators ``torchsph::receiver_sum`` and
+``torchsph::weighted_sender_sum``, on CSR indices that ``CompiledStep`` builds outside the graph
+(``prepare_compiled_sums``); without them (padded pairs, not sorted) the graph keeps ``index_add``.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from torch import Tensor
 
 from torchsph.neighbours.pairs import NeighbourPairs
 
-__all__ = ["sum_over_neighbours", "sum_weighted_senders", "receiver_row_pointer"]
+__all__ = ["sum_over_neighbours", "sum_weighted_senders", "receiver_row_pointer", "prepare_compiled_sums"]
 
 
 def sum_over_neighbours(values_ij: Tensor, pairs: NeighbourPairs, num_particles: int) -> Tensor:
@@ -29,11 +33,19 @@ def sum_over_neighbours(values_ij: Tensor, pairs: NeighbourPairs, num_particles:
     Differentiable (the gradient of a sum over receivers is a gather). On CUDA, ``index_add`` is
     nondeterministic unless ``torch.use_deterministic_algorithms(True)`` is set.
     """
-    matrix = _row_sum_matrix(values_ij, pairs, num_particles)
+    flat = values_ij if values_ij.dim() <= 2 else values_ij.reshape(values_ij.shape[0], -1)
+    if torch.compiler.is_compiling():
+        csr = _compiled_csr(values_ij, pairs, num_particles)
+        if csr is not None:
+            rows, _, pair_columns = csr
+            out = torch.ops.torchsph.receiver_sum(flat, rows, pair_columns, pairs.receiver)
+            return out.view(num_particles, *values_ij.shape[1:])
+        matrix = None
+    else:
+        matrix = _row_sum_matrix(values_ij, pairs, num_particles)
     if matrix is None:
         out = values_ij.new_zeros((num_particles, *values_ij.shape[1:]))
         return out.index_add(0, pairs.receiver, values_ij)
-    flat = values_ij if values_ij.dim() <= 2 else values_ij.reshape(values_ij.shape[0], -1)
     out = _ReceiverSum.apply(flat, matrix, pairs.receiver)
     return out.view(num_particles, *values_ij.shape[1:])
 
@@ -44,7 +56,15 @@ def sum_weighted_senders(weight_ij: Tensor, values: Tensor, pairs: NeighbourPair
     A sparse matrix-vector product over the pairs, e.g. ``sum_j A_ij p_j`` of a Jacobi sweep.
     Differentiable in both arguments.
     """
-    rows = _row_pointer(weight_ij, pairs, values.shape[0])
+    if torch.compiler.is_compiling():
+        csr = _compiled_csr(weight_ij, pairs, values.shape[0])
+        if csr is not None and values.dtype == weight_ij.dtype:
+            rows, sender_columns, _ = csr
+            return torch.ops.torchsph.weighted_sender_sum(weight_ij, values, rows, sender_columns, pairs.receiver,
+                                                          pairs.sender)
+        rows = None
+    else:
+        rows = _row_pointer(weight_ij, pairs, values.shape[0])
     if rows is None or values.dtype != weight_ij.dtype or values.device != weight_ij.device:
         gathered = values.index_select(0, pairs.sender)
         weights = weight_ij if values.dim() == 1 else weight_ij.unsqueeze(1)
@@ -62,6 +82,33 @@ def receiver_row_pointer(pairs: NeighbourPairs) -> Tensor | None:
     if cache.row_pointer is None:
         cache.row_pointer = _receiver_rows(pairs.receiver, pairs.num_particles)
     return cache.row_pointer if isinstance(cache.row_pointer, Tensor) else None
+
+
+def prepare_compiled_sums(pairs: NeighbourPairs) -> tuple[Tensor, ...]:
+    """Build, outside a compiled region, what the compiled sums over ``pairs`` read: the receivers'
+    row pointer, the senders as CSR columns and the pair indices ``0..E-1`` (int32 where they fit).
+    Returns the ``[E]`` tensors among them (to be marked dynamic along E), or ``()`` where no CSR
+    product applies (not the CPU, pairs not sorted by receiver: the compiled step keeps ``index_add``).
+    """
+    rows = receiver_row_pointer(pairs)
+    if rows is None:
+        return ()
+    cache = pairs.index_cache
+    columns = _sender_columns(pairs, rows.dtype)
+    if cache.pair_columns is None:
+        cache.pair_columns = torch.arange(pairs.num_pairs, dtype=rows.dtype, device=rows.device)
+    return columns, cache.pair_columns
+
+
+def _compiled_csr(values_ij: Tensor, pairs: NeighbourPairs, num_particles: int) -> tuple[Tensor, Tensor, Tensor] | None:
+    """Under torch.compile: the CSR indices ``prepare_compiled_sums`` built (row pointer, sender
+    columns, pair columns), or ``None`` (none built, or a dtype / size they do not serve)."""
+    cache = pairs.index_cache
+    rows, columns, pair_columns = cache.row_pointer, cache.sender_columns, cache.pair_columns
+    if (not isinstance(rows, Tensor) or columns is None or pair_columns is None
+            or values_ij.dtype not in (torch.float32, torch.float64) or num_particles != pairs.num_particles):
+        return None
+    return rows, columns, pair_columns
 
 
 def _row_pointer(values_ij: Tensor, pairs: NeighbourPairs, num_particles: int) -> Tensor | None:
@@ -179,3 +226,62 @@ class _WeightedSenderSum(torch.autograd.Function):
             term = _csr(rows, columns, weight_ij, (n, n)) @ values_tangent
             out = term if out is None else out + term
         return out
+
+
+# The same products as operators for torch.compile: inductor fuses the pair arithmetic around them
+# and calls them as they are (it has no CSR kernel; index_add, its own reduction, runs serially on
+# the CPU). Their indices come from prepare_compiled_sums, built outside the compiled region.
+
+
+@torch.library.custom_op("torchsph::receiver_sum", mutates_args=())
+def _receiver_sum_op(values: Tensor, rows: Tensor, pair_columns: Tensor, receiver: Tensor) -> Tensor:
+    e = values.shape[0]
+    ones = torch.ones(e, dtype=values.dtype, device=values.device)
+    return _csr(rows, pair_columns, ones, (rows.shape[0] - 1, e)) @ values
+
+
+@_receiver_sum_op.register_fake
+def _(values: Tensor, rows: Tensor, pair_columns: Tensor, receiver: Tensor) -> Tensor:
+    return values.new_empty((rows.shape[0] - 1, *values.shape[1:]))
+
+
+def _receiver_sum_setup(ctx, inputs, output) -> None:
+    ctx.save_for_backward(inputs[3])
+
+
+def _receiver_sum_backward(ctx, grad: Tensor):
+    (receiver,) = ctx.saved_tensors
+    return grad.index_select(0, receiver), None, None, None
+
+
+_receiver_sum_op.register_autograd(_receiver_sum_backward, setup_context=_receiver_sum_setup)
+
+
+@torch.library.custom_op("torchsph::weighted_sender_sum", mutates_args=())
+def _weighted_sender_sum_op(weight: Tensor, values: Tensor, rows: Tensor, columns: Tensor, receiver: Tensor,
+                            sender: Tensor) -> Tensor:
+    n = values.shape[0]
+    return _csr(rows, columns, weight, (n, n)) @ values
+
+
+@_weighted_sender_sum_op.register_fake
+def _(weight: Tensor, values: Tensor, rows: Tensor, columns: Tensor, receiver: Tensor, sender: Tensor) -> Tensor:
+    return torch.empty_like(values)
+
+
+def _weighted_sender_sum_setup(ctx, inputs, output) -> None:
+    weight, values, _, _, receiver, sender = inputs
+    ctx.save_for_backward(weight, values, receiver, sender)
+
+
+def _weighted_sender_sum_backward(ctx, grad: Tensor):
+    weight, values, receiver, sender = ctx.saved_tensors
+    grad_i = grad.index_select(0, receiver)
+    product = grad_i * values.index_select(0, sender)
+    grad_weight = product if product.dim() == 1 else product.sum(dim=1)
+    weights = weight if grad.dim() == 1 else weight.unsqueeze(1)
+    grad_values = torch.zeros_like(values).index_add(0, sender, weights * grad_i)
+    return grad_weight, grad_values, None, None, None, None
+
+
+_weighted_sender_sum_op.register_autograd(_weighted_sender_sum_backward, setup_context=_weighted_sender_sum_setup)
