@@ -170,6 +170,17 @@ def test_dw_dr_over_r_is_the_quotient_and_its_limit_at_zero(cls, dim):
 
 @all_kernels
 @all_dims
+def test_w_and_dw_dr_over_r_together_equal_each_alone(cls, dim):
+    k = cls(H, dim)
+    r = torch.cat([torch.zeros(1, dtype=F64), _radii(k), k.support_radius * torch.tensor([1.0, 1.5], dtype=F64)])
+    w, dwr = k.w_and_dw_dr_over_r(r)
+    torch.testing.assert_close(w, k.w(r), rtol=1e-14, atol=1e-14 * k.w_zero)
+    torch.testing.assert_close(dwr, k.dw_dr_over_r(r), rtol=1e-14, atol=1e-14 * k.dw_dr_over_r(r).abs().max().item())
+    assert torch.all(w[-2:] == 0) and torch.all(dwr[-2:] == 0)  # exactly zero from the support on
+
+
+@all_kernels
+@all_dims
 def test_sign_and_compact_support(cls, dim):
     k = cls(H, dim)
     inside = torch.cat([torch.zeros(1, dtype=F64), _radii(k)])

@@ -196,6 +196,10 @@ class ScaledKernel:
         h = _like(self.smoothing_length, dist)
         return self.unit.dw_dr_over_r(dist / h) / h ** (self.dim + 2)
 
+    def w_and_dw_dr_over_r(self, dist: Tensor) -> tuple[Tensor, Tensor]:
+        """``(W(r), (dW/dr) / r)``, as ``Kernel.w_and_dw_dr_over_r``."""
+        return self.w(dist), self.dw_dr_over_r(dist)
+
     def grad_w(self, r_ij: Tensor, dist: Tensor) -> Tensor:
         """``∇_i W_ij`` [m^-(d+1)], ``[E, d]``; zero (with a finite gradient) at ``r = 0``."""
         h = _like(self.smoothing_length, dist)

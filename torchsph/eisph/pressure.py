@@ -32,9 +32,10 @@ def velocity_and_position_divergence(
     v_j = volume.index_select(0, pairs.sender)
     u_ji = gather_rows(velocity, pairs.sender) - gather_rows(velocity, pairs.receiver)
     div_u = v_j * rowwise_dot(u_ji, geometry.grad_w_ij)
-    div_r = -v_j * rowwise_dot(pairs.r_ij, geometry.grad_w_ij)
-    sums = sum_over_neighbours(torch.stack([div_u, div_r], dim=1), pairs, n)
-    return sums[:, 0], sums[:, 1]
+    r_dot_grad = v_j * rowwise_dot(pairs.r_ij, geometry.grad_w_ij)
+    # Two [E] sums cost less than stacking the columns into one [E, 2] sum; the sign of ∇·r is
+    # taken on the [N] sum.
+    return sum_over_neighbours(div_u, pairs, n), -sum_over_neighbours(r_dot_grad, pairs, n)
 
 
 @dataclass(frozen=True)

@@ -177,6 +177,14 @@ class Kernel:
         safe = torch.where(dist > 0, dist, 1.0)
         return dw / safe
 
+    def w_and_dw_dr_over_r(self, dist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(W(r), (dW/dr) / r)`` together (the pair geometry needs both), sharing what they share.
+
+        Each elementwise pass over the pairs costs about as much as moving its operands through
+        memory; kernels with common terms (the Wendland ``(1 - q/2)_+`` powers) compute them once.
+        """
+        return self.w(dist), self.dw_dr_over_r(dist)
+
     # ------------------------------------------------------------------
     # Public tensor API
     # ------------------------------------------------------------------
@@ -362,6 +370,20 @@ class WendlandC2(_Wendland):
     name = "wendland_c2"
     _sigma_h_pow_d = {1: 5.0 / 8.0, 2: 7.0 / (4.0 * math.pi), 3: 21.0 / (16.0 * math.pi)}
     _f_zero = {1: 1.0, 2: 1.0, 3: 1.0}
+
+    def _setup(self) -> None:
+        super()._setup()
+        # W = t^4 (sigma + (2 sigma / h) r) and (dW/dr)/r = (-5 sigma / h^2) t^3, t = (1 - q/2)_+:
+        # the constants folded, one t for both.
+        self._w_slope = 2.0 * self._sigma * self._inv_h
+        self._g_scale = -5.0 * self._sigma_over_h * self._inv_h
+
+    def w_and_dw_dr_over_r(self, dist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self._one_d:
+            return super().w_and_dw_dr_over_r(dist)
+        t = self._t(dist)
+        t2 = t * t
+        return (t2 * t2) * (dist * self._w_slope + self._sigma), (t2 * t) * self._g_scale
 
     def _f(self, dist: torch.Tensor) -> torch.Tensor:
         t = self._t(dist)

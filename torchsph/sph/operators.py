@@ -62,12 +62,12 @@ def pair_geometry(pairs: NeighbourPairs, kernel: Kernel, *, eta_sq: float) -> Pa
     """
     dist = pairs.dist
     # Finite at r = 0 (the kernel's closed form or limit); every use multiplies it by r_ij.
-    dw_dr_over_r = kernel.dw_dr_over_r(dist)
+    w_ij, dw_dr_over_r = kernel.w_and_dw_dr_over_r(dist)
     dist_sq = dist * dist
     clipped = dw_dr_over_r / (dist_sq + eta_sq)
     return PairGeometry(
         pairs=pairs,
-        w_ij=kernel.w(dist),
+        w_ij=w_ij,
         grad_w_ij=scaled_rows(dw_dr_over_r, pairs.r_ij),
         laplacian_ij=clipped * dist_sq,
         clipped_ij=clipped,
