@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
+import torchsph.eisph.boundary as boundary
 from torchsph.eisph.boundary import wall_fluid_pairs
 from torchsph.neighbours import NeighbourPairs, find_pairs
 from torchsph.scene.scenes import DamBreakConfig, build_scene
@@ -14,7 +16,9 @@ def _masked(pairs: NeighbourPairs, is_fluid: torch.Tensor) -> torch.Tensor:
     return use.nonzero().squeeze(1)
 
 
-def test_wall_fluid_pairs_from_the_receiver_rows_equal_the_mask():
+@pytest.mark.parametrize("rows_from", [0, 10**9], ids=["rows", "mask"])
+def test_wall_fluid_pairs_from_the_receiver_rows_equal_the_mask(monkeypatch, rows_from):
+    monkeypatch.setattr(boundary, "_ROWS_FROM_PAIRS", rows_from)
     scene = build_scene(DamBreakConfig(resolution=12))
     state = scene.state
     pairs = find_pairs(state.position, cutoff=scene.step.support_radius, domain=scene.domain)
@@ -28,7 +32,8 @@ def test_wall_fluid_pairs_from_the_receiver_rows_equal_the_mask():
         assert torch.equal(wall_fluid_pairs(pairs, is_fluid), _masked(pairs, is_fluid))
 
 
-def test_wall_fluid_pairs_of_pairs_not_sorted_by_receiver():
+def test_wall_fluid_pairs_of_pairs_not_sorted_by_receiver(monkeypatch):
+    monkeypatch.setattr(boundary, "_ROWS_FROM_PAIRS", 0)
     scene = build_scene(DamBreakConfig(resolution=12))
     state = scene.state
     pairs = find_pairs(state.position, cutoff=scene.step.support_radius, domain=scene.domain)

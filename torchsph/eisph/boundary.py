@@ -91,14 +91,19 @@ def adami_wall_state(
     return WallState(pressure=p_wall, ghost_velocity=ghost)
 
 
+_ROWS_FROM_PAIRS = 100_000
+
+
 def wall_fluid_pairs(pairs: NeighbourPairs, is_fluid: Tensor) -> Tensor:
     """``[P]`` int64 indices, in pair order, of the pairs with a wall receiver and a fluid sender.
 
-    With the receivers' CSR rows (``torchsph.sph.scatter.receiver_row_pointer``) only the walls'
-    rows are read, O(wall pairs) instead of two gathers and a mask over all E pairs; the same
-    indices either way.
+    With the receivers' CSR rows (``torchsph.sph.scatter.receiver_row_pointer``) and at least 1e5
+    pairs, only the walls' rows are read, O(wall pairs) instead of two gathers and a mask over all E
+    pairs; the same indices either way.
     """
-    rows = receiver_row_pointer(pairs)
+    # About 18 small ops against 3 over all pairs: the rows pay from about 1e5 pairs on (AMD EPYC, 2
+    # threads: 0.44 against 0.35 ms at 3.6e4 pairs, 1.26 against 1.79 ms at 4.4e5).
+    rows = receiver_row_pointer(pairs) if pairs.num_pairs >= _ROWS_FROM_PAIRS else None
     if rows is None:
         use = (~is_fluid).index_select(0, pairs.receiver) & is_fluid.index_select(0, pairs.sender)
         return use.nonzero().squeeze(1)
