@@ -114,11 +114,13 @@ class Workload:
     def run(self, stepper, within: bool = True, steps: int | None = None):
         """Seconds spent in the steps (compaction ``within`` included), the end state, the pair
         counts seen, and the seconds spent in the rebuilds (``steps`` defaults to ``self.steps``).
+        ``self.within_seconds`` is then the part of the first spent in ``within``.
 
         ``within``: as ``simulate``, pass each step only the list's pairs closer than the support plus
         twice the step's largest displacement (``VerletList.within``); else the whole skin list.
         """
         state, seconds, rebuild_seconds, counts, verlet = self.state, 0.0, 0.0, [], None
+        self.within_seconds = 0.0
         max_speed = float(state.velocity.norm(dim=1).max())
         with torch.no_grad():
             for k in range(self.steps if steps is None else steps):
@@ -129,6 +131,7 @@ class Workload:
                 margin = 1.5 * self.dt * max_speed
                 started = time.perf_counter()
                 pairs = verlet.within(state.position, self.support + 2.0 * margin) if within else verlet.pairs
+                self.within_seconds += time.perf_counter() - started
                 state = stepper(state, pairs, self.dt).state
                 seconds += time.perf_counter() - started
                 counts.append(pairs.num_pairs)

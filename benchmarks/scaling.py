@@ -74,12 +74,13 @@ def scene_config(dim: int, resolution: int):
     return DamBreakConfig(resolution=resolution) if dim == 2 else TaylorGreen3DConfig(resolution=resolution)
 
 
-def timed(work: Workload, steps: int | None = None) -> tuple[float, float, float]:
-    """Seconds in the steps, seconds in the rebuilds, mean pairs per particle of the step lists."""
+def timed(work: Workload, steps: int | None = None) -> tuple[float, float, float, float]:
+    """Seconds in the steps (``within`` included), seconds in the rebuilds, mean pairs per particle
+    of the step lists, seconds of the steps' time in ``within``."""
     step_s, end, counts, rebuild_s = work.run(work.integrator, steps=steps)
     if not bool(torch.isfinite(end.position).all()):
         raise RuntimeError(f"{work.scene.name} N = {work.num_particles}: non-finite positions")
-    return step_s, rebuild_s, statistics.fmean(counts) / work.num_particles
+    return step_s, rebuild_s, statistics.fmean(counts) / work.num_particles, work.within_seconds
 
 
 # ----------------------------------------------------------------------------------------------
@@ -99,10 +100,10 @@ def run_worker(dim: int, resolution: int, steps: int, threads: int, allocator: s
     exact = _reset_peak() and baseline is not None
     timed(work, 2)  # warm-up: lazy initialisation, the first rebuild's allocations
     with ForeignLoad() as foreign:
-        step_s, rebuild_s, pairs = timed(work)
+        step_s, rebuild_s, pairs, within_s = timed(work)
     peak = _status_kib("VmHWM")
     print(json.dumps({"dim": dim, "resolution": resolution, "scene": work.scene.name, "n": work.num_particles,
-                      "dt": work.dt, "steps": steps, "step_s": step_s, "rebuild_s": rebuild_s,
+                      "dt": work.dt, "steps": steps, "step_s": step_s, "within_s": within_s, "rebuild_s": rebuild_s,
                       "pairs_per_particle": pairs, "foreign_load": foreign.value,
                       "extra_mib": (peak - baseline) / 1024 if peak and baseline else None, "exact": exact}))
 
@@ -130,13 +131,14 @@ def markdown(rows: list[dict], info: dict, args) -> str:
         "float32, symplectic Euler, fixed dt, eager. 2D: dam break (walls as particles); 3D: Taylor–Green "
         f"(periodic). {args.steps} steps per run, Verlet list rebuilt every {REBUILD_EVERY} steps, each step "
         f"on `VerletList.within`; medians of {args.repeats} alternating rounds. µs per particle-step counts "
-        "every particle (fluid and walls). vs median: µs per particle-step over the median of that "
+        "every particle (fluid and walls); of which `within`: the part of it spent compacting the list "
+        "(the rest is the EISPH step module). vs median: µs per particle-step over the median of that "
         "dimension's sizes (target ±20 %). One fresh process per size and round. Peak: extra resident "
         "memory of the run (rebuilds and steps, warm-up included) over the built scene, per particle.",
         "",
-        "| d | scene | N | pairs/particle | step µs/particle-step | vs median | rebuild µs/particle | "
-        "peak MiB | peak bytes/particle | other cores |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| d | scene | N | pairs/particle | step µs/particle-step | vs median | of which `within` | "
+        "rebuild µs/particle | peak MiB | peak bytes/particle | other cores |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         if r["extra_mib"] is not None:
@@ -145,7 +147,8 @@ def markdown(rows: list[dict], info: dict, args) -> str:
         else:
             peak = per = "–"
         lines.append(f"| {r['dim']} | {r['scene']} | {r['n']} | {r['pairs_per_particle']:.1f} | "
-                     f"{r['us_per_particle_step']:.3f} | {r['vs_median']:+.0%} | {r['rebuild_us_per_particle']:.3f} | "
+                     f"{r['us_per_particle_step']:.3f} | {r['vs_median']:+.0%} | {r['within_us_per_particle_step']:.3f} | "
+                     f"{r['rebuild_us_per_particle']:.3f} | "
                      f"{peak} | {per} | {r['foreign_load']:.2f} |")
     spread = {d: (min(r["vs_median"] for r in rows if r["dim"] == d), max(r["vs_median"] for r in rows if r["dim"] == d))
               for d in sorted({r["dim"] for r in rows})}
@@ -194,6 +197,8 @@ def main(argv: list[str] | None = None) -> int:
         rows.append({"dim": dim, "scene": first["scene"], "resolution": res, "n": first["n"], "dt": first["dt"],
                      "pairs_per_particle": first["pairs_per_particle"],
                      "us_per_particle_step": statistics.median(r["step_s"] for r in runs) / (args.steps * first["n"]) * 1e6,
+                     "within_us_per_particle_step": statistics.median(r["within_s"] for r in runs)
+                     / (args.steps * first["n"]) * 1e6,
                      "rebuild_us_per_particle": statistics.median(r["rebuild_s"] for r in runs) / (rebuilds * first["n"]) * 1e6,
                      "samples_step_s": [r["step_s"] for r in runs],
                      "foreign_load": max(r["foreign_load"] for r in runs),

@@ -87,9 +87,9 @@ class PairIndexCache:
 
     ``torchsph.sph.scatter`` keeps the receivers' CSR rows here (``row_pointer``, ``None`` until
     built, ``False`` when the receivers are not sorted), the senders as CSR column indices, the
-    receivers' incidence matrix, and (for a compiled step) the pair indices as its columns. Every ``at`` re-evaluation of the same lists shares the cache, so a
-    Verlet list builds it once per rebuild. Never compared or printed; a new ``NeighbourPairs``
-    starts with an empty one.
+    receivers' incidence matrix, and (for a compiled step) the pair indices as its columns. Every
+    ``at`` re-evaluation of the same lists shares the cache, so a Verlet list builds it once per
+    rebuild. Never compared or printed; a new ``NeighbourPairs`` starts with an empty one.
     """
 
     __slots__ = ("row_pointer", "sender_columns", "row_sum_matrix", "pair_columns")

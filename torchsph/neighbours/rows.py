@@ -5,8 +5,9 @@ costs about twice as much as gathering ``[N]`` values (AMD EPYC, 2 threads, 4.4e
 against 0.31 ms), and ``scale[:, None] * vectors`` for ``[E, 2]`` float32 vectors about seven
 times as much as an elementwise product of the same size (1.1-1.3 ms against 0.18 ms). A 2D row
 of two floats is one complex number: viewed as such, the gather moves one 8- or 16-byte value per
-index and the scaling is one complex-by-real product per row. The arithmetic is the same
-(bitwise: complex-by-real multiplies each part by the real factor).
+index and the scaling is one complex-by-real product per row. The values are bitwise the same
+for finite inputs (complex-by-real multiplies each part by the real factor; an infinite part times
+a zero imaginary factor would give NaN where the broadcast gives an infinity).
 
 Every SPH pair pass gathers velocities at the senders and receivers and scales ``[E, d]`` pair
 vectors by a per-pair factor, so these two functions are used wherever that happens.
