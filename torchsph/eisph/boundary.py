@@ -60,7 +60,7 @@ def adami_wall_state(
     if torch.compiler.is_compiling():
         # torch.compile: mask instead of selecting (nonzero's data-dependent size breaks the graph);
         # the other pairs add exact zeros, so the sums are the same.
-        use = (~is_fluid).index_select(0, pairs.receiver) & is_fluid.index_select(0, pairs.sender)
+        use = _wall_fluid_mask(pairs, is_fluid)
         recv, send, r_wf = pairs.receiver, pairs.sender, pairs.r_ij
         w = torch.where(use, geometry.w_ij, torch.zeros_like(geometry.w_ij))
     else:
@@ -94,6 +94,11 @@ def adami_wall_state(
 _ROWS_FROM_PAIRS = 100_000
 
 
+def _wall_fluid_mask(pairs: NeighbourPairs, is_fluid: Tensor) -> Tensor:
+    """``[E]`` bool: the pair's receiver is a wall particle and its sender a fluid one."""
+    return (~is_fluid).index_select(0, pairs.receiver) & is_fluid.index_select(0, pairs.sender)
+
+
 def wall_fluid_pairs(pairs: NeighbourPairs, is_fluid: Tensor) -> Tensor:
     """``[P]`` int64 indices, in pair order, of the pairs with a wall receiver and a fluid sender.
 
@@ -105,8 +110,7 @@ def wall_fluid_pairs(pairs: NeighbourPairs, is_fluid: Tensor) -> Tensor:
     # threads: 0.44 against 0.35 ms at 3.6e4 pairs, 1.26 against 1.79 ms at 4.4e5).
     rows = receiver_row_pointer(pairs) if pairs.num_pairs >= _ROWS_FROM_PAIRS else None
     if rows is None:
-        use = (~is_fluid).index_select(0, pairs.receiver) & is_fluid.index_select(0, pairs.sender)
-        return use.nonzero().squeeze(1)
+        return _wall_fluid_mask(pairs, is_fluid).nonzero().squeeze(1)
     walls = (~is_fluid).nonzero().squeeze(1)
     start = rows.index_select(0, walls).long()
     count = rows.index_select(0, walls + 1).long() - start

@@ -44,7 +44,8 @@ def gather_rows(values: Tensor, index: Tensor) -> Tensor:
 
 
 def scaled_rows(scale: Tensor, vectors: Tensor) -> Tensor:
-    """``scale[:, None] * vectors``: each ``[E, d]`` row times its ``[E]`` factor -> ``[E, d]``.
+    """``scale[..., None] * vectors``: each ``[E, d]`` row times its ``[E]`` factor -> ``[E, d]``
+    (any leading shape: ``[..., d]`` vectors, ``[...]`` factors).
 
     2D float32 vectors on the CPU are scaled as complex numbers (the same products, about a sixth
     of the time). float64 keeps the broadcast, which costs less there than a complex128-by-float64
@@ -52,5 +53,5 @@ def scaled_rows(scale: Tensor, vectors: Tensor) -> Tensor:
     """
     z = _as_complex(vectors, (torch.float32,)) if scale.dtype == vectors.dtype and scale.dim() == 1 else None
     if z is None:
-        return scale.unsqueeze(1) * vectors
+        return scale.unsqueeze(-1) * vectors
     return torch.view_as_real(z * scale)

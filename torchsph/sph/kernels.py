@@ -226,9 +226,7 @@ class Kernel:
         Returns:
             Gradient [m^-(d+1)], shape ``[E, d]``, dtype/device of ``r_ij``.
         """
-        if r_ij.dim() == 2:
-            return scaled_rows(self.dw_dr_over_r(dist), r_ij)
-        return self.dw_dr_over_r(dist).unsqueeze(-1) * r_ij
+        return scaled_rows(self.dw_dr_over_r(dist), r_ij)
 
     def __repr__(self) -> str:
         return (

@@ -161,6 +161,21 @@ def _row_sum_matrix(values_ij: Tensor, pairs: NeighbourPairs, num_particles: int
     return matrix
 
 
+def _weighted_sender_sum_grads(grad: Tensor, weight_ij: Tensor, values: Tensor, receiver: Tensor, sender: Tensor,
+                               need_weight: bool, need_values: bool) -> tuple[Tensor | None, Tensor | None]:
+    """The adjoints of ``out[i] = sum_j weight_ij values[j]``: ``grad_i · values_j`` per pair, and
+    ``sum_i weight_ij grad_i`` per sender (``None`` where not needed)."""
+    grad_i = grad.index_select(0, receiver)
+    grad_weight = grad_values = None
+    if need_weight:
+        product = grad_i * values.index_select(0, sender)
+        grad_weight = product if product.dim() == 1 else product.sum(dim=1)
+    if need_values:
+        weights = weight_ij if grad.dim() == 1 else weight_ij.unsqueeze(1)
+        grad_values = torch.zeros_like(values).index_add(0, sender, weights * grad_i)
+    return grad_weight, grad_values
+
+
 class _ReceiverSum(torch.autograd.Function):
     """``matrix @ values`` with the receivers' incidence matrix; its adjoint is a gather."""
 
@@ -203,15 +218,8 @@ class _WeightedSenderSum(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: Tensor):
         weight_ij, values = ctx.saved_tensors
-        pairs = ctx.pairs
-        grad_i = grad.index_select(0, pairs.receiver)
-        grad_weight = grad_values = None
-        if ctx.needs_input_grad[0]:
-            product = grad_i * values.index_select(0, pairs.sender)
-            grad_weight = product if product.dim() == 1 else product.sum(dim=1)
-        if ctx.needs_input_grad[1]:
-            weights = weight_ij if grad.dim() == 1 else weight_ij.unsqueeze(1)
-            grad_values = torch.zeros_like(values).index_add(0, pairs.sender, weights * grad_i)
+        grad_weight, grad_values = _weighted_sender_sum_grads(
+            grad, weight_ij, values, ctx.pairs.receiver, ctx.pairs.sender, *ctx.needs_input_grad[:2])
         return grad_weight, grad_values, None, None, None
 
     @staticmethod
@@ -276,11 +284,7 @@ def _weighted_sender_sum_setup(ctx, inputs, output) -> None:
 
 def _weighted_sender_sum_backward(ctx, grad: Tensor):
     weight, values, receiver, sender = ctx.saved_tensors
-    grad_i = grad.index_select(0, receiver)
-    product = grad_i * values.index_select(0, sender)
-    grad_weight = product if product.dim() == 1 else product.sum(dim=1)
-    weights = weight if grad.dim() == 1 else weight.unsqueeze(1)
-    grad_values = torch.zeros_like(values).index_add(0, sender, weights * grad_i)
+    grad_weight, grad_values = _weighted_sender_sum_grads(grad, weight, values, receiver, sender, True, True)
     return grad_weight, grad_values, None, None, None, None
 
 
