@@ -30,6 +30,13 @@ output included. (``ru_maxrss`` is not used: after ``vfork`` + ``exec`` Linux se
 parent's high-water mark, which here holds the largest lattice.) If the reset is not permitted the
 column is marked ``~`` (an upper bound that includes the set-up transients).
 
+Allocator: by default the benchmark process (and every memory subprocess) first calls
+``torchsph.retain_freed_memory()``, as the ``torchsph`` command line and dataset workers do, so a
+build reuses the memory the previous one freed instead of faulting in fresh pages (the build's
+outputs are 40 bytes per directed pair, above glibc's largest mmap threshold from N ~ 10^5 on).
+``--allocator default`` measures glibc's default and writes ``neighbours_default_allocator.*``.
+Both apply to every method of the run alike.
+
 Before timing, all methods must agree on the pair set (as full directed lists) for ``N <= 1e5``;
 otherwise the script aborts with a non-zero exit status.
 
@@ -39,8 +46,10 @@ Usage::
     python benchmarks/neighbours.py --quick        # smoke run, well under 30 s
     python benchmarks/neighbours.py --threads 4 --out benchmarks/results
     python benchmarks/neighbours.py --wait-quiet 120   # on a shared machine
+    python benchmarks/neighbours.py --allocator default  # without retain_freed_memory()
 
-Writes ``<out>/neighbours.{json,md}`` (``neighbours_quick.{json,md}`` with ``--quick``).
+Writes ``<out>/neighbours.{json,md}`` (``neighbours_quick.{json,md}`` with ``--quick``;
+``neighbours_default_allocator.*`` with ``--allocator default``).
 """
 
 from __future__ import annotations
@@ -74,6 +83,8 @@ FULL_SIZES = {2: [1_000, 10_000, 100_000, 1_000_000], 3: [1_000, 10_000, 100_000
 QUICK_SIZES = {2: [1_000, 10_000], 3: [1_000]}
 CHECK_MAX_N = 100_000  # cross-check pair sets up to this size
 LOAD_WARN = 0.5
+ALLOCATORS = {"retain": "`torchsph.retain_freed_memory()` (as the `torchsph` command line)",
+              "default": "glibc's default (no `retain_freed_memory()`)"}
 
 METHODS = ["torchsph", "torchsph_sorted", "scipy", "vesin"]
 LABELS = {
@@ -338,11 +349,20 @@ def _reset_peak() -> bool:
         return False
 
 
-def memory_worker(method: str, dim: int, n_target: int, threads: int) -> None:
+def use_allocator(allocator: str) -> None:
+    """Set this process's allocator up as ``--allocator`` says (before any large allocation)."""
+    import torchsph
+
+    if allocator == "retain" and not torchsph.retain_freed_memory():
+        abort("retain_freed_memory() is not available here (not glibc); use --allocator default")
+
+
+def memory_worker(method: str, dim: int, n_target: int, threads: int, allocator: str) -> None:
     import resource
 
     import torch
 
+    use_allocator(allocator)
     torch.set_num_threads(threads)
     Workload(dim, 500, threads, {method}).run(method)  # lazy initialisation off the books
     work = Workload(dim, n_target, threads, {method})
@@ -360,11 +380,11 @@ def memory_worker(method: str, dim: int, n_target: int, threads: int) -> None:
                       "peak_mib": peak / 1024, "extra_mib": (peak - baseline) / 1024, "exact": exact}))
 
 
-def measure_memory(method: str, dim: int, n_target: int, threads: int) -> dict:
+def measure_memory(method: str, dim: int, n_target: int, threads: int, allocator: str) -> dict:
     """Run one build of ``method`` in a fresh process; ``{"crashed": why}`` if that process died."""
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", method, "--dim", str(dim),
-           "--n", str(n_target), "--threads", str(threads)]
+           "--n", str(n_target), "--threads", str(threads), "--allocator", allocator]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=str(ROOT))
     if proc.returncode != 0:
         if proc.returncode < 0:
@@ -429,7 +449,8 @@ def markdown(results: list[dict], info: dict, quick: bool) -> str:
         "",
         f"Jittered lattice (dx = {DX:g}, jitter ±{JITTER / DX:g} dx), cutoff = {CUTOFF / DX:g} dx, float64, "
         "free space. Times: median µs per particle after a warm-up; `at` = `pairs.at(x)` re-evaluation. "
-        "Peak = extra resident memory of one build in a fresh process (output included).",
+        "Peak = extra resident memory of one build in a fresh process (output included). "
+        f"Allocator: {ALLOCATORS[info['allocator']]}.",
         "",
         "| d | N | pairs/particle | method | build µs/particle | at µs/particle | peak MiB | repeats |",
         "|---|---:|---:|---|---:|---:|---:|---:|",
@@ -471,6 +492,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--wait-quiet", type=float, default=0.0, metavar="SECONDS",
                         help="before timing each size, wait up to SECONDS for other processes to go idle")
     parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
+    parser.add_argument("--allocator", choices=sorted(ALLOCATORS), default="retain",
+                        help="retain: call torchsph.retain_freed_memory() first, as the torchsph command line "
+                             "(default); default: glibc's default allocator")
     parser.add_argument("--worker", choices=METHODS, help=argparse.SUPPRESS)
     parser.add_argument("--dim", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--n", type=int, help=argparse.SUPPRESS)
@@ -478,13 +502,15 @@ def main(argv: list[str] | None = None) -> int:
 
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
     if args.worker:
-        memory_worker(args.worker, args.dim, args.n, args.threads)
+        memory_worker(args.worker, args.dim, args.n, args.threads, args.allocator)
         return 0
 
     import torch
 
+    use_allocator(args.allocator)
     torch.set_num_threads(args.threads)
     info = machine_info(args.threads)
+    info["allocator"] = args.allocator
     print(f"{info['cpu']}, {info['cpu_count']} CPUs, {args.threads} thread(s), torch {info['torch']}", flush=True)
     info["load_at_start"] = warn_if_loaded("start")
 
@@ -500,7 +526,7 @@ def main(argv: list[str] | None = None) -> int:
             measure = not args.no_memory and (not args.quick or n_target == sizes[dim][-1])
             for method in METHODS:
                 if measure or method == "vesin":
-                    memory[method] = measure_memory(method, dim, n_target, args.threads)
+                    memory[method] = measure_memory(method, dim, n_target, args.threads, args.allocator)
                     if "crashed" in memory[method]:
                         print(f"NOTE: {method} crashed for {dim}D N~{n_target} ({memory[method]['crashed']})",
                               flush=True)
@@ -561,7 +587,8 @@ def main(argv: list[str] | None = None) -> int:
     print(table)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    stem = "neighbours_quick" if args.quick else "neighbours"
+    stem = "neighbours" + ("_default_allocator" if args.allocator == "default" else "") + (
+        "_quick" if args.quick else "")
     payload = {"machine": info, "workload": {"dx": DX, "cutoff": CUTOFF, "jitter": JITTER, "seed": SEED,
                                              "dtype": "float64", "domain": None,
                                              "rows_per_cutoff": ROWS_PER_CUTOFF},

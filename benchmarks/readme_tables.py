@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-TABLES = ("neighbours", "validation", "gradients", "batching", "datasets", "runtime_vs_error", "stress", "peers",
+TABLES = ("neighbours", "neighbours_default_allocator", "validation", "gradients", "batching", "datasets", "runtime_vs_error", "stress", "peers",
           "compile", "boundaries", "stages", "scaling",
           "scaling_default_allocator")
 

@@ -414,30 +414,65 @@ def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
     # Rounding of the float64 key (binary searches) or of x (bins), with a relative margin on top.
     largest = index.x_length if index.sorted_key is None else float(index.sorted_key[-1].abs())
     slack = _WINDOW_SLACK * cutoff + 8.0 * largest * torch.finfo(torch.float64).eps
+    stencil = _stencil(index.axes, cutoff)
+    own_entry = next(e for e, (steps, _) in enumerate(stencil) if not any(steps))
+    if index.bins is not None:
+        # All stencil rows at once, as [S, N] tables: a handful of ops instead of ~20 per row.
+        reach = torch.tensor([w + slack for _, w in stencil], dtype=torch.float64, device=device)
+        row, valid = _stencil_rows(index, stencil)
+        lows, highs = _bin_windows(index, row, valid, reach.unsqueeze(1))
+        own = own_entry * lows.shape[1]
+        lows, highs = lows.reshape(-1, n), highs.reshape(-1, n)  # [S * W, N], entry-major
+    else:
+        lows, highs, own = _searched_windows(index, stencil, own_entry, slack, cutoff)
+    # No self pairs: the own-row window [s, e) becomes [s, i) and [i + 1, e) (i = the rank itself).
+    # The new range goes right after the own one, so the ranges stay ascending.
+    starts = torch.cat([lows[: own + 1], lows[own:]])
+    ends = torch.cat([highs[: own + 1], highs[own:]])
+    rank = torch.arange(n, device=device)
+    torch.minimum(rank, ends[own], out=ends[own])
+    torch.maximum(rank + 1, starts[own + 1], out=starts[own + 1])
+    torch.maximum(ends, starts, out=ends)
+    starts, ends = starts.t().contiguous(), ends.t().contiguous()  # [N, S]: receiver-major
+    periodic = index.periodic_x or any(a.periodic for a in index.axes)
+    if periodic and starts.shape[1] > 1:
+        # Disjoint ranges; ordering them by start makes each receiver's senders ascending.
+        starts, perm = torch.sort(starts, dim=1)
+        ends = torch.gather(ends, 1, perm)
+    return starts, ends
+
+
+def _stencil_rows(index: _RowIndex, stencil: list[tuple[tuple[int, ...], float]]) -> tuple[Tensor, Tensor]:
+    """Row ids ``[S, N]`` of every particle's row moved by each of the ``S`` stencil offsets, and
+    whether that row exists (off a closed axis it does not); a batch keeps each scene's rows apart."""
+    n = index.order.shape[0]
+    device = index.order.device
+    steps = torch.tensor([s for s, _ in stencil], dtype=torch.int64, device=device).view(len(stencil), len(index.axes))
+    row = (torch.zeros(1, n, dtype=torch.int64, device=device) if index.sorted_batch_row is None
+           else index.sorted_batch_row.unsqueeze(0))
+    valid = torch.ones(1, n, dtype=torch.bool, device=device)
+    for k, (c, st, axis) in enumerate(zip(index.sorted_coords, index.strides, index.axes)):
+        cc = c.unsqueeze(0) + steps[:, k: k + 1]
+        if axis.periodic:
+            cc = torch.remainder(cc, axis.count)
+        else:
+            valid = valid & (cc >= 0) & (cc < axis.count)
+        row = row + cc * st
+    return row, valid.expand_as(row)
+
+
+def _searched_windows(index: _RowIndex, stencil, own_entry: int, slack: float,
+                      cutoff: float) -> tuple[Tensor, Tensor, int]:
+    """``[S * W, N]`` rank windows by binary search of the ``(row, x)`` key (no dense bin table), and
+    the column of the particle's own row."""
+    rows, valids = _stencil_rows(index, stencil)
     lows, highs = [], []
-    rank_lows: list[Tensor] = []
-    rank_highs: list[Tensor] = []
-    own = 0  # the column of the particle's own row (its first window): it holds the particle itself
-    for steps, half_width in _stencil(index.axes, cutoff):
-        if not any(steps):
-            own = len(rank_lows) + len(lows)
-        q = (torch.zeros(n, dtype=torch.int64, device=device) if index.sorted_batch_row is None
-             else index.sorted_batch_row.clone())
-        valid = torch.ones(n, dtype=torch.bool, device=device)
-        for c, st, axis, step in zip(index.sorted_coords, index.strides, index.axes, steps):
-            cc = c + step
-            if axis.periodic:
-                cc = torch.remainder(cc, axis.count)
-            else:
-                valid &= (cc >= 0) & (cc < axis.count)
-            q += cc * st
-        if index.bins is not None:
-            lows_ranks, highs_ranks = _bin_windows(index, q, valid, half_width + slack)
-            rank_lows.extend(lows_ranks)
-            rank_highs.extend(highs_ranks)
-            continue
+    own = 0
+    for e, ((_, half_width), q, valid) in enumerate(zip(stencil, rows, valids)):
+        if e == own_entry:
+            own = len(lows)
         slot = torch.searchsorted(index.occupied, q).clamp_(max=index.occupied.numel() - 1)
-        valid &= index.occupied.index_select(0, slot) == q
+        valid = valid & (index.occupied.index_select(0, slot) == q)
         base = slot.to(torch.float64) * index.row_pitch
         x, length = index.sorted_x, index.x_length
         if index.periodic_x and 2.0 * (half_width + slack) >= length:
@@ -455,52 +490,35 @@ def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
         for low, high in windows:
             lows.append(torch.where(valid, low, base - 2.0 * cutoff))
             highs.append(torch.where(valid, high, base - 3.0 * cutoff))
-    if index.bins is None:
-        # [S, N]: each segment's queries ascend with rank, which keeps searchsorted in cache.
-        rank_lows = list(torch.searchsorted(index.sorted_key, torch.stack(lows), side="left"))
-        rank_highs = list(torch.searchsorted(index.sorted_key, torch.stack(highs), side="right"))
-    # No self pairs: the own-row window [s, e) becomes [s, i) and [i + 1, e) (i = the rank itself).
-    # The new range goes right after the own one, so the ranges stay ascending. Columns are
-    # written in place: stacking and splicing [N, S] tables costs a fresh table (page faults) each.
-    num = len(rank_lows) + 1
-    starts, ends = torch.empty(2, n, num, dtype=torch.int64, device=device).unbind(0)
-    for k, (low, high) in enumerate(zip(rank_lows, rank_highs)):
-        column = k + (k > own)
-        starts[:, column] = low
-        ends[:, column] = high
-        if k == own:
-            ends[:, own + 1] = high
-    rank = torch.arange(n, device=device)
-    torch.minimum(rank, ends[:, own], out=ends[:, own])
-    torch.maximum(rank + 1, starts[:, own], out=starts[:, own + 1])
-    torch.maximum(ends, starts, out=ends)
-    periodic = index.periodic_x or any(a.periodic for a in index.axes)
-    if periodic and starts.shape[1] > 1:
-        # Disjoint ranges; ordering them by start makes each receiver's senders ascending.
-        starts, perm = torch.sort(starts, dim=1)
-        ends = torch.gather(ends, 1, perm)
-    return starts, ends
+    # [S, N]: each segment's queries ascend with rank, which keeps searchsorted in cache.
+    rank_lows = torch.searchsorted(index.sorted_key, torch.stack(lows), side="left")
+    rank_highs = torch.searchsorted(index.sorted_key, torch.stack(highs), side="right")
+    return rank_lows, rank_highs, own
 
 
-def _bin_windows(index: _RowIndex, row: Tensor, valid: Tensor, reach: float) -> tuple[list[Tensor], list[Tensor]]:
-    """Rank ranges ``[start, end)`` of the bins of ``row`` ``[N]`` within ``reach`` of each particle's x.
+def _bin_windows(index: _RowIndex, row: Tensor, valid: Tensor, reach: Tensor) -> tuple[Tensor, Tensor]:
+    """Rank ranges ``[start, end)`` ``[S, W, N]`` of the bins of ``row`` ``[S, N]`` within ``reach``
+    ``[S, 1]`` of each particle's x.
 
-    One range, or two where a periodic x wraps (disjoint: a window as wide as the row is the row).
-    Rows that do not exist (``valid`` false) give empty ranges.
+    One window (``W = 1``), or two where a periodic x wraps (disjoint: a window as wide as the row is
+    the row). Rows that do not exist (``valid`` false) give empty ranges.
     """
     bins = index.bins
     count, start = bins.count, bins.start
-    x = index.sorted_x
+    x = index.sorted_x.unsqueeze(0)
     lo = torch.floor((x - reach) / bins.width).to(torch.int64)
     hi = torch.floor((x + reach) / bins.width).to(torch.int64)
     base = torch.where(valid, row, 0) * count
+
+    def first_rank(b: Tensor) -> Tensor:
+        return start.index_select(0, b.reshape(-1)).view(b.shape)
+
     if not index.periodic_x:
         lo.clamp_(min=0)
         hi.clamp_(max=count - 1)
-        first = start.index_select(0, base + lo)
-        last = start.index_select(0, base + hi + 1)
-        last = torch.where(valid, last, first)
-        return [first], [last]
+        first = first_rank(base + lo)
+        last = torch.where(valid, first_rank(base + hi + 1), first)
+        return first.unsqueeze(1), last.unsqueeze(1)
     whole = (hi - lo + 1) >= count
     below, above = (lo < 0) & ~whole, (hi >= count) & ~whole
     # Main window [lo, hi] cut to the row; the wrapped remainder at the other end of the row.
@@ -508,11 +526,11 @@ def _bin_windows(index: _RowIndex, row: Tensor, valid: Tensor, reach: float) -> 
     hi1 = torch.where(whole, count - 1, hi.clamp(max=count - 1))
     lo2 = torch.where(below, lo + count, 0)
     hi2 = torch.where(below, count - 1, torch.where(above, hi - count, -1))
-    first1, last1 = start.index_select(0, base + lo1), start.index_select(0, base + hi1 + 1)
-    first2, last2 = start.index_select(0, base + lo2), start.index_select(0, base + hi2 + 1)
+    first1, last1 = first_rank(base + lo1), first_rank(base + hi1 + 1)
+    first2, last2 = first_rank(base + lo2), first_rank(base + hi2 + 1)
     last1 = torch.where(valid, last1, first1)
     last2 = torch.where(valid & (below | above), last2, first2)
-    return [first1, first2], [last1, last2]
+    return torch.stack([first1, first2], 1), torch.stack([last1, last2], 1)
 
 
 @functools.lru_cache(maxsize=64)
@@ -594,9 +612,13 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     if n >= 2**31 - 1:
         raise ValueError(f"find_pairs handles fewer than 2^31 - 1 particles, got {n}")
     starts, ends = _segments(index, cutoff)
-    counts = ends - starts
-    per_receiver = counts.sum(dim=1)
-    running = torch.cumsum(per_receiver, 0)
+    num_ranges = starts.shape[1]
+    counts = (ends - starts).view(-1)
+    # Ranges are in (receiver, stencil row) order, so one prefix sum over all of them gives each
+    # range's first candidate, and every receiver's last range end is its running candidate count.
+    range_end = torch.cumsum(counts, 0)
+    range_first = range_end - counts
+    running = range_end.view(n, num_ranges)[:, -1]
     total = int(running[-1])
     if total == 0:
         empty = starts.new_zeros(0)
@@ -608,18 +630,18 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     planar = d == 2 and all(length is None for length in lengths)
     # Per-axis columns for the per-axis path; the planar one reads the rows as complex numbers.
     coords = [] if planar else [sorted_pos[:, axis].contiguous() for axis in range(d)]
-    # Receiver blocks: cut the running candidate count every _BLOCK_CANDIDATES.
+    # Receiver blocks of about _BLOCK_CANDIDATES candidates each (equal shares: no small last
+    # block paying every op's fixed cost for a few candidates).
     cuts = []
-    if total > _BLOCK_CANDIDATES:
-        marks = torch.arange(_BLOCK_CANDIDATES, total, _BLOCK_CANDIDATES, device=device)
-        cuts = torch.unique(torch.searchsorted(running, marks, right=True)).tolist()
+    num_blocks = max(round(total / _BLOCK_CANDIDATES), 1)
+    if num_blocks > 1:
+        marks = torch.arange(1, num_blocks, device=device) * (total / num_blocks)
+        cuts = torch.unique(torch.searchsorted(running.contiguous(), marks.to(running.dtype), right=True)).tolist()
     bounds = [0] + [c for c in cuts if 0 < c < n] + [n]
-    receiver_first = running - per_receiver  # each receiver's first candidate
+    receiver_first = range_first.view(n, num_ranges)[:, 0]  # each receiver's first candidate
     block_first = receiver_first.index_select(0, torch.tensor(bounds[:-1], device=device)).tolist()
     block_end = running.index_select(0, torch.tensor(bounds[1:], device=device) - 1).tolist()
     size = max(e - f for f, e in zip(block_first, block_end))
-    num_ranges = starts.shape[1]
-    range_first = (receiver_first.unsqueeze(1) + torch.cumsum(counts, 1) - counts).reshape(-1)
     jumps = _expansion_jumps(starts, ends)
     # Outputs sized for every candidate and filled block by block: the pages past the kept pairs
     # are never written, so they cost address space but no memory, and no final concatenation.
