@@ -417,23 +417,22 @@ def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
     stencil = _stencil(index.axes, cutoff)
     own_entry = next(e for e, (steps, _) in enumerate(stencil) if not any(steps))
     if index.bins is not None:
-        # All stencil rows at once, as [S, N] tables: a handful of ops instead of ~20 per row.
+        # All stencil rows at once, as [N, S] tables: a handful of ops instead of ~20 per row.
         reach = torch.tensor([w + slack for _, w in stencil], dtype=torch.float64, device=device)
         row, valid = _stencil_rows(index, stencil)
-        lows, highs = _bin_windows(index, row, valid, reach.unsqueeze(1))
-        own = own_entry * lows.shape[1]
-        lows, highs = lows.reshape(-1, n), highs.reshape(-1, n)  # [S * W, N], entry-major
+        lows, highs = _bin_windows(index, row, valid, reach.unsqueeze(0))
+        own = own_entry * lows.shape[2]
+        lows, highs = lows.reshape(n, -1), highs.reshape(n, -1)  # [N, S * W], entry-major
     else:
         lows, highs, own = _searched_windows(index, stencil, own_entry, slack, cutoff)
     # No self pairs: the own-row window [s, e) becomes [s, i) and [i + 1, e) (i = the rank itself).
     # The new range goes right after the own one, so the ranges stay ascending.
-    starts = torch.cat([lows[: own + 1], lows[own:]])
-    ends = torch.cat([highs[: own + 1], highs[own:]])
+    starts = torch.cat([lows[:, : own + 1], lows[:, own:]], dim=1)
+    ends = torch.cat([highs[:, : own + 1], highs[:, own:]], dim=1)
     rank = torch.arange(n, device=device)
-    torch.minimum(rank, ends[own], out=ends[own])
-    torch.maximum(rank + 1, starts[own + 1], out=starts[own + 1])
+    torch.minimum(rank, ends[:, own], out=ends[:, own])
+    torch.maximum(rank + 1, starts[:, own + 1], out=starts[:, own + 1])
     torch.maximum(ends, starts, out=ends)
-    starts, ends = starts.t().contiguous(), ends.t().contiguous()  # [N, S]: receiver-major
     periodic = index.periodic_x or any(a.periodic for a in index.axes)
     if periodic and starts.shape[1] > 1:
         # Disjoint ranges; ordering them by start makes each receiver's senders ascending.
@@ -443,16 +442,16 @@ def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
 
 
 def _stencil_rows(index: _RowIndex, stencil: list[tuple[tuple[int, ...], float]]) -> tuple[Tensor, Tensor]:
-    """Row ids ``[S, N]`` of every particle's row moved by each of the ``S`` stencil offsets, and
+    """Row ids ``[N, S]`` of every particle's row moved by each of the ``S`` stencil offsets, and
     whether that row exists (off a closed axis it does not); a batch keeps each scene's rows apart."""
     n = index.order.shape[0]
     device = index.order.device
     steps = torch.tensor([s for s, _ in stencil], dtype=torch.int64, device=device).view(len(stencil), len(index.axes))
-    row = (torch.zeros(1, n, dtype=torch.int64, device=device) if index.sorted_batch_row is None
-           else index.sorted_batch_row.unsqueeze(0))
-    valid = torch.ones(1, n, dtype=torch.bool, device=device)
+    row = (torch.zeros(n, 1, dtype=torch.int64, device=device) if index.sorted_batch_row is None
+           else index.sorted_batch_row.unsqueeze(1))
+    valid = torch.ones(n, 1, dtype=torch.bool, device=device)
     for k, (c, st, axis) in enumerate(zip(index.sorted_coords, index.strides, index.axes)):
-        cc = c.unsqueeze(0) + steps[:, k: k + 1]
+        cc = c.unsqueeze(1) + steps[:, k]
         if axis.periodic:
             cc = torch.remainder(cc, axis.count)
         else:
@@ -463,9 +462,10 @@ def _stencil_rows(index: _RowIndex, stencil: list[tuple[tuple[int, ...], float]]
 
 def _searched_windows(index: _RowIndex, stencil, own_entry: int, slack: float,
                       cutoff: float) -> tuple[Tensor, Tensor, int]:
-    """``[S * W, N]`` rank windows by binary search of the ``(row, x)`` key (no dense bin table), and
+    """``[N, S * W]`` rank windows by binary search of the ``(row, x)`` key (no dense bin table), and
     the column of the particle's own row."""
     rows, valids = _stencil_rows(index, stencil)
+    rows, valids = rows.t().contiguous(), valids.t().contiguous()  # one [N] row per stencil entry
     lows, highs = [], []
     own = 0
     for e, ((_, half_width), q, valid) in enumerate(zip(stencil, rows, valids)):
@@ -493,19 +493,19 @@ def _searched_windows(index: _RowIndex, stencil, own_entry: int, slack: float,
     # [S, N]: each segment's queries ascend with rank, which keeps searchsorted in cache.
     rank_lows = torch.searchsorted(index.sorted_key, torch.stack(lows), side="left")
     rank_highs = torch.searchsorted(index.sorted_key, torch.stack(highs), side="right")
-    return rank_lows, rank_highs, own
+    return rank_lows.t(), rank_highs.t(), own
 
 
 def _bin_windows(index: _RowIndex, row: Tensor, valid: Tensor, reach: Tensor) -> tuple[Tensor, Tensor]:
-    """Rank ranges ``[start, end)`` ``[S, W, N]`` of the bins of ``row`` ``[S, N]`` within ``reach``
-    ``[S, 1]`` of each particle's x.
+    """Rank ranges ``[start, end)`` ``[N, S, W]`` of the bins of ``row`` ``[N, S]`` within ``reach``
+    ``[1, S]`` of each particle's x.
 
     One window (``W = 1``), or two where a periodic x wraps (disjoint: a window as wide as the row is
     the row). Rows that do not exist (``valid`` false) give empty ranges.
     """
     bins = index.bins
     count, start = bins.count, bins.start
-    x = index.sorted_x.unsqueeze(0)
+    x = index.sorted_x.unsqueeze(1)
     lo = torch.floor((x - reach) / bins.width).to(torch.int64)
     hi = torch.floor((x + reach) / bins.width).to(torch.int64)
     base = torch.where(valid, row, 0) * count
@@ -518,7 +518,7 @@ def _bin_windows(index: _RowIndex, row: Tensor, valid: Tensor, reach: Tensor) ->
         hi.clamp_(max=count - 1)
         first = first_rank(base + lo)
         last = torch.where(valid, first_rank(base + hi + 1), first)
-        return first.unsqueeze(1), last.unsqueeze(1)
+        return first.unsqueeze(2), last.unsqueeze(2)
     whole = (hi - lo + 1) >= count
     below, above = (lo < 0) & ~whole, (hi >= count) & ~whole
     # Main window [lo, hi] cut to the row; the wrapped remainder at the other end of the row.
@@ -530,7 +530,7 @@ def _bin_windows(index: _RowIndex, row: Tensor, valid: Tensor, reach: Tensor) ->
     first2, last2 = first_rank(base + lo2), first_rank(base + hi2 + 1)
     last1 = torch.where(valid, last1, first1)
     last2 = torch.where(valid & (below | above), last2, first2)
-    return torch.stack([first1, first2], 1), torch.stack([last1, last2], 1)
+    return torch.stack([first1, first2], 2), torch.stack([last1, last2], 2)
 
 
 @functools.lru_cache(maxsize=64)
@@ -653,14 +653,13 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     f, i = position.dtype, _INDEX_DTYPE
     complex_dtype = torch.complex128 if f == torch.float64 else torch.complex64
     geometry = [(size, complex_dtype)] * 2 if planar else [(size, f)] * d
-    delta, candidate_buf, receiver_buf, rank_buf, work_buf, dist_sq_buf, keep_buf, *geometry_bufs = _fresh_buffers(
-        [(size + 1, i), (size, i), (size, i), (size, i), (size, f), (size, f), (size, torch.bool)] + geometry,
-        device)
+    delta, candidate_buf, rank_buf, work_buf, dist_sq_buf, keep_buf, *geometry_bufs = _fresh_buffers(
+        [(size + 1, i), (size, i), (size, i), (size, f), (size, f), (size, torch.bool)] + geometry, device)
     if planar:
         z = torch.view_as_complex(sorted_pos)  # [N] x + iy, a view
         out_z = torch.view_as_complex(out_r)
     kept_buf = torch.empty(0, dtype=torch.int64, device=device)
-    ones = torch.ones(n, dtype=_INDEX_DTYPE, device=device)
+    per_receiver = (running - receiver_first).to(_INDEX_DTYPE)
     kept = 0
     for a, b, first, end in zip(bounds[:-1], bounds[1:], block_first, block_end):
         t = end - first
@@ -672,11 +671,8 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         step.index_add_(0, range_first[a * num_ranges: b * num_ranges] - first, block_jumps)
         step[0] -= 1
         candidate = torch.cumsum(step[:t], 0, dtype=_INDEX_DTYPE, out=candidate_buf[:t])
-        # Receiver ranks: +1 at each receiver's first candidate (receivers without any telescope).
-        step.zero_()
-        step.index_add_(0, receiver_first[a + 1: b] - first, ones[a + 1: b])
-        step[0] += a
-        receiver = torch.cumsum(step[:t], 0, dtype=_INDEX_DTYPE, out=receiver_buf[:t])
+        # Receiver ranks: each repeated once per candidate (one pass; a telescoping sum takes three).
+        receiver = torch.repeat_interleave(per_receiver[a:b], output_size=t).add_(a)
         dist_sq = dist_sq_buf[:t]
         work = work_buf[:t]
         if planar:
