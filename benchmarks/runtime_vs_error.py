@@ -23,7 +23,6 @@ import itertools
 import json
 import math
 import os
-import platform
 import sys
 import time
 from dataclasses import dataclass
@@ -31,6 +30,7 @@ from pathlib import Path
 from typing import Callable
 
 import torch
+from neighbours import cpu_model  # the script's own folder is on sys.path
 
 from torchsph.io.atomic import atomic_write_text
 from torchsph.integrate.loop import SimulationError
@@ -163,6 +163,7 @@ def _plot(rows: list[dict], out: Path) -> None:
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
     except ImportError:
         return
     markers = {"wendland_c2": "o", "cubic_spline": "s", "wendland_c4": "^", "quintic_spline": "D"}
@@ -190,6 +191,10 @@ def _plot(rows: list[dict], out: Path) -> None:
                         xytext=(6, 4), fontsize=8)
         ax.set_xscale("log")
         ax.set_yscale("log")
+        for axis in (ax.xaxis, ax.yaxis):  # plain numbers at 1, 2, 5 per decade: no crowded 10^x labels
+            axis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+            axis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
+            axis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("wall time [s]")
         ax.set_ylabel(case.error_label)
         ax.set_title(f"{name}: error against run time (numbers: resolution)")
@@ -201,7 +206,7 @@ def _plot(rows: list[dict], out: Path) -> None:
 
 
 def _save(rows: list[dict], out: Path, name: str) -> None:
-    machine = {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
+    machine = {"cpu": cpu_model(), "threads": torch.get_num_threads(),
                "torch": torch.__version__, "date": time.strftime("%Y-%m-%d")}
     for suffix, text in ((".json", json.dumps({"machine": machine, "rows": rows}, indent=1)),
                          (".md", _summary(rows) + "\n" + _table(rows) + "\n")):
