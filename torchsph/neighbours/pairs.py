@@ -190,8 +190,8 @@ def _check_inputs(position: Tensor, cutoff: float, domain: Domain | None) -> Non
         raise ValueError(f"position must have shape [N, d] with d in {{1, 2, 3}}, got {tuple(position.shape)}")
     if not isinstance(cutoff, (int, float)) or not math.isfinite(cutoff) or cutoff <= 0:
         raise ValueError(f"cutoff must be a finite number > 0, got {cutoff!r}")
-    bad = ~torch.isfinite(position).all(dim=1)
-    if bool(bad.any()):
+    if not bool(torch.isfinite(position).all()):  # one reduction; the rows only to name them
+        bad = ~torch.isfinite(position).all(dim=1)
         first = int(bad.nonzero()[0])
         raise ValueError(f"position has non-finite values in {int(bad.sum())} particle(s), first index {first}")
     if domain is None:
