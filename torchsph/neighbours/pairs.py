@@ -314,6 +314,10 @@ class _RowIndex:
     periodic_x: bool
     sorted_batch_row: Tensor | None = None  # [N] int64 scene * rows-per-scene, or None (one scene)
     bins: "_XBins | None" = None  # a dense table of x-bins per row, where it is small enough
+    # Empty rows added on both sides of every row axis (dense table, no periodic axis): every
+    # stencil row then exists, so no validity masks. ``sorted_row`` is each particle's padded row id.
+    pad: int = 0
+    sorted_row: Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -345,22 +349,27 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
     row_pitch = x_length + 4.0 * cutoff  # rows never overlap in key space
 
     coords = _row_coordinates(position64, axes)
-    strides, stride = [], 1
-    for axis in axes:
-        strides.append(stride)
-        stride *= axis.count
     scenes = int(batch.max()) + 1 if batch is not None else 1
+    # Without periodic axes, a dense table is padded by the stencil's reach in rows (rows_per_cutoff).
+    closed = not periodic_x and not any(a.periodic for a in axes)
+    pad, bins = 0, None
+    if closed:
+        pad = rows_per_cutoff
+        bins = _bin_count(x_length, cutoff, periodic_x, _row_strides(axes, pad)[1] * scenes, n)
+        pad = pad if bins is not None else 0
+    strides, stride = _row_strides(axes, pad)
     if stride * scenes > 2**62:
         raise ValueError("domain too large for the row hash (more than 2^62 rows); split the domain")
     row_id = torch.zeros(n, dtype=torch.int64, device=position.device)
     for c, st in zip(coords, strides):
-        row_id += c * st
+        row_id += (c + pad) * st
     # Scenes of a batch are the slowest hash coordinate: the stencil never leaves a scene's rows.
     batch_row = batch * stride if batch is not None else None
     if batch_row is not None:
         row_id += batch_row
     rows = stride * scenes
-    bins = _bin_count(x_length, cutoff, periodic_x, rows, n)
+    if not pad:
+        bins = _bin_count(x_length, cutoff, periodic_x, rows, n)
     if bins is not None:
         # Dense: every row id exists, each cut into x-bins; sort by bin (an integer key).
         count, width = bins
@@ -371,16 +380,28 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
         torch.cumsum(torch.bincount(cell, minlength=rows * count), 0, out=start[1:])
         occupied = sorted_key = None
         x_bins = _XBins(count, width, start)
+        sorted_row = row_id.index_select(0, order) if pad else None
     else:
         occupied, dense_row = torch.unique(row_id, sorted=True, return_inverse=True)
         key = dense_row.to(torch.float64) * row_pitch + x_rel
         order = torch.argsort(key, stable=True)
         sorted_key = key.index_select(0, order)
-        x_bins = None
+        x_bins = sorted_row = None
     return _RowIndex(order, sorted_key, x_rel.index_select(0, order),
-                     [c.index_select(0, order) for c in coords], occupied, axes, strides, row_pitch,
-                     x_length, periodic_x,
-                     batch_row.index_select(0, order) if batch_row is not None else None, x_bins)
+                     [] if pad else [c.index_select(0, order) for c in coords], occupied, axes, strides,
+                     row_pitch, x_length, periodic_x,
+                     batch_row.index_select(0, order) if batch_row is not None and not pad else None, x_bins,
+                     pad, sorted_row)
+
+
+def _row_strides(axes: list[_Axis], pad: int) -> tuple[list[int], int]:
+    """Row-id strides of the row axes, each padded by ``pad`` empty rows on both sides, and the
+    number of rows per scene."""
+    strides, stride = [], 1
+    for axis in axes:
+        strides.append(stride)
+        stride *= axis.count + 2 * pad
+    return strides, stride
 
 
 # x-bins per cutoff of the dense table: finer bins trim the windows closer to the exact ones.
@@ -416,6 +437,8 @@ def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
     slack = _WINDOW_SLACK * cutoff + 8.0 * largest * torch.finfo(torch.float64).eps
     stencil = _stencil(index.axes, cutoff)
     own_entry = next(e for e, (steps, _) in enumerate(stencil) if not any(steps))
+    if index.pad:
+        return _padded_bin_ranges(index, stencil, own_entry, slack)
     if index.bins is not None:
         # All stencil rows at once, as [N, S] tables: a handful of ops instead of ~20 per row.
         reach = torch.tensor([w + slack for _, w in stencil], dtype=torch.float64, device=device)
@@ -438,6 +461,34 @@ def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
         # Disjoint ranges; ordering them by start makes each receiver's senders ascending.
         starts, perm = torch.sort(starts, dim=1)
         ends = torch.gather(ends, 1, perm)
+    return starts, ends
+
+
+def _padded_bin_ranges(index: _RowIndex, stencil: list[tuple[tuple[int, ...], float]], own_entry: int,
+                       slack: float) -> tuple[Tensor, Tensor]:
+    """``[N, S + 1]`` rank ranges of a padded dense bin table (no periodic axis), own row split.
+
+    Every stencil row exists (the padding rows are empty), so a window is the bins
+    ``[trunc(x / w - reach / w), trunc(x / w + reach / w)]`` of its row, cut to the row: truncation
+    is the floor for ``x + reach >= 0``, and below 0 both clamp to bin 0. The own row is listed
+    twice, as ``[s, i)`` and ``[i + 1, e)``: the particle's own bin is always in its own window.
+    """
+    bins = index.bins
+    n = index.order.shape[0]
+    device = index.order.device
+    entries = stencil[: own_entry + 1] + stencil[own_entry:]
+    offset = torch.tensor([sum(step * st for step, st in zip(steps, index.strides)) * bins.count
+                           for steps, _ in entries], dtype=torch.int64, device=device)
+    reach = torch.tensor([(w + slack) / bins.width for _, w in entries], dtype=torch.float64, device=device)
+    base = (index.sorted_row * bins.count).unsqueeze(1) + offset
+    x = (index.sorted_x / bins.width).unsqueeze(1)
+    first = (x - reach).to(torch.int64).clamp_(min=0).add_(base)
+    last = (x + reach).to(torch.int64).clamp_(max=bins.count - 1).add_(base)
+    starts = bins.start.index_select(0, first.view(-1)).view(first.shape)
+    ends = bins.start[1:].index_select(0, last.view(-1)).view(last.shape)
+    rank = torch.arange(n, device=device)
+    ends[:, own_entry] = rank
+    torch.add(rank, 1, out=starts[:, own_entry + 1])
     return starts, ends
 
 
