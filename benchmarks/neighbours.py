@@ -21,6 +21,13 @@ Measured for each (dimension, N):
 
 Times are the median over repeats after one warm-up call, methods alternating ``A B C ... A B C``
 inside each repeat so that drifts in machine load hit all methods alike. Reported per particle [µs].
+The previous output is freed by reference counting before the clock starts (none of the outputs
+holds a reference cycle). No ``gc.collect()`` runs between the timed calls: a full collection walks
+every Python object of the process (hundreds of thousands after importing torch and scipy) and
+leaves the caches and TLB cold for the next call. Measured on the AMD EPYC VM at N = 10^4 (2D),
+alternated: torchsph's search-order build 0.76-0.91 µs per particle after a forced collection
+against 0.58-0.71 without, cKDTree 0.62-0.71 against 0.59-0.60; no solver or data loader forces one
+before each build. Every call still runs after the other methods' calls, not after its own.
 
 Peak memory: every (method, N) is run once more in a fresh subprocess. The subprocess imports,
 builds the points, warms up on a small lattice, then records its current RSS (``VmRSS``) as the
@@ -99,7 +106,7 @@ def repeats_for(n: int, quick: bool) -> int:
     if quick:
         return 3
     if n <= 10_000:
-        return 9
+        return 15  # milliseconds per build: more repeats for a steadier median
     if n <= 100_000:
         return 5
     return 3  # the largest lattices: each build takes seconds
@@ -316,8 +323,7 @@ def time_methods(work: Workload, repeats: int, methods: list[str]) -> tuple[dict
     result = None
     for _ in range(repeats):
         for name, task in tasks.items():
-            result = None  # free the previous output before the clock starts
-            gc.collect()
+            result = None  # free the previous output before the clock starts (refcounting; see above)
             t0 = time.perf_counter()
             result = task()
             samples[name].append(time.perf_counter() - t0)
