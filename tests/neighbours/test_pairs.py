@@ -626,6 +626,22 @@ def test_input_in_search_order(d, periodic, width):
         assert_matches_brute_force(xs, 1.0, domain, rows)
 
 
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_input_in_search_order_read_in_place(d):
+    """Positions in search order are read where they lie (no reordering copy): also a contiguous
+    view that starts mid-row of its storage, and a non-contiguous one, give the brute-force pairs."""
+    x = _uniform(300, (0.0,) * d, (4.0,) * d, seed=150 + d)
+    xs = x[_row_index(x, 1.0, None, 2).order]
+    assert _row_index(xs, 1.0, None, 2).in_order
+    shifted = torch.empty(xs.numel() + 1, dtype=xs.dtype)
+    shifted[1:] = xs.reshape(-1)
+    offset_view = shifted[1:].view(-1, d)  # storage offset 1: no complex view of its rows
+    wide = torch.zeros(xs.shape[0], d + 1, dtype=xs.dtype)
+    wide[:, :d] = xs
+    for positions in (xs, offset_view, wide[:, :d]):
+        assert_matches_brute_force(positions, 1.0, None, 2)
+
+
 def test_rank_order_pairs_are_sorted():
     """The rank-space kernel itself returns (receiver, sender) in ascending order."""
     x = _uniform(500, (0.0, 0.0), (6.0, 6.0), seed=140)

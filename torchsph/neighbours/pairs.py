@@ -318,6 +318,9 @@ class _RowIndex:
     # stencil row then exists, so no validity masks. ``sorted_row`` is each particle's padded row id.
     pad: int = 0
     sorted_row: Tensor | None = None
+    # The particles already are in search order (``order`` is the identity): the solver's case at
+    # every rebuild, after ``cell_order``. Nothing is sorted or gathered then.
+    in_order: bool = False
 
 
 @dataclass(frozen=True)
@@ -375,23 +378,32 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
         count, width = bins
         x_bin = torch.floor(x_rel / width).to(torch.int64).clamp_(0, count - 1)
         cell = row_id * count + x_bin
-        order = torch.argsort(cell, stable=True)
+        in_order = _ascending(cell)
+        order = torch.arange(n, device=position.device) if in_order else torch.argsort(cell, stable=True)
         start = torch.zeros(rows * count + 1, dtype=torch.int64, device=position.device)
         torch.cumsum(torch.bincount(cell, minlength=rows * count), 0, out=start[1:])
         occupied = sorted_key = None
         x_bins = _XBins(count, width, start)
-        sorted_row = row_id.index_select(0, order) if pad else None
+        sorted_row = (row_id if in_order else row_id.index_select(0, order)) if pad else None
     else:
         occupied, dense_row = torch.unique(row_id, sorted=True, return_inverse=True)
         key = dense_row.to(torch.float64) * row_pitch + x_rel
-        order = torch.argsort(key, stable=True)
-        sorted_key = key.index_select(0, order)
+        in_order = _ascending(key)
+        order = torch.arange(n, device=position.device) if in_order else torch.argsort(key, stable=True)
+        sorted_key = key if in_order else key.index_select(0, order)
         x_bins = sorted_row = None
-    return _RowIndex(order, sorted_key, x_rel.index_select(0, order),
-                     [] if pad else [c.index_select(0, order) for c in coords], occupied, axes, strides,
-                     row_pitch, x_length, periodic_x,
-                     batch_row.index_select(0, order) if batch_row is not None and not pad else None, x_bins,
-                     pad, sorted_row)
+    def by_rank(values: Tensor) -> Tensor:
+        return values if in_order else values.index_select(0, order)
+
+    return _RowIndex(order, sorted_key, by_rank(x_rel), [] if pad else [by_rank(c) for c in coords], occupied,
+                     axes, strides, row_pitch, x_length, periodic_x,
+                     by_rank(batch_row) if batch_row is not None and not pad else None, x_bins, pad, sorted_row,
+                     in_order)
+
+
+def _ascending(key: Tensor) -> bool:
+    """Whether ``key`` ``[N]`` never decreases (then a stable sort by it is the identity)."""
+    return key.shape[0] < 2 or bool((key[1:] >= key[:-1]).all())
 
 
 def _row_strides(axes: list[_Axis], pad: int) -> tuple[list[int], int]:
@@ -675,7 +687,9 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         empty = starts.new_zeros(0)
         return empty, empty, position.new_zeros(0, d), position.new_zeros(0)
     device = position.device
-    sorted_pos = position.index_select(0, index.order)
+    # In search order the positions are read in place, where a complex view of their rows can be made.
+    in_place = index.in_order and position.is_contiguous() and position.storage_offset() % d == 0
+    sorted_pos = position if in_place else position.index_select(0, index.order)
     lengths = [domain.size[axis] if domain is not None and domain.periodic[axis] else None for axis in range(d)]
     threshold = distance_sq_threshold(cutoff, position.dtype)
     planar = d == 2 and all(length is None for length in lengths)
@@ -844,10 +858,9 @@ def find_pairs(
     with torch.no_grad():
         index = _row_index(position.detach(), cutoff, domain, rows_per_cutoff, batch)
         recv, send, r_ij, dist = _pairs_in_rank_order(position.detach(), cutoff, index, domain)
-        order = index.order
-        if not bool((order == torch.arange(n, device=order.device)).all()):
+        if not index.in_order:
             # Back to the caller's indices. Particles kept in search order (the solver's) skip this.
-            recv, send, perm = _caller_order(order, recv, send)
+            recv, send, perm = _caller_order(index.order, recv, send)
             r_ij = r_ij.index_select(0, perm)
             dist = dist.index_select(0, perm)
     pairs = NeighbourPairs(recv, send, r_ij, dist, n, cutoff, domain, position, position._version)
