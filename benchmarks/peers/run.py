@@ -66,7 +66,7 @@ DEFAULT_SCHEMES = {
     "jaxsph": {"dam-break": ["sph"], "taylor-green": ["tvf"]},
 }
 KNOWN_SCHEMES = {
-    "torchsph": {"eisph", "eisph-k8", "eisph-map"},
+    "torchsph": {"eisph", "eisph-k8", "eisph-map", "eisph-map-c04"},
     "splishsplash": {"dfsph", "wcsph", "iisph", "pcisph", "pbf"},
     "pysph": {"wcsph", "edac", "iisph", "tvf"},
     "jaxsph": {"sph", "tvf"},
@@ -75,9 +75,10 @@ CASE_SUPPORT = {  # (peer, case) -> why not, for the cases a peer cannot run
     ("splishsplash", "taylor-green"): "SPlisHSPlasH has no periodic boundaries",
 }
 SCHEME_CASES = {("pysph", "tvf"): {"taylor-green"}, ("jaxsph", "tvf"): {"taylor-green"},
-                ("torchsph", "eisph-map"): {"dam-break"}}
+                ("torchsph", "eisph-map"): {"dam-break"}, ("torchsph", "eisph-map-c04"): {"dam-break"}}
 TORCHSPH_LABELS = {"eisph": "torchsph EISPH", "eisph-k8": "torchsph EISPH, C = 0.4, 8 pressure sweeps",
-                   "eisph-map": "torchsph EISPH, density-map walls, C = 0.3, 4 pressure sweeps"}
+                   "eisph-map": "torchsph EISPH, density-map walls, C = 0.3, 4 pressure sweeps",
+                   "eisph-map-c04": "torchsph EISPH, density-map walls, C = 0.4, 4 pressure sweeps"}
 LABELS = {"torchsph": "torchsph", "splishsplash": "SPlisHSPlasH", "pysph": "PySPH", "jaxsph": "JAX-SPH"}
 RUNNERS = {p: HERE / "runners" / f"{p}_runner.py" for p in DEFAULT_SCHEMES}
 #: per-peer default wall budget for one run [s] where the code cannot reach t_end in reasonable time

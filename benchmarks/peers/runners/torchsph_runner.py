@@ -7,7 +7,7 @@ those defaults; ``eisph-k8`` changes two solver settings, ``SOLVER_CHANGES`` bel
 number of 0.4 instead of 0.1, with 8 Jacobi sweeps of the pressure equation per step instead of 1.
 ``eisph-map`` has density-map walls (``SCENE_CHANGES``: the same tank as an analytic boundary, with
 its no-penetration projection) at a Courant number of 0.3 with 4 sweeps: particle walls let fluid
-through at that step.
+through at that step. ``eisph-map-c04`` is the same at a Courant number of 0.4.
 """
 
 from __future__ import annotations
@@ -24,8 +24,9 @@ from common import Recorder, read_spec, run_guarded  # noqa: E402
 
 #: the solver settings each torchsph scheme changes from the scene's defaults
 SOLVER_CHANGES = {"eisph": {}, "eisph-k8": {"cfl": 0.4, "pressure_sweeps": 8},
-                  "eisph-map": {"cfl": 0.3, "pressure_sweeps": 4}}
-SCENE_CHANGES = {"eisph-map": {"walls": "density-map"}}  # dam break only
+                  "eisph-map": {"cfl": 0.3, "pressure_sweeps": 4},
+                  "eisph-map-c04": {"cfl": 0.4, "pressure_sweeps": 4}}
+SCENE_CHANGES = {"eisph-map": {"walls": "density-map"}, "eisph-map-c04": {"walls": "density-map"}}  # dam break only
 
 
 def main() -> int:
