@@ -353,13 +353,13 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
 
     coords = _row_coordinates(position64, axes)
     scenes = int(batch.max()) + 1 if batch is not None else 1
-    # Without periodic axes, a dense table is padded by the stencil's reach in rows (rows_per_cutoff).
-    closed = not periodic_x and not any(a.periodic for a in axes)
-    pad, bins = 0, None
-    if closed:
-        pad = rows_per_cutoff
+    # Without periodic axes a dense table is padded by the stencil's reach in rows (rows_per_cutoff),
+    # where the padded table still fits; otherwise it is unpadded, with validity masks.
+    pad = rows_per_cutoff if not periodic_x and not any(a.periodic for a in axes) else 0
+    bins = _bin_count(x_length, cutoff, periodic_x, _row_strides(axes, pad)[1] * scenes, n)
+    if bins is None and pad:
+        pad = 0
         bins = _bin_count(x_length, cutoff, periodic_x, _row_strides(axes, pad)[1] * scenes, n)
-        pad = pad if bins is not None else 0
     strides, stride = _row_strides(axes, pad)
     if stride * scenes > 2**62:
         raise ValueError("domain too large for the row hash (more than 2^62 rows); split the domain")
@@ -371,8 +371,6 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
     if batch_row is not None:
         row_id += batch_row
     rows = stride * scenes
-    if not pad:
-        bins = _bin_count(x_length, cutoff, periodic_x, rows, n)
     if bins is not None:
         # Dense: every row id exists, each cut into x-bins; sort by bin (an integer key).
         count, width = bins
@@ -392,6 +390,7 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
         order = torch.arange(n, device=position.device) if in_order else torch.argsort(key, stable=True)
         sorted_key = key if in_order else key.index_select(0, order)
         x_bins = sorted_row = None
+
     def by_rank(values: Tensor) -> Tensor:
         return values if in_order else values.index_select(0, order)
 

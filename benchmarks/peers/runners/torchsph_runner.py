@@ -26,7 +26,8 @@ from common import Recorder, read_spec, run_guarded  # noqa: E402
 SOLVER_CHANGES = {"eisph": {}, "eisph-k8": {"cfl": 0.4, "pressure_sweeps": 8},
                   "eisph-map": {"cfl": 0.3, "pressure_sweeps": 4},
                   "eisph-map-c04": {"cfl": 0.4, "pressure_sweeps": 4}}
-SCENE_CHANGES = {"eisph-map": {"walls": "density-map"}, "eisph-map-c04": {"walls": "density-map"}}  # dam break only
+#: the scene settings they change (dam break only)
+SCENE_CHANGES = {scheme: {"walls": "density-map"} for scheme in ("eisph-map", "eisph-map-c04")}
 
 
 def main() -> int:
