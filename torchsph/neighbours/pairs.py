@@ -190,7 +190,9 @@ def _check_inputs(position: Tensor, cutoff: float, domain: Domain | None) -> Non
         raise ValueError(f"position must have shape [N, d] with d in {{1, 2, 3}}, got {tuple(position.shape)}")
     if not isinstance(cutoff, (int, float)) or not math.isfinite(cutoff) or cutoff <= 0:
         raise ValueError(f"cutoff must be a finite number > 0, got {cutoff!r}")
-    if not bool(torch.isfinite(position).all()):  # one reduction; the rows only to name them
+    # A sum is finite only if every element is (NaN and inf propagate): one cheap reduction. Where it
+    # is not (a bad value, or finite values that overflow the sum), the exact test decides.
+    if not math.isfinite(float(position.detach().sum())) and not bool(torch.isfinite(position).all()):
         bad = ~torch.isfinite(position).all(dim=1)
         first = int(bad.nonzero()[0])
         raise ValueError(f"position has non-finite values in {int(bad.sum())} particle(s), first index {first}")
@@ -240,7 +242,9 @@ class _Axis:
     periodic: bool
 
 
-def _row_axes(position64: Tensor, cutoff: float, domain: Domain | None, rows_per_cutoff: int) -> list[_Axis]:
+def _row_axes(position64: Tensor, cutoff: float, domain: Domain | None, rows_per_cutoff: int,
+              bounds: tuple[list[float], list[float]] | None) -> list[_Axis]:
+    """The row axes (all but x); ``bounds`` = the points' per-axis ``(min, max)``, needed without a domain."""
     axes = []
     target = cutoff / rows_per_cutoff * (1.0 + _WINDOW_SLACK)
     for axis in range(1, position64.shape[1]):
@@ -252,8 +256,7 @@ def _row_axes(position64: Tensor, cutoff: float, domain: Domain | None, rows_per
             if domain is not None:
                 lower, upper = domain.lower[axis], domain.upper[axis]
             else:
-                lower = float(position64[:, axis].min())
-                upper = float(position64[:, axis].max())
+                lower, upper = bounds[0][axis], bounds[1][axis]
             span = max(upper - lower, 0.0)
             count = int(span // target) + 1
             axes.append(_Axis(lower, span, count, target, False))
@@ -275,6 +278,13 @@ def _axis_offsets(axis: _Axis, cutoff: float) -> list[tuple[int, int, bool]]:
 
 def _stencil(axes: list[_Axis], cutoff: float) -> list[tuple[tuple[int, ...], float]]:
     """Row offsets ``(steps per row axis, window half-width)`` that can hold a neighbour."""
+    # Only the row heights (and a periodic axis's row count) shape it: the same at every rebuild.
+    return list(_stencil_of(tuple((a.height, a.periodic, a.count if a.periodic else 0) for a in axes), cutoff))
+
+
+@functools.lru_cache(maxsize=64)
+def _stencil_of(shape: tuple[tuple[float, bool, int], ...], cutoff: float) -> tuple[tuple[tuple[int, ...], float], ...]:
+    axes = [_Axis(0.0, 0.0, count, height, periodic) for height, periodic, count in shape]
     per_axis = [_axis_offsets(a, cutoff) for a in axes]
     out = []
     # The last row axis varies slowest in the row id: iterate it outermost so rows ascend.
@@ -286,7 +296,7 @@ def _stencil(axes: list[_Axis], cutoff: float) -> list[tuple[tuple[int, ...], fl
             continue
         half_width = math.sqrt(cutoff * cutoff - gap_sq) * (1.0 + _WINDOW_SLACK)
         out.append((tuple(step for step, _, _ in combo), half_width))
-    return out
+    return tuple(out)
 
 
 def _row_coordinates(position64: Tensor, axes: list[_Axis]) -> list[Tensor]:
@@ -340,15 +350,19 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
                batch: Tensor | None = None) -> _RowIndex:
     n = position.shape[0]
     position64 = position.to(torch.float64)
-    axes = _row_axes(position64, cutoff, domain, rows_per_cutoff)
     periodic_x = domain is not None and domain.periodic[0]
+    # Every bound the rows need, from one reduction and one sync.
+    bounds = None
+    if domain is None or not periodic_x:
+        bounds = tuple(b.tolist() for b in torch.aminmax(position64, dim=0))
+    axes = _row_axes(position64, cutoff, domain, rows_per_cutoff, bounds)
     if periodic_x:
         x_length = domain.size[0]
         x_rel = torch.remainder(position64[:, 0] - domain.lower[0], x_length)
     else:
-        x_lower = domain.lower[0] if domain is not None else float(position64[:, 0].min())
+        x_lower = domain.lower[0] if domain is not None else bounds[0][0]
         x_rel = position64[:, 0] - x_lower
-        x_length = float(x_rel.max())
+        x_length = bounds[1][0] - x_lower  # max(x - c) = max(x) - c: rounding is monotone
     row_pitch = x_length + 4.0 * cutoff  # rows never overlap in key space
 
     coords = _row_coordinates(position64, axes)
@@ -363,8 +377,8 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
     strides, stride = _row_strides(axes, pad)
     if stride * scenes > 2**62:
         raise ValueError("domain too large for the row hash (more than 2^62 rows); split the domain")
-    row_id = torch.zeros(n, dtype=torch.int64, device=position.device)
-    for c, st in zip(coords, strides):
+    row_id = coords[0] + pad if coords else torch.zeros(n, dtype=torch.int64, device=position.device)
+    for c, st in zip(coords[1:], strides[1:]):
         row_id += (c + pad) * st
     # Scenes of a batch are the slowest hash coordinate: the stencil never leaves a scene's rows.
     batch_row = batch * stride if batch is not None else None
@@ -488,15 +502,19 @@ def _padded_bin_ranges(index: _RowIndex, stencil: list[tuple[tuple[int, ...], fl
     n = index.order.shape[0]
     device = index.order.device
     entries = stencil[: own_entry + 1] + stencil[own_entry:]
-    offset = torch.tensor([sum(step * st for step, st in zip(steps, index.strides)) * bins.count
-                           for steps, _ in entries], dtype=torch.int64, device=device)
-    reach = torch.tensor([(w + slack) / bins.width for _, w in entries], dtype=torch.float64, device=device)
-    base = (index.sorted_row * bins.count).unsqueeze(1) + offset
-    x = (index.sorted_x / bins.width).unsqueeze(1)
-    first = (x - reach).to(torch.int64).clamp_(min=0).add_(base)
-    last = (x + reach).to(torch.int64).clamp_(max=bins.count - 1).add_(base)
-    starts = bins.start.index_select(0, first.view(-1)).view(first.shape)
-    ends = bins.start[1:].index_select(0, last.view(-1)).view(last.shape)
+    # First and last bins of all windows as one [N, 2 (S + 1)] table (firsts, then lasts): one op
+    # per step instead of two. A range's end is the first rank of the bin after its last bin.
+    offset = [sum(step * st for step, st in zip(steps, index.strides)) * bins.count for steps, _ in entries]
+    offset = torch.tensor(offset + [o + 1 for o in offset], dtype=torch.int64, device=device)
+    reach = [(w + slack) / bins.width for _, w in entries]
+    reach = torch.tensor([-r for r in reach] + reach, dtype=torch.float64, device=device)
+    lowest = torch.tensor([0] * len(entries) + [-(2**62)] * len(entries), dtype=torch.int64, device=device)
+    highest = torch.tensor([2**62] * len(entries) + [bins.count - 1] * len(entries), dtype=torch.int64, device=device)
+    bin_of = (index.sorted_x / bins.width).unsqueeze(1).add(reach).to(torch.int64)
+    torch.clamp(bin_of, lowest, highest, out=bin_of)
+    bin_of.add_(offset).add_((index.sorted_row * bins.count).unsqueeze(1))
+    ranks = bins.start.index_select(0, bin_of.view(-1)).view(n, 2 * len(entries))
+    starts, ends = ranks[:, : len(entries)], ranks[:, len(entries):]
     rank = torch.arange(n, device=device)
     ends[:, own_entry] = rank
     torch.add(rank, 1, out=starts[:, own_entry + 1])
@@ -620,9 +638,12 @@ def _expansion_jumps(starts: Tensor, ends: Tensor) -> Tensor:
     ``cumsum(delta) - 1`` runs through every range in turn. Empty ranges need no filtering: their
     jumps land on the next range's first candidate and telescope (an empty range's start is its end).
     """
-    flat_starts = starts.reshape(-1)
-    previous_end = torch.cat([flat_starts.new_zeros(1), ends.reshape(-1)[:-1]])
-    return (flat_starts - previous_end).to(_INDEX_DTYPE)
+    n, s = starts.shape
+    jumps = torch.empty(n, s, dtype=_INDEX_DTYPE, device=starts.device)
+    torch.sub(starts[:, 1:], ends[:, :-1], out=jumps[:, 1:])
+    torch.sub(starts[1:, 0], ends[:-1, -1], out=jumps[1:, 0])
+    jumps[0, 0] = starts[0, 0]
+    return jumps.view(-1)
 
 
 # Candidates per block: the block's temporaries (a few arrays of this length) stay in cache.
