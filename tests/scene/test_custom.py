@@ -15,7 +15,7 @@ from torchsph.integrate.loop import simulate
 from torchsph.io.runfile import read_run_file
 from torchsph.particles.kinds import ParticleKind
 from torchsph.scene.custom import CustomSceneConfig, DomainSpec, FluidBlock, WallBlock
-from torchsph.scene.files import load_scene_file
+from torchsph.scene.files import config_to_toml, load_scene_file
 from torchsph.scene.scenes import (
     SCENES,
     HydrostaticConfig,
@@ -48,6 +48,8 @@ def test_every_builtin_scene_ships_as_a_file():
         assert path.exists(), f"missing {path}"
         # Regenerate with config_to_toml(default_config(name)) (and the header comment) when a default changes.
         assert load_scene_file(path) == default_config(name), f"{path} no longer holds the defaults of {name}"
+        # ... and lists every key, as its header says (a key added later would otherwise be missing).
+        assert path.read_text().split("\n\n", 1)[1] == config_to_toml(default_config(name)), f"{path}: regenerate"
 
 
 @pytest.mark.parametrize("path", SCENE_FILES, ids=lambda p: p.stem)
