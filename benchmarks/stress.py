@@ -1,9 +1,11 @@
 """Stress tests of the EISPH solver (issue 7 §4): time-step limits, long runs, hard cases.
 
-1. Time-step sweep: per integrator (symplectic-euler, rk2, rk4), Taylor–Green and the dam break run
-   at rising Courant numbers C = dt U_ref / h (``solver.cfl`` up to 1, a fixed ``solver.dt`` beyond)
-   until the run blows up; the table gives the first C that fails and the margin of the default.
-   Each run takes the same number of steps (an instability grows per step, not per second).
+1. Time-step sweep: per integrator (symplectic-euler, rk2, rk4), Taylor–Green, the dam break and the
+   fast dam break of examples/scenes/dam-break-fast.toml (density-map walls, 4 pressure sweeps, run
+   at C = 0.4) at rising Courant numbers C = dt U_ref / h (``solver.cfl`` up to 1, a fixed
+   ``solver.dt`` beyond) until the run blows up; the table gives the first C that fails and the
+   margin of the case's default C. Each run takes the same number of steps (an instability grows per
+   step, not per second). ``--sweep-cases`` reruns some cases and keeps the others' rows.
 2. Long runs: 10^5 steps of Taylor–Green 16 x 16 (total momentum drift; kinetic energy against the
    analytic decay e^{2bt}) and the dam break to T = t sqrt(2 g / a) = 20 (sloshing toward rest: the
    kinetic energy left, fluid particles inside the walls).
@@ -52,7 +54,7 @@ from torchsph.scene.scenes import (
 )
 
 INTEGRATORS = ("symplectic-euler", "rk2", "rk4")
-#: Courant numbers C = dt U_ref / h of the sweep; the default is solver.cfl = 0.1
+#: Courant numbers C = dt U_ref / h of the sweep (with each case's default C added)
 COURANT = (0.1, 0.2, 0.3, 0.5, 0.7, 1.0, 1.5, 2.0, 3.0, 5.0)
 COURANT_QUICK = (0.1, 0.3, 1.0, 1.5, 2.0, 5.0)
 
@@ -183,14 +185,29 @@ def _isolated(frame: Frame, fluid: torch.Tensor, support: float) -> int:
 # ---------------------------------------------------------------------------------------------- 1. sweep
 
 
-def sweep(quick: bool, directory: Path, report: Callable[[dict], None]) -> None:
+def _sweep_cases(quick: bool) -> dict[str, tuple[object, float]]:
+    """The swept scenes and the Courant number each runs at by default: the built-in Taylor–Green and
+    dam break, and the dam break of examples/scenes/dam-break-fast.toml (density-map walls, 4 pressure
+    sweeps, float32, C = 0.4: the peers' ``eisph-map-c04``)."""
+    dam = DamBreakConfig(resolution=8 if quick else 10)
+    fast = _with_solver(dataclasses.replace(dam, walls="density-map"), pressure_sweeps=4, dtype="float32")
+    return {"taylor-green": (TaylorGreenConfig(resolution=16), 0.1), "dam-break": (dam, 0.1),
+            "dam-break-fast": (fast, 0.4)}
+
+
+SWEEP_CASES = ("taylor-green", "dam-break", "dam-break-fast")
+
+
+def sweep(quick: bool, directory: Path, report: Callable[[dict], None],
+          cases: tuple[str, ...] = SWEEP_CASES) -> None:
     """Raise C per integrator and case until the run fails; later C are not tried."""
     steps = 150 if quick else 1000
-    for name in ("taylor-green", "dam-break"):
-        base = TaylorGreenConfig(resolution=16) if name == "taylor-green" else DamBreakConfig(resolution=8 if quick
-                                                                                               else 10)
+    for name, (base, default_courant) in _sweep_cases(quick).items():
+        if name not in cases:
+            continue
+        courants = sorted(set(COURANT_QUICK if quick else COURANT) | {default_courant})
         for integrator in INTEGRATORS:
-            for courant in COURANT_QUICK if quick else COURANT:
+            for courant in courants:
                 probe = build_scene(_with_solver(base, integrator=integrator))
                 h = probe.step.kernel.smoothing_length
                 if courant <= 1.0:  # the adaptive step at this Courant number (other limits still apply)
@@ -213,7 +230,7 @@ def sweep(quick: bool, directory: Path, report: Callable[[dict], None]) -> None:
                 used = outcome.stats.max_dt * scene.reference_speed / h if outcome.stats.steps else courant
                 beyond = [n for n in ("viscous", "body_force") if outcome.stats.max_dt > getattr(limits, n)]
                 report(_row("sweep", name, scene, setting, outcome, courant=courant, courant_used=used,
-                            beyond_other_limits=", ".join(beyond) or "-"))
+                            default_courant=default_courant, beyond_other_limits=", ".join(beyond) or "-"))
                 if outcome.error is not None:
                     break
 
@@ -221,7 +238,7 @@ def sweep(quick: bool, directory: Path, report: Callable[[dict], None]) -> None:
 def sweep_summary(rows: list[dict]) -> list[dict]:
     """Per case and integrator: the largest C that ran clean, the first that failed, the default's margin."""
     out = []
-    for name in ("taylor-green", "dam-break"):
+    for name in SWEEP_CASES:
         for integrator in INTEGRATORS:
             mine = [r for r in rows if r["section"] == "sweep" and r["case"] == name and r["integrator"] == integrator]
             if not mine:
@@ -229,8 +246,10 @@ def sweep_summary(rows: list[dict]) -> list[dict]:
             ok = [r["courant_used"] for r in mine if r["outcome"] == "ok"]
             failed = [r for r in mine if r["outcome"] != "ok"]
             first = failed[0]["courant_used"] if failed else None
-            out.append({"case": name, "integrator": integrator, "default_C": 0.1, "largest_clean_C": max(ok, default=None),
-                        "first_failing_C": first, "margin": None if first is None else first / 0.1,
+            default = mine[0].get("default_courant", 0.1)
+            out.append({"case": name, "integrator": integrator, "default_C": default,
+                        "largest_clean_C": max(ok, default=None),
+                        "first_failing_C": first, "margin": None if first is None else first / default,
                         "failure": failed[0]["outcome"] if failed else f"none up to C = {mine[-1]['courant']:g}"})
     return out
 
@@ -419,7 +438,8 @@ def _save(rows: list[dict], args: argparse.Namespace, started: float) -> None:
     name = "stress_quick" if args.quick else "stress"
     previous = args.out / f"{name}.json"
     if previous.exists():  # keep the rows of the sections this run did not repeat
-        kept = [r for r in json.loads(previous.read_text())["rows"] if r["section"] not in args.sections]
+        kept = [r for r in json.loads(previous.read_text())["rows"] if r["section"] not in args.sections
+                or (r["section"] == "sweep" and r["case"] not in args.sweep_cases)]
         rows = kept + rows
     payload = {"machine": machine, "summary": sweep_summary(rows), "rows": rows}
     for suffix, text in ((".json", json.dumps(payload, indent=1, default=float)), (".md", _tables(rows) + "\n")):
@@ -432,6 +452,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     parser.add_argument("--sections", nargs="*", default=["sweep", "long", "hard"],
                         choices=["sweep", "long", "hard"])
+    parser.add_argument("--sweep-cases", nargs="*", default=list(SWEEP_CASES), choices=SWEEP_CASES,
+                        help="the time-step sweep's cases (default all); the others' rows are kept")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -450,7 +472,7 @@ def main(argv: list[str] | None = None) -> int:
             print("ERROR: a non-finite value reached the disk", file=sys.stderr)
         _save(rows, args, started)  # after every case: an interrupted run keeps what it finished
 
-    sections = {"sweep": sweep, "long": lambda q, d, r: (long_taylor_green(q, d, r), long_dam_break(q, d, r)),
+    sections = {"sweep": lambda q, d, r: sweep(q, d, r, tuple(args.sweep_cases)), "long": lambda q, d, r: (long_taylor_green(q, d, r), long_dam_break(q, d, r)),
                 "hard": hard_cases}
     with tempfile.TemporaryDirectory(prefix="torchsph-stress-") as directory:
         for name in args.sections:
