@@ -320,7 +320,8 @@ def summarise(row_runs: list[dict]) -> dict:
         "T_reached": min(r.get("T_reached", 0.0) for r in row_runs), "errors": [r.get("run_error") for r in row_runs
                                                                                   if r.get("run_error")],
         "dtype": first.get("dtype"), "n_fluid": first.get("n_fluid"), "version": first.get("version"),
-        "kernel": first.get("kernel"), "solver_iterations_per_step": med("solver_iterations_per_step"),
+        "kernel": first.get("kernel"), "skin_ratio": first.get("skin_ratio"),
+        "solver_iterations_per_step": med("solver_iterations_per_step"),
         "budget_hit": any(r.get("stopped_by_budget") for r in row_runs), "mean_dt": med("mean_dt"),
         "spilled": max((r.get("spilled") or 0 for r in row_runs), default=0),
         "busy_runs": sum(1 for r in row_runs if not r.get("cores_before", {}).get("idle", True))}
@@ -361,6 +362,8 @@ def markdown(results: dict) -> str:
             s = row["summary"]
             reached = (f"T = {s['T_reached']:.3g}" if case == "dam-break" else f"t = {s['T_reached']:.3g}")
             notes = []
+            if s.get("skin_ratio") is not None and s["skin_ratio"] != 0.4:
+                notes.append(f"Verlet skin {s['skin_ratio']:g} x support (default 0.4)")
             if s["solver_iterations_per_step"]:
                 notes.append(f"{s['solver_iterations_per_step']:.1f} solver iterations per step")
             if s.get("spilled"):
@@ -418,6 +421,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget", action="append", default=[], metavar="PEER=S", help="per-peer budget override")
     ap.add_argument("--torchsph-dtype", choices=["float32", "float64"], default=None,
                     help="torchsph's dtype (default: the scene's)")
+    ap.add_argument("--torchsph-skin-ratio", type=float, default=None,
+                    help="torchsph's Verlet skin / support (default: the scene's 0.4). The physics is the same; "
+                         "the rebuild times, particle order and rounding differ: on the CPU, where a run is "
+                         "deterministic, another skin gives another trajectory of a chaotic splash")
     ap.add_argument("--max-busy", type=float, default=0.15, help="cores count as idle below this busy fraction")
     ap.add_argument("--wait-idle-s", type=float, default=None,
                     help="longest wait for idle cores before a run [s] (default 600; quick 20)")
@@ -494,6 +501,8 @@ def main(argv: list[str] | None = None) -> int:
                 run_spec = dict(spec)
                 if peer == "torchsph" and args.torchsph_dtype:
                     run_spec["dtype"] = args.torchsph_dtype
+                if peer == "torchsph" and args.torchsph_skin_ratio:
+                    run_spec["skin_ratio"] = args.torchsph_skin_ratio
                 print(f"[{rep + 1}/{repeats}] {case}: {LABELS[peer]} {scheme} (budget {budget:.0f} s)", flush=True)
                 state = wait_idle(args.max_busy, wait_idle_s)
                 loads.append(state)

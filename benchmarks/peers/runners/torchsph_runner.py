@@ -51,6 +51,8 @@ def main() -> int:
         changes = dict(SOLVER_CHANGES[spec.get("scheme", "eisph")])
         if spec.get("dtype"):
             changes["dtype"] = spec["dtype"]
+        if spec.get("skin_ratio"):  # another Verlet skin: same physics, another rounding, another trajectory
+            changes["skin_ratio"] = float(spec["skin_ratio"])
         cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, **changes))
         scene = build_scene(cfg)
         fluid = (scene.state.kind.index_select(0, torch.argsort(scene.state.particle_id)) == 0).numpy()
@@ -64,7 +66,7 @@ def main() -> int:
             "support_radius": float(scene.step.kernel.support_radius),
             "kernel": f"{cfg.solver.kernel}, h = {cfg.solver.smoothing_length_ratio} dx",
             "integrator": cfg.solver.integrator, "cfl": cfg.solver.cfl,
-            "pressure_sweeps": cfg.solver.pressure_sweeps,
+            "pressure_sweeps": cfg.solver.pressure_sweeps, "skin_ratio": cfg.solver.skin_ratio,
             "walls": getattr(cfg, "walls", "none"), "n_fluid": int(fluid.sum()),
             "n_total": int(scene.state.position.shape[0]), "torch": torch.__version__,
         })
