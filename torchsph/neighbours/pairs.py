@@ -724,8 +724,11 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         cuts = torch.unique(torch.searchsorted(running.contiguous(), marks.to(running.dtype), right=True)).tolist()
     bounds = [0] + [c for c in cuts if 0 < c < n] + [n]
     receiver_first = range_first.view(n, num_ranges)[:, 0]  # each receiver's first candidate
-    block_first = receiver_first.index_select(0, torch.tensor(bounds[:-1], device=device)).tolist()
-    block_end = running.index_select(0, torch.tensor(bounds[1:], device=device) - 1).tolist()
+    if len(bounds) == 2:  # one block: all candidates (no lookups, no syncs)
+        block_first, block_end = [0], [total]
+    else:
+        block_first = receiver_first.index_select(0, torch.tensor(bounds[:-1], device=device)).tolist()
+        block_end = running.index_select(0, torch.tensor(bounds[1:], device=device) - 1).tolist()
     size = max(e - f for f, e in zip(block_first, block_end))
     jumps = _expansion_jumps(starts, ends)
     # Outputs sized for every candidate and filled block by block: the pages past the kept pairs
@@ -751,8 +754,10 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         # Candidate ranks; the block restarts the telescoping sum at its first range's start.
         step = delta[: t + 1]
         step.fill_(1)
-        block_jumps = jumps[a * num_ranges: b * num_ranges].clone()
-        block_jumps[0] = starts[a, 0]
+        block_jumps = jumps[a * num_ranges: b * num_ranges]
+        if a:  # jumps[0] is starts[0, 0] already
+            block_jumps = block_jumps.clone()
+            block_jumps[0] = starts[a, 0]
         step.index_add_(0, range_first[a * num_ranges: b * num_ranges] - first, block_jumps)
         step[0] -= 1
         candidate = torch.cumsum(step[:t], 0, dtype=_INDEX_DTYPE, out=candidate_buf[:t])
