@@ -195,7 +195,7 @@ def _sweep_cases(quick: bool) -> dict[str, tuple[object, float]]:
             "dam-break-fast": (fast, 0.4)}
 
 
-SWEEP_CASES = ("taylor-green", "dam-break", "dam-break-fast")
+SWEEP_CASES = tuple(_sweep_cases(quick=False))
 
 
 def sweep(quick: bool, directory: Path, report: Callable[[dict], None],
@@ -230,7 +230,7 @@ def sweep(quick: bool, directory: Path, report: Callable[[dict], None],
                 used = outcome.stats.max_dt * scene.reference_speed / h if outcome.stats.steps else courant
                 beyond = [n for n in ("viscous", "body_force") if outcome.stats.max_dt > getattr(limits, n)]
                 report(_row("sweep", name, scene, setting, outcome, courant=courant, courant_used=used,
-                            default_courant=default_courant, beyond_other_limits=", ".join(beyond) or "-"))
+                            beyond_other_limits=", ".join(beyond) or "-"))
                 if outcome.error is not None:
                     break
 
@@ -238,7 +238,7 @@ def sweep(quick: bool, directory: Path, report: Callable[[dict], None],
 def sweep_summary(rows: list[dict]) -> list[dict]:
     """Per case and integrator: the largest C that ran clean, the first that failed, the default's margin."""
     out = []
-    for name in SWEEP_CASES:
+    for name, (_, default) in _sweep_cases(quick=False).items():
         for integrator in INTEGRATORS:
             mine = [r for r in rows if r["section"] == "sweep" and r["case"] == name and r["integrator"] == integrator]
             if not mine:
@@ -246,7 +246,6 @@ def sweep_summary(rows: list[dict]) -> list[dict]:
             ok = [r["courant_used"] for r in mine if r["outcome"] == "ok"]
             failed = [r for r in mine if r["outcome"] != "ok"]
             first = failed[0]["courant_used"] if failed else None
-            default = mine[0].get("default_courant", 0.1)
             out.append({"case": name, "integrator": integrator, "default_C": default,
                         "largest_clean_C": max(ok, default=None),
                         "first_failing_C": first, "margin": None if first is None else first / default,
@@ -472,8 +471,8 @@ def main(argv: list[str] | None = None) -> int:
             print("ERROR: a non-finite value reached the disk", file=sys.stderr)
         _save(rows, args, started)  # after every case: an interrupted run keeps what it finished
 
-    sections = {"sweep": lambda q, d, r: sweep(q, d, r, tuple(args.sweep_cases)), "long": lambda q, d, r: (long_taylor_green(q, d, r), long_dam_break(q, d, r)),
-                "hard": hard_cases}
+    sections = {"sweep": lambda q, d, r: sweep(q, d, r, tuple(args.sweep_cases)),
+                "long": lambda q, d, r: (long_taylor_green(q, d, r), long_dam_break(q, d, r)), "hard": hard_cases}
     with tempfile.TemporaryDirectory(prefix="torchsph-stress-") as directory:
         for name in args.sections:
             sections[name](args.quick, Path(directory), report)

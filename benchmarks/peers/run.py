@@ -58,6 +58,7 @@ sys.path.insert(0, str(HERE))
 import install  # noqa: E402
 
 CASES = ("dam-break", "taylor-green")
+DEFAULT_SKIN_RATIO = DamBreakConfig().solver.skin_ratio
 #: schemes run by default per peer and case; ``peer:scheme`` on the command line picks others
 DEFAULT_SCHEMES = {
     "torchsph": {"dam-break": ["eisph"], "taylor-green": ["eisph"]},
@@ -362,8 +363,8 @@ def markdown(results: dict) -> str:
             s = row["summary"]
             reached = (f"T = {s['T_reached']:.3g}" if case == "dam-break" else f"t = {s['T_reached']:.3g}")
             notes = []
-            if s.get("skin_ratio") is not None and s["skin_ratio"] != 0.4:
-                notes.append(f"Verlet skin {s['skin_ratio']:g} x support (default 0.4)")
+            if s.get("skin_ratio") is not None and s["skin_ratio"] != DEFAULT_SKIN_RATIO:
+                notes.append(f"Verlet skin {s['skin_ratio']:g} x support (default {DEFAULT_SKIN_RATIO:g})")
             if s["solver_iterations_per_step"]:
                 notes.append(f"{s['solver_iterations_per_step']:.1f} solver iterations per step")
             if s.get("spilled"):
@@ -422,7 +423,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--torchsph-dtype", choices=["float32", "float64"], default=None,
                     help="torchsph's dtype (default: the scene's)")
     ap.add_argument("--torchsph-skin-ratio", type=float, default=None,
-                    help="torchsph's Verlet skin / support (default: the scene's 0.4). The physics is the same; "
+                    help="torchsph's Verlet skin / support (default: the scene's). The physics is the same; "
                          "the rebuild times, particle order and rounding differ: on the CPU, where a run is "
                          "deterministic, another skin gives another trajectory of a chaotic splash")
     ap.add_argument("--max-busy", type=float, default=0.15, help="cores count as idle below this busy fraction")

@@ -314,7 +314,7 @@ class _RowIndex:
 
     order: Tensor  # [N] rank -> particle
     sorted_key: Tensor | None  # [N] float64, ascending (binary-search path; None with ``bins``)
-    sorted_x: Tensor  # [N] float64, x relative to the row start
+    sorted_x: Tensor | None  # [N] float64, x relative to the row start (None when padded: sorted_x_bin)
     sorted_coords: list[Tensor]  # per row axis, [N] int64
     occupied: Tensor | None  # [R] int64 sorted ids of the occupied rows (None with ``bins``: all exist)
     axes: list[_Axis]
@@ -325,9 +325,11 @@ class _RowIndex:
     sorted_batch_row: Tensor | None = None  # [N] int64 scene * rows-per-scene, or None (one scene)
     bins: "_XBins | None" = None  # a dense table of x-bins per row, where it is small enough
     # Empty rows added on both sides of every row axis (dense table, no periodic axis): every
-    # stencil row then exists, so no validity masks. ``sorted_row`` is each particle's padded row id.
+    # stencil row then exists, so no validity masks. Per particle: the id of its padded row's first
+    # bin (``sorted_row_bin``) and x in bin widths (``sorted_x_bin``), as the bin sort computed them.
     pad: int = 0
-    sorted_row: Tensor | None = None
+    sorted_row_bin: Tensor | None = None
+    sorted_x_bin: Tensor | None = None
     # The particles already are in search order (``order`` is the identity): the solver's case at
     # every rebuild, after ``cell_order``. Nothing is sorted or gathered then.
     in_order: bool = False
@@ -369,12 +371,12 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
     scenes = int(batch.max()) + 1 if batch is not None else 1
     # Without periodic axes a dense table is padded by the stencil's reach in rows (rows_per_cutoff),
     # where the padded table still fits; otherwise it is unpadded, with validity masks.
-    pad = rows_per_cutoff if not periodic_x and not any(a.periodic for a in axes) else 0
-    bins = _bin_count(x_length, cutoff, periodic_x, _row_strides(axes, pad)[1] * scenes, n)
-    if bins is None and pad:
-        pad = 0
-        bins = _bin_count(x_length, cutoff, periodic_x, _row_strides(axes, pad)[1] * scenes, n)
-    strides, stride = _row_strides(axes, pad)
+    paddable = not periodic_x and not any(a.periodic for a in axes)
+    for pad in (rows_per_cutoff, 0) if paddable else (0,):
+        strides, stride = _row_strides(axes, pad)
+        bins = _bin_count(x_length, cutoff, periodic_x, stride * scenes, n)
+        if bins is not None:
+            break
     if stride * scenes > 2**62:
         raise ValueError("domain too large for the row hash (more than 2^62 rows); split the domain")
     row_id = coords[0] + pad if coords else torch.zeros(n, dtype=torch.int64, device=position.device)
@@ -388,30 +390,32 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
     if bins is not None:
         # Dense: every row id exists, each cut into x-bins; sort by bin (an integer key).
         count, width = bins
-        x_bin = torch.floor(x_rel / width).to(torch.int64).clamp_(0, count - 1)
-        cell = row_id * count + x_bin
+        x_scaled = x_rel / width
+        row_bin = row_id * count
+        cell = row_bin + torch.floor(x_scaled).to(torch.int64).clamp_(0, count - 1)
         in_order = _ascending(cell)
         order = torch.arange(n, device=position.device) if in_order else torch.argsort(cell, stable=True)
         start = torch.zeros(rows * count + 1, dtype=torch.int64, device=position.device)
         torch.cumsum(torch.bincount(cell, minlength=rows * count), 0, out=start[1:])
         occupied = sorted_key = None
         x_bins = _XBins(count, width, start)
-        sorted_row = (row_id if in_order else row_id.index_select(0, order)) if pad else None
     else:
         occupied, dense_row = torch.unique(row_id, sorted=True, return_inverse=True)
         key = dense_row.to(torch.float64) * row_pitch + x_rel
         in_order = _ascending(key)
         order = torch.arange(n, device=position.device) if in_order else torch.argsort(key, stable=True)
         sorted_key = key if in_order else key.index_select(0, order)
-        x_bins = sorted_row = None
+        x_bins = None
 
     def by_rank(values: Tensor) -> Tensor:
         return values if in_order else values.index_select(0, order)
 
-    return _RowIndex(order, sorted_key, by_rank(x_rel), [] if pad else [by_rank(c) for c in coords], occupied,
-                     axes, strides, row_pitch, x_length, periodic_x,
-                     by_rank(batch_row) if batch_row is not None and not pad else None, x_bins, pad, sorted_row,
-                     in_order)
+    if pad:
+        return _RowIndex(order, None, None, [], None, axes, strides, row_pitch, x_length, periodic_x, None, x_bins,
+                         pad, by_rank(row_bin), by_rank(x_scaled), in_order)
+    return _RowIndex(order, sorted_key, by_rank(x_rel), [by_rank(c) for c in coords], occupied, axes, strides,
+                     row_pitch, x_length, periodic_x, by_rank(batch_row) if batch_row is not None else None, x_bins,
+                     in_order=in_order)
 
 
 def _ascending(key: Tensor) -> bool:
@@ -508,11 +512,10 @@ def _padded_bin_ranges(index: _RowIndex, stencil: list[tuple[tuple[int, ...], fl
     offset = torch.tensor(offset + [o + 1 for o in offset], dtype=torch.int64, device=device)
     reach = [(w + slack) / bins.width for _, w in entries]
     reach = torch.tensor([-r for r in reach] + reach, dtype=torch.float64, device=device)
-    lowest = torch.tensor([0] * len(entries) + [-(2**62)] * len(entries), dtype=torch.int64, device=device)
-    highest = torch.tensor([2**62] * len(entries) + [bins.count - 1] * len(entries), dtype=torch.int64, device=device)
-    bin_of = (index.sorted_x / bins.width).unsqueeze(1).add(reach).to(torch.int64)
-    torch.clamp(bin_of, lowest, highest, out=bin_of)
-    bin_of.add_(offset).add_((index.sorted_row * bins.count).unsqueeze(1))
+    # One clamp to the row's bins for both halves: x / w - reach < count (x / w < count, reach > 0)
+    # and x / w + reach >= 0 (x >= 0), so each half meets only its own bound.
+    bin_of = index.sorted_x_bin.unsqueeze(1).add(reach).to(torch.int64).clamp_(0, bins.count - 1)
+    bin_of.add_(offset).add_(index.sorted_row_bin.unsqueeze(1))
     ranks = bins.start.index_select(0, bin_of.view(-1)).view(n, 2 * len(entries))
     starts, ends = ranks[:, : len(entries)], ranks[:, len(entries):]
     rank = torch.arange(n, device=device)
@@ -754,12 +757,9 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         # Candidate ranks; the block restarts the telescoping sum at its first range's start.
         step = delta[: t + 1]
         step.fill_(1)
-        block_jumps = jumps[a * num_ranges: b * num_ranges]
-        if a:  # jumps[0] is starts[0, 0] already
-            block_jumps = block_jumps.clone()
-            block_jumps[0] = starts[a, 0]
-        step.index_add_(0, range_first[a * num_ranges: b * num_ranges] - first, block_jumps)
-        step[0] -= 1
+        step.index_add_(0, range_first[a * num_ranges: b * num_ranges] - first, jumps[a * num_ranges: b * num_ranges])
+        # The first jump is starts[a, 0] - ends[a - 1, -1] (starts[0, 0] for a = 0): restart at starts[a, 0].
+        step[0] += ends[a - 1, -1] - 1 if a else -1
         candidate = torch.cumsum(step[:t], 0, dtype=_INDEX_DTYPE, out=candidate_buf[:t])
         # Receiver ranks: each repeated once per candidate (one pass; a telescoping sum takes three).
         receiver = torch.repeat_interleave(per_receiver[a:b], output_size=t).add_(a)
