@@ -24,13 +24,20 @@ DTYPES = pytest.mark.parametrize("dtype", [F32, F64], ids=["f32", "f64"])
 ROWS = pytest.mark.parametrize("rows_per_cutoff", [1, 2])
 
 
-# Every test runs twice: with the windows read from the dense table of x-bins (chosen wherever it
-# fits, so for most inputs here) and with the binary searches that serve sparse or huge domains.
-@pytest.fixture(autouse=True, params=["bins", "search"])
+# Every test runs with the windows read from the dense table of x-bins (chosen wherever it fits,
+# so for most inputs here) and with the binary searches that serve sparse or huge domains. With the
+# bins, the candidates are laid out in dense rows wherever the neighbour counts are even enough
+# ("bins"), in dense rows wherever the table is padded, however uneven ("bins-dense-rows"), or as
+# one flat list ("bins-flat"): all three must give the same pairs.
+@pytest.fixture(autouse=True, params=["bins", "bins-dense-rows", "bins-flat", "search"])
 def window_lookup(request, monkeypatch):
     if request.param == "search":
         monkeypatch.setattr(pairs_module, "_MAX_BINS_PER_PARTICLE", 0)
         monkeypatch.setattr(pairs_module, "_MIN_BINS", 0)
+    elif request.param == "bins-dense-rows":
+        monkeypatch.setattr(pairs_module, "_DENSE_SLOTS_PER_CANDIDATE", math.inf)
+    elif request.param == "bins-flat":
+        monkeypatch.setattr(pairs_module, "_DENSE_SLOTS_PER_CANDIDATE", 0.0)
     return request.param
 
 

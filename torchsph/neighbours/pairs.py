@@ -45,6 +45,9 @@ __all__ = ["NeighbourPairs", "PairIndexCache", "find_pairs", "cell_order", "pair
 
 # Relative slack on the search windows: the windows are supersets, the distance filter is exact.
 _WINDOW_SLACK = 1e-6
+# int32 ranks in the window tables and while expanding (half the memory traffic of int64);
+# the outputs are int64.
+_INDEX_DTYPE = torch.int32
 
 
 def squared_pair_distance(r_ij: Tensor) -> Tensor:
@@ -333,6 +336,7 @@ class _RowIndex:
     # The particles already are in search order (``order`` is the identity): the solver's case at
     # every rebuild, after ``cell_order``. Nothing is sorted or gathered then.
     in_order: bool = False
+    scenes: int = 1  # scenes of a batch; their rows follow one another in the row id
 
 
 @dataclass(frozen=True)
@@ -345,7 +349,7 @@ class _XBins:
 
     count: int
     width: float
-    start: Tensor  # [rows * count + 1] int64 first rank of every bin, rows in row-id order
+    start: Tensor  # [rows * count + 1] int32 first rank of every bin, rows in row-id order
 
 
 def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_cutoff: int,
@@ -395,8 +399,10 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
         cell = row_bin + torch.floor(x_scaled).to(torch.int64).clamp_(0, count - 1)
         in_order = _ascending(cell)
         order = torch.arange(n, device=position.device) if in_order else torch.argsort(cell, stable=True)
-        start = torch.zeros(rows * count + 1, dtype=torch.int64, device=position.device)
-        torch.cumsum(torch.bincount(cell, minlength=rows * count), 0, out=start[1:])
+        # int32 ranks (N < 2^31): the window tables built from them move half the bytes.
+        start = torch.empty(rows * count + 1, dtype=_INDEX_DTYPE, device=position.device)
+        start[0] = 0
+        torch.cumsum(torch.bincount(cell, minlength=rows * count), 0, dtype=_INDEX_DTYPE, out=start[1:])
         occupied = sorted_key = None
         x_bins = _XBins(count, width, start)
     else:
@@ -412,10 +418,10 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
 
     if pad:
         return _RowIndex(order, None, None, [], None, axes, strides, row_pitch, x_length, periodic_x, None, x_bins,
-                         pad, by_rank(row_bin), by_rank(x_scaled), in_order)
+                         pad, by_rank(row_bin).to(_INDEX_DTYPE), by_rank(x_scaled), in_order, scenes)
     return _RowIndex(order, sorted_key, by_rank(x_rel), [by_rank(c) for c in coords], occupied, axes, strides,
                      row_pitch, x_length, periodic_x, by_rank(batch_row) if batch_row is not None else None, x_bins,
-                     in_order=in_order)
+                     in_order=in_order, scenes=scenes)
 
 
 def _ascending(key: Tensor) -> bool:
@@ -481,7 +487,7 @@ def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
     # The new range goes right after the own one, so the ranges stay ascending.
     starts = torch.cat([lows[:, : own + 1], lows[:, own:]], dim=1)
     ends = torch.cat([highs[:, : own + 1], highs[:, own:]], dim=1)
-    rank = torch.arange(n, device=device)
+    rank = torch.arange(n, dtype=starts.dtype, device=device)
     torch.minimum(rank, ends[:, own], out=ends[:, own])
     torch.maximum(rank + 1, starts[:, own + 1], out=starts[:, own + 1])
     torch.maximum(ends, starts, out=ends)
@@ -509,16 +515,16 @@ def _padded_bin_ranges(index: _RowIndex, stencil: list[tuple[tuple[int, ...], fl
     # First and last bins of all windows as one [N, 2 (S + 1)] table (firsts, then lasts): one op
     # per step instead of two. A range's end is the first rank of the bin after its last bin.
     offset = [sum(step * st for step, st in zip(steps, index.strides)) * bins.count for steps, _ in entries]
-    offset = torch.tensor(offset + [o + 1 for o in offset], dtype=torch.int64, device=device)
+    offset = torch.tensor(offset + [o + 1 for o in offset], dtype=_INDEX_DTYPE, device=device)
     reach = [(w + slack) / bins.width for _, w in entries]
     reach = torch.tensor([-r for r in reach] + reach, dtype=torch.float64, device=device)
     # One clamp to the row's bins for both halves: x / w - reach < count (x / w < count, reach > 0)
     # and x / w + reach >= 0 (x >= 0), so each half meets only its own bound.
-    bin_of = index.sorted_x_bin.unsqueeze(1).add(reach).to(torch.int64).clamp_(0, bins.count - 1)
+    bin_of = index.sorted_x_bin.unsqueeze(1).add(reach).to(_INDEX_DTYPE).clamp_(0, bins.count - 1)
     bin_of.add_(offset).add_(index.sorted_row_bin.unsqueeze(1))
     ranks = bins.start.index_select(0, bin_of.view(-1)).view(n, 2 * len(entries))
     starts, ends = ranks[:, : len(entries)], ranks[:, len(entries):]
-    rank = torch.arange(n, device=device)
+    rank = torch.arange(n, dtype=ranks.dtype, device=device)
     ends[:, own_entry] = rank
     torch.add(rank, 1, out=starts[:, own_entry + 1])
     return starts, ends
@@ -649,10 +655,12 @@ def _expansion_jumps(starts: Tensor, ends: Tensor) -> Tensor:
     return jumps.view(-1)
 
 
+# Dense slot rows (every receiver gets the same number of slots) are used while they hold at most
+# this many slots per candidate; beyond that (clustered particles) the flat candidate list is used.
+_DENSE_SLOTS_PER_CANDIDATE = 1.5
+
 # Candidates per block: the block's temporaries (a few arrays of this length) stay in cache.
 _BLOCK_CANDIDATES = 1 << 18
-# int32 ranks while expanding (half the memory traffic of int64); outputs are int64.
-_INDEX_DTYPE = torch.int32
 # Buffers at least this large are allocated by numpy, which asks Linux for transparent huge pages:
 # a fresh torch buffer is faulted in 4 KiB pages, which costs more than filling it (48 MB on this
 # project's benchmark machine: 12 ms against 4.6 ms). The tensor shares numpy's memory, no copy.
@@ -688,11 +696,22 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     blocks of about ``_BLOCK_CANDIDATES`` candidates, all through the same scratch buffers: peak
     memory is the output plus one block, and no block allocates (fresh pages cost a fault each).
 
+    Two layouts of a block's candidates:
+
+    * *dense* (no periodic axis, one scene, even neighbour counts): every receiver gets a row of
+      ``width`` slots, one more than the most candidates of any receiver. A receiver's position is
+      broadcast over its row (no gather, no repeated receiver ranks), and its receiver is the slot's
+      row. The slots past a receiver's candidates continue the rank sequence beyond its last range:
+      in the padded bin table every such particle is farther than the cutoff (a later bin of the
+      last stencil row, or a row outside the stencil), and ranks past ``N`` read positions at
+      infinity, so the distance filter drops them like any far candidate.
+    * *flat*: the candidates back to back, with their receiver ranks.
+
     In 2D without periodic axes a position is one complex number ``x + iy``: one gather per index
     and one subtraction give both components of ``r_ij``, and the kept rows of ``r_ij`` are one
     gather of complex values straight into the ``[E, 2]`` output. The arithmetic is the same as per
     axis (componentwise subtraction, ``x^2 + y^2`` as two products and a sum), so the pairs and their
-    geometry are bitwise those of the per-axis path.
+    geometry are bitwise those of the per-axis path, and of either layout.
     """
     n, d = position.shape
     if n >= 2**31 - 1:
@@ -702,13 +721,15 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     counts = (ends - starts).view(-1)
     # Ranges are in (receiver, stencil row) order, so one prefix sum over all of them gives each
     # range's first candidate, and every receiver's last range end is its running candidate count.
-    range_end = torch.cumsum(counts, 0)
+    range_end = torch.cumsum(counts, 0, dtype=torch.int64)
     range_first = range_end - counts
     running = range_end.view(n, num_ranges)[:, -1]
-    total = int(running[-1])
+    receiver_first = range_first.view(n, num_ranges)[:, 0]  # each receiver's first candidate
+    per_receiver = running - receiver_first
+    total, widest = torch.stack([running[-1], per_receiver.max()]).tolist()  # one sync for both
     if total == 0:
-        empty = starts.new_zeros(0)
-        return empty, empty, position.new_zeros(0, d), position.new_zeros(0)
+        empty = torch.zeros(0, dtype=torch.int64, device=position.device)
+        return empty, empty.clone(), position.new_zeros(0, d), position.new_zeros(0)
     device = position.device
     # In search order the positions are read in place, where a complex view of their rows can be made.
     in_place = index.in_order and position.is_contiguous() and position.storage_offset() % d == 0
@@ -716,73 +737,114 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     lengths = [domain.size[axis] if domain is not None and domain.periodic[axis] else None for axis in range(d)]
     threshold = distance_sq_threshold(cutoff, position.dtype)
     planar = d == 2 and all(length is None for length in lengths)
-    # Per-axis columns for the per-axis path; the planar one reads the rows as complex numbers.
-    coords = [] if planar else [sorted_pos[:, axis].contiguous() for axis in range(d)]
-    # Receiver blocks of about _BLOCK_CANDIDATES candidates each (equal shares: no small last
-    # block paying every op's fixed cost for a few candidates).
-    cuts = []
-    num_blocks = max(round(total / _BLOCK_CANDIDATES), 1)
-    if num_blocks > 1:
-        marks = torch.arange(1, num_blocks, device=device) * (total / num_blocks)
-        cuts = torch.unique(torch.searchsorted(running.contiguous(), marks.to(running.dtype), right=True)).tolist()
-    bounds = [0] + [c for c in cuts if 0 < c < n] + [n]
-    receiver_first = range_first.view(n, num_ranges)[:, 0]  # each receiver's first candidate
-    if len(bounds) == 2:  # one block: all candidates (no lookups, no syncs)
-        block_first, block_end = [0], [total]
+    width = widest + 1
+    dense = bool(index.pad) and index.scenes == 1 and n * width <= _DENSE_SLOTS_PER_CANDIDATE * total
+    if dense:
+        # Blocks of whole receiver rows, in equal shares.
+        num_blocks = max(round(n * width / _BLOCK_CANDIDATES), 1)
+        bounds = [k * n // num_blocks for k in range(num_blocks + 1)]
+        block_first = [a * width for a in bounds[:-1]]
+        block_end = [b * width for b in bounds[1:]]
     else:
-        block_first = receiver_first.index_select(0, torch.tensor(bounds[:-1], device=device)).tolist()
-        block_end = running.index_select(0, torch.tensor(bounds[1:], device=device) - 1).tolist()
+        # Receiver blocks of about _BLOCK_CANDIDATES candidates each (equal shares: no small last
+        # block paying every op's fixed cost for a few candidates).
+        cuts = []
+        num_blocks = max(round(total / _BLOCK_CANDIDATES), 1)
+        if num_blocks > 1:
+            marks = torch.arange(1, num_blocks, device=device) * (total / num_blocks)
+            cuts = torch.unique(torch.searchsorted(running.contiguous(), marks.to(running.dtype), right=True)).tolist()
+        bounds = [0] + [c for c in cuts if 0 < c < n] + [n]
+        if len(bounds) == 2:  # one block: all candidates (no lookups, no syncs)
+            block_first, block_end = [0], [total]
+        else:
+            block_first = receiver_first.index_select(0, torch.tensor(bounds[:-1], device=device)).tolist()
+            block_end = running.index_select(0, torch.tensor(bounds[1:], device=device) - 1).tolist()
     size = max(e - f for f, e in zip(block_first, block_end))
-    jumps = _expansion_jumps(starts, ends)
     # Outputs sized for every candidate and filled block by block: the pages past the kept pairs
     # are never written, so they cost address space but no memory, and no final concatenation.
     # One buffer each: an output may outlive the others.
     out_recv, out_send = (_fresh_buffers([(total, torch.int64)], device)[0] for _ in range(2))
     out_dist = _fresh_buffers([(total, position.dtype)], device)[0]
     out_r = _fresh_buffers([(total * d, position.dtype)], device)[0].view(total, d)
-    # Scratch, one block long, shared by all blocks.
+    # Scratch, one block long, shared by all blocks; in the dense layout also the positions with
+    # ``width`` entries at infinity appended (the slots past the last particle read them).
     f, i = position.dtype, _INDEX_DTYPE
     complex_dtype = torch.complex128 if f == torch.float64 else torch.complex64
     geometry = [(size, complex_dtype)] * 2 if planar else [(size, f)] * d
-    delta, candidate_buf, rank_buf, work_buf, dist_sq_buf, keep_buf, *geometry_bufs = _fresh_buffers(
-        [(size + 1, i), (size, i), (size, i), (size, f), (size, f), (size, torch.bool)] + geometry, device)
+    far = ([(n + width, complex_dtype)] if planar else [(n + width, f)] * d) if dense else []
+    delta, candidate_buf, rank_buf, work_buf, dist_sq_buf, keep_buf, *rest = _fresh_buffers(
+        [(size + 1, i), (size, i), (size, i), (size, f), (size, f), (size, torch.bool)] + geometry + far, device)
+    geometry_bufs, far_bufs = rest[: len(geometry)], rest[len(geometry):]
     if planar:
         z = torch.view_as_complex(sorted_pos)  # [N] x + iy, a view
         out_z = torch.view_as_complex(out_r)
+        columns = [z]
+    else:
+        columns = [sorted_pos[:, axis] for axis in range(d)]
+    if dense:
+        for column, buf in zip(columns, far_bufs):
+            buf[:n] = column
+            buf[n:] = math.inf
+        sources = far_bufs
+        # Each range's slot in its receiver's row of a whole-layout [N, width] table, and the
+        # rank jump that reaches its start from the previous range's end (first ranges excluded).
+        slot = (range_first.view(n, num_ranges)[:, 1:] - receiver_first.unsqueeze(1)).add_(
+            torch.arange(0, n * width, width, device=device).unsqueeze(1))
+        jumps = (starts[:, 1:] - ends[:, :-1]).to(_INDEX_DTYPE)
+    else:
+        sources = columns if planar else [c.contiguous() for c in columns]
+        jumps = _expansion_jumps(starts, ends)
+        per_receiver = per_receiver.to(_INDEX_DTYPE)
     kept_buf = torch.empty(0, dtype=torch.int64, device=device)
-    per_receiver = (running - receiver_first).to(_INDEX_DTYPE)
     kept = 0
     for a, b, first, end in zip(bounds[:-1], bounds[1:], block_first, block_end):
         t = end - first
-        # Candidate ranks; the block restarts the telescoping sum at its first range's start.
-        step = delta[: t + 1]
-        step.fill_(1)
-        step.index_add_(0, range_first[a * num_ranges: b * num_ranges] - first, jumps[a * num_ranges: b * num_ranges])
-        # The first jump is starts[a, 0] - ends[a - 1, -1] (starts[0, 0] for a = 0): restart at starts[a, 0].
-        step[0] += ends[a - 1, -1] - 1 if a else -1
-        candidate = torch.cumsum(step[:t], 0, dtype=_INDEX_DTYPE, out=candidate_buf[:t])
-        # Receiver ranks: each repeated once per candidate (one pass; a telescoping sum takes three).
-        receiver = torch.repeat_interleave(per_receiver[a:b], output_size=t).add_(a)
+        if dense:
+            # Row by row: the first slot is the first range's start, every later range's first
+            # slot jumps from the previous range's end (empty ranges telescope), all else steps by 1.
+            step = delta[:t].view(b - a, width)
+            step.fill_(1)
+            step[:, 0] = starts[a:b, 0]
+            step.view(-1).index_add_(0, slot[a:b].reshape(-1) - first, jumps[a:b].reshape(-1))
+            candidate = torch.cumsum(step, 1, dtype=_INDEX_DTYPE, out=candidate_buf[:t].view(b - a, width)).view(-1)
+            receiver = None
+        else:
+            # Candidate ranks; the block restarts the telescoping sum at its first range's start.
+            step = delta[: t + 1]
+            step.fill_(1)
+            step.index_add_(0, range_first[a * num_ranges: b * num_ranges] - first,
+                            jumps[a * num_ranges: b * num_ranges])
+            # The first jump is starts[a, 0] - ends[a - 1, -1] (starts[0, 0] for a = 0): restart at starts[a, 0].
+            step[0] += ends[a - 1, -1] - 1 if a else -1
+            candidate = torch.cumsum(step[:t], 0, dtype=_INDEX_DTYPE, out=candidate_buf[:t])
+            # Receiver ranks: each repeated once per candidate (one pass; a telescoping sum takes three).
+            receiver = torch.repeat_interleave(per_receiver[a:b], output_size=t).add_(a)
         dist_sq = dist_sq_buf[:t]
         work = work_buf[:t]
+        # r_ij = x_i - x_j, per axis (1-D gathers: much faster than gathering [T, d] rows) or as
+        # complex numbers; a dense block broadcasts each receiver's position over its row.
+        for axis, (column, source, length) in enumerate(zip(columns, sources, lengths)):
+            r = geometry_bufs[axis][:t]
+            if receiver is None:
+                torch.index_select(source, 0, candidate, out=r)
+                torch.sub(column[a:b].unsqueeze(1), r.view(b - a, width), out=r.view(b - a, width))
+            else:
+                torch.index_select(source, 0, receiver, out=r)
+                scratch = geometry_bufs[1][:t] if planar else work
+                r.sub_(torch.index_select(source, 0, candidate, out=scratch))
+            if length is not None:
+                torch.mul(r, 1.0 / length, out=work)
+                r.sub_(work.round_(), alpha=length)
+        # Same association as pair_distance (no fused multiply-add), so dist_sq <= threshold is its
+        # |r| < cutoff.
         if planar:
-            r_z, squares = geometry_bufs[0][:t], geometry_bufs[1][:t]
-            torch.index_select(z, 0, receiver, out=r_z)
-            r_z.sub_(torch.index_select(z, 0, candidate, out=squares))
-            squares = torch.view_as_real(squares)
-            torch.mul(torch.view_as_real(r_z), torch.view_as_real(r_z), out=squares)
+            squares = torch.view_as_real(geometry_bufs[1][:t])
+            r_z = torch.view_as_real(geometry_bufs[0][:t])
+            torch.mul(r_z, r_z, out=squares)
             torch.add(squares[:, 0], squares[:, 1], out=dist_sq)
         else:
-            for axis, (x, length) in enumerate(zip(coords, lengths)):
-                # 1-D gathers per axis: much faster than gathering [T, d] rows.
+            for axis in range(d):
                 r = geometry_bufs[axis][:t]
-                torch.index_select(x, 0, receiver, out=r)
-                r.sub_(torch.index_select(x, 0, candidate, out=work))
-                if length is not None:
-                    torch.mul(r, 1.0 / length, out=work)
-                    r.sub_(work.round_(), alpha=length)
-                # Same association as pair_distance (no fused multiply-add), so dist_sq <= threshold
-                # is its |r| < cutoff.
                 if axis == 0:
                     torch.mul(r, r, out=dist_sq)
                 else:
@@ -792,10 +854,13 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         flat = kept_buf.view(-1)
         stop = kept + flat.shape[0]
         ranks = rank_buf[: flat.shape[0]]
-        out_recv[kept:stop].copy_(torch.index_select(receiver, 0, flat, out=ranks))
+        if receiver is None:
+            torch.div(flat, width, rounding_mode="floor", out=out_recv[kept:stop]).add_(a)
+        else:
+            out_recv[kept:stop].copy_(torch.index_select(receiver, 0, flat, out=ranks))
         out_send[kept:stop].copy_(torch.index_select(candidate, 0, flat, out=ranks))
         if planar:
-            torch.index_select(r_z, 0, flat, out=out_z[kept:stop])
+            torch.index_select(geometry_bufs[0][:t], 0, flat, out=out_z[kept:stop])
         else:
             for axis in range(d):
                 out_r[kept:stop, axis].copy_(torch.index_select(geometry_bufs[axis][:t], 0, flat,
