@@ -20,7 +20,10 @@ Measured for each (dimension, N):
   third coordinate (prepared outside the timed region).
 
 Times are the median over repeats after one warm-up call, methods alternating ``A B C ... A B C``
-inside each repeat so that drifts in machine load hit all methods alike. Reported per particle [µs].
+inside each repeat so that drifts in machine load hit all methods alike; at N <= 2e4 the repeats go
+on for at least 30 s (``span_for``: this VM's speed for torch's passes changes in phases of seconds).
+Reported per particle [µs], with the share of repeats in which the search-order build beat the
+cKDTree call of the same repeat.
 The previous output is freed by reference counting before the clock starts (none of the outputs
 holds a reference cycle). No ``gc.collect()`` runs between the timed calls: a full collection walks
 every Python object of the process (hundreds of thousands after importing torch and scipy) and
@@ -100,6 +103,18 @@ LABELS = {
     "scipy": "scipy cKDTree query_pairs (half list, 1 thread)",
     "vesin": "vesin NeighborList (full list)",
 }
+
+
+def span_for(n: int, quick: bool) -> float:
+    """Seconds the alternated repeats of one (dim, N) span at least.
+
+    This project's benchmark VM runs torch's passes in phases of 5-15 s that differ by up to 40 %
+    (measured at N = 10^4 in one process: 0.50 against 0.72 µs per particle for the same build,
+    with one thread or two, while cKDTree held at 0.58-0.61). A median over a fraction of a second
+    reports whichever phase the repeats fell into; builds of milliseconds are repeated over half a
+    minute instead, so every method's median covers the same mix of phases.
+    """
+    return 0.0 if quick or n > 20_000 else 30.0
 
 
 def repeats_for(n: int, quick: bool) -> int:
@@ -301,8 +316,10 @@ class ForeignLoad:
         return sum(fields[:8]) - idle, sum(fields[:8]), me.ru_utime + me.ru_stime, time.perf_counter()
 
 
-def time_methods(work: Workload, repeats: int, methods: list[str]) -> tuple[dict[str, list[float]], int]:
-    """Seconds per call of each build and re-evaluation, alternating methods within each repeat.
+def time_methods(work: Workload, repeats: int, methods: list[str],
+                 min_seconds: float = 0.0) -> tuple[dict[str, list[float]], int]:
+    """Seconds per call of each build and re-evaluation, alternating methods within each repeat:
+    ``repeats`` rounds, and more until the rounds span ``min_seconds``.
 
     Returns the samples and the number of (directed) pairs torchsph found.
     """
@@ -321,7 +338,10 @@ def time_methods(work: Workload, repeats: int, methods: list[str]) -> tuple[dict
 
     samples = {name: [] for name in tasks}
     result = None
-    for _ in range(repeats):
+    start = time.perf_counter()
+    done = 0
+    while done < repeats or time.perf_counter() - start < min_seconds:
+        done += 1
         for name, task in tasks.items():
             result = None  # free the previous output before the clock starts (refcounting; see above)
             t0 = time.perf_counter()
@@ -473,6 +493,12 @@ def markdown(results: list[dict], info: dict, quick: bool) -> str:
                 f"{build} | {at} | {mem_s} | {r['repeats']} |"
             )
     lines.append("")
+    paired = [r for r in results if "paired_win_fraction" in r]
+    if paired:
+        lines.append("Repeats in which the search-order build was faster than the cKDTree call of the same repeat: "
+                     + ", ".join(f"{r['dim']}D N={r['n']}: {100 * r['paired_win_fraction']:.0f} %" for r in paired)
+                     + ".")
+        lines.append("")
     if any("crashed" in r["methods"][m] for r in results for m in METHODS):
         lines.append("vesin 0.6.2 crashes (SIGFPE) on large flat systems: with more than 1e5 cells its cell list "
                      "rescales the cell counts, and a 2D system (one cell in z) gets 0 cells in z, then divides "
@@ -556,14 +582,19 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"WARNING: other processes keep {others:.2f} cores busy before timing {dim}D N={n}; "
                       "timings may be noisy", flush=True)
             with ForeignLoad() as foreign:
-                samples, num_pairs = time_methods(work, repeats, methods)
+                samples, num_pairs = time_methods(work, repeats, methods, span_for(n, args.quick))
+            repeats = len(samples["at"])
             if foreign.value > LOAD_WARN:
                 print(f"WARNING: other processes used {foreign.value:.2f} cores while {dim}D N={n} was timed",
                       flush=True)
             entry = {"dim": dim, "n_target": n_target, "n": n, "num_pairs": num_pairs,
                      "pairs_per_particle": num_pairs / n, "checked": checked, "repeats": repeats,
+                     "span_s": span_for(n, args.quick),
                      "load_before": load, "busy_cores_other": others,
                      "busy_cores_other_during": foreign.value, "methods": {}}
+            if "torchsph_sorted" in samples and "scipy" in samples:
+                wins = [a < b for a, b in zip(samples["torchsph_sorted"], samples["scipy"])]
+                entry["paired_win_fraction"] = sum(wins) / len(wins)
             for method in METHODS:
                 m = entry["methods"][method] = {"label": LABELS[method]}
                 if method in samples:
