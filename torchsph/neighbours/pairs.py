@@ -699,7 +699,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     Two layouts of a block's candidates:
 
     * *dense* (no periodic axis, one scene, even neighbour counts): every receiver gets a row of
-      ``width`` slots, one more than the most candidates of any receiver. A receiver's position is
+      ``width`` slots, the most candidates of any receiver. A receiver's position is
       broadcast over its row (no gather, no repeated receiver ranks), and its receiver is the slot's
       row. The slots past a receiver's candidates continue the rank sequence beyond its last range:
       in the padded bin table every such particle is farther than the cutoff (a later bin of the
@@ -718,15 +718,11 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         raise ValueError(f"find_pairs handles fewer than 2^31 - 1 particles, got {n}")
     starts, ends = _segments(index, cutoff)
     num_ranges = starts.shape[1]
-    counts = (ends - starts).view(-1)
-    # Ranges are in (receiver, stencil row) order, so one prefix sum over all of them gives each
-    # range's first candidate, and every receiver's last range end is its running candidate count.
-    range_end = torch.cumsum(counts, 0, dtype=torch.int64)
-    range_first = range_end - counts
-    running = range_end.view(n, num_ranges)[:, -1]
-    receiver_first = range_first.view(n, num_ranges)[:, 0]  # each receiver's first candidate
-    per_receiver = running - receiver_first
-    total, widest = torch.stack([running[-1], per_receiver.max()]).tolist()  # one sync for both
+    counts = ends - starts
+    # Each range's end among its receiver's candidates (ranges are in stencil-row order).
+    local_end = torch.cumsum(counts, 1, dtype=torch.int64)
+    per_receiver = local_end[:, -1]
+    total, width = torch.stack([per_receiver.sum(), per_receiver.max()]).tolist()  # one sync for both
     if total == 0:
         empty = torch.zeros(0, dtype=torch.int64, device=position.device)
         return empty, empty.clone(), position.new_zeros(0, d), position.new_zeros(0)
@@ -737,8 +733,12 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     lengths = [domain.size[axis] if domain is not None and domain.periodic[axis] else None for axis in range(d)]
     threshold = distance_sq_threshold(cutoff, position.dtype)
     planar = d == 2 and all(length is None for length in lengths)
-    width = widest + 1
     dense = bool(index.pad) and index.scenes == 1 and n * width <= _DENSE_SLOTS_PER_CANDIDATE * total
+    if not dense:
+        # Every range's first candidate and every receiver's candidate count so far, over all receivers.
+        running = torch.cumsum(per_receiver, 0)
+        receiver_first = running - per_receiver  # each receiver's first candidate
+        range_first = (local_end - counts).add_(receiver_first.unsqueeze(1)).view(-1)
     if dense:
         # Blocks of whole receiver rows, in equal shares.
         num_blocks = max(round(n * width / _BLOCK_CANDIDATES), 1)
@@ -772,8 +772,10 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     complex_dtype = torch.complex128 if f == torch.float64 else torch.complex64
     geometry = [(size, complex_dtype)] * 2 if planar else [(size, f)] * d
     far = ([(n + width, complex_dtype)] if planar else [(n + width, f)] * d) if dense else []
+    # The dense steps have a spare column per row: the jumps of a receiver's empty last ranges land there.
+    steps = (size // width) * (width + 1) if dense else size + 1
     delta, candidate_buf, rank_buf, work_buf, dist_sq_buf, keep_buf, *rest = _fresh_buffers(
-        [(size + 1, i), (size, i), (size, i), (size, f), (size, f), (size, torch.bool)] + geometry + far, device)
+        [(steps, i), (size, i), (size, i), (size, f), (size, f), (size, torch.bool)] + geometry + far, device)
     geometry_bufs, far_bufs = rest[: len(geometry)], rest[len(geometry):]
     if planar:
         z = torch.view_as_complex(sorted_pos)  # [N] x + iy, a view
@@ -786,10 +788,9 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
             buf[:n] = column
             buf[n:] = math.inf
         sources = far_bufs
-        # Each range's slot in its receiver's row of a whole-layout [N, width] table, and the
-        # rank jump that reaches its start from the previous range's end (first ranges excluded).
-        slot = (range_first.view(n, num_ranges)[:, 1:] - receiver_first.unsqueeze(1)).add_(
-            torch.arange(0, n * width, width, device=device).unsqueeze(1))
+        # Each range's first slot (first ranges excluded) in an [N, width + 1] table of steps, and
+        # the rank jump that reaches its start from the previous range's end.
+        slot = local_end[:, :-1] + torch.arange(0, n * (width + 1), width + 1, device=device).unsqueeze(1)
         jumps = (starts[:, 1:] - ends[:, :-1]).to(_INDEX_DTYPE)
     else:
         sources = columns if planar else [c.contiguous() for c in columns]
@@ -802,11 +803,13 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         if dense:
             # Row by row: the first slot is the first range's start, every later range's first
             # slot jumps from the previous range's end (empty ranges telescope), all else steps by 1.
-            step = delta[:t].view(b - a, width)
+            step = delta[: (b - a) * (width + 1)].view(b - a, width + 1)
             step.fill_(1)
             step[:, 0] = starts[a:b, 0]
-            step.view(-1).index_add_(0, slot[a:b].reshape(-1) - first, jumps[a:b].reshape(-1))
-            candidate = torch.cumsum(step, 1, dtype=_INDEX_DTYPE, out=candidate_buf[:t].view(b - a, width)).view(-1)
+            block_slot = slot[a:b].view(-1)
+            step.view(-1).index_add_(0, block_slot - a * (width + 1) if a else block_slot, jumps[a:b].view(-1))
+            candidate = torch.cumsum(step[:, :width], 1, dtype=_INDEX_DTYPE,
+                                     out=candidate_buf[:t].view(b - a, width)).view(-1)
             receiver = None
         else:
             # Candidate ranks; the block restarts the telescoping sum at its first range's start.
