@@ -317,7 +317,7 @@ class _RowIndex:
 
     order: Tensor  # [N] rank -> particle
     sorted_key: Tensor | None  # [N] float64, ascending (binary-search path; None with ``bins``)
-    sorted_x: Tensor | None  # [N] float64, x relative to the row start (None when padded: sorted_x_bin)
+    sorted_x: Tensor | None  # [N] float64, x relative to the row start (None when padded: sorted_table_x)
     sorted_coords: list[Tensor]  # per row axis, [N] int64
     occupied: Tensor | None  # [R] int64 sorted ids of the occupied rows (None with ``bins``: all exist)
     axes: list[_Axis]
@@ -327,12 +327,12 @@ class _RowIndex:
     periodic_x: bool
     sorted_batch_row: Tensor | None = None  # [N] int64 scene * rows-per-scene, or None (one scene)
     bins: "_XBins | None" = None  # a dense table of x-bins per row, where it is small enough
-    # Empty rows added on both sides of every row axis (dense table, no periodic axis): every
-    # stencil row then exists, so no validity masks. Per particle: the id of its padded row's first
-    # bin (``sorted_row_bin``) and x in bin widths (``sorted_x_bin``), as the bin sort computed them.
+    # Empty rows added on both sides of every row axis, and empty bins at both ends of every row
+    # (dense table, no periodic axis): every bin of every window then exists, so no validity masks
+    # and no clamping. Per particle: its place in the whole table in bin widths,
+    # ``first bin of its row + x / width`` (``sorted_table_x``, float64).
     pad: int = 0
-    sorted_row_bin: Tensor | None = None
-    sorted_x_bin: Tensor | None = None
+    sorted_table_x: Tensor | None = None
     # The particles already are in search order (``order`` is the identity): the solver's case at
     # every rebuild, after ``cell_order``. Nothing is sorted or gathered then.
     in_order: bool = False
@@ -349,7 +349,12 @@ class _XBins:
 
     count: int
     width: float
-    start: Tensor  # [rows * count + 1] int32 first rank of every bin, rows in row-id order
+    start: Tensor  # [rows * (count + 2 * margin) + 1] int32 first rank of every bin, rows in row-id order
+    margin: int = 0  # empty bins at both ends of every row (padded tables: no window leaves its row)
+
+    @property
+    def row_stride(self) -> int:
+        return self.count + 2 * self.margin
 
 
 def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_cutoff: int,
@@ -378,7 +383,7 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
     paddable = not periodic_x and not any(a.periodic for a in axes)
     for pad in (rows_per_cutoff, 0) if paddable else (0,):
         strides, stride = _row_strides(axes, pad)
-        bins = _bin_count(x_length, cutoff, periodic_x, stride * scenes, n)
+        bins = _bin_count(x_length, cutoff, periodic_x, stride * scenes, n, margined=pad > 0)
         if bins is not None:
             break
     if stride * scenes > 2**62:
@@ -393,18 +398,19 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
     rows = stride * scenes
     if bins is not None:
         # Dense: every row id exists, each cut into x-bins; sort by bin (an integer key).
-        count, width = bins
+        count, width, margin = bins
         x_scaled = x_rel / width
-        row_bin = row_id * count
-        cell = row_bin + torch.floor(x_scaled).to(torch.int64).clamp_(0, count - 1)
+        row_first = row_id * (count + 2 * margin) + margin  # the first bin of each particle's row
+        cell = row_first + torch.floor(x_scaled).to(torch.int64).clamp_(0, count - 1)
         in_order = _ascending(cell)
         order = torch.arange(n, device=position.device) if in_order else torch.argsort(cell, stable=True)
         # int32 ranks (N < 2^31): the window tables built from them move half the bytes.
-        start = torch.empty(rows * count + 1, dtype=_INDEX_DTYPE, device=position.device)
+        table_bins = rows * (count + 2 * margin)
+        start = torch.empty(table_bins + 1, dtype=_INDEX_DTYPE, device=position.device)
         start[0] = 0
-        torch.cumsum(torch.bincount(cell, minlength=rows * count), 0, dtype=_INDEX_DTYPE, out=start[1:])
+        torch.cumsum(torch.bincount(cell, minlength=table_bins), 0, dtype=_INDEX_DTYPE, out=start[1:])
         occupied = sorted_key = None
-        x_bins = _XBins(count, width, start)
+        x_bins = _XBins(count, width, start, margin)
     else:
         occupied, dense_row = torch.unique(row_id, sorted=True, return_inverse=True)
         key = dense_row.to(torch.float64) * row_pitch + x_rel
@@ -418,7 +424,7 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
 
     if pad:
         return _RowIndex(order, None, None, [], None, axes, strides, row_pitch, x_length, periodic_x, None, x_bins,
-                         pad, by_rank(row_bin).to(_INDEX_DTYPE), by_rank(x_scaled), in_order, scenes)
+                         pad, by_rank(x_scaled.add_(row_first)), in_order, scenes)
     return _RowIndex(order, sorted_key, by_rank(x_rel), [by_rank(c) for c in coords], occupied, axes, strides,
                      row_pitch, x_length, periodic_x, by_rank(batch_row) if batch_row is not None else None, x_bins,
                      in_order=in_order, scenes=scenes)
@@ -446,9 +452,14 @@ _MAX_BINS_PER_PARTICLE = 4
 _MIN_BINS = 4096
 
 
-def _bin_count(x_length: float, cutoff: float, periodic_x: bool, rows: int, n: int) -> tuple[int, float] | None:
-    """``(bins per row, bin width)`` of a dense table no larger than ``_MAX_BINS_PER_PARTICLE * N``
-    (the width doubling from ``cutoff / _BINS_PER_CUTOFF`` up to ``cutoff``), or ``None``: search."""
+def _bin_count(x_length: float, cutoff: float, periodic_x: bool, rows: int, n: int,
+               margined: bool = False) -> tuple[int, float, int] | None:
+    """``(bins per row, bin width, margin)`` of a dense table no larger than ``_MAX_BINS_PER_PARTICLE * N``
+    (the width doubling from ``cutoff / _BINS_PER_CUTOFF`` up to ``cutoff``), or ``None``: search.
+
+    ``margined``: every row also gets ``margin`` empty bins at both ends, more than a window reaches
+    past the row's particles, so no window needs clamping to its row.
+    """
     budget = max(_MAX_BINS_PER_PARTICLE * n, _MIN_BINS)
     width = cutoff / _BINS_PER_CUTOFF
     while width <= cutoff * (1.0 + 1e-9):
@@ -457,8 +468,10 @@ def _bin_count(x_length: float, cutoff: float, periodic_x: bool, rows: int, n: i
             bin_width = x_length / count
         else:
             count, bin_width = int(x_length // width) + 1, width
-        if rows * count <= budget:
-            return count, bin_width
+        # A window reaches at most cutoff * (1 + slack) past its particle: 1e-3 covers the slack.
+        margin = math.ceil(cutoff * (1.0 + 1e-3) / bin_width) + 1 if margined else 0
+        if rows * (count + 2 * margin) <= budget:
+            return count, bin_width, margin
         width *= 2.0
     return None
 
@@ -503,10 +516,13 @@ def _padded_bin_ranges(index: _RowIndex, stencil: list[tuple[tuple[int, ...], fl
                        slack: float) -> tuple[Tensor, Tensor]:
     """``[N, S + 1]`` rank ranges of a padded dense bin table (no periodic axis), own row split.
 
-    Every stencil row exists (the padding rows are empty), so a window is the bins
-    ``[trunc(x / w - reach / w), trunc(x / w + reach / w)]`` of its row, cut to the row: truncation
-    is the floor for ``x + reach >= 0``, and below 0 both clamp to bin 0. The own row is listed
-    twice, as ``[s, i)`` and ``[i + 1, e)``: the particle's own bin is always in its own window.
+    Every stencil row exists (the padding rows are empty) and every window stays inside its row
+    (the margin bins are empty), so a window is the bins ``[floor(t - reach / w), floor(t + reach / w)]``
+    of the table, ``t`` the particle's place in the table in bin widths moved to the stencil row:
+    one addition and one truncation per window end (every value is positive, so truncation is the
+    floor; adding the whole bins of the row to ``t`` rounds by far less than the windows' slack).
+    The own row is listed twice, as ``[s, i)`` and ``[i + 1, e)``: the particle's own bin is always
+    in its own window.
     """
     bins = index.bins
     n = index.order.shape[0]
@@ -514,15 +530,11 @@ def _padded_bin_ranges(index: _RowIndex, stencil: list[tuple[tuple[int, ...], fl
     entries = stencil[: own_entry + 1] + stencil[own_entry:]
     # First and last bins of all windows as one [N, 2 (S + 1)] table (firsts, then lasts): one op
     # per step instead of two. A range's end is the first rank of the bin after its last bin.
-    offset = [sum(step * st for step, st in zip(steps, index.strides)) * bins.count for steps, _ in entries]
-    offset = torch.tensor(offset + [o + 1 for o in offset], dtype=_INDEX_DTYPE, device=device)
+    offset = [sum(step * st for step, st in zip(steps, index.strides)) * bins.row_stride for steps, _ in entries]
     reach = [(w + slack) / bins.width for _, w in entries]
-    reach = torch.tensor([-r for r in reach] + reach, dtype=torch.float64, device=device)
-    # One clamp to the row's bins for both halves: x / w - reach < count (x / w < count, reach > 0)
-    # and x / w + reach >= 0 (x >= 0), so each half meets only its own bound.
-    bin_of = index.sorted_x_bin.unsqueeze(1).add(reach).to(_INDEX_DTYPE).clamp_(0, bins.count - 1)
-    bin_of.add_(offset).add_(index.sorted_row_bin.unsqueeze(1))
-    ranks = bins.start.index_select(0, bin_of.view(-1)).view(n, 2 * len(entries))
+    shift = [o - r for o, r in zip(offset, reach)] + [o + 1 + r for o, r in zip(offset, reach)]
+    bin_of = index.sorted_table_x.unsqueeze(1).add(torch.tensor(shift, dtype=torch.float64, device=device))
+    ranks = bins.start.index_select(0, bin_of.to(_INDEX_DTYPE).view(-1)).view(n, 2 * len(entries))
     starts, ends = ranks[:, : len(entries)], ranks[:, len(entries):]
     rank = torch.arange(n, dtype=ranks.dtype, device=device)
     ends[:, own_entry] = rank
