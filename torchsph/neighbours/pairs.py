@@ -184,7 +184,8 @@ class NeighbourPairs:
 # validation
 
 
-def _check_inputs(position: Tensor, cutoff: float, domain: Domain | None) -> None:
+def _check_inputs(position: Tensor, cutoff: float, domain: Domain | None) -> tuple[list[float], list[float]] | None:
+    """Raise ``ValueError`` on bad input; return the points' per-axis ``(min, max)`` (``None`` for no points)."""
     if not isinstance(position, Tensor):
         raise ValueError(f"position must be a torch.Tensor of shape [N, d], got {type(position).__name__}")
     if position.dtype not in (torch.float32, torch.float64):
@@ -193,14 +194,17 @@ def _check_inputs(position: Tensor, cutoff: float, domain: Domain | None) -> Non
         raise ValueError(f"position must have shape [N, d] with d in {{1, 2, 3}}, got {tuple(position.shape)}")
     if not isinstance(cutoff, (int, float)) or not math.isfinite(cutoff) or cutoff <= 0:
         raise ValueError(f"cutoff must be a finite number > 0, got {cutoff!r}")
-    # A sum is finite only if every element is (NaN and inf propagate): one cheap reduction. Where it
-    # is not (a bad value, or finite values that overflow the sum), the exact test decides.
-    if not math.isfinite(float(position.detach().sum())) and not bool(torch.isfinite(position).all()):
+    if position.shape[0] == 0:
+        return None
+    # One reduction gives every bound the search needs, and decides finiteness: NaN and inf
+    # propagate into the bounds.
+    bounds = tuple(b.tolist() for b in torch.aminmax(position.detach(), dim=0))
+    if not all(math.isfinite(v) for v in bounds[0] + bounds[1]):
         bad = ~torch.isfinite(position).all(dim=1)
         first = int(bad.nonzero()[0])
         raise ValueError(f"position has non-finite values in {int(bad.sum())} particle(s), first index {first}")
     if domain is None:
-        return
+        return bounds
     if domain.dim != position.shape[1]:
         raise ValueError(f"domain has d = {domain.dim} but position has d = {position.shape[1]}")
     for axis, (length, periodic) in enumerate(zip(domain.size, domain.periodic)):
@@ -209,14 +213,19 @@ def _check_inputs(position: Tensor, cutoff: float, domain: Domain | None) -> Non
                 f"periodic axis {axis} is {length:g} long, less than 2 * cutoff = {2 * cutoff:g}: "
                 "the minimum image would not be unique; enlarge the box or reduce the cutoff"
             )
-    outside = domain.outside(position)
-    if bool(outside.any()):
+    # Bounds inside every closed axis: no particle is outside. Otherwise the exact test decides (the
+    # bounds compare in float64, the test in the positions' dtype, as the documented check).
+    inside = all(p or (lo >= dl and hi <= du) for p, lo, hi, dl, du in
+                 zip(domain.periodic, bounds[0], bounds[1], domain.lower, domain.upper))
+    outside = None if inside else domain.outside(position)
+    if outside is not None and bool(outside.any()):
         first = int(outside.nonzero()[0])
         raise ValueError(
             f"{int(outside.sum())} particle(s) outside the non-periodic domain bounds "
             f"lower={domain.lower}, upper={domain.upper}; first index {first} at "
             f"{position[first].tolist()}"
         )
+    return bounds
 
 
 def _check_batch(batch: Tensor | None, position: Tensor) -> None:
@@ -358,13 +367,13 @@ class _XBins:
 
 
 def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_cutoff: int,
-               batch: Tensor | None = None) -> _RowIndex:
+               batch: Tensor | None = None, bounds: tuple[list[float], list[float]] | None = None) -> _RowIndex:
+    """The search structure of ``position`` ``[N, d]``; ``bounds``: its per-axis ``(min, max)``, if known."""
     n = position.shape[0]
     position64 = position.to(torch.float64)
     periodic_x = domain is not None and domain.periodic[0]
     # Every bound the rows need, from one reduction and one sync.
-    bounds = None
-    if domain is None or not periodic_x:
+    if bounds is None and (domain is None or not periodic_x):
         bounds = tuple(b.tolist() for b in torch.aminmax(position64, dim=0))
     axes = _row_axes(position64, cutoff, domain, rows_per_cutoff, bounds)
     if periodic_x:
@@ -952,7 +961,7 @@ def find_pairs(
         ValueError: wrong shape or dtype, non-finite positions, ``cutoff <= 0``, a particle outside a
             non-periodic domain, or a periodic axis shorter than ``2 * cutoff``.
     """
-    _check_inputs(position, cutoff, domain)
+    bounds = _check_inputs(position, cutoff, domain)
     _check_batch(batch, position)
     if rows_per_cutoff not in (1, 2):
         raise ValueError(f"rows_per_cutoff must be 1 or 2, got {rows_per_cutoff!r}")
@@ -961,7 +970,7 @@ def find_pairs(
     if n < 2:
         return _empty_pairs(position, cutoff, domain)
     with torch.no_grad():
-        index = _row_index(position.detach(), cutoff, domain, rows_per_cutoff, batch)
+        index = _row_index(position.detach(), cutoff, domain, rows_per_cutoff, batch, bounds)
         recv, send, r_ij, dist = _pairs_in_rank_order(position.detach(), cutoff, index, domain)
         if not index.in_order:
             # Back to the caller's indices. Particles kept in search order (the solver's) skip this.
@@ -981,9 +990,9 @@ def cell_order(position: Tensor, *, cell_size: float, domain: Domain | None = No
     every gather of a pair pass, and a ``find_pairs`` call with that cutoff on the permuted particles
     skips its reorder back to the caller's indices (the solver calls it at every list rebuild).
     """
-    _check_inputs(position, cell_size, None)
+    bounds = _check_inputs(position, cell_size, None)
     _check_batch(batch, position)
     if position.shape[0] == 0:
         return torch.zeros(0, dtype=torch.int64, device=position.device)
     with torch.no_grad():
-        return _row_index(position.detach(), float(cell_size), domain, 2, batch).order
+        return _row_index(position.detach(), float(cell_size), domain, 2, batch, bounds).order
