@@ -70,6 +70,7 @@ import gc
 import json
 import os
 import platform
+import re
 import signal
 import statistics
 import subprocess
@@ -462,6 +463,12 @@ def machine_info(threads: int) -> dict:
     }
 
 
+def compact_json(payload) -> str:
+    """``payload`` as indented JSON with every list of numbers on one line (thousands of samples)."""
+    text = json.dumps(payload, indent=2)
+    return re.sub(r"\[\s+([-+0-9.eE,\s]+?)\s+\]", lambda m: "[" + " ".join(m.group(1).split()) + "]", text)
+
+
 def us_per_particle(seconds: list[float], n: int) -> float:
     return statistics.median(seconds) / n * 1e6
 
@@ -598,7 +605,7 @@ def main(argv: list[str] | None = None) -> int:
             for method in METHODS:
                 m = entry["methods"][method] = {"label": LABELS[method]}
                 if method in samples:
-                    m["build_s"] = samples[method]
+                    m["build_s"] = [round(t, 7) for t in samples[method]]  # 0.1 µs
                     m["build_us_per_particle"] = us_per_particle(samples[method], n)
                 else:
                     m["crashed"] = memory[method]["crashed"]
@@ -606,7 +613,7 @@ def main(argv: list[str] | None = None) -> int:
                     m["peak_extra_mib"] = memory[method]["extra_mib"]
                     m["peak_exact"] = memory[method]["exact"]
             for method, at_name in (("torchsph", "at"), ("torchsph_sorted", "at_sorted")):
-                entry["methods"][method]["at_s"] = samples[at_name]
+                entry["methods"][method]["at_s"] = [round(t, 7) for t in samples[at_name]]
                 entry["methods"][method]["at_us_per_particle"] = us_per_particle(samples[at_name], n)
             del work, samples
             gc.collect()
@@ -630,7 +637,7 @@ def main(argv: list[str] | None = None) -> int:
                                              "dtype": "float64", "domain": None,
                                              "rows_per_cutoff": ROWS_PER_CUTOFF},
                "results": results}
-    atomic_write_text(out / f"{stem}.json", json.dumps(payload, indent=2) + "\n")
+    atomic_write_text(out / f"{stem}.json", compact_json(payload) + "\n")
     atomic_write_text(out / f"{stem}.md", table)
     print(f"wrote {out / (stem + '.json')} and {out / (stem + '.md')}  ({info['wall_s']:.0f} s)")
     return 0
