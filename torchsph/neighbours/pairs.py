@@ -18,6 +18,8 @@ receiver then sender. The search (all vectorised torch ops, memory O(N + E)):
 3. Every range is expanded into candidates with one cumulative sum (ranges are disjoint and
    ascending, so the candidates come out in (receiver, sender) rank order), then one squared
    distance filter against the largest ``s`` with ``sqrt(s) < cutoff`` (exactly ``|r_ij| < cutoff``).
+   Where the neighbour counts are even, every receiver's candidates fill one row of a dense
+   ``[N, width]`` table, and the receiver's position is broadcast over its row.
 4. Back to the caller's indices with one batched sort of each receiver's senders, skipped when the
    particles already are in search order (the solver keeps them so: see ``cell_order``).
 
@@ -372,7 +374,7 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
     n = position.shape[0]
     position64 = position.to(torch.float64)
     periodic_x = domain is not None and domain.periodic[0]
-    # Every bound the rows need, from one reduction and one sync.
+    # Every bound the rows need (from the input check, or here from one reduction and one sync).
     if bounds is None and (domain is None or not periodic_x):
         bounds = tuple(b.tolist() for b in torch.aminmax(position64, dim=0))
     axes = _row_axes(position64, cutoff, domain, rows_per_cutoff, bounds)
@@ -755,11 +757,6 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     threshold = distance_sq_threshold(cutoff, position.dtype)
     planar = d == 2 and all(length is None for length in lengths)
     dense = bool(index.pad) and index.scenes == 1 and n * width <= _DENSE_SLOTS_PER_CANDIDATE * total
-    if not dense:
-        # Every range's first candidate and every receiver's candidate count so far, over all receivers.
-        running = torch.cumsum(per_receiver, 0)
-        receiver_first = running - per_receiver  # each receiver's first candidate
-        range_first = (local_end - counts).add_(receiver_first.unsqueeze(1)).view(-1)
     if dense:
         # Blocks of whole receiver rows, in equal shares.
         num_blocks = max(round(n * width / _BLOCK_CANDIDATES), 1)
@@ -767,6 +764,10 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         block_first = [a * width for a in bounds[:-1]]
         block_end = [b * width for b in bounds[1:]]
     else:
+        # Every range's first candidate and every receiver's candidate count so far, over all receivers.
+        running = torch.cumsum(per_receiver, 0)
+        receiver_first = running - per_receiver  # each receiver's first candidate
+        range_first = (local_end - counts).add_(receiver_first.unsqueeze(1)).view(-1)
         # Receiver blocks of about _BLOCK_CANDIDATES candidates each (equal shares: no small last
         # block paying every op's fixed cost for a few candidates).
         cuts = []
