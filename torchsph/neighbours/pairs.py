@@ -921,11 +921,12 @@ def _caller_order(order: Tensor, recv: Tensor, send: Tensor) -> tuple[Tensor, Te
     block = torch.full((n, width), n, dtype=_INDEX_DTYPE, device=order.device)
     block.view(-1).index_copy_(0, recv_o * width + slot, send_o.to(_INDEX_DTYPE))
     senders, columns = torch.sort(block, dim=1)  # the sentinel n sorts after every sender
-    filled = senders < n
-    perm = (first.index_select(0, inverse).unsqueeze(1) + columns).masked_select(filled)
+    # One nonzero finds the filled entries for both outputs (two masked_selects would each search).
+    filled = (senders < n).view(-1).nonzero().view(-1)
+    perm = (first.index_select(0, inverse).unsqueeze(1) + columns).view(-1).index_select(0, filled)
     receiver = torch.repeat_interleave(torch.arange(n, device=order.device), counts.index_select(0, inverse),
                                        output_size=e)
-    return receiver, senders.masked_select(filled).long(), perm
+    return receiver, senders.view(-1).index_select(0, filled).long(), perm
 
 
 def _empty_pairs(position: Tensor, cutoff: float, domain: Domain | None) -> NeighbourPairs:
