@@ -8,7 +8,7 @@ free space (no domain, no periodicity), float64, cutoff ``2.6 dx``.
 Measured for each (dimension, N):
 
 * ``find_pairs`` build, on positions in lattice order and on positions permuted into torchsph's own
-  search order (``torchsph.neighbours.pairs._row_index(x, cutoff, None, 2).order``): when the input
+  search order (``torchsph.neighbours.cell_order(x, cell_size=cutoff)``): when the input
   already is in the search order, ``find_pairs`` skips its final sort back to the caller's indices.
   The solver keeps particles in that order (it re-sorts them at every neighbour-list rebuild), so
   the "search order" row is the cost the solver pays; the "lattice order" row is a cold call.
@@ -88,7 +88,6 @@ DX = 1.0
 CUTOFF = 2.6 * DX
 JITTER = 0.1 * DX
 SEED = 20240611
-ROWS_PER_CUTOFF = 2  # find_pairs' default
 
 FULL_SIZES = {2: [1_000, 10_000, 100_000, 1_000_000], 3: [1_000, 10_000, 100_000, 300_000]}
 QUICK_SIZES = {2: [1_000, 10_000], 3: [1_000]}
@@ -145,9 +144,9 @@ def lattice(dim: int, n_target: int):
 
 
 def search_order(x):
-    from torchsph.neighbours.pairs import _row_index
+    from torchsph.neighbours import cell_order
 
-    return _row_index(x, CUTOFF, None, ROWS_PER_CUTOFF).order
+    return cell_order(x, cell_size=CUTOFF)
 
 
 class Workload:
@@ -633,9 +632,11 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     stem = "neighbours" + ("_default_allocator" if args.allocator == "default" else "") + (
         "_quick" if args.quick else "")
+    from torchsph.neighbours.pairs import default_rows_per_cutoff
+
     payload = {"machine": info, "workload": {"dx": DX, "cutoff": CUTOFF, "jitter": JITTER, "seed": SEED,
                                              "dtype": "float64", "domain": None,
-                                             "rows_per_cutoff": ROWS_PER_CUTOFF},
+                                             "rows_per_cutoff": {d: default_rows_per_cutoff(d) for d in (2, 3)}},
                "results": results}
     atomic_write_text(out / f"{stem}.json", compact_json(payload) + "\n")
     atomic_write_text(out / f"{stem}.md", table)

@@ -17,11 +17,11 @@ from hypothesis import strategies as st
 
 from torchsph.neighbours import Domain, NeighbourPairs, brute_force_pairs, cell_order, find_pairs, pair_distance
 import torchsph.neighbours.pairs as pairs_module
-from torchsph.neighbours.pairs import _pairs_in_rank_order, _row_index
+from torchsph.neighbours.pairs import _pairs_in_rank_order, _row_index, default_rows_per_cutoff
 
 F32, F64 = torch.float32, torch.float64
 DTYPES = pytest.mark.parametrize("dtype", [F32, F64], ids=["f32", "f64"])
-ROWS = pytest.mark.parametrize("rows_per_cutoff", [1, 2])
+ROWS = pytest.mark.parametrize("rows_per_cutoff", [1, 2, 3])
 
 
 # Every test runs with the windows read from the dense table of x-bins (chosen wherever it fits,
@@ -88,7 +88,7 @@ def check_invariants(p: NeighbourPairs, position: torch.Tensor, cutoff: float, d
 
 
 def assert_matches_brute_force(position: torch.Tensor, cutoff: float, domain: Domain | None = None,
-                               rows_per_cutoff: int = 2) -> NeighbourPairs:
+                               rows_per_cutoff: int | None = None) -> NeighbourPairs:
     got = find_pairs(position, cutoff=cutoff, domain=domain, rows_per_cutoff=rows_per_cutoff)
     ref = brute_force_pairs(position, cutoff=cutoff, domain=domain)
     check_invariants(got, position, cutoff, domain)
@@ -171,7 +171,7 @@ def test_rows_per_cutoff(d, rows_per_cutoff):
 
 def test_rows_per_cutoff_invalid():
     with pytest.raises(ValueError, match="rows_per_cutoff"):
-        find_pairs(torch.zeros(3, 2, dtype=F64), cutoff=1.0, rows_per_cutoff=3)
+        find_pairs(torch.zeros(3, 2, dtype=F64), cutoff=1.0, rows_per_cutoff=4)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -748,4 +748,4 @@ def test_cell_order_is_the_search_order(d, periodic):
     x = _uniform(500, (0.0,) * d, (3.0,) * d, seed=170 + d)
     domain = Domain((0.0,) * d, (3.0,) * d, periodic)
     xs = x[cell_order(x, cell_size=0.4, domain=domain)]
-    assert torch.equal(_row_index(xs, 0.4, domain, 2).order, torch.arange(x.shape[0]))
+    assert torch.equal(_row_index(xs, 0.4, domain, default_rows_per_cutoff(d)).order, torch.arange(x.shape[0]))

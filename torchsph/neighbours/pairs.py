@@ -23,8 +23,10 @@ receiver then sender. The search (all vectorised torch ops, memory O(N + E)):
 4. Back to the caller's indices with one batched sort of each receiver's senders, skipped when the
    particles already are in search order (the solver keeps them so: see ``cell_order``).
 
-Rows are ``cutoff / rows_per_cutoff`` high (no smaller than ``cutoff / 2``): halving the row height
-cuts the candidates from about 1.9x to 1.5x the kept pairs in 2D (see ``benchmarks/neighbours.py``).
+Rows are ``cutoff / rows_per_cutoff`` high: by default a third of the cutoff in 2D (1.43 candidates
+per kept pair on a jittered lattice, against 1.54 with half the cutoff and 1.9 with the whole) and
+half the cutoff in 3D, where the 49 stencil rows of a third cost more than the candidates they save
+(see ``benchmarks/neighbours.py``).
 """
 
 from __future__ import annotations
@@ -42,11 +44,21 @@ from torch.autograd import forward_ad
 from torchsph.neighbours.domain import Domain
 from torchsph.neighbours.rows import gather_rows
 
-__all__ = ["NeighbourPairs", "PairIndexCache", "find_pairs", "cell_order", "pair_distance", "squared_pair_distance",
-           "safe_sqrt", "distance_sq_threshold"]
+__all__ = ["NeighbourPairs", "PairIndexCache", "find_pairs", "cell_order", "default_rows_per_cutoff", "pair_distance",
+           "squared_pair_distance", "safe_sqrt", "distance_sq_threshold"]
 
 # Relative slack on the search windows: the windows are supersets, the distance filter is exact.
 _WINDOW_SLACK = 1e-6
+def default_rows_per_cutoff(dim: int) -> int:
+    """Rows per cutoff ``find_pairs`` and ``cell_order`` use in ``dim`` dimensions: 3 in 2D, else 2.
+
+    Measured on this project's benchmark machine (alternated, jittered lattice, each in its own
+    search order): a third of the cutoff takes 0.93-0.94x the time of half at N = 10^4 in 2D
+    (0.90x in float32), 1.0x at 10^5, 0.92x at 10^6; in 3D it takes 1.05x.
+    """
+    return 3 if dim == 2 else 2
+
+
 # int32 ranks in the window tables and while expanding (half the memory traffic of int64);
 # the outputs are int64.
 _INDEX_DTYPE = torch.int32
@@ -941,7 +953,7 @@ def find_pairs(
     cutoff: float,
     domain: Domain | None = None,
     batch: Tensor | None = None,
-    rows_per_cutoff: int = 2,
+    rows_per_cutoff: int | None = None,
 ) -> NeighbourPairs:
     """All directed pairs closer than ``cutoff``, sorted by receiver then sender.
 
@@ -951,7 +963,8 @@ def find_pairs(
         domain: box and periodic axes; ``None`` for free space (no bounds, no wrapping).
         batch: optional ``[N]`` int64 scene index >= 0 of every particle (independent scenes
             concatenated, PyG style, sharing ``domain``): no pair joins two scenes.
-        rows_per_cutoff: 1 or 2; the row height is ``cutoff / rows_per_cutoff`` (a tuning knob).
+        rows_per_cutoff: 1, 2 or 3; the row height is ``cutoff / rows_per_cutoff`` (a tuning knob;
+            ``None``: ``default_rows_per_cutoff(d)``, the value ``cell_order`` sorts by).
 
     Returns:
         ``NeighbourPairs`` with both directions, no self pairs, ``r_ij = x_i - x_j``. In search order
@@ -965,8 +978,10 @@ def find_pairs(
     """
     bounds = _check_inputs(position, cutoff, domain)
     _check_batch(batch, position)
-    if rows_per_cutoff not in (1, 2):
-        raise ValueError(f"rows_per_cutoff must be 1 or 2, got {rows_per_cutoff!r}")
+    if rows_per_cutoff is None:
+        rows_per_cutoff = default_rows_per_cutoff(position.shape[1])
+    if rows_per_cutoff not in (1, 2, 3):
+        raise ValueError(f"rows_per_cutoff must be 1, 2 or 3, got {rows_per_cutoff!r}")
     n = int(position.shape[0])
     cutoff = float(cutoff)
     if n < 2:
@@ -997,4 +1012,5 @@ def cell_order(position: Tensor, *, cell_size: float, domain: Domain | None = No
     if position.shape[0] == 0:
         return torch.zeros(0, dtype=torch.int64, device=position.device)
     with torch.no_grad():
-        return _row_index(position.detach(), float(cell_size), domain, 2, batch, bounds).order
+        rows = default_rows_per_cutoff(position.shape[1])
+        return _row_index(position.detach(), float(cell_size), domain, rows, batch, bounds).order
