@@ -20,8 +20,8 @@ Measured for each (dimension, N):
   third coordinate (prepared outside the timed region).
 
 Times are the median over repeats after one warm-up call, methods alternating ``A B C ... A B C``
-inside each repeat so that drifts in machine load hit all methods alike; at N <= 2e4 the repeats go
-on for at least 30 s (``span_for``: this VM's speed for torch's passes changes in phases of seconds).
+inside each repeat so that drifts in machine load hit all methods alike; the repeats of every size
+go on for at least 30 s (``span_for``: this VM's speed for torch's passes changes in phases of seconds).
 Reported per particle [µs], with the share of repeats in which the search-order build beat the
 cKDTree call of the same repeat.
 The previous output is freed by reference counting before the clock starts (none of the outputs
@@ -111,10 +111,10 @@ def span_for(n: int, quick: bool) -> float:
     This project's benchmark VM runs torch's passes in phases of 5-15 s that differ by up to 40 %
     (measured at N = 10^4 in one process: 0.50 against 0.72 µs per particle for the same build,
     with one thread or two, while cKDTree held at 0.58-0.61). A median over a fraction of a second
-    reports whichever phase the repeats fell into; builds of milliseconds are repeated over half a
-    minute instead, so every method's median covers the same mix of phases.
+    reports whichever phase the repeats fell into; every size is repeated over half a minute
+    instead, so every method's median covers the same mix of phases.
     """
-    return 0.0 if quick or n > 20_000 else 30.0
+    return 0.0 if quick else 30.0
 
 
 def repeats_for(n: int, quick: bool) -> int:
