@@ -53,8 +53,8 @@ def default_rows_per_cutoff(dim: int) -> int:
     """Rows per cutoff ``find_pairs`` and ``cell_order`` use in ``dim`` dimensions: 3 in 2D, else 2.
 
     Measured on this project's benchmark machine (alternated, jittered lattice, each in its own
-    search order): a third of the cutoff takes 0.93-0.94x the time of half at N = 10^4 in 2D
-    (0.90x in float32), 1.0x at 10^5, 0.92x at 10^6; in 3D it takes 1.05x.
+    search order): a third of the cutoff takes 0.93-0.98x the time of half at N = 10^4 in 2D
+    (0.90x in float32), 0.95-1.0x at 10^5, 0.92x at 10^6; in 3D it takes 1.05x.
     """
     return 3 if dim == 2 else 2
 
