@@ -105,8 +105,8 @@ LABELS = {
 }
 
 
-def span_for(n: int, quick: bool) -> float:
-    """Seconds the alternated repeats of one (dim, N) span at least.
+def span_for(quick: bool) -> float:
+    """Seconds the alternated repeats of every (dim, N) span at least.
 
     This project's benchmark VM runs torch's passes in phases of 5-15 s that differ by up to 40 %
     (measured at N = 10^4 in one process: 0.50 against 0.72 µs per particle for the same build,
@@ -588,14 +588,14 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"WARNING: other processes keep {others:.2f} cores busy before timing {dim}D N={n}; "
                       "timings may be noisy", flush=True)
             with ForeignLoad() as foreign:
-                samples, num_pairs = time_methods(work, repeats, methods, span_for(n, args.quick))
+                samples, num_pairs = time_methods(work, repeats, methods, span_for(args.quick))
             repeats = len(samples["at"])
             if foreign.value > LOAD_WARN:
                 print(f"WARNING: other processes used {foreign.value:.2f} cores while {dim}D N={n} was timed",
                       flush=True)
             entry = {"dim": dim, "n_target": n_target, "n": n, "num_pairs": num_pairs,
                      "pairs_per_particle": num_pairs / n, "checked": checked, "repeats": repeats,
-                     "span_s": span_for(n, args.quick),
+                     "span_s": span_for(args.quick),
                      "load_before": load, "busy_cores_other": others,
                      "busy_cores_other_during": foreign.value, "methods": {}}
             if "torchsph_sorted" in samples and "scipy" in samples:
@@ -632,7 +632,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     stem = "neighbours" + ("_default_allocator" if args.allocator == "default" else "") + (
         "_quick" if args.quick else "")
-    from torchsph.neighbours.pairs import default_rows_per_cutoff
+    from torchsph.neighbours import default_rows_per_cutoff
 
     payload = {"machine": info, "workload": {"dx": DX, "cutoff": CUTOFF, "jitter": JITTER, "seed": SEED,
                                              "dtype": "float64", "domain": None,

@@ -49,6 +49,11 @@ __all__ = ["NeighbourPairs", "PairIndexCache", "find_pairs", "cell_order", "defa
 
 # Relative slack on the search windows: the windows are supersets, the distance filter is exact.
 _WINDOW_SLACK = 1e-6
+# int32 ranks in the window tables and while expanding (half the memory traffic of int64);
+# the outputs are int64.
+_INDEX_DTYPE = torch.int32
+
+
 def default_rows_per_cutoff(dim: int) -> int:
     """Rows per cutoff ``find_pairs`` and ``cell_order`` use in ``dim`` dimensions: 3 in 2D, else 2.
 
@@ -57,11 +62,6 @@ def default_rows_per_cutoff(dim: int) -> int:
     (0.90x in float32), 0.95-1.0x at 10^5, 0.92x at 10^6; in 3D it takes 1.05x.
     """
     return 3 if dim == 2 else 2
-
-
-# int32 ranks in the window tables and while expanding (half the memory traffic of int64);
-# the outputs are int64.
-_INDEX_DTYPE = torch.int32
 
 
 def squared_pair_distance(r_ij: Tensor) -> Tensor:
@@ -231,14 +231,15 @@ def _check_inputs(position: Tensor, cutoff: float, domain: Domain | None) -> tup
     # bounds compare in float64, the test in the positions' dtype, as the documented check).
     inside = all(p or (lo >= dl and hi <= du) for p, lo, hi, dl, du in
                  zip(domain.periodic, bounds[0], bounds[1], domain.lower, domain.upper))
-    outside = None if inside else domain.outside(position)
-    if outside is not None and bool(outside.any()):
-        first = int(outside.nonzero()[0])
-        raise ValueError(
-            f"{int(outside.sum())} particle(s) outside the non-periodic domain bounds "
-            f"lower={domain.lower}, upper={domain.upper}; first index {first} at "
-            f"{position[first].tolist()}"
-        )
+    if not inside:
+        outside = domain.outside(position)
+        if bool(outside.any()):
+            first = int(outside.nonzero()[0])
+            raise ValueError(
+                f"{int(outside.sum())} particle(s) outside the non-periodic domain bounds "
+                f"lower={domain.lower}, upper={domain.upper}; first index {first} at "
+                f"{position[first].tolist()}"
+            )
     return bounds
 
 
@@ -769,6 +770,8 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     threshold = distance_sq_threshold(cutoff, position.dtype)
     planar = d == 2 and all(length is None for length in lengths)
     dense = bool(index.pad) and index.scenes == 1 and n * width <= _DENSE_SLOTS_PER_CANDIDATE * total
+    local_first = local_end - counts  # each range's first candidate among its receiver's
+    jumps = _expansion_jumps(starts, ends)
     if dense:
         # Blocks of whole receiver rows, in equal shares.
         num_blocks = max(round(n * width / _BLOCK_CANDIDATES), 1)
@@ -779,7 +782,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         # Every range's first candidate and every receiver's candidate count so far, over all receivers.
         running = torch.cumsum(per_receiver, 0)
         receiver_first = running - per_receiver  # each receiver's first candidate
-        range_first = (local_end - counts).add_(receiver_first.unsqueeze(1)).view(-1)
+        range_first = local_first.add_(receiver_first.unsqueeze(1)).view(-1)
         # Receiver blocks of about _BLOCK_CANDIDATES candidates each (equal shares: no small last
         # block paying every op's fixed cost for a few candidates).
         cuts = []
@@ -806,7 +809,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     complex_dtype = torch.complex128 if f == torch.float64 else torch.complex64
     geometry = [(size, complex_dtype)] * 2 if planar else [(size, f)] * d
     far = ([(n + width, complex_dtype)] if planar else [(n + width, f)] * d) if dense else []
-    # The dense steps have a spare column per row: the jumps of a receiver's empty last ranges land there.
+    # The dense steps have a spare column per row: the jumps of its first and empty last ranges land there.
     steps = (size // width) * (width + 1) if dense else size + 1
     delta, candidate_buf, rank_buf, work_buf, dist_sq_buf, keep_buf, *rest = _fresh_buffers(
         [(steps, i), (size, i), (size, i), (size, f), (size, f), (size, torch.bool)] + geometry + far, device)
@@ -822,13 +825,12 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
             buf[:n] = column
             buf[n:] = math.inf
         sources = far_bufs
-        # Each range's first slot (first ranges excluded) in an [N, width + 1] table of steps, and
-        # the rank jump that reaches its start from the previous range's end.
-        slot = local_end[:, :-1] + torch.arange(0, n * (width + 1), width + 1, device=device).unsqueeze(1)
-        jumps = (starts[:, 1:] - ends[:, :-1]).to(_INDEX_DTYPE)
+        # Each range's first slot in an [N, width + 1] table of steps. A first range's jump (from
+        # the previous receiver's last range) goes to its row's spare column, which no row reads.
+        slot = local_first.add_(torch.arange(0, n * (width + 1), width + 1, device=device).unsqueeze(1))
+        slot[:, 0] += width
     else:
         sources = columns if planar else [c.contiguous() for c in columns]
-        jumps = _expansion_jumps(starts, ends)
         per_receiver = per_receiver.to(_INDEX_DTYPE)
     kept_buf = torch.empty(0, dtype=torch.int64, device=device)
     kept = 0
@@ -841,10 +843,10 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
             step.fill_(1)
             step[:, 0] = starts[a:b, 0]
             block_slot = slot[a:b].view(-1)
-            step.view(-1).index_add_(0, block_slot - a * (width + 1) if a else block_slot, jumps[a:b].view(-1))
+            step.view(-1).index_add_(0, block_slot - a * (width + 1) if a else block_slot,
+                                     jumps[a * num_ranges: b * num_ranges])
             candidate = torch.cumsum(step[:, :width], 1, dtype=_INDEX_DTYPE,
                                      out=candidate_buf[:t].view(b - a, width)).view(-1)
-            receiver = None
         else:
             # Candidate ranks; the block restarts the telescoping sum at its first range's start.
             step = delta[: t + 1]
@@ -862,7 +864,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         # complex numbers; a dense block broadcasts each receiver's position over its row.
         for axis, (column, source, length) in enumerate(zip(columns, sources, lengths)):
             r = geometry_bufs[axis][:t]
-            if receiver is None:
+            if dense:
                 torch.index_select(source, 0, candidate, out=r)
                 torch.sub(column[a:b].unsqueeze(1), r.view(b - a, width), out=r.view(b - a, width))
             else:
@@ -891,7 +893,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         flat = kept_buf.view(-1)
         stop = kept + flat.shape[0]
         ranks = rank_buf[: flat.shape[0]]
-        if receiver is None:
+        if dense:
             torch.div(flat, width, rounding_mode="floor", out=out_recv[kept:stop]).add_(a)
         else:
             out_recv[kept:stop].copy_(torch.index_select(receiver, 0, flat, out=ranks))
