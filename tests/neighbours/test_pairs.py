@@ -223,6 +223,37 @@ def test_lattice_cutoff_equals_lattice_distance(d, dtype):
         assert p.num_pairs == expected
 
 
+@DTYPES
+@ROWS
+def test_pairs_on_the_edge_of_level_narrowed_windows(dtype, rows_per_cutoff, window_lookup, monkeypatch):
+    """3D windows narrowed to a particle's level inside its row (``_level_reaches``): receivers on
+    level and row boundaries, senders in the neighbouring rows just inside and just outside the
+    cutoff at the end of the chord the narrowed window must still hold."""
+    if window_lookup != "search":
+        monkeypatch.setattr(pairs_module, "_MAX_BINS_PER_PARTICLE", 10**6)  # the dense, levelled table
+    cutoff = 1.0
+    domain = Domain((-2.0,) * 3, (30.0, 6.0, 6.0))
+    height = cutoff / rows_per_cutoff * (1.0 + pairs_module._WINDOW_SLACK)
+    level = height / pairs_module._ROW_LEVELS
+    gen = _gen(17)
+    receivers, senders = [], []
+    for k in range(35):
+        # On level boundaries of the rows (from the domain's lower corner), some on row faces.
+        y, z = -2.0 + 3.0 * height + (k % 7) * level * 3, -2.0 + 3.0 * height + (k // 7) * level * 5
+        for _ in range(6):
+            dy, dz = (torch.rand(2, generator=gen, dtype=F64) * 2.0 - 1.0).tolist()
+            dy, dz = dy * 0.95, dz * math.sqrt(max(0.95 ** 2 - dy * dy, 0.0))
+            chord = math.sqrt(cutoff * cutoff - dy * dy - dz * dz)
+            for dx in (chord * (1 - 1e-5), chord * (1 + 1e-5)):
+                receivers.append((2.5 * (k % 10), y, z))
+                senders.append((2.5 * (k % 10) + dx, y + dy, z + dz))
+    x = torch.tensor(receivers + senders, dtype=dtype)
+    if window_lookup != "search":
+        assert _row_index(x, cutoff, domain, rows_per_cutoff).sorted_level is not None
+    p = assert_matches_brute_force(x, cutoff, domain, rows_per_cutoff=rows_per_cutoff)
+    assert p.num_pairs > 0
+
+
 @pytest.mark.parametrize(
     "position, cutoff",
     [
@@ -749,3 +780,13 @@ def test_cell_order_is_the_search_order(d, periodic):
     domain = Domain((0.0,) * d, (3.0,) * d, periodic)
     xs = x[cell_order(x, cell_size=0.4, domain=domain)]
     assert torch.equal(_row_index(xs, 0.4, domain, default_rows_per_cutoff(d)).order, torch.arange(x.shape[0]))
+
+
+@pytest.mark.parametrize("n", [0, 1, 7, 100_003])
+def test_true_indices_and_floor_divide_match_torch(n):
+    """The CPU helpers of the filter (numpy's ``flatnonzero`` and scalar division) against torch's."""
+    mask = torch.rand(n, generator=_gen(n)) < 0.4
+    got = pairs_module._true_indices(mask)
+    assert got.dtype == torch.int64 and torch.equal(got, torch.nonzero(mask).view(-1))
+    out = torch.empty_like(got)
+    assert torch.equal(pairs_module._floor_divide(got, 34, out=out), torch.div(got, 34, rounding_mode="floor"))

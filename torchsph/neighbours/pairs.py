@@ -14,7 +14,9 @@ receiver then sender. The search (all vectorised torch ops, memory O(N + E)):
    Where the rows fit a dense table of at most 4 x-bins per particle (``_XBins``), the particles
    are grouped by ``(row, x-bin)`` instead (an integer sort key, every row id present) and a
    window is the run of whole bins it touches, two lookups in the bins' first ranks: no binary
-   search, and about 0.5 % more candidates with bins ``cutoff / 8`` wide.
+   search, and about 0.5 % more candidates with bins ``cutoff / 8`` wide. In 3D every window is
+   also narrowed to the particle's level inside its row (``_ROW_LEVELS`` per row axis): 23 % fewer
+   candidates on a jittered lattice (in 2D it saves 9 % of them, and its own cost as much time).
 3. Every range is expanded into candidates with one cumulative sum (ranges are disjoint and
    ascending, so the candidates come out in (receiver, sender) rank order), then one squared
    distance filter against the largest ``s`` with ``sqrt(s) < cutoff`` (exactly ``|r_ij| < cutoff``).
@@ -335,6 +337,30 @@ def _row_coordinates(position64: Tensor, axes: list[_Axis]) -> list[Tensor]:
     return coords
 
 
+# Every row is cut into this many levels (a power of two) along each row axis; a particle's level
+# bounds its distance to each stencil row, which narrows its windows (closed axes only).
+_ROW_LEVELS = 16
+
+
+def _closed_row_coordinates(position64: Tensor, axes: list[_Axis]) -> tuple[list[Tensor], Tensor]:
+    """Row coordinates ``[N]`` on closed row axes, and each particle's level inside its row,
+    ``sum_k level_k * _ROW_LEVELS ** k`` ``[N]`` (``level_k`` in ``[0, _ROW_LEVELS)`` along row axis ``k``).
+
+    ``floor(q * L)`` with ``q = (y - lower) / height`` and ``L`` a power of two (exact scaling) is
+    ``L * floor(q) + level``: the rows are those of ``_row_coordinates``. A particle clamped into the
+    first or last row gets its extreme level, which only widens its windows.
+    """
+    shift = _ROW_LEVELS.bit_length() - 1
+    coords, combined = [], None
+    for k, axis in enumerate(axes, start=1):
+        sub = torch.floor((position64[:, k] - axis.lower) / axis.height * _ROW_LEVELS).to(torch.int64)
+        sub.clamp_(0, axis.count * _ROW_LEVELS - 1)
+        coords.append(sub >> shift)
+        level = sub.bitwise_and_(_ROW_LEVELS - 1)
+        combined = level if combined is None else combined.add_(level, alpha=_ROW_LEVELS ** (k - 1))
+    return coords, combined
+
+
 @dataclass(frozen=True)
 class _RowIndex:
     """Particles sorted by ``(row, x)``: the search structure of one build."""
@@ -357,6 +383,7 @@ class _RowIndex:
     # ``first bin of its row + x / width`` (``sorted_table_x``, float64).
     pad: int = 0
     sorted_table_x: Tensor | None = None
+    sorted_level: Tensor | None = None  # [N] int64 level inside the row (padded tables, 2D and 3D)
     # The particles already are in search order (``order`` is the identity): the solver's case at
     # every rebuild, after ``cell_order``. Nothing is sorted or gathered then.
     in_order: bool = False
@@ -400,11 +427,12 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
         x_length = bounds[1][0] - x_lower  # max(x - c) = max(x) - c: rounding is monotone
     row_pitch = x_length + 4.0 * cutoff  # rows never overlap in key space
 
-    coords = _row_coordinates(position64, axes)
     scenes = int(batch.max()) + 1 if batch is not None else 1
     # Without periodic axes a dense table is padded by the stencil's reach in rows (rows_per_cutoff),
     # where the padded table still fits; otherwise it is unpadded, with validity masks.
     paddable = not periodic_x and not any(a.periodic for a in axes)
+    coords, level = _closed_row_coordinates(position64, axes) if paddable and len(axes) > 1 else (
+        _row_coordinates(position64, axes), None)
     for pad in (rows_per_cutoff, 0) if paddable else (0,):
         strides, stride = _row_strides(axes, pad)
         bins = _bin_count(x_length, cutoff, periodic_x, stride * scenes, n, margined=pad > 0)
@@ -448,7 +476,8 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
 
     if pad:
         return _RowIndex(order, None, None, [], None, axes, strides, row_pitch, x_length, periodic_x, None, x_bins,
-                         pad, by_rank(x_scaled.add_(row_first)), in_order, scenes)
+                         pad, by_rank(x_scaled.add_(row_first)), None if level is None else by_rank(level),
+                         in_order, scenes)
     return _RowIndex(order, sorted_key, by_rank(x_rel), [by_rank(c) for c in coords], occupied, axes, strides,
                      row_pitch, x_length, periodic_x, by_rank(batch_row) if batch_row is not None else None, x_bins,
                      in_order=in_order, scenes=scenes)
@@ -510,7 +539,7 @@ def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
     stencil = _stencil(index.axes, cutoff)
     own_entry = next(e for e, (steps, _) in enumerate(stencil) if not any(steps))
     if index.pad:
-        return _padded_bin_ranges(index, stencil, own_entry, slack)
+        return _padded_bin_ranges(index, stencil, own_entry, slack, cutoff)
     if index.bins is not None:
         # All stencil rows at once, as [N, S] tables: a handful of ops instead of ~20 per row.
         reach = torch.tensor([w + slack for _, w in stencil], dtype=torch.float64, device=device)
@@ -537,7 +566,7 @@ def _segments(index: _RowIndex, cutoff: float) -> tuple[Tensor, Tensor]:
 
 
 def _padded_bin_ranges(index: _RowIndex, stencil: list[tuple[tuple[int, ...], float]], own_entry: int,
-                       slack: float) -> tuple[Tensor, Tensor]:
+                       slack: float, cutoff: float) -> tuple[Tensor, Tensor]:
     """``[N, S + 1]`` rank ranges of a padded dense bin table (no periodic axis), own row split.
 
     Every stencil row exists (the padding rows are empty) and every window stays inside its row
@@ -547,6 +576,10 @@ def _padded_bin_ranges(index: _RowIndex, stencil: list[tuple[tuple[int, ...], fl
     floor; adding the whole bins of the row to ``t`` rounds by far less than the windows' slack).
     The own row is listed twice, as ``[s, i)`` and ``[i + 1, e)``: the particle's own bin is always
     in its own window.
+
+    A window's reach is that of the particle's level inside its row (``_level_reaches``): the
+    half-chord of the cutoff circle at the level's least distance to the stencil row, about 10 %
+    fewer candidates in 2D than one reach per stencil row.
     """
     bins = index.bins
     n = index.order.shape[0]
@@ -554,16 +587,64 @@ def _padded_bin_ranges(index: _RowIndex, stencil: list[tuple[tuple[int, ...], fl
     entries = stencil[: own_entry + 1] + stencil[own_entry:]
     # First and last bins of all windows as one [N, 2 (S + 1)] table (firsts, then lasts): one op
     # per step instead of two. A range's end is the first rank of the bin after its last bin.
-    offset = [sum(step * st for step, st in zip(steps, index.strides)) * bins.row_stride for steps, _ in entries]
-    reach = [(w + slack) / bins.width for _, w in entries]
-    shift = [o - r for o, r in zip(offset, reach)] + [o + 1 + r for o, r in zip(offset, reach)]
-    bin_of = index.sorted_table_x.unsqueeze(1).add(torch.tensor(shift, dtype=torch.float64, device=device))
+    offset = np.array([sum(step * st for step, st in zip(steps, index.strides)) * bins.row_stride
+                       for steps, _ in entries], dtype=np.float64)
+    if index.sorted_level is None:
+        reach = np.array([(w + slack) / bins.width for _, w in entries])
+        shift = torch.from_numpy(np.concatenate([offset - reach, offset + 1.0 + reach])).to(device)
+        bin_of = index.sorted_table_x.unsqueeze(1).add(shift)
+    else:
+        reach = _level_reaches(index.axes, tuple(steps for steps, _ in entries), cutoff, slack, bins.width)
+        shift = torch.from_numpy(np.concatenate([offset - reach, offset + 1.0 + reach], axis=1)).to(device)
+        bin_of = shift.index_select(0, index.sorted_level).add_(index.sorted_table_x.unsqueeze(1))
     ranks = bins.start.index_select(0, bin_of.to(_INDEX_DTYPE).view(-1)).view(n, 2 * len(entries))
     starts, ends = ranks[:, : len(entries)], ranks[:, len(entries):]
     rank = torch.arange(n, dtype=ranks.dtype, device=device)
     ends[:, own_entry] = rank
     torch.add(rank, 1, out=starts[:, own_entry + 1])
     return starts, ends
+
+
+def _level_reaches(axes: list[_Axis], steps: tuple[tuple[int, ...], ...], cutoff: float, slack: float,
+                   width: float) -> np.ndarray:
+    """``[levels, E]`` half-widths in bin widths ``width`` of the windows of stencil rows ``steps``
+    (``E`` entries) for a particle at each level inside its row (``_closed_row_coordinates``),
+    ``slack`` [m] included; ``-0.5`` (a window of no bins: its first and last bin ends are the same
+    number) where the whole row is beyond the cutoff.
+    """
+    eps = float(np.finfo(np.float64).eps)
+    # The rounding of the row assignment grows with the positions' magnitude; a power of two above
+    # it keeps the cached table valid while the particles move.
+    margins = tuple(2.0 ** math.ceil(math.log2(_WINDOW_SLACK * cutoff + 8.0 * eps * (abs(a.lower) + a.length + a.height)))
+                    for a in axes)
+    half = _level_half_chords(tuple(a.height for a in axes), margins, steps, cutoff)
+    return np.where(np.isnan(half), -0.5, (half + slack) / width)
+
+
+@functools.lru_cache(maxsize=64)
+def _level_half_chords(heights: tuple[float, ...], margins: tuple[float, ...], steps: tuple[tuple[int, ...], ...],
+                       cutoff: float) -> np.ndarray:
+    """``[levels, E]`` half-chords [m] of the cutoff circle (NaN: none) at the least distance from a
+    particle at each level inside its row to each stencil row ``steps`` (read-only; cached).
+
+    A particle at level ``l`` of ``L`` is at least ``s - (l + 1) / L`` row heights below a row
+    ``s >= 1`` above its own, and ``|s| - 1 + l / L`` above a row ``s <= -1`` below; less ``margins``
+    (the rounding of the row assignment), that bounds its distance to every particle of the row, so
+    the window of the half-chord there holds them all.
+    """
+    levels = np.arange(_ROW_LEVELS, dtype=np.float64)
+    gap_sq = np.zeros((_ROW_LEVELS ** len(heights), len(steps)))
+    for k, (height, margin) in enumerate(zip(heights, margins)):
+        step = np.array([s[k] for s in steps], dtype=np.float64)
+        # This axis's level in every combined level (axis k varies with stride L^k).
+        level = np.tile(np.repeat(levels, _ROW_LEVELS ** k), _ROW_LEVELS ** (len(heights) - 1 - k))[:, None]
+        gap = np.where(step > 0, step - (level + 1.0) / _ROW_LEVELS,
+                       np.where(step < 0, -step - 1.0 + level / _ROW_LEVELS, 0.0)) * height
+        gap_sq += np.maximum(gap - margin, 0.0) ** 2
+    inside = gap_sq < cutoff * cutoff
+    half = np.where(inside, np.sqrt(np.where(inside, cutoff * cutoff - gap_sq, 0.0)) * (1.0 + _WINDOW_SLACK), np.nan)
+    half.setflags(write=False)
+    return half
 
 
 def _stencil_rows(index: _RowIndex, stencil: list[tuple[tuple[int, ...], float]]) -> tuple[Tensor, Tensor]:
@@ -724,6 +805,26 @@ def _fresh_buffers(specs: list[tuple[int, torch.dtype]], device: torch.device) -
     return [memory[o: o + count * dtype.itemsize].view(dtype) for o, (count, dtype) in zip(offsets, specs)]
 
 
+def _true_indices(mask: Tensor) -> Tensor:
+    """``[K]`` int64 indices of the true entries of the 1-D bool ``mask``, ascending.
+
+    On the CPU numpy's ``flatnonzero`` (on a view, no copy) takes a fifth of the time of
+    ``torch.nonzero`` on this project's benchmark machine: 0.23 against 1.2 ms for 4.5e5 entries.
+    """
+    if mask.device.type == "cpu":
+        return torch.from_numpy(np.flatnonzero(mask.numpy()))
+    return torch.nonzero(mask).view(-1)
+
+
+def _floor_divide(values: Tensor, divisor: int, *, out: Tensor) -> Tensor:
+    """``values // divisor`` for int64 ``values >= 0`` into ``out``; on the CPU by numpy, which divides
+    by a scalar with multiplications (libdivide): 0.19 against 0.32 ms for ``torch.div`` on 2e5 values."""
+    if values.device.type == "cpu":
+        np.floor_divide(values.numpy(), divisor, out=out.numpy())
+        return out
+    return torch.div(values, divisor, rounding_mode="floor", out=out)
+
+
 def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, domain: Domain | None):
     """Pairs in rank space, sorted by (receiver rank, sender rank): ``(recv, send, r_ij, dist)``.
 
@@ -832,7 +933,6 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     else:
         sources = columns if planar else [c.contiguous() for c in columns]
         per_receiver = per_receiver.to(_INDEX_DTYPE)
-    kept_buf = torch.empty(0, dtype=torch.int64, device=device)
     kept = 0
     for a, b, first, end in zip(bounds[:-1], bounds[1:], block_first, block_end):
         t = end - first
@@ -889,12 +989,13 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
                 else:
                     dist_sq.add_(torch.mul(r, r, out=work))
         keep = torch.le(dist_sq, threshold, out=keep_buf[:t])  # self pairs are never candidates (_segments)
-        torch.nonzero(keep, out=kept_buf.resize_(0))
-        flat = kept_buf.view(-1)
+        flat = _true_indices(keep)
         stop = kept + flat.shape[0]
         ranks = rank_buf[: flat.shape[0]]
         if dense:
-            torch.div(flat, width, rounding_mode="floor", out=out_recv[kept:stop]).add_(a)
+            receiver_rank = _floor_divide(flat, width, out=out_recv[kept:stop])
+            if a:
+                receiver_rank.add_(a)
         else:
             out_recv[kept:stop].copy_(torch.index_select(receiver, 0, flat, out=ranks))
         out_send[kept:stop].copy_(torch.index_select(candidate, 0, flat, out=ranks))
@@ -936,7 +1037,7 @@ def _caller_order(order: Tensor, recv: Tensor, send: Tensor) -> tuple[Tensor, Te
     block.view(-1).index_copy_(0, recv_o * width + slot, send_o.to(_INDEX_DTYPE))
     senders, columns = torch.sort(block, dim=1)  # the sentinel n sorts after every sender
     # One nonzero finds the filled entries for both outputs (two masked_selects would each search).
-    filled = (senders < n).view(-1).nonzero().view(-1)
+    filled = _true_indices((senders < n).view(-1))
     perm = (first.index_select(0, inverse).unsqueeze(1) + columns).view(-1).index_select(0, filled)
     receiver = torch.repeat_interleave(torch.arange(n, device=order.device), counts.index_select(0, inverse),
                                        output_size=e)
