@@ -901,14 +901,14 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     # Outputs sized for every candidate and filled block by block: the pages past the kept pairs
     # are never written, so they cost address space but no memory, and no final concatenation.
     # One buffer each: an output may outlive the others.
-    # The senders' and (in 2D) the geometry outputs double as each block's scratch for the squared
-    # distances and the squares (and the senders' positions) before the block's kept rows overwrite
-    # them, so their rows reach past every block's kept rows by the block's length: two buffers
-    # fewer to bring into cache.
+    # The outputs double as each block's scratch past the kept rows, which overwrite it after: the
+    # receivers' holds the filter's mask, the senders' the squared distances, the distances' the
+    # steps, and in 2D the geometry's the squares (and the senders' positions). Their rows reach
+    # past every block's kept rows by the block's length; four buffers fewer to bring into cache.
     rows = max(total, n * width) if dense else total
-    out_recv = _fresh_buffers([(total, torch.int64)], device)[0]
-    out_send = _fresh_buffers([(rows, torch.int64)], device)[0]
-    out_dist = _fresh_buffers([(total, position.dtype)], device)[0]
+    out_recv, out_send = (_fresh_buffers([(rows, torch.int64)], device)[0] for _ in range(2))
+    rows_dist = max(total, n * (width + 1)) if dense else total + 1
+    out_dist = _fresh_buffers([(rows_dist, position.dtype)], device)[0]
     rows_r = rows if planar else total
     out_r = _fresh_buffers([(rows_r * d, position.dtype)], device)[0].view(rows_r, d)
     # Scratch, one block long, shared by all blocks; in the dense layout also the positions with
@@ -917,10 +917,8 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     complex_dtype = torch.complex128 if f == torch.float64 else torch.complex64
     geometry = [(size, complex_dtype)] if planar else [(size, f)] * d
     far = ([(n + width, complex_dtype)] if planar else [(n + width, f)] * d) if dense else []
-    # The dense steps have a spare column per row: the jumps of its first and empty last ranges land there.
-    steps = (size // width) * (width + 1) if dense else size + 1
-    delta, candidate_buf, rank_buf, work_buf, keep_buf, *rest = _fresh_buffers(
-        [(steps, i), (size, i), (size, i), (size, f), (size, torch.bool)] + geometry + far, device)
+    candidate_buf, rank_buf, work_buf, *rest = _fresh_buffers(
+        [(size, i), (size, i), (size, f)] + geometry + far, device)
     geometry_bufs, far_bufs = rest[: len(geometry)], rest[len(geometry):]
     if planar:
         z = torch.view_as_complex(sorted_pos)  # [N] x + iy, a view
@@ -943,7 +941,10 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     kept = 0
     for a, b, first, end in zip(bounds[:-1], bounds[1:], block_first, block_end):
         t = end - first
+        delta = out_dist[kept:].view(_INDEX_DTYPE)
+        keep_buf = out_recv[kept:].view(torch.bool)
         if dense:
+            # The steps have a spare column per row: the jumps of its first and empty last ranges land there.
             # Row by row: the first slot is the first range's start, every later range's first
             # slot jumps from the previous range's end (empty ranges telescope), all else steps by 1.
             step = delta[: (b - a) * (width + 1)].view(b - a, width + 1)
