@@ -901,24 +901,19 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     # Outputs sized for every candidate and filled block by block: the pages past the kept pairs
     # are never written, so they cost address space but no memory, and no final concatenation.
     # One buffer each: an output may outlive the others.
-    # The outputs double as each block's scratch past the kept rows, which overwrite it after: the
-    # receivers' holds the filter's mask, the senders' the squared distances, the distances' the
-    # steps, and in 2D the geometry's the squares (and the senders' positions). Their rows reach
-    # past every block's kept rows by the block's length; four buffers fewer to bring into cache.
-    rows = max(total, n * width) if dense else total
-    out_recv, out_send = (_fresh_buffers([(rows, torch.int64)], device)[0] for _ in range(2))
-    rows_dist = max(total, n * (width + 1)) if dense else total + 1
-    out_dist = _fresh_buffers([(rows_dist, position.dtype)], device)[0]
-    rows_r = rows if planar else total
-    out_r = _fresh_buffers([(rows_r * d, position.dtype)], device)[0].view(rows_r, d)
+    out_recv, out_send = (_fresh_buffers([(total, torch.int64)], device)[0] for _ in range(2))
+    out_dist = _fresh_buffers([(total, position.dtype)], device)[0]
+    out_r = _fresh_buffers([(total * d, position.dtype)], device)[0].view(total, d)
     # Scratch, one block long, shared by all blocks; in the dense layout also the positions with
     # ``width`` entries at infinity appended (the slots past the last particle read them).
     f, i = position.dtype, _INDEX_DTYPE
     complex_dtype = torch.complex128 if f == torch.float64 else torch.complex64
-    geometry = [(size, complex_dtype)] if planar else [(size, f)] * d
+    geometry = [(size, complex_dtype)] * 2 if planar else [(size, f)] * d
     far = ([(n + width, complex_dtype)] if planar else [(n + width, f)] * d) if dense else []
-    candidate_buf, rank_buf, work_buf, *rest = _fresh_buffers(
-        [(size, i), (size, i), (size, f)] + geometry + far, device)
+    # The dense steps have a spare column per row: the jumps of its first and empty last ranges land there.
+    steps = (size // width) * (width + 1) if dense else size + 1
+    delta, candidate_buf, rank_buf, work_buf, dist_sq_buf, keep_buf, *rest = _fresh_buffers(
+        [(steps, i), (size, i), (size, i), (size, f), (size, f), (size, torch.bool)] + geometry + far, device)
     geometry_bufs, far_bufs = rest[: len(geometry)], rest[len(geometry):]
     if planar:
         z = torch.view_as_complex(sorted_pos)  # [N] x + iy, a view
@@ -941,10 +936,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     kept = 0
     for a, b, first, end in zip(bounds[:-1], bounds[1:], block_first, block_end):
         t = end - first
-        delta = out_dist[kept:].view(_INDEX_DTYPE)
-        keep_buf = out_recv[kept:].view(torch.bool)
         if dense:
-            # The steps have a spare column per row: the jumps of its first and empty last ranges land there.
             # Row by row: the first slot is the first range's start, every later range's first
             # slot jumps from the previous range's end (empty ranges telescope), all else steps by 1.
             step = delta[: (b - a) * (width + 1)].view(b - a, width + 1)
@@ -966,7 +958,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
             candidate = torch.cumsum(step[:t], 0, dtype=_INDEX_DTYPE, out=candidate_buf[:t])
             # Receiver ranks: each repeated once per candidate (one pass; a telescoping sum takes three).
             receiver = torch.repeat_interleave(per_receiver[a:b], output_size=t).add_(a)
-        dist_sq = out_send[kept: kept + t].view(f)[:t]
+        dist_sq = dist_sq_buf[:t]
         work = work_buf[:t]
         # r_ij = x_i - x_j, per axis (1-D gathers: much faster than gathering [T, d] rows) or as
         # complex numbers; a dense block broadcasts each receiver's position over its row.
@@ -977,7 +969,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
                 torch.sub(column[a:b].unsqueeze(1), r.view(b - a, width), out=r.view(b - a, width))
             else:
                 torch.index_select(source, 0, receiver, out=r)
-                scratch = out_z[kept: kept + t] if planar else work
+                scratch = geometry_bufs[1][:t] if planar else work
                 r.sub_(torch.index_select(source, 0, candidate, out=scratch))
             if length is not None:
                 torch.mul(r, 1.0 / length, out=work)
@@ -985,7 +977,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         # Same association as pair_distance (no fused multiply-add), so dist_sq <= threshold is its
         # |r| < cutoff.
         if planar:
-            squares = torch.view_as_real(out_z[kept: kept + t])
+            squares = torch.view_as_real(geometry_bufs[1][:t])
             r_z = torch.view_as_real(geometry_bufs[0][:t])
             torch.mul(r_z, r_z, out=squares)
             torch.add(squares[:, 0], squares[:, 1], out=dist_sq)
@@ -1006,8 +998,6 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
                 receiver_rank.add_(a)
         else:
             out_recv[kept:stop].copy_(torch.index_select(receiver, 0, flat, out=ranks))
-        # The root while the block is in cache, and before the senders overwrite dist_sq.
-        torch.index_select(dist_sq, 0, flat, out=out_dist[kept:stop]).sqrt_()
         out_send[kept:stop].copy_(torch.index_select(candidate, 0, flat, out=ranks))
         if planar:
             torch.index_select(geometry_bufs[0][:t], 0, flat, out=out_z[kept:stop])
@@ -1015,6 +1005,8 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
             for axis in range(d):
                 out_r[kept:stop, axis].copy_(torch.index_select(geometry_bufs[axis][:t], 0, flat,
                                                                  out=work_buf[: flat.shape[0]]))
+        # The root while the block is in cache.
+        torch.index_select(dist_sq, 0, flat, out=out_dist[kept:stop]).sqrt_()
         kept = stop
     return out_recv[:kept], out_send[:kept], out_r[:kept], out_dist[:kept]
 
@@ -1079,9 +1071,9 @@ def find_pairs(
 
     Returns:
         ``NeighbourPairs`` with both directions, no self pairs, ``r_ij = x_i - x_j``. In search order
-        the tensors are views of buffers sized for every candidate, of which only the kept part (and
-        one block of scratch past it) was ever written (resident memory O(E)); ``torch.save`` writes a
-        view's whole buffer, so save ``.clone()`` copies.
+        the tensors are views of buffers sized for every candidate, of which only the kept part was
+        ever written (resident memory O(E)); ``torch.save`` writes a view's whole buffer, so save
+        ``.clone()`` copies.
 
     Raises:
         ValueError: wrong shape or dtype, non-finite positions, ``cutoff <= 0``, a particle outside a
