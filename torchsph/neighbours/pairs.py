@@ -328,36 +328,36 @@ def _stencil_of(shape: tuple[tuple[float, bool, int], ...], cutoff: float) -> tu
     return tuple(out)
 
 
-def _row_coordinates(position64: Tensor, axes: list[_Axis]) -> list[Tensor]:
-    coords = []
-    for k, axis in enumerate(axes, start=1):
-        c = torch.floor((position64[:, k] - axis.lower) / axis.height).to(torch.int64)
-        c = torch.remainder(c, axis.count) if axis.periodic else c.clamp_(0, axis.count - 1)
-        coords.append(c)
-    return coords
-
-
 # Every row is cut into this many levels (a power of two) along each row axis; a particle's level
-# bounds its distance to each stencil row, which narrows its windows (closed axes only).
+# bounds its distance to each stencil row, which narrows its windows. Used on closed axes in 3D: in
+# 2D the narrowing saves 9 % of the candidates and costs as much time as it saves.
 _ROW_LEVELS = 16
 
 
-def _closed_row_coordinates(position64: Tensor, axes: list[_Axis]) -> tuple[list[Tensor], Tensor]:
-    """Row coordinates ``[N]`` on closed row axes, and each particle's level inside its row,
-    ``sum_k level_k * _ROW_LEVELS ** k`` ``[N]`` (``level_k`` in ``[0, _ROW_LEVELS)`` along row axis ``k``).
+def _row_coordinates(position64: Tensor, axes: list[_Axis], levels: int = 1) -> tuple[list[Tensor], Tensor | None]:
+    """Row coordinates ``[N]`` per row axis and, for ``levels > 1`` (a power of two, closed axes
+    only), each particle's level inside its row, ``sum_k level_k * levels ** k`` ``[N]``
+    (``level_k`` in ``[0, levels)`` along row axis ``k``), else ``None``.
 
     ``floor(q * L)`` with ``q = (y - lower) / height`` and ``L`` a power of two (exact scaling) is
-    ``L * floor(q) + level``: the rows are those of ``_row_coordinates``. A particle clamped into the
-    first or last row gets its extreme level, which only widens its windows.
+    ``L * floor(q) + level``: the rows do not depend on ``levels``. A particle clamped into the first
+    or last row gets its extreme level, which only widens its windows.
     """
-    shift = _ROW_LEVELS.bit_length() - 1
+    shift = levels.bit_length() - 1
     coords, combined = [], None
-    for k, axis in enumerate(axes, start=1):
-        sub = torch.floor((position64[:, k] - axis.lower) / axis.height * _ROW_LEVELS).to(torch.int64)
-        sub.clamp_(0, axis.count * _ROW_LEVELS - 1)
+    for k, axis in enumerate(axes):
+        q = (position64[:, k + 1] - axis.lower) / axis.height
+        sub = torch.floor(q.mul_(levels) if levels > 1 else q).to(torch.int64)
+        if axis.periodic:
+            coords.append(torch.remainder(sub, axis.count))  # levels == 1 on periodic axes
+            continue
+        sub.clamp_(0, axis.count * levels - 1)
+        if levels == 1:
+            coords.append(sub)
+            continue
         coords.append(sub >> shift)
-        level = sub.bitwise_and_(_ROW_LEVELS - 1)
-        combined = level if combined is None else combined.add_(level, alpha=_ROW_LEVELS ** (k - 1))
+        level = sub.bitwise_and_(levels - 1)
+        combined = level if combined is None else combined.add_(level, alpha=levels ** k)
     return coords, combined
 
 
@@ -383,7 +383,7 @@ class _RowIndex:
     # ``first bin of its row + x / width`` (``sorted_table_x``, float64).
     pad: int = 0
     sorted_table_x: Tensor | None = None
-    sorted_level: Tensor | None = None  # [N] int64 level inside the row (padded tables, 2D and 3D)
+    sorted_level: Tensor | None = None  # [N] int64 level inside the row (``_row_coordinates``; 3D)
     # The particles already are in search order (``order`` is the identity): the solver's case at
     # every rebuild, after ``cell_order``. Nothing is sorted or gathered then.
     in_order: bool = False
@@ -431,8 +431,7 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
     # Without periodic axes a dense table is padded by the stencil's reach in rows (rows_per_cutoff),
     # where the padded table still fits; otherwise it is unpadded, with validity masks.
     paddable = not periodic_x and not any(a.periodic for a in axes)
-    coords, level = _closed_row_coordinates(position64, axes) if paddable and len(axes) > 1 else (
-        _row_coordinates(position64, axes), None)
+    coords, level = _row_coordinates(position64, axes, _ROW_LEVELS if paddable and len(axes) > 1 else 1)
     for pad in (rows_per_cutoff, 0) if paddable else (0,):
         strides, stride = _row_strides(axes, pad)
         bins = _bin_count(x_length, cutoff, periodic_x, stride * scenes, n, margined=pad > 0)
@@ -577,9 +576,9 @@ def _padded_bin_ranges(index: _RowIndex, stencil: list[tuple[tuple[int, ...], fl
     The own row is listed twice, as ``[s, i)`` and ``[i + 1, e)``: the particle's own bin is always
     in its own window.
 
-    A window's reach is that of the particle's level inside its row (``_level_reaches``): the
-    half-chord of the cutoff circle at the level's least distance to the stencil row, about 10 %
-    fewer candidates in 2D than one reach per stencil row.
+    With levels (3D), a window's reach is that of the particle's level inside its row
+    (``_level_reaches``): the half-chord of the cutoff circle at the level's least distance to the
+    stencil row, 23 % fewer candidates on a jittered lattice than one reach per stencil row.
     """
     bins = index.bins
     n = index.order.shape[0]
@@ -589,14 +588,15 @@ def _padded_bin_ranges(index: _RowIndex, stencil: list[tuple[tuple[int, ...], fl
     # per step instead of two. A range's end is the first rank of the bin after its last bin.
     offset = np.array([sum(step * st for step, st in zip(steps, index.strides)) * bins.row_stride
                        for steps, _ in entries], dtype=np.float64)
+    # [2 (S + 1)] shifts, or [levels, 2 (S + 1)] with one row per level.
+    reach = (np.array([(w + slack) / bins.width for _, w in entries]) if index.sorted_level is None else
+             _level_reaches(index.axes, tuple(steps for steps, _ in entries), cutoff, slack, bins.width))
+    shift = torch.from_numpy(np.concatenate([offset - reach, offset + 1.0 + reach], axis=-1)).to(device)
+    table_x = index.sorted_table_x.unsqueeze(1)
     if index.sorted_level is None:
-        reach = np.array([(w + slack) / bins.width for _, w in entries])
-        shift = torch.from_numpy(np.concatenate([offset - reach, offset + 1.0 + reach])).to(device)
-        bin_of = index.sorted_table_x.unsqueeze(1).add(shift)
+        bin_of = table_x + shift
     else:
-        reach = _level_reaches(index.axes, tuple(steps for steps, _ in entries), cutoff, slack, bins.width)
-        shift = torch.from_numpy(np.concatenate([offset - reach, offset + 1.0 + reach], axis=1)).to(device)
-        bin_of = shift.index_select(0, index.sorted_level).add_(index.sorted_table_x.unsqueeze(1))
+        bin_of = shift.index_select(0, index.sorted_level).add_(table_x)
     ranks = bins.start.index_select(0, bin_of.to(_INDEX_DTYPE).view(-1)).view(n, 2 * len(entries))
     starts, ends = ranks[:, : len(entries)], ranks[:, len(entries):]
     rank = torch.arange(n, dtype=ranks.dtype, device=device)
@@ -608,7 +608,7 @@ def _padded_bin_ranges(index: _RowIndex, stencil: list[tuple[tuple[int, ...], fl
 def _level_reaches(axes: list[_Axis], steps: tuple[tuple[int, ...], ...], cutoff: float, slack: float,
                    width: float) -> np.ndarray:
     """``[levels, E]`` half-widths in bin widths ``width`` of the windows of stencil rows ``steps``
-    (``E`` entries) for a particle at each level inside its row (``_closed_row_coordinates``),
+    (``E`` entries) for a particle at each level inside its row (``_row_coordinates``),
     ``slack`` [m] included; ``-0.5`` (a window of no bins: its first and last bin ends are the same
     number) where the whole row is beyond the cutoff.
     """
