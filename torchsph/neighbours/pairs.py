@@ -597,7 +597,7 @@ def _padded_bin_ranges(index: _RowIndex, stencil: list[tuple[tuple[int, ...], fl
         bin_of = table_x + shift
     else:
         bin_of = shift.index_select(0, index.sorted_level).add_(table_x)
-    ranks = bins.start.index_select(0, bin_of.to(_INDEX_DTYPE).view(-1)).view(n, 2 * len(entries))
+    ranks = _gather(bins.start, bin_of.to(_INDEX_DTYPE).view(-1)).view(n, 2 * len(entries))
     starts, ends = ranks[:, : len(entries)], ranks[:, len(entries):]
     rank = torch.arange(n, dtype=ranks.dtype, device=device)
     ends[:, own_entry] = rank
@@ -816,6 +816,31 @@ def _true_indices(mask: Tensor) -> Tensor:
     return torch.nonzero(mask).view(-1)
 
 
+# Gathers at least this long are split into one row per thread (``_gather``).
+_PARALLEL_GATHER = 1 << 16
+
+
+def _gather(values: Tensor, index: Tensor, *, out: Tensor | None = None) -> Tensor:
+    """``values[index]`` for 1-D ``values`` and ``index`` (int32 or int64), optionally into ``out``.
+
+    On the CPU torch's ``index_select`` of a 1-D tensor runs on one thread, and so does ``gather``
+    along its only axis; ``gather`` along the second axis of ``values`` expanded to one row per
+    thread (a view) splits the same work across the threads: 0.55-0.7x the time on this project's
+    benchmark machine (2 threads, 3.4e5 values). The same values, bitwise.
+    """
+    if out is None:
+        out = torch.empty(index.shape[0], dtype=values.dtype, device=values.device)
+    threads = torch.get_num_threads()
+    size = index.shape[0]
+    if values.device.type != "cpu" or threads < 2 or size < _PARALLEL_GATHER:
+        return torch.index_select(values, 0, index, out=out)
+    body = size - size % threads
+    torch.gather(values.expand(threads, -1), 1, index[:body].view(threads, -1), out=out[:body].view(threads, -1))
+    if body < size:
+        torch.index_select(values, 0, index[body:], out=out[body:])
+    return out
+
+
 def _floor_divide(values: Tensor, divisor: int, *, out: Tensor) -> Tensor:
     """``values // divisor`` for int64 ``values >= 0`` into ``out``; on the CPU by numpy, which divides
     by a scalar with multiplications (libdivide): 0.19 against 0.32 ms for ``torch.div`` on 2e5 values."""
@@ -965,12 +990,12 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         for axis, (column, source, length) in enumerate(zip(columns, sources, lengths)):
             r = geometry_bufs[axis][:t]
             if dense:
-                torch.index_select(source, 0, candidate, out=r)
+                _gather(source, candidate, out=r)
                 torch.sub(column[a:b].unsqueeze(1), r.view(b - a, width), out=r.view(b - a, width))
             else:
-                torch.index_select(source, 0, receiver, out=r)
+                _gather(source, receiver, out=r)
                 scratch = geometry_bufs[1][:t] if planar else work
-                r.sub_(torch.index_select(source, 0, candidate, out=scratch))
+                r.sub_(_gather(source, candidate, out=scratch))
             if length is not None:
                 torch.mul(r, 1.0 / length, out=work)
                 r.sub_(work.round_(), alpha=length)
@@ -997,16 +1022,15 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
             if a:
                 receiver_rank.add_(a)
         else:
-            out_recv[kept:stop].copy_(torch.index_select(receiver, 0, flat, out=ranks))
-        out_send[kept:stop].copy_(torch.index_select(candidate, 0, flat, out=ranks))
+            out_recv[kept:stop].copy_(_gather(receiver, flat, out=ranks))
+        out_send[kept:stop].copy_(_gather(candidate, flat, out=ranks))
         if planar:
-            torch.index_select(geometry_bufs[0][:t], 0, flat, out=out_z[kept:stop])
+            _gather(geometry_bufs[0][:t], flat, out=out_z[kept:stop])
         else:
             for axis in range(d):
-                out_r[kept:stop, axis].copy_(torch.index_select(geometry_bufs[axis][:t], 0, flat,
-                                                                 out=work_buf[: flat.shape[0]]))
+                out_r[kept:stop, axis].copy_(_gather(geometry_bufs[axis][:t], flat, out=work_buf[: flat.shape[0]]))
         # The root while the block is in cache.
-        torch.index_select(dist_sq, 0, flat, out=out_dist[kept:stop]).sqrt_()
+        _gather(dist_sq, flat, out=out_dist[kept:stop]).sqrt_()
         kept = stop
     return out_recv[:kept], out_send[:kept], out_r[:kept], out_dist[:kept]
 
