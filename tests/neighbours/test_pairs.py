@@ -789,7 +789,22 @@ def test_true_indices_and_floor_divide_match_torch(n):
     got = pairs_module._true_indices(mask)
     assert got.dtype == torch.int64 and torch.equal(got, torch.nonzero(mask).view(-1))
     out = torch.empty_like(got)
-    assert torch.equal(pairs_module._floor_divide(got, 34, out=out), torch.div(got, 34, rounding_mode="floor"))
+    assert torch.equal(pairs_module._floor_divide(got, 34, n, out=out), torch.div(got, 34, rounding_mode="floor"))
+
+
+@pytest.mark.parametrize("divisor", [1, 2, 3, 7, 34, 64, 1000, 2**20 + 1])
+@pytest.mark.parametrize("bound", [1, 2, 1000, 2**20, 2**31 - 5, 2**40 + 3])
+def test_floor_divide_by_multiplication_is_exact(divisor, bound):
+    """Multiply-and-shift division against ``torch.div`` at both ends of the range and the values
+    next to every multiple of the divisor there (where a rounding error would show)."""
+    ends = torch.tensor([0, 1, bound - 2, bound - 1], dtype=torch.int64).clamp(0, bound - 1)
+    multiples = torch.arange(max(bound // divisor - 1000, 0) * divisor, bound, divisor, dtype=torch.int64)
+    values = torch.cat([ends, multiples, multiples - 1, multiples + 1, multiples + divisor - 1,
+                        torch.randint(0, bound, (1000,), generator=_gen(divisor + bound % 97))])
+    values = values[(values >= 0) & (values < bound)]
+    out = torch.empty_like(values)
+    got = pairs_module._floor_divide(values, divisor, bound, out=out)
+    assert got is out and torch.equal(got, torch.div(values, divisor, rounding_mode="floor"))
 
 
 @pytest.mark.parametrize("dtype", [torch.complex128, torch.float32, torch.int32, torch.int64])
