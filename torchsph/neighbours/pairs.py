@@ -54,6 +54,9 @@ _WINDOW_SLACK = 1e-6
 # int32 ranks in the window tables and while expanding (half the memory traffic of int64);
 # the outputs are int64.
 _INDEX_DTYPE = torch.int32
+# Candidate ranks are int64: the parallel gather (``_gather``) would convert int32 ones to int64,
+# a pass that costs more than wider steps and cumulative sums.
+_CANDIDATE_DTYPE = torch.int64
 
 
 def default_rows_per_cutoff(dim: int) -> int:
@@ -766,7 +769,7 @@ def _expansion_jumps(starts: Tensor, ends: Tensor) -> Tensor:
     jumps land on the next range's first candidate and telescope (an empty range's start is its end).
     """
     n, s = starts.shape
-    jumps = torch.empty(n, s, dtype=_INDEX_DTYPE, device=starts.device)
+    jumps = torch.empty(n, s, dtype=_CANDIDATE_DTYPE, device=starts.device)
     torch.sub(starts[:, 1:], ends[:, :-1], out=jumps[:, 1:])
     torch.sub(starts[1:, 0], ends[:-1, -1], out=jumps[1:, 0])
     jumps[0, 0] = starts[0, 0]
@@ -942,14 +945,14 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     out_r = _fresh_buffers([(total * d, position.dtype)], device)[0].view(total, d)
     # Scratch, one block long, shared by all blocks; in the dense layout also the positions with
     # ``width`` entries at infinity appended (the slots past the last particle read them).
-    f, i = position.dtype, _INDEX_DTYPE
+    f, i = position.dtype, _CANDIDATE_DTYPE
     complex_dtype = torch.complex128 if f == torch.float64 else torch.complex64
     geometry = [(size, complex_dtype)] * 2 if planar else [(size, f)] * d
     far = ([(n + width, complex_dtype)] if planar else [(n + width, f)] * d) if dense else []
     # The dense steps have a spare column per row: the jumps of its first and empty last ranges land there.
     steps = (size // width) * (width + 1) if dense else size + 1
-    delta, candidate_buf, rank_buf, work_buf, dist_sq_buf, keep_buf, *rest = _fresh_buffers(
-        [(steps, i), (size, i), (size, i), (size, f), (size, f), (size, torch.bool)] + geometry + far, device)
+    delta, candidate_buf, work_buf, dist_sq_buf, keep_buf, *rest = _fresh_buffers(
+        [(steps, i), (size, i), (size, f), (size, f), (size, torch.bool)] + geometry + far, device)
     geometry_bufs, far_bufs = rest[: len(geometry)], rest[len(geometry):]
     if planar:
         z = torch.view_as_complex(sorted_pos)  # [N] x + iy, a view
@@ -969,7 +972,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         slot[:, 0] = width
     else:
         sources = columns if planar else [c.contiguous() for c in columns]
-        per_receiver = per_receiver.to(_INDEX_DTYPE)
+        per_receiver = per_receiver.to(_CANDIDATE_DTYPE)
     kept = 0
     for a, b, first, end in zip(bounds[:-1], bounds[1:], block_first, block_end):
         t = end - first
@@ -981,7 +984,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
             step[:, 0] = starts[a:b, 0]
             # Row by row (one thread per share of the rows; a 1-D index_add_ runs on one).
             step.scatter_add_(1, slot[a:b], jumps.view(n, num_ranges)[a:b])
-            candidate = torch.cumsum(step[:, :width], 1, dtype=_INDEX_DTYPE,
+            candidate = torch.cumsum(step[:, :width], 1, dtype=_CANDIDATE_DTYPE,
                                      out=candidate_buf[:t].view(b - a, width)).view(-1)
         else:
             # Candidate ranks; the block restarts the telescoping sum at its first range's start.
@@ -991,7 +994,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
                             jumps[a * num_ranges: b * num_ranges])
             # The first jump is starts[a, 0] - ends[a - 1, -1] (starts[0, 0] for a = 0): restart at starts[a, 0].
             step[0] += ends[a - 1, -1] - 1 if a else -1
-            candidate = torch.cumsum(step[:t], 0, dtype=_INDEX_DTYPE, out=candidate_buf[:t])
+            candidate = torch.cumsum(step[:t], 0, dtype=_CANDIDATE_DTYPE, out=candidate_buf[:t])
             # Receiver ranks: each repeated once per candidate (one pass; a telescoping sum takes three).
             receiver = torch.repeat_interleave(per_receiver[a:b], output_size=t).add_(a)
         dist_sq = dist_sq_buf[:t]
@@ -1027,14 +1030,13 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         keep = torch.le(dist_sq, threshold, out=keep_buf[:t])  # self pairs are never candidates (_segments)
         flat = _true_indices(keep)
         stop = kept + flat.shape[0]
-        ranks = rank_buf[: flat.shape[0]]
         if dense:
             receiver_rank = _floor_divide(flat, width, t, out=out_recv[kept:stop])
             if a:
                 receiver_rank.add_(a)
         else:
-            out_recv[kept:stop].copy_(_gather(receiver, flat, out=ranks))
-        out_send[kept:stop].copy_(_gather(candidate, flat, out=ranks))
+            _gather(receiver, flat, out=out_recv[kept:stop])
+        _gather(candidate, flat, out=out_send[kept:stop])
         if planar:
             _gather(geometry_bufs[0][:t], flat, out=out_z[kept:stop])
         else:
