@@ -805,26 +805,3 @@ def test_floor_divide_by_multiplication_is_exact(divisor, bound):
     out = torch.empty_like(values)
     got = pairs_module._floor_divide(values, divisor, bound, out=out)
     assert got is out and torch.equal(got, torch.div(values, divisor, rounding_mode="floor"))
-
-
-@pytest.mark.parametrize("dtype", [torch.complex128, torch.float32, torch.int32, torch.int64])
-@pytest.mark.parametrize("index_dtype", [torch.int32, torch.int64])
-@pytest.mark.parametrize("size", [0, 5, pairs_module._PARALLEL_GATHER + 3, 3 * pairs_module._PARALLEL_GATHER])
-def test_gather_matches_index_select(dtype, index_dtype, size):
-    """The threaded gather of the filter against ``index_select``, with one thread and with several
-    (sizes not divisible by the thread count included)."""
-    gen = _gen(size + 7)
-    values = (torch.randn(1000, generator=gen, dtype=torch.float64) * 100).to(dtype)
-    index = torch.randint(0, 1000, (size,), generator=gen).to(index_dtype)
-    expected = torch.index_select(values, 0, index)
-    threads = torch.get_num_threads()
-    try:
-        for use in (1, 2, 3):
-            torch.set_num_threads(use)
-            got = pairs_module._gather(values, index)
-            assert got.dtype == dtype and torch.equal(got, expected)
-            out = torch.full((size + 4,), 7, dtype=dtype)
-            pairs_module._gather(values, index, out=out[2: size + 2])
-            assert torch.equal(out[2: size + 2], expected) and bool((out[:2] == 7).all() and (out[size + 2:] == 7).all())
-    finally:
-        torch.set_num_threads(threads)

@@ -3,7 +3,8 @@
 import pytest
 import torch
 
-from torchsph.neighbours.rows import gather_rows, scaled_rows
+from torchsph.neighbours import rows as rows_module
+from torchsph.neighbours.rows import gather_rows, gather_values, scaled_rows
 
 
 def _rows(n, d, dtype, seed=0):
@@ -18,6 +19,49 @@ def test_gather_rows_equals_index_select_bitwise(dtype, d):
     index = torch.randint(0, 500, (4000,), generator=torch.Generator().manual_seed(1))
     assert torch.equal(gather_rows(values, index), values.index_select(0, index))
     assert gather_rows(values, index).is_contiguous()
+
+
+@pytest.fixture(params=[1, 2, 3], ids=lambda t: f"threads{t}")
+def threads(request):
+    """Each test once per torch thread count (the gather splits its work into one row per thread)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(request.param)
+    yield request.param
+    torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("dtype", [torch.complex128, torch.float32, torch.int32, torch.int64])
+@pytest.mark.parametrize("index_dtype", [torch.int32, torch.int64])
+@pytest.mark.parametrize("size", [0, 5, rows_module._PARALLEL_GATHER + 3, 3 * rows_module._PARALLEL_GATHER])
+def test_gather_values_equals_index_select_bitwise(dtype, index_dtype, size, threads):
+    """Sizes below and above the parallel split, and not divisible by the thread count."""
+    gen = torch.Generator().manual_seed(size + 7)
+    values = (torch.randn(1000, generator=gen, dtype=torch.float64) * 100).to(dtype)
+    index = torch.randint(0, 1000, (size,), generator=gen).to(index_dtype)
+    expected = torch.index_select(values, 0, index)
+    got = gather_values(values, index)
+    assert got.dtype == dtype and got.is_contiguous() and torch.equal(got, expected)
+    out = torch.full((size + 4,), 7, dtype=dtype)
+    view = out[2: size + 2]
+    assert gather_values(values, index, out=view) is view
+    assert torch.equal(out[2: size + 2], expected)
+    assert bool((out[:2] == 7).all() and (out[size + 2:] == 7).all())
+
+
+def test_long_gathers_differentiate_as_index_select(threads):
+    """Above the parallel split the gradient is accumulated per thread's row, then summed: the same
+    sums in another order (float64: to 1e-14 relative)."""
+    values = _rows(3000, 2, torch.float64).requires_grad_()
+    n = 2 * rows_module._PARALLEL_GATHER + 1
+    index = torch.randint(0, 3000, (n,), generator=torch.Generator().manual_seed(8))
+    weight = _rows(n, 2, torch.float64, seed=9)
+    fast, = torch.autograd.grad((gather_rows(values, index) * weight).sum(), values)
+    plain, = torch.autograd.grad((values.index_select(0, index) * weight).sum(), values)
+    torch.testing.assert_close(fast, plain, rtol=1e-14, atol=1e-12)
+    column = values[:, 0].detach().clone().requires_grad_()
+    fast, = torch.autograd.grad((gather_values(column, index) * weight[:, 0]).sum(), column)
+    plain, = torch.autograd.grad((column.index_select(0, index) * weight[:, 0]).sum(), column)
+    torch.testing.assert_close(fast, plain, rtol=1e-14, atol=1e-12)
 
 
 def test_gather_rows_of_views_that_cannot_be_complex():

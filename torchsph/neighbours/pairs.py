@@ -44,7 +44,7 @@ from torch import Tensor
 from torch.autograd import forward_ad
 
 from torchsph.neighbours.domain import Domain
-from torchsph.neighbours.rows import gather_rows
+from torchsph.neighbours.rows import gather_rows, gather_values
 
 __all__ = ["NeighbourPairs", "PairIndexCache", "find_pairs", "cell_order", "default_rows_per_cutoff", "pair_distance",
            "squared_pair_distance", "safe_sqrt", "distance_sq_threshold"]
@@ -54,7 +54,7 @@ _WINDOW_SLACK = 1e-6
 # int32 ranks in the window tables and while expanding (half the memory traffic of int64);
 # the outputs are int64.
 _INDEX_DTYPE = torch.int32
-# Candidate ranks are int64: the parallel gather (``_gather``) would convert int32 ones to int64,
+# Candidate ranks are int64: the parallel gather (``gather_values``) would convert int32 ones to int64,
 # a pass that costs more than wider steps and cumulative sums.
 _CANDIDATE_DTYPE = torch.int64
 
@@ -601,7 +601,7 @@ def _padded_bin_ranges(index: _RowIndex, stencil: list[tuple[tuple[int, ...], fl
     else:
         bin_of = shift.index_select(0, index.sorted_level).add_(table_x)
     # int64 bins: an int32 index would be converted to int64 by the gather, one more pass.
-    ranks = _gather(bins.start, bin_of.to(torch.int64).view(-1)).view(n, 2 * len(entries))
+    ranks = gather_values(bins.start, bin_of.to(torch.int64).view(-1)).view(n, 2 * len(entries))
     starts, ends = ranks[:, : len(entries)], ranks[:, len(entries):]
     rank = torch.arange(n, dtype=ranks.dtype, device=device)
     ends[:, own_entry] = rank
@@ -820,31 +820,6 @@ def _true_indices(mask: Tensor) -> Tensor:
     return torch.nonzero(mask).view(-1)
 
 
-# Gathers at least this long are split into one row per thread (``_gather``).
-_PARALLEL_GATHER = 1 << 16
-
-
-def _gather(values: Tensor, index: Tensor, *, out: Tensor | None = None) -> Tensor:
-    """``values[index]`` for 1-D ``values`` and ``index`` (int32 or int64), optionally into ``out``.
-
-    On the CPU torch's ``index_select`` of a 1-D tensor runs on one thread, and so does ``gather``
-    along its only axis; ``gather`` along the second axis of ``values`` expanded to one row per
-    thread (a view) splits the same work across the threads: 0.55-0.7x the time on this project's
-    benchmark machine (2 threads, 3.4e5 values). The same values, bitwise.
-    """
-    if out is None:
-        out = torch.empty(index.shape[0], dtype=values.dtype, device=values.device)
-    threads = torch.get_num_threads()
-    size = index.shape[0]
-    if values.device.type != "cpu" or threads < 2 or size < _PARALLEL_GATHER:
-        return torch.index_select(values, 0, index, out=out)
-    body = size - size % threads
-    torch.gather(values.expand(threads, -1), 1, index[:body].view(threads, -1), out=out[:body].view(threads, -1))
-    if body < size:
-        torch.index_select(values, 0, index[body:], out=out[body:])
-    return out
-
-
 def _floor_divide(values: Tensor, divisor: int, bound: int, *, out: Tensor) -> Tensor:
     """``values // divisor`` for int64 ``0 <= values < bound`` into ``out``, by one multiplication and
     one shift where that is exact (``bound * 2^s < 2^62``): 0.55x the time of numpy's scalar
@@ -1004,12 +979,12 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         for axis, (column, source, length) in enumerate(zip(columns, sources, lengths)):
             r = geometry_bufs[axis][:t]
             if dense:
-                _gather(source, candidate, out=r)
+                gather_values(source, candidate, out=r)
                 torch.sub(column[a:b].unsqueeze(1), r.view(b - a, width), out=r.view(b - a, width))
             else:
-                _gather(source, receiver, out=r)
+                gather_values(source, receiver, out=r)
                 scratch = geometry_bufs[1][:t] if planar else work
-                r.sub_(_gather(source, candidate, out=scratch))
+                r.sub_(gather_values(source, candidate, out=scratch))
             if length is not None:
                 torch.mul(r, 1.0 / length, out=work)
                 r.sub_(work.round_(), alpha=length)
@@ -1035,15 +1010,15 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
             if a:
                 receiver_rank.add_(a)
         else:
-            _gather(receiver, flat, out=out_recv[kept:stop])
-        _gather(candidate, flat, out=out_send[kept:stop])
+            gather_values(receiver, flat, out=out_recv[kept:stop])
+        gather_values(candidate, flat, out=out_send[kept:stop])
         if planar:
-            _gather(geometry_bufs[0][:t], flat, out=out_z[kept:stop])
+            gather_values(geometry_bufs[0][:t], flat, out=out_z[kept:stop])
         else:
             for axis in range(d):
-                out_r[kept:stop, axis].copy_(_gather(geometry_bufs[axis][:t], flat, out=work_buf[: flat.shape[0]]))
+                out_r[kept:stop, axis].copy_(gather_values(geometry_bufs[axis][:t], flat, out=work_buf[: flat.shape[0]]))
         # The root while the block is in cache.
-        _gather(dist_sq, flat, out=out_dist[kept:stop]).sqrt_()
+        gather_values(dist_sq, flat, out=out_dist[kept:stop]).sqrt_()
         kept = stop
     return out_recv[:kept], out_send[:kept], out_r[:kept], out_dist[:kept]
 

@@ -9,8 +9,13 @@ index and the scaling is one complex-by-real product per row. The values are bit
 for finite inputs (complex-by-real multiplies each part by the real factor; an infinite part times
 a zero imaginary factor would give NaN where the broadcast gives an infinity).
 
+Torch's CPU ``index_select`` of a 1-D tensor runs on one thread, and so does ``gather`` along its
+only axis. ``gather`` along the second axis of the values expanded to one row per thread (a view)
+splits the same copies across the threads: ``gather_values`` does that for long gathers, and
+``gather_rows`` gathers its complex rows with it.
+
 Every SPH pair pass gathers velocities at the senders and receivers and scales ``[E, d]`` pair
-vectors by a per-pair factor, so these two functions are used wherever that happens.
+vectors by a per-pair factor, so these functions are used wherever that happens.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["gather_rows", "scaled_rows"]
+__all__ = ["gather_rows", "gather_values", "scaled_rows"]
 
 
 def _as_complex(rows: Tensor, dtypes: tuple[torch.dtype, ...]) -> Tensor | None:
@@ -31,6 +36,36 @@ def _as_complex(rows: Tensor, dtypes: tuple[torch.dtype, ...]) -> Tensor | None:
     return torch.view_as_complex(rows)
 
 
+# Gathers at least this long are split into one row per thread (``gather_values``).
+_PARALLEL_GATHER = 1 << 16
+
+
+def gather_values(values: Tensor, index: Tensor, *, out: Tensor | None = None) -> Tensor:
+    """``values.index_select(0, index)`` for 1-D ``values`` and ``index`` (int32 or int64), optionally
+    into ``out`` (then not differentiable).
+
+    On the CPU, with several threads and at least ``2^16`` indices, ``gather`` on ``values`` expanded
+    to one row per thread: 0.55-0.7x the time of ``index_select`` on this project's benchmark
+    machine (2 threads, 3.4e5 values). The same values, bitwise; differentiable with respect to
+    ``values`` (without ``out``).
+    """
+    threads = torch.get_num_threads()
+    size = index.shape[0]
+    if (values.device.type != "cpu" or threads < 2 or size < _PARALLEL_GATHER or values.dim() != 1
+            or torch.compiler.is_compiling()):
+        return torch.index_select(values, 0, index) if out is None else torch.index_select(values, 0, index, out=out)
+    body = size - size % threads
+    rows = values.expand(threads, -1)
+    split = index[:body].view(threads, -1)
+    if out is None:
+        head = torch.gather(rows, 1, split).view(-1)
+        return head if body == size else torch.cat([head, values.index_select(0, index[body:])])
+    torch.gather(rows, 1, split, out=out[:body].view(threads, -1))
+    if body < size:
+        torch.index_select(values, 0, index[body:], out=out[body:])
+    return out
+
+
 def gather_rows(values: Tensor, index: Tensor) -> Tensor:
     """``values.index_select(0, index)``: ``[N, ...]`` values at ``[E]`` indices -> ``[E, ...]``.
 
@@ -40,7 +75,7 @@ def gather_rows(values: Tensor, index: Tensor) -> Tensor:
     z = _as_complex(values, (torch.float32, torch.float64))
     if z is None:
         return values.index_select(0, index)
-    return torch.view_as_real(z.index_select(0, index))
+    return torch.view_as_real(gather_values(z, index))
 
 
 def scaled_rows(scale: Tensor, vectors: Tensor) -> Tensor:
