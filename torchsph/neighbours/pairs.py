@@ -1033,8 +1033,8 @@ def _caller_order(order: Tensor, recv: Tensor, send: Tensor) -> tuple[Tensor, Te
     """
     n = order.shape[0]
     e = recv.shape[0]
-    recv_o = order.index_select(0, recv)
-    send_o = order.index_select(0, send)
+    recv_o = gather_values(order, recv)
+    send_o = gather_values(order, send)
     counts = torch.bincount(recv, minlength=n)  # per rank
     width = int(counts.max()) if e else 0
     if n * width > 4 * e + 4096:
@@ -1044,16 +1044,16 @@ def _caller_order(order: Tensor, recv: Tensor, send: Tensor) -> tuple[Tensor, Te
     inverse = torch.empty_like(order)
     inverse[order] = torch.arange(n, device=order.device)
     first = torch.cumsum(counts, 0) - counts
-    slot = torch.arange(e, device=order.device) - first.index_select(0, recv)
+    slot = torch.arange(e, device=order.device) - gather_values(first, recv)
     block = torch.full((n, width), n, dtype=_INDEX_DTYPE, device=order.device)
     block.view(-1).index_copy_(0, recv_o * width + slot, send_o.to(_INDEX_DTYPE))
     senders, columns = torch.sort(block, dim=1)  # the sentinel n sorts after every sender
     # One nonzero finds the filled entries for both outputs (two masked_selects would each search).
     filled = _true_indices((senders < n).view(-1))
-    perm = (first.index_select(0, inverse).unsqueeze(1) + columns).view(-1).index_select(0, filled)
+    perm = gather_values((first.index_select(0, inverse).unsqueeze(1) + columns).view(-1), filled)
     receiver = torch.repeat_interleave(torch.arange(n, device=order.device), counts.index_select(0, inverse),
                                        output_size=e)
-    return receiver, senders.view(-1).index_select(0, filled).long(), perm
+    return receiver, gather_values(senders.view(-1), filled).long(), perm
 
 
 def _empty_pairs(position: Tensor, cutoff: float, domain: Domain | None) -> NeighbourPairs:
@@ -1107,8 +1107,8 @@ def find_pairs(
         if not index.in_order:
             # Back to the caller's indices. Particles kept in search order (the solver's) skip this.
             recv, send, perm = _caller_order(index.order, recv, send)
-            r_ij = r_ij.index_select(0, perm)
-            dist = dist.index_select(0, perm)
+            r_ij = gather_rows(r_ij, perm)
+            dist = gather_values(dist, perm)
     pairs = NeighbourPairs(recv, send, r_ij, dist, n, cutoff, domain, position, position._version)
     # Geometry stays differentiable: re-evaluate it on the final index lists.
     return pairs.at(position) if position.requires_grad else pairs
