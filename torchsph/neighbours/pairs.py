@@ -761,19 +761,22 @@ def distance_sq_threshold(cutoff: float, dtype: torch.dtype) -> Tensor:
     return s
 
 
-def _expansion_jumps(starts: Tensor, ends: Tensor) -> Tensor:
-    """The ``[N * S]`` jumps that expand the rank ranges ``[N, S]`` into candidates by one cumulative sum.
+def _expansion_jumps(starts: Tensor, ends: Tensor, *, across_receivers: bool = True) -> Tensor:
+    """The ``[N, S]`` jumps that expand the rank ranges ``[N, S]`` into candidates by one cumulative sum.
 
     With ``delta = 1`` everywhere and ``start_s - end_{s-1}`` added at each range's first candidate,
     ``cumsum(delta) - 1`` runs through every range in turn. Empty ranges need no filtering: their
     jumps land on the next range's first candidate and telescope (an empty range's start is its end).
+    The first range's jump comes from the previous receiver's last range; without
+    ``across_receivers`` (each receiver's sum starts afresh) column 0 is left unset.
     """
     n, s = starts.shape
     jumps = torch.empty(n, s, dtype=_CANDIDATE_DTYPE, device=starts.device)
     torch.sub(starts[:, 1:], ends[:, :-1], out=jumps[:, 1:])
-    torch.sub(starts[1:, 0], ends[:-1, -1], out=jumps[1:, 0])
-    jumps[0, 0] = starts[0, 0]
-    return jumps.view(-1)
+    if across_receivers:
+        torch.sub(starts[1:, 0], ends[:-1, -1], out=jumps[1:, 0])
+        jumps[0, 0] = starts[0, 0]
+    return jumps
 
 
 # Dense slot rows (every receiver gets the same number of slots) are used while they hold at most
@@ -886,7 +889,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     planar = d == 2 and all(length is None for length in lengths)
     dense = bool(index.pad) and index.scenes == 1 and n * width <= _DENSE_SLOTS_PER_CANDIDATE * total
     local_first = local_end - counts  # each range's first candidate among its receiver's
-    jumps = _expansion_jumps(starts, ends)
+    jumps = _expansion_jumps(starts, ends, across_receivers=not dense)
     if dense:
         # Blocks of whole receiver rows, in equal shares.
         num_blocks = max(round(n * width / _BLOCK_CANDIDATES), 1)
@@ -898,6 +901,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         running = torch.cumsum(per_receiver, 0)
         receiver_first = running - per_receiver  # each receiver's first candidate
         range_first = local_first.add_(receiver_first.unsqueeze(1)).view(-1)
+        jumps = jumps.view(-1)
         # Receiver blocks of about _BLOCK_CANDIDATES candidates each (equal shares: no small last
         # block paying every op's fixed cost for a few candidates).
         cuts = []
@@ -940,11 +944,11 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
             buf[:n] = column
             buf[n:] = math.inf
         sources = far_bufs
-        # Each range's first slot in its row of an [N, width + 1] table of steps. A first range's
-        # jump (from the previous receiver's last range) goes to the row's spare column, which no
-        # row reads.
-        slot = local_first
-        slot[:, 0] = width
+        # Each later range's first slot in its row of an [N, width + 1] table of steps (a row's
+        # first slot is its first range's start). The jumps of empty last ranges land in the
+        # spare column, which no row reads.
+        slot = local_first[:, 1:]
+        jumps = jumps[:, 1:]
     else:
         sources = columns if planar else [c.contiguous() for c in columns]
         per_receiver = per_receiver.to(_CANDIDATE_DTYPE)
@@ -958,7 +962,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
             step.fill_(1)
             step[:, 0] = starts[a:b, 0]
             # Row by row (one thread per share of the rows; a 1-D index_add_ runs on one).
-            step.scatter_add_(1, slot[a:b], jumps.view(n, num_ranges)[a:b])
+            step.scatter_add_(1, slot[a:b], jumps[a:b])
             candidate = torch.cumsum(step[:, :width], 1, dtype=_CANDIDATE_DTYPE,
                                      out=candidate_buf[:t].view(b - a, width)).view(-1)
         else:
