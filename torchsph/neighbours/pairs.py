@@ -41,18 +41,17 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 from torch import Tensor
-from torch.autograd import forward_ad
 
 from torchsph.neighbours.domain import Domain
-from torchsph.neighbours.rows import gather_rows, gather_values
+from torchsph.neighbours.rows import gather_rows, gather_values, tracks_derivatives
 
 __all__ = ["NeighbourPairs", "PairIndexCache", "find_pairs", "cell_order", "default_rows_per_cutoff", "pair_distance",
            "squared_pair_distance", "safe_sqrt", "distance_sq_threshold"]
 
 # Relative slack on the search windows: the windows are supersets, the distance filter is exact.
 _WINDOW_SLACK = 1e-6
-# int32 ranks in the window tables and while expanding (half the memory traffic of int64);
-# the outputs are int64.
+# int32 ranks in the bin-start tables and the cold call's batched sender sort (half the memory
+# traffic of int64); candidates and outputs are int64.
 _INDEX_DTYPE = torch.int32
 # Candidate ranks are int64: the parallel gather (``gather_values``) would convert int32 ones to int64,
 # a pass that costs more than wider steps and cumulative sums.
@@ -78,22 +77,10 @@ def squared_pair_distance(r_ij: Tensor) -> Tensor:
     return sq
 
 
-# torch.func's wrapper test is not public API; without it every tensor counts as possibly wrapped.
-_is_functorch_wrapped = getattr(getattr(torch._C, "_functorch", None), "is_functorch_wrapped_tensor",
-                                lambda tensor: True)
-
-
-def _tracks_derivatives(tensor: Tensor) -> bool:
-    """Whether any autograd mode may differentiate through ``tensor``: reverse mode, a forward-mode
-    dual, a ``torch.func`` transform, or a graph being traced by ``torch.compile``."""
-    return (tensor.requires_grad or torch.compiler.is_compiling() or _is_functorch_wrapped(tensor)
-            or forward_ad.unpack_dual(tensor).tangent is not None)
-
-
 def safe_sqrt(sq: Tensor) -> Tensor:
     """``sqrt(sq)`` for ``sq >= 0`` with a finite (zero) derivative at 0 where derivatives are taken;
     a plain square root otherwise (two masked selects fewer per pair, which cost more than the root)."""
-    if not _tracks_derivatives(sq):
+    if not tracks_derivatives(sq):
         return torch.sqrt(sq)
     positive = sq > 0
     return torch.where(positive, torch.sqrt(torch.where(positive, sq, torch.ones_like(sq))), torch.zeros_like(sq))
@@ -928,7 +915,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     complex_dtype = torch.complex128 if f == torch.float64 else torch.complex64
     geometry = [(size, complex_dtype)] * 2 if planar else [(size, f)] * d
     far = ([(n + width, complex_dtype)] if planar else [(n + width, f)] * d) if dense else []
-    # The dense steps have a spare column per row: the jumps of its first and empty last ranges land there.
+    # The dense steps have a spare column per row: the jumps of its empty last ranges land there.
     steps = (size // width) * (width + 1) if dense else size + 1
     delta, candidate_buf, work_buf, dist_sq_buf, keep_buf, *rest = _fresh_buffers(
         [(steps, i), (size, i), (size, f), (size, f), (size, torch.bool)] + geometry + far, device)

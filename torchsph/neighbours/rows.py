@@ -22,8 +22,20 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor
+from torch.autograd import forward_ad
 
-__all__ = ["gather_rows", "gather_values", "scaled_rows"]
+__all__ = ["gather_rows", "gather_values", "scaled_rows", "tracks_derivatives"]
+
+# torch.func's wrapper test is not public API; without it every tensor counts as possibly wrapped.
+_is_functorch_wrapped = getattr(getattr(torch._C, "_functorch", None), "is_functorch_wrapped_tensor",
+                                lambda tensor: True)
+
+
+def tracks_derivatives(tensor: Tensor) -> bool:
+    """Whether any autograd mode may differentiate through ``tensor``: reverse mode, a forward-mode
+    dual, a ``torch.func`` transform, or a graph being traced by ``torch.compile``."""
+    return (tensor.requires_grad or torch.compiler.is_compiling() or _is_functorch_wrapped(tensor)
+            or forward_ad.unpack_dual(tensor).tangent is not None)
 
 
 def _as_complex(rows: Tensor, dtypes: tuple[torch.dtype, ...]) -> Tensor | None:
@@ -57,9 +69,12 @@ def gather_values(values: Tensor, index: Tensor, *, out: Tensor | None = None) -
     body = size - size % threads
     rows = values.expand(threads, -1)
     split = index[:body].view(threads, -1)
-    if out is None:
+    if out is None and tracks_derivatives(values):
+        # out= ops carry no derivatives: the remainder is joined on.
         head = torch.gather(rows, 1, split).view(-1)
         return head if body == size else torch.cat([head, values.index_select(0, index[body:])])
+    if out is None:
+        out = torch.empty(size, dtype=values.dtype, device=values.device)
     torch.gather(rows, 1, split, out=out[:body].view(threads, -1))
     if body < size:
         torch.index_select(values, 0, index[body:], out=out[body:])
