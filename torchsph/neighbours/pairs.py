@@ -875,7 +875,6 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     threshold = distance_sq_threshold(cutoff, position.dtype)
     planar = d == 2 and all(length is None for length in lengths)
     dense = bool(index.pad) and index.scenes == 1 and n * width <= _DENSE_SLOTS_PER_CANDIDATE * total
-    local_first = local_end - counts  # each range's first candidate among its receiver's
     jumps = _expansion_jumps(starts, ends, across_receivers=not dense)
     if dense:
         # Blocks of whole receiver rows, in equal shares.
@@ -887,6 +886,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         # Every range's first candidate and every receiver's candidate count so far, over all receivers.
         running = torch.cumsum(per_receiver, 0)
         receiver_first = running - per_receiver  # each receiver's first candidate
+        local_first = local_end - counts  # each range's first candidate among its receiver's
         range_first = local_first.add_(receiver_first.unsqueeze(1)).view(-1)
         jumps = jumps.view(-1)
         # Receiver blocks of about _BLOCK_CANDIDATES candidates each (equal shares: no small last
@@ -934,7 +934,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         # Each later range's first slot in its row of an [N, width + 1] table of steps (a row's
         # first slot is its first range's start). The jumps of empty last ranges land in the
         # spare column, which no row reads.
-        slot = local_first[:, 1:]
+        slot = local_end[:, :-1]  # each later range's first candidate: the previous one's end
         jumps = jumps[:, 1:]
     else:
         sources = columns if planar else [c.contiguous() for c in columns]
