@@ -50,8 +50,8 @@ __all__ = ["NeighbourPairs", "PairIndexCache", "find_pairs", "cell_order", "defa
 
 # Relative slack on the search windows: the windows are supersets, the distance filter is exact.
 _WINDOW_SLACK = 1e-6
-# int32 ranks in the bin-start tables and the cold call's batched sender sort (half the memory
-# traffic of int64); candidates and outputs are int64.
+# int32 ranks in the bin-start tables (half the memory traffic of int64); candidates, the cold
+# call's sender rows and the outputs are int64.
 _INDEX_DTYPE = torch.int32
 # Candidate ranks are int64: the parallel gather (``gather_values``) would convert int32 ones to int64,
 # a pass that costs more than wider steps and cumulative sums.
@@ -1035,16 +1035,18 @@ def _caller_order(order: Tensor, recv: Tensor, send: Tensor) -> tuple[Tensor, Te
     inverse = torch.empty_like(order)
     inverse[order] = torch.arange(n, device=order.device)
     first = torch.cumsum(counts, 0) - counts
-    slot = torch.arange(e, device=order.device) - gather_values(first, recv)
-    block = torch.full((n, width), n, dtype=_INDEX_DTYPE, device=order.device)
-    block.view(-1).index_copy_(0, recv_o * width + slot, send_o.to(_INDEX_DTYPE))
-    senders, columns = torch.sort(block, dim=1)  # the sentinel n sorts after every sender
-    # One nonzero finds the filled entries for both outputs (two masked_selects would each search).
+    slot = torch.arange(e, device=order.device).sub_(gather_values(first, recv))
+    # int64 rows: the senders go in and come out without a conversion pass.
+    block = torch.full((n, width), n, dtype=torch.int64, device=order.device)
+    block.view(-1).index_copy_(0, recv_o.mul_(width).add_(slot), send_o)
+    # Sorted in place (the sentinel n sorts after every sender).
+    senders, columns = torch.sort(block, dim=1, out=(block, torch.empty_like(block)))
+    # One nonzero finds the filled entries for all outputs (two masked_selects would each search).
     filled = _true_indices((senders < n).view(-1))
     perm = gather_values((first.index_select(0, inverse).unsqueeze(1) + columns).view(-1), filled)
-    receiver = torch.repeat_interleave(torch.arange(n, device=order.device), counts.index_select(0, inverse),
-                                       output_size=e)
-    return receiver, gather_values(senders.view(-1), filled).long(), perm
+    # The rows are the caller's receivers (no row when nothing was kept).
+    receiver = _floor_divide(filled, max(width, 1), n * max(width, 1), out=torch.empty_like(filled))
+    return receiver, gather_values(senders.view(-1), filled), perm
 
 
 def _empty_pairs(position: Tensor, cutoff: float, domain: Domain | None) -> NeighbourPairs:
