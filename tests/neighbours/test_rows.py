@@ -64,6 +64,18 @@ def test_long_gathers_differentiate_as_index_select(threads):
     torch.testing.assert_close(fast, plain, rtol=1e-14, atol=1e-12)
 
 
+@pytest.mark.parametrize("dtype", [torch.bool, torch.float32, torch.float64])
+def test_long_gathers_of_per_particle_values_equal_index_select(dtype, threads):
+    """The solver's per-particle gathers (``gather_rows`` of ``[N]`` values, long pair lists): the
+    same values for any dtype and for an index that is a strided view."""
+    gen = torch.Generator().manual_seed(11)
+    values = torch.randn(2000, generator=gen, dtype=torch.float64).to(dtype)
+    index = torch.randint(0, 2000, (2 * (rows_module._PARALLEL_GATHER + 5),), generator=gen)[::2]
+    assert not index.is_contiguous()
+    got = gather_rows(values, index)
+    assert got.dtype == dtype and torch.equal(got, values.index_select(0, index))
+
+
 def test_gather_rows_of_views_that_cannot_be_complex():
     base = _rows(500, 4, torch.float32)
     index = torch.arange(499, -1, -3)

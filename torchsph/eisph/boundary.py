@@ -72,8 +72,8 @@ def adami_wall_state(
     values = torch.cat(
         [
             w.unsqueeze(1),
-            (pressure.index_select(0, send) * w).unsqueeze(1),
-            scaled_rows(density.index_select(0, send) * w, r_wf),
+            (gather_rows(pressure, send) * w).unsqueeze(1),
+            scaled_rows(gather_rows(density, send) * w, r_wf),
             scaled_rows(w, gather_rows(velocity, send)),
         ],
         dim=1,
@@ -96,7 +96,7 @@ _ROWS_FROM_PAIRS = 100_000
 
 def _wall_fluid_mask(pairs: NeighbourPairs, is_fluid: Tensor) -> Tensor:
     """``[E]`` bool: the pair's receiver is a wall particle and its sender a fluid one."""
-    return (~is_fluid).index_select(0, pairs.receiver) & is_fluid.index_select(0, pairs.sender)
+    return ~gather_rows(is_fluid, pairs.receiver) & gather_rows(is_fluid, pairs.sender)
 
 
 def wall_fluid_pairs(pairs: NeighbourPairs, is_fluid: Tensor) -> Tensor:

@@ -77,11 +77,11 @@ def viscous_acceleration(
     pairs = geometry.pairs
     n, d = velocity.shape
     if isinstance(viscosity, Tensor) and viscosity.dim() == 1:
-        viscosity = viscosity.index_select(0, pairs.receiver)
+        viscosity = gather_rows(viscosity, pairs.receiver)
     u_ij = gather_rows(velocity, pairs.receiver) - gather_rows(sender_velocity, pairs.sender)
-    v_j = volume.index_select(0, pairs.sender)
+    v_j = gather_rows(volume, pairs.sender)
     if sender_weight is not None:
-        v_j = v_j * sender_weight.index_select(0, pairs.sender)
+        v_j = v_j * gather_rows(sender_weight, pairs.sender)
     if form is ViscosityForm.CLEARY:
         # sum_j V_j 2(d+2) nu (u_ij . r_ij) / (r^2 + eta^2) ∇W_ij
         scale = (2.0 * (d + 2) * viscosity) * v_j * geometry.clipped_ij * rowwise_dot(u_ij, pairs.r_ij)
@@ -92,9 +92,9 @@ def viscous_acceleration(
     else:
         # Morris weights times (c_i + c_j) / 2, c_i = -d / sum_j V_j F_ij r_ij^2 (all senders, walls
         # included, so a free-slip wall does not look like a truncated support).
-        all_v_j = volume.index_select(0, pairs.sender)
+        all_v_j = gather_rows(volume, pairs.sender)
         moment = sum_over_neighbours(all_v_j * geometry.laplacian_ij * pairs.dist**2, pairs, n)
         scale = torch.where(moment < 0, -d / torch.where(moment < 0, moment, -1.0), 1.0)
-        c_ij = 0.5 * (scale.index_select(0, pairs.receiver) + scale.index_select(0, pairs.sender))
+        c_ij = 0.5 * (gather_rows(scale, pairs.receiver) + gather_rows(scale, pairs.sender))
         values = scaled_rows((2.0 * viscosity) * v_j * geometry.laplacian_ij * c_ij, u_ij)
     return sum_over_neighbours(values, pairs, n)

@@ -29,7 +29,7 @@ def velocity_and_position_divergence(
     """
     pairs = geometry.pairs
     n = velocity.shape[0]
-    v_j = volume.index_select(0, pairs.sender)
+    v_j = gather_rows(volume, pairs.sender)
     u_ji = gather_rows(velocity, pairs.sender) - gather_rows(velocity, pairs.receiver)
     div_u = v_j * rowwise_dot(u_ji, geometry.grad_w_ij)
     r_dot_grad = v_j * rowwise_dot(pairs.r_ij, geometry.grad_w_ij)
@@ -71,9 +71,9 @@ def poisson_system(intermediate_density: Tensor, mass: Tensor, geometry: PairGeo
         (2003), Adv. Water Resour. 26:787.
     """
     pairs = geometry.pairs
-    rho_i = intermediate_density.index_select(0, pairs.receiver)
-    rho_j = intermediate_density.index_select(0, pairs.sender)
-    a_ij = 8.0 * mass.index_select(0, pairs.sender) / (rho_i + rho_j) ** 2 * geometry.laplacian_ij
+    rho_i = gather_rows(intermediate_density, pairs.receiver)
+    rho_j = gather_rows(intermediate_density, pairs.sender)
+    a_ij = 8.0 * gather_rows(mass, pairs.sender) / (rho_i + rho_j) ** 2 * geometry.laplacian_ij
     a_sum = sum_over_neighbours(a_ij, pairs, intermediate_density.shape[0])
     source = (rest_density - intermediate_density) / (rest_density * dt * dt)
     return PoissonSystem(pairs, a_ij, a_sum, source)
@@ -142,7 +142,7 @@ def pressure_acceleration(pressure: Tensor, density: Tensor, mass: Tensor, geome
     """
     pairs = geometry.pairs
     p_over_rho_sq = pressure / (density * density)
-    coeff = -mass.index_select(0, pairs.sender) * (
-        p_over_rho_sq.index_select(0, pairs.receiver) + p_over_rho_sq.index_select(0, pairs.sender)
+    coeff = -gather_rows(mass, pairs.sender) * (
+        gather_rows(p_over_rho_sq, pairs.receiver) + gather_rows(p_over_rho_sq, pairs.sender)
     )
     return sum_over_neighbours(scaled_rows(coeff, geometry.grad_w_ij), pairs, pressure.shape[0])

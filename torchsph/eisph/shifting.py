@@ -41,8 +41,8 @@ def fickian_shift(
     h = kernel.smoothing_length
     spacing = volume ** (1.0 / d)
     w_dx = kernel.w(spacing)
-    ratio = geometry.w_ij / w_dx.index_select(0, pairs.receiver)
-    weight = volume.index_select(0, pairs.sender) * (1.0 + tensile_r * ratio**tensile_n)
+    ratio = geometry.w_ij / gather_rows(w_dx, pairs.receiver)
+    weight = gather_rows(volume, pairs.sender) * (1.0 + tensile_r * ratio**tensile_n)
     grad_c = sum_over_neighbours(scaled_rows(weight, geometry.grad_w_ij), pairs, n)
     speed = pair_distance(velocity)  # |u| with a finite gradient at rest
     shift = -(coefficient * h * dt) * speed.unsqueeze(1) * grad_c
@@ -65,7 +65,7 @@ def shifted_velocity_correction(velocity: Tensor, volume: Tensor, geometry: Pair
     pairs = geometry.pairs
     n, d = velocity.shape
     u_ji = gather_rows(velocity, pairs.sender) - gather_rows(velocity, pairs.receiver)
-    v_j = volume.index_select(0, pairs.sender)
+    v_j = gather_rows(volume, pairs.sender)
     # (δr_i · ∇) u_i = sum_j V_j (u_j - u_i) (δr_i · ∇_i W_ij): one [E] dot, no [E, d, d] tensor.
     projection = v_j * rowwise_dot(gather_rows(shift, pairs.receiver), geometry.grad_w_ij)
     return sum_over_neighbours(scaled_rows(projection, u_ji), pairs, n)

@@ -61,14 +61,14 @@ def gather_values(values: Tensor, index: Tensor, *, out: Tensor | None = None) -
     machine (2 threads, 3.4e5 values). The same values, bitwise; differentiable with respect to
     ``values`` (without ``out``).
     """
-    threads = torch.get_num_threads()
+    # A graph being traced keeps index_select (get_num_threads cannot be traced).
+    threads = 1 if torch.compiler.is_compiling() else torch.get_num_threads()
     size = index.shape[0]
-    if (values.device.type != "cpu" or threads < 2 or size < _PARALLEL_GATHER or values.dim() != 1
-            or torch.compiler.is_compiling()):
+    if values.device.type != "cpu" or threads < 2 or size < _PARALLEL_GATHER or values.dim() != 1:
         return torch.index_select(values, 0, index) if out is None else torch.index_select(values, 0, index, out=out)
     body = size - size % threads
     rows = values.expand(threads, -1)
-    split = index[:body].view(threads, -1)
+    split = index[:body].reshape(threads, -1)
     if out is None and tracks_derivatives(values):
         # out= ops carry no derivatives: the remainder is joined on.
         head = torch.gather(rows, 1, split).view(-1)
@@ -84,9 +84,12 @@ def gather_values(values: Tensor, index: Tensor, *, out: Tensor | None = None) -
 def gather_rows(values: Tensor, index: Tensor) -> Tensor:
     """``values.index_select(0, index)``: ``[N, ...]`` values at ``[E]`` indices -> ``[E, ...]``.
 
-    ``[N, 2]`` float32 / float64 rows on the CPU are gathered as one complex value each (the same
-    numbers, about half the time). Differentiable with respect to ``values``.
+    ``[N]`` values go through ``gather_values`` (long gathers on every thread); ``[N, 2]`` float32 /
+    float64 rows on the CPU are gathered as one complex value each (the same numbers, about half
+    the time), with ``gather_values`` too. Differentiable with respect to ``values``.
     """
+    if values.dim() == 1:
+        return gather_values(values, index)
     z = _as_complex(values, (torch.float32, torch.float64))
     if z is None:
         return values.index_select(0, index)

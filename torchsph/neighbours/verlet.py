@@ -74,7 +74,7 @@ class VerletList:
         if listed._evaluated_at(position):  # the build's own positions: its distances hold
             keep = (listed.dist < radius).nonzero().squeeze(1)
             r_kept = gather_rows(listed.r_ij, keep)
-            dist = listed.dist.index_select(0, keep)
+            dist = gather_rows(listed.dist, keep)
         else:
             r_ij = listed.displacement(position)
             # Filter on |r|^2 (exactly |r| < radius, see distance_sq_threshold): the square root is
@@ -82,8 +82,8 @@ class VerletList:
             sq = squared_pair_distance(r_ij)
             keep = (sq <= distance_sq_threshold(float(radius), sq.dtype)).nonzero().squeeze(1)
             r_kept = gather_rows(r_ij, keep)
-            dist = safe_sqrt(sq.index_select(0, keep))
-        return NeighbourPairs(listed.receiver.index_select(0, keep), listed.sender.index_select(0, keep),
+            dist = safe_sqrt(gather_rows(sq, keep))
+        return NeighbourPairs(gather_rows(listed.receiver, keep), gather_rows(listed.sender, keep),
                               r_kept, dist, listed.num_particles, float(radius), listed.domain, position,
                               position._version)
 

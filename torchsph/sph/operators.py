@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from torch import Tensor
 
 from torchsph.neighbours.pairs import NeighbourPairs
-from torchsph.neighbours.rows import scaled_rows
+from torchsph.neighbours.rows import gather_rows, scaled_rows
 from torchsph.sph.kernels import Kernel
 from torchsph.sph.scatter import sum_over_neighbours
 
@@ -81,5 +81,5 @@ def summation_density(mass: Tensor, geometry: PairGeometry, kernel: Kernel) -> T
         Monaghan (2005), eq. (2.7).
     """
     pairs = geometry.pairs
-    values = mass.index_select(0, pairs.sender) * geometry.w_ij
+    values = gather_rows(mass, pairs.sender) * geometry.w_ij
     return mass * kernel.w_zero + sum_over_neighbours(values, pairs, mass.shape[0])

@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from torchsph.neighbours.pairs import NeighbourPairs
+from torchsph.neighbours.rows import gather_rows
 
 __all__ = ["sum_over_neighbours", "sum_weighted_senders", "receiver_row_pointer", "prepare_compiled_sums"]
 
@@ -66,7 +67,7 @@ def sum_weighted_senders(weight_ij: Tensor, values: Tensor, pairs: NeighbourPair
     else:
         rows = _row_pointer(weight_ij, pairs, values.shape[0])
     if rows is None or values.dtype != weight_ij.dtype or values.device != weight_ij.device:
-        gathered = values.index_select(0, pairs.sender)
+        gathered = gather_rows(values, pairs.sender)
         weights = weight_ij if values.dim() == 1 else weight_ij.unsqueeze(1)
         return sum_over_neighbours(weights * gathered, pairs, values.shape[0])
     return _WeightedSenderSum.apply(weight_ij, values, rows, _sender_columns(pairs, rows.dtype), pairs)
@@ -165,10 +166,10 @@ def _weighted_sender_sum_grads(grad: Tensor, weight_ij: Tensor, values: Tensor, 
                                need_weight: bool, need_values: bool) -> tuple[Tensor | None, Tensor | None]:
     """The adjoints of ``out[i] = sum_j weight_ij values[j]``: ``grad_i · values_j`` per pair, and
     ``sum_i weight_ij grad_i`` per sender (``None`` where not needed)."""
-    grad_i = grad.index_select(0, receiver)
+    grad_i = gather_rows(grad, receiver)
     grad_weight = grad_values = None
     if need_weight:
-        product = grad_i * values.index_select(0, sender)
+        product = grad_i * gather_rows(values, sender)
         grad_weight = product if product.dim() == 1 else product.sum(dim=1)
     if need_values:
         weights = weight_ij if grad.dim() == 1 else weight_ij.unsqueeze(1)
@@ -192,7 +193,7 @@ class _ReceiverSum(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: Tensor):
         (receiver,) = ctx.saved_tensors
-        return grad.index_select(0, receiver), None, None
+        return gather_rows(grad, receiver), None, None
 
     @staticmethod
     def jvp(ctx, values_tangent: Tensor, *_):
@@ -259,7 +260,7 @@ def _receiver_sum_setup(ctx, inputs, output) -> None:
 
 def _receiver_sum_backward(ctx, grad: Tensor):
     (receiver,) = ctx.saved_tensors
-    return grad.index_select(0, receiver), None, None, None
+    return gather_rows(grad, receiver), None, None, None
 
 
 _receiver_sum_op.register_autograd(_receiver_sum_backward, setup_context=_receiver_sum_setup)
