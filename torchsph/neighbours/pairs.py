@@ -913,12 +913,17 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     # ``width`` entries at infinity appended (the slots past the last particle read them).
     f, i = position.dtype, _CANDIDATE_DTYPE
     complex_dtype = torch.complex128 if f == torch.float64 else torch.complex64
-    geometry = [(size, complex_dtype)] * 2 if planar else [(size, f)] * d
+    geometry = [(size, complex_dtype)] if planar else [(size, f)] * d
     far = ([(n + width, complex_dtype)] if planar else [(n + width, f)] * d) if dense else []
     # The dense steps have a spare column per row: the jumps of its empty last ranges land there.
     steps = (size // width) * (width + 1) if dense else size + 1
-    delta, candidate_buf, work_buf, dist_sq_buf, keep_buf, *rest = _fresh_buffers(
-        [(steps, i), (size, i), (size, f), (size, f), (size, torch.bool)] + geometry + far, device)
+    # In 2D the squares of r_ij (one complex number per slot) overwrite the steps, spent by then
+    # (a working set 5.4 MB smaller at N = 10^4).
+    shared_bytes = max(steps * i.itemsize, size * complex_dtype.itemsize) if planar else steps * i.itemsize
+    shared, candidate_buf, work_buf, dist_sq_buf, keep_buf, *rest = _fresh_buffers(
+        [(shared_bytes, torch.uint8), (size, i), (size, f), (size, f), (size, torch.bool)] + geometry + far, device)
+    delta = shared[: steps * i.itemsize].view(i)
+    squares_buf = shared[: size * complex_dtype.itemsize].view(complex_dtype) if planar else None
     geometry_bufs, far_bufs = rest[: len(geometry)], rest[len(geometry):]
     if planar:
         z = torch.view_as_complex(sorted_pos)  # [N] x + iy, a view
@@ -974,7 +979,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
                 torch.sub(column[a:b].unsqueeze(1), r.view(b - a, width), out=r.view(b - a, width))
             else:
                 gather_values(source, receiver, out=r)
-                scratch = geometry_bufs[1][:t] if planar else work
+                scratch = squares_buf[:t] if planar else work  # the steps are spent
                 r.sub_(gather_values(source, candidate, out=scratch))
             if length is not None:
                 torch.mul(r, 1.0 / length, out=work)
@@ -982,7 +987,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         # Same association as pair_distance (no fused multiply-add), so dist_sq <= threshold is its
         # |r| < cutoff.
         if planar:
-            squares = torch.view_as_real(geometry_bufs[1][:t])
+            squares = torch.view_as_real(squares_buf[:t])
             r_z = torch.view_as_real(geometry_bufs[0][:t])
             torch.mul(r_z, r_z, out=squares)
             torch.add(squares[:, 0], squares[:, 1], out=dist_sq)
