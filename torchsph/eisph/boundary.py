@@ -65,9 +65,9 @@ def adami_wall_state(
         w = torch.where(use, geometry.w_ij, torch.zeros_like(geometry.w_ij))
     else:
         idx = wall_fluid_pairs(pairs, is_fluid)
-        recv = pairs.receiver.index_select(0, idx)
-        send = pairs.sender.index_select(0, idx)
-        w = geometry.w_ij.index_select(0, idx)
+        recv = gather_rows(pairs.receiver, idx)
+        send = gather_rows(pairs.sender, idx)
+        w = gather_rows(geometry.w_ij, idx)
         r_wf = gather_rows(pairs.r_ij, idx)
     values = torch.cat(
         [
@@ -118,4 +118,4 @@ def wall_fluid_pairs(pairs: NeighbourPairs, is_fluid: Tensor) -> Tensor:
     # Each wall's row start, minus the pairs listed before it, repeated over its row: + arange.
     first = start - (torch.cumsum(count, 0) - count)
     idx = torch.repeat_interleave(first, count, output_size=total) + torch.arange(total, device=first.device)
-    return idx.index_select(0, is_fluid.index_select(0, pairs.sender.index_select(0, idx)).nonzero().squeeze(1))
+    return gather_rows(idx, gather_rows(is_fluid, gather_rows(pairs.sender, idx)).nonzero().squeeze(1))

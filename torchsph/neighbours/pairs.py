@@ -52,7 +52,7 @@ __all__ = ["NeighbourPairs", "PairIndexCache", "find_pairs", "cell_order", "defa
 _WINDOW_SLACK = 1e-6
 # int32 ranks in the bin-start tables (half the memory traffic of int64); candidates, the cold
 # call's sender rows and the outputs are int64.
-_INDEX_DTYPE = torch.int32
+_BIN_START_DTYPE = torch.int32
 # Candidate ranks are int64: the parallel gather (``gather_values``) would convert int32 ones to int64,
 # a pass that costs more than wider steps and cumulative sums.
 _CANDIDATE_DTYPE = torch.int64
@@ -447,9 +447,9 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
         order = torch.arange(n, device=position.device) if in_order else torch.argsort(cell, stable=True)
         # int32 ranks (N < 2^31): the window tables built from them move half the bytes.
         table_bins = rows * (count + 2 * margin)
-        start = torch.empty(table_bins + 1, dtype=_INDEX_DTYPE, device=position.device)
+        start = torch.empty(table_bins + 1, dtype=_BIN_START_DTYPE, device=position.device)
         start[0] = 0
-        torch.cumsum(torch.bincount(cell, minlength=table_bins), 0, dtype=_INDEX_DTYPE, out=start[1:])
+        torch.cumsum(torch.bincount(cell, minlength=table_bins), 0, dtype=_BIN_START_DTYPE, out=start[1:])
         occupied = sorted_key = None
         x_bins = _XBins(count, width, start, margin)
     else:
@@ -1049,8 +1049,9 @@ def _caller_order(order: Tensor, recv: Tensor, send: Tensor) -> tuple[Tensor, Te
     # One nonzero finds the filled entries for all outputs (two masked_selects would each search).
     filled = _true_indices((senders < n).view(-1))
     perm = gather_values((first.index_select(0, inverse).unsqueeze(1) + columns).view(-1), filled)
-    # The rows are the caller's receivers (no row when nothing was kept).
-    receiver = _floor_divide(filled, max(width, 1), n * max(width, 1), out=torch.empty_like(filled))
+    # The rows are the caller's receivers (width 0: nothing was kept, no row to divide by).
+    row_length = max(width, 1)
+    receiver = _floor_divide(filled, row_length, n * row_length, out=torch.empty_like(filled))
     return receiver, gather_values(senders.view(-1), filled), perm
 
 
