@@ -792,6 +792,43 @@ def test_true_indices_and_floor_divide_match_torch(n):
     assert torch.equal(pairs_module._floor_divide(got, 34, n, out=out), torch.div(got, 34, rounding_mode="floor"))
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.int64])
+def test_indices_at_most_match_torch(dtype):
+    """The filter's numpy comparison against ``torch.le`` and ``torch.nonzero``, at the bound itself
+    and next to it (a comparison in another dtype would move values across the bound)."""
+    if dtype.is_floating_point:
+        bound = pairs_module.distance_sq_threshold(1.3, dtype)
+        near = torch.tensor([bound.item()], dtype=dtype)
+        ladder = [near]
+        for direction in (-math.inf, math.inf):
+            step = near
+            for _ in range(3):
+                step = torch.nextafter(step, torch.tensor(direction, dtype=dtype))
+                ladder.append(step)
+        values = torch.cat(ladder + [torch.rand(5000, generator=_gen(5), dtype=dtype) * 3.4])
+    else:
+        bound = torch.tensor(999)
+        values = torch.randint(0, 2000, (5000,), generator=_gen(6))
+    mask = torch.empty(values.shape, dtype=torch.bool)
+    got = pairs_module._indices_at_most(values, bound, mask)
+    assert torch.equal(mask, values <= bound)
+    assert got.dtype == torch.int64 and torch.equal(got, torch.nonzero(values <= bound).view(-1))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("cutoff", [1e-3, 0.1, 0.3, 1.0, math.sqrt(5.0), 2.6 / 3.0, 7.25, 1e4])
+def test_distance_sq_threshold_against_vectorised_sqrt(dtype, cutoff):
+    """The squared-distance threshold against torch's vectorised ``sqrt`` (the one ``dist`` comes
+    from) on the 400 values around it: ``s <= threshold`` exactly where ``sqrt(s) < cutoff``. This
+    holds because that ``sqrt`` is monotone there; it need not be correctly rounded."""
+    threshold = pairs_module.distance_sq_threshold(cutoff, dtype)
+    bits = torch.int32 if dtype == torch.float32 else torch.int64
+    ladder = (threshold.reshape(1).view(bits) + torch.arange(-200, 201, dtype=bits)).view(dtype)
+    below = torch.sqrt(ladder) < torch.tensor(cutoff, dtype=dtype)
+    assert torch.equal(below, ladder <= threshold)
+    assert bool(below[200]) and not bool(below[201])
+
+
 @pytest.mark.parametrize("divisor", [1, 2, 3, 7, 34, 64, 1000, 2**20 + 1])
 @pytest.mark.parametrize("bound", [1, 2, 1000, 2**20, 2**31 - 5, 2**40 + 3])
 def test_floor_divide_by_multiplication_is_exact(divisor, bound):

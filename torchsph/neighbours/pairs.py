@@ -735,8 +735,11 @@ def distance_sq_threshold(cutoff: float, dtype: torch.dtype) -> Tensor:
     """The largest ``s`` of ``dtype`` with ``sqrt(s) < cutoff``: ``dist_sq <= s`` is ``dist < cutoff`` exactly
     (a 0-d CPU tensor; do not modify it, it is cached).
 
-    ``sqrt`` is correctly rounded and monotone, so one comparison of squared distances decides the
-    documented ``|r_ij| < cutoff`` without a square root per candidate.
+    The search uses torch's own ``sqrt`` and relies on it being monotone only: so one comparison of
+    squared distances decides the documented ``|r_ij| < cutoff`` without a square root per candidate.
+    It need not be correctly rounded, and on this project's CPU build (torch 2.13, AVX2) it is not:
+    one ulp off for 17 % of float32 and 1.4 % of float64 values (numpy's ``sqrt`` is exact), yet
+    monotone over every float32 in ``[1, 4)``.
     """
     c = torch.tensor(cutoff, dtype=dtype)
     s = c * c
@@ -797,6 +800,21 @@ def _fresh_buffers(specs: list[tuple[int, torch.dtype]], device: torch.device) -
         end = start + count * dtype.itemsize
     memory = _fresh_bytes(max(end, 1), device)
     return [memory[o: o + count * dtype.itemsize].view(dtype) for o, (count, dtype) in zip(offsets, specs)]
+
+
+def _indices_at_most(values: Tensor, bound: Tensor, mask: Tensor | None = None) -> Tensor:
+    """``[K]`` int64 indices of the entries of the 1-D ``values`` that are ``<= bound`` (a 0-d tensor
+    of their dtype), ascending; ``mask`` (bool, shaped like ``values``) receives the comparison.
+
+    On the CPU numpy compares, in a third of the time of ``torch.le`` on this project's benchmark
+    machine (3.4e5 float64 values: 53 against 155 us), and its ``flatnonzero`` reads the mask.
+    """
+    if mask is None:
+        mask = torch.empty(values.shape, dtype=torch.bool, device=values.device)
+    if values.device.type == "cpu":
+        np.less_equal(values.numpy(), bound.numpy(), out=mask.numpy())
+        return _true_indices(mask)
+    return _true_indices(torch.le(values, bound, out=mask))
 
 
 def _true_indices(mask: Tensor) -> Tensor:
@@ -998,8 +1016,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
                     torch.mul(r, r, out=dist_sq)
                 else:
                     dist_sq.add_(torch.mul(r, r, out=work))
-        keep = torch.le(dist_sq, threshold, out=keep_buf[:t])  # self pairs are never candidates (_segments)
-        flat = _true_indices(keep)
+        flat = _indices_at_most(dist_sq, threshold, keep_buf[:t])  # self pairs are never candidates (_segments)
         stop = kept + flat.shape[0]
         if dense:
             receiver_rank = _floor_divide(flat, width, t, out=out_recv[kept:stop])
@@ -1047,7 +1064,7 @@ def _caller_order(order: Tensor, recv: Tensor, send: Tensor) -> tuple[Tensor, Te
     # Sorted in place (the sentinel n sorts after every sender).
     senders, columns = torch.sort(block, dim=1, out=(block, torch.empty_like(block)))
     # One nonzero finds the filled entries for all outputs (two masked_selects would each search).
-    filled = _true_indices((senders < n).view(-1))
+    filled = _indices_at_most(senders.view(-1), torch.tensor(n - 1))
     perm = gather_values((first.index_select(0, inverse).unsqueeze(1) + columns).view(-1), filled)
     # The rows are the caller's receivers (width 0: nothing was kept, no row to divide by).
     row_length = max(width, 1)
