@@ -888,7 +888,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     device = position.device
     # In search order the positions are read in place, where a complex view of their rows can be made.
     in_place = index.in_order and position.is_contiguous() and position.storage_offset() % d == 0
-    sorted_pos = position if in_place else position.index_select(0, index.order)
+    sorted_pos = position if in_place else gather_rows(position, index.order)
     lengths = [domain.size[axis] if domain is not None and domain.periodic[axis] else None for axis in range(d)]
     threshold = distance_sq_threshold(cutoff, position.dtype)
     planar = d == 2 and all(length is None for length in lengths)
@@ -1046,21 +1046,23 @@ def _caller_order(order: Tensor, recv: Tensor, send: Tensor) -> tuple[Tensor, Te
     """
     n = order.shape[0]
     e = recv.shape[0]
-    recv_o = gather_values(order, recv)
     send_o = gather_values(order, send)
     counts = torch.bincount(recv, minlength=n)  # per rank
     width = int(counts.max()) if e else 0
     if n * width > 4 * e + 4096:
-        key, perm = torch.sort(recv_o * n + send_o, stable=True)
+        key, perm = torch.sort(gather_values(order, recv) * n + send_o, stable=True)
         receiver = torch.div(key, n, rounding_mode="floor")
         return receiver, key - receiver * n, perm
     inverse = torch.empty_like(order)
     inverse[order] = torch.arange(n, device=order.device)
     first = torch.cumsum(counts, 0) - counts
-    slot = torch.arange(e, device=order.device).sub_(gather_values(first, recv))
+    # Pair k goes to row order[recv_k] (its caller receiver), column k - first[recv_k] (its place
+    # among its receiver's pairs): flat index shift[recv_k] + k, one gather and one addition.
+    shift = order * width - first
+    place = gather_values(shift, recv).add_(torch.arange(e, device=order.device))
     # int64 rows: the senders go in and come out without a conversion pass.
     block = torch.full((n, width), n, dtype=torch.int64, device=order.device)
-    block.view(-1).index_copy_(0, recv_o.mul_(width).add_(slot), send_o)
+    block.view(-1).index_copy_(0, place, send_o)
     # Sorted in place (the sentinel n sorts after every sender).
     senders, columns = torch.sort(block, dim=1, out=(block, torch.empty_like(block)))
     # One nonzero finds the filled entries for all outputs (two masked_selects would each search).
