@@ -770,8 +770,11 @@ def _expansion_jumps(starts: Tensor, ends: Tensor, *, across_receivers: bool = T
 
 
 # Dense slot rows (every receiver gets the same number of slots) are used while they hold at most
-# this many slots per candidate; beyond that (clustered particles) the flat candidate list is used.
-_DENSE_SLOTS_PER_CANDIDATE = 1.5
+# this many slots per candidate; beyond that (uneven counts) the flat candidate list is used. The
+# two cost the same at about 1.37 slots per candidate in 2D and 1.42 in 3D on this project's
+# benchmark machine (alternated, float64, search order: dense 0.92-0.95x flat at 1.21 in 2D and
+# 0.97x at 1.38 in 3D; flat 0.79x dense at 1.82-1.91 in 2D and 0.94-0.96x at 1.48-1.55 in 3D).
+_DENSE_SLOTS_PER_CANDIDATE = 1.4
 
 # Candidates per block: the block's temporaries (a few arrays of this length) stay in cache.
 _BLOCK_CANDIDATES = 1 << 18
