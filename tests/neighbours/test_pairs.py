@@ -782,37 +782,12 @@ def test_cell_order_is_the_search_order(d, periodic):
     assert torch.equal(_row_index(xs, 0.4, domain, default_rows_per_cutoff(d)).order, torch.arange(x.shape[0]))
 
 
-@pytest.mark.parametrize("n", [0, 1, 7, 100_003])
-def test_true_indices_and_floor_divide_match_torch(n):
-    """The CPU helpers of the filter (numpy's ``flatnonzero`` and scalar division) against torch's."""
-    mask = torch.rand(n, generator=_gen(n)) < 0.4
-    got = pairs_module._true_indices(mask)
-    assert got.dtype == torch.int64 and torch.equal(got, torch.nonzero(mask).view(-1))
+@pytest.mark.parametrize("n", [1, 7, 100_003])
+def test_floor_divide_matches_torch(n):
+    """The dense rows' receivers (multiply and shift) against torch's division."""
+    got = torch.sort(torch.randint(0, n, (n,), generator=_gen(n)))[0]
     out = torch.empty_like(got)
     assert torch.equal(pairs_module._floor_divide(got, 34, n, out=out), torch.div(got, 34, rounding_mode="floor"))
-
-
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.int64])
-def test_indices_at_most_match_torch(dtype):
-    """The filter's numpy comparison against ``torch.le`` and ``torch.nonzero``, at the bound itself
-    and next to it (a comparison in another dtype would move values across the bound)."""
-    if dtype.is_floating_point:
-        bound = pairs_module.distance_sq_threshold(1.3, dtype)
-        near = torch.tensor([bound.item()], dtype=dtype)
-        ladder = [near]
-        for direction in (-math.inf, math.inf):
-            step = near
-            for _ in range(3):
-                step = torch.nextafter(step, torch.tensor(direction, dtype=dtype))
-                ladder.append(step)
-        values = torch.cat(ladder + [torch.rand(5000, generator=_gen(5), dtype=dtype) * 3.4])
-    else:
-        bound = torch.tensor(999)
-        values = torch.randint(0, 2000, (5000,), generator=_gen(6))
-    mask = torch.empty(values.shape, dtype=torch.bool)
-    got = pairs_module._indices_at_most(values, bound, mask)
-    assert torch.equal(mask, values <= bound)
-    assert got.dtype == torch.int64 and torch.equal(got, torch.nonzero(values <= bound).view(-1))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

@@ -1,10 +1,17 @@
 """Row gathers and row scalings through complex views equal the plain torch operations."""
 
+import math
+
 import pytest
 import torch
 
 from torchsph.neighbours import rows as rows_module
-from torchsph.neighbours.rows import gather_rows, gather_values, scaled_rows
+from torchsph.neighbours.pairs import distance_sq_threshold
+from torchsph.neighbours.rows import gather_rows, gather_values, indices_at_most, scaled_rows, true_indices
+
+
+def _gen(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
 
 
 def _rows(n, d, dtype, seed=0):
@@ -123,3 +130,50 @@ def test_gradcheck_float64():
     scale = _rows(60, 1, torch.float64, seed=6).squeeze(1).requires_grad_()
     index = torch.randint(0, 20, (60,), generator=torch.Generator().manual_seed(7))
     assert torch.autograd.gradcheck(lambda v, s: scaled_rows(s, gather_rows(v, index)), (values, scale))
+
+
+@pytest.mark.parametrize("n", [0, 1, 7, 100_003])
+def test_true_indices_match_nonzero(n):
+    """numpy's ``flatnonzero`` on the CPU against ``torch.nonzero``."""
+    mask = torch.rand(n, generator=_gen(n)) < 0.4
+    got = true_indices(mask)
+    assert got.dtype == torch.int64 and torch.equal(got, torch.nonzero(mask).view(-1))
+
+
+def test_selections_inside_a_torch_func_transform():
+    """Under ``torch.func.grad`` the mask and the values are wrapped tensors (numpy cannot read them):
+    both selections keep torch, and the selected values differentiate as with ``torch.nonzero``."""
+    x = torch.linspace(-1.0, 1.0, 11, dtype=torch.float64)
+    bound = torch.tensor(0.5, dtype=torch.float64)
+
+    def above_zero(v):
+        return (v[true_indices(v > 0)] ** 2).sum()
+
+    def at_most_bound(v):
+        return (v[indices_at_most(v, bound)] ** 2).sum()
+
+    assert torch.allclose(torch.func.grad(above_zero)(x), torch.where(x > 0, 2 * x, 0.0))
+    assert torch.allclose(torch.func.grad(at_most_bound)(x), torch.where(x <= bound, 2 * x, 0.0))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.int64])
+def test_indices_at_most_match_torch(dtype):
+    """The filter's numpy comparison against ``torch.le`` and ``torch.nonzero``, at the bound itself
+    and next to it (a comparison in another dtype would move values across the bound)."""
+    if dtype.is_floating_point:
+        bound = distance_sq_threshold(1.3, dtype)
+        near = torch.tensor([bound.item()], dtype=dtype)
+        ladder = [near]
+        for direction in (-math.inf, math.inf):
+            step = near
+            for _ in range(3):
+                step = torch.nextafter(step, torch.tensor(direction, dtype=dtype))
+                ladder.append(step)
+        values = torch.cat(ladder + [torch.rand(5000, generator=_gen(5), dtype=dtype) * 3.4])
+    else:
+        bound = torch.tensor(999)
+        values = torch.randint(0, 2000, (5000,), generator=_gen(6))
+    mask = torch.empty(values.shape, dtype=torch.bool)
+    got = indices_at_most(values, bound, mask)
+    assert torch.equal(mask, values <= bound)
+    assert got.dtype == torch.int64 and torch.equal(got, torch.nonzero(values <= bound).view(-1))

@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from torchsph.neighbours.pairs import NeighbourPairs
-from torchsph.neighbours.rows import gather_rows, scaled_rows
+from torchsph.neighbours.rows import gather_rows, scaled_rows, true_indices
 from torchsph.sph.operators import PairGeometry, rowwise_dot
 from torchsph.sph.scatter import receiver_row_pointer, sum_over_neighbours
 
@@ -110,12 +110,12 @@ def wall_fluid_pairs(pairs: NeighbourPairs, is_fluid: Tensor) -> Tensor:
     # threads: 0.44 against 0.35 ms at 3.6e4 pairs, 1.26 against 1.79 ms at 4.4e5).
     rows = receiver_row_pointer(pairs) if pairs.num_pairs >= _ROWS_FROM_PAIRS else None
     if rows is None:
-        return _wall_fluid_mask(pairs, is_fluid).nonzero().squeeze(1)
-    walls = (~is_fluid).nonzero().squeeze(1)
+        return true_indices(_wall_fluid_mask(pairs, is_fluid))
+    walls = true_indices(~is_fluid)
     start = rows.index_select(0, walls).long()
     count = rows.index_select(0, walls + 1).long() - start
     total = int(count.sum())
     # Each wall's row start, minus the pairs listed before it, repeated over its row: + arange.
     first = start - (torch.cumsum(count, 0) - count)
     idx = torch.repeat_interleave(first, count, output_size=total) + torch.arange(total, device=first.device)
-    return gather_rows(idx, gather_rows(is_fluid, gather_rows(pairs.sender, idx)).nonzero().squeeze(1))
+    return gather_rows(idx, true_indices(gather_rows(is_fluid, gather_rows(pairs.sender, idx))))

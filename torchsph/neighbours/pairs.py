@@ -43,7 +43,7 @@ import torch
 from torch import Tensor
 
 from torchsph.neighbours.domain import Domain
-from torchsph.neighbours.rows import gather_rows, gather_values, tracks_derivatives
+from torchsph.neighbours.rows import gather_rows, gather_values, indices_at_most, tracks_derivatives
 
 __all__ = ["NeighbourPairs", "PairIndexCache", "find_pairs", "cell_order", "default_rows_per_cutoff", "pair_distance",
            "squared_pair_distance", "safe_sqrt", "distance_sq_threshold"]
@@ -805,32 +805,6 @@ def _fresh_buffers(specs: list[tuple[int, torch.dtype]], device: torch.device) -
     return [memory[o: o + count * dtype.itemsize].view(dtype) for o, (count, dtype) in zip(offsets, specs)]
 
 
-def _indices_at_most(values: Tensor, bound: Tensor, mask: Tensor | None = None) -> Tensor:
-    """``[K]`` int64 indices of the entries of the 1-D ``values`` that are ``<= bound`` (a 0-d tensor
-    of their dtype), ascending; ``mask`` (bool, shaped like ``values``) receives the comparison.
-
-    On the CPU numpy compares, in a third of the time of ``torch.le`` on this project's benchmark
-    machine (3.4e5 float64 values: 53 against 155 us), and its ``flatnonzero`` reads the mask.
-    """
-    if mask is None:
-        mask = torch.empty(values.shape, dtype=torch.bool, device=values.device)
-    if values.device.type == "cpu":
-        np.less_equal(values.numpy(), bound.numpy(), out=mask.numpy())
-        return _true_indices(mask)
-    return _true_indices(torch.le(values, bound, out=mask))
-
-
-def _true_indices(mask: Tensor) -> Tensor:
-    """``[K]`` int64 indices of the true entries of the 1-D bool ``mask``, ascending.
-
-    On the CPU numpy's ``flatnonzero`` (on a view, no copy) takes a fifth of the time of
-    ``torch.nonzero`` on this project's benchmark machine: 0.23 against 1.2 ms for 4.5e5 entries.
-    """
-    if mask.device.type == "cpu":
-        return torch.from_numpy(np.flatnonzero(mask.numpy()))
-    return torch.nonzero(mask).view(-1)
-
-
 def _floor_divide(values: Tensor, divisor: int, bound: int, *, out: Tensor) -> Tensor:
     """``values // divisor`` for int64 ``0 <= values < bound`` into ``out``, by one multiplication and
     one shift where that is exact (``bound * 2^s < 2^62``): 0.55x the time of numpy's scalar
@@ -1019,7 +993,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
                     torch.mul(r, r, out=dist_sq)
                 else:
                     dist_sq.add_(torch.mul(r, r, out=work))
-        flat = _indices_at_most(dist_sq, threshold, keep_buf[:t])  # self pairs are never candidates (_segments)
+        flat = indices_at_most(dist_sq, threshold, keep_buf[:t])  # self pairs are never candidates (_segments)
         stop = kept + flat.shape[0]
         if dense:
             receiver_rank = _floor_divide(flat, width, t, out=out_recv[kept:stop])
@@ -1069,7 +1043,7 @@ def _caller_order(order: Tensor, recv: Tensor, send: Tensor) -> tuple[Tensor, Te
     # Sorted in place (the sentinel n sorts after every sender).
     senders, columns = torch.sort(block, dim=1, out=(block, torch.empty_like(block)))
     # One nonzero finds the filled entries for all outputs (two masked_selects would each search).
-    filled = _indices_at_most(senders.view(-1), torch.tensor(n - 1))
+    filled = indices_at_most(senders.view(-1), torch.tensor(n - 1))
     perm = gather_values((first.index_select(0, inverse).unsqueeze(1) + columns).view(-1), filled)
     # The rows are the caller's receivers (width 0: nothing was kept, no row to divide by).
     row_length = max(width, 1)

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from torch import Tensor
 
 from torchsph.neighbours.domain import Domain
-from torchsph.neighbours.rows import gather_rows
+from torchsph.neighbours.rows import gather_rows, indices_at_most, true_indices
 from torchsph.neighbours.pairs import (NeighbourPairs, distance_sq_threshold, find_pairs, safe_sqrt,
                                       squared_pair_distance)
 
@@ -72,7 +72,7 @@ class VerletList:
         """
         listed = self.pairs
         if listed._evaluated_at(position):  # the build's own positions: its distances hold
-            keep = (listed.dist < radius).nonzero().squeeze(1)
+            keep = true_indices(listed.dist < radius)
             r_kept = gather_rows(listed.r_ij, keep)
             dist = gather_rows(listed.dist, keep)
         else:
@@ -80,7 +80,7 @@ class VerletList:
             # Filter on |r|^2 (exactly |r| < radius, see distance_sq_threshold): the square root is
             # taken for the kept pairs only.
             sq = squared_pair_distance(r_ij)
-            keep = (sq <= distance_sq_threshold(float(radius), sq.dtype)).nonzero().squeeze(1)
+            keep = indices_at_most(sq, distance_sq_threshold(float(radius), sq.dtype))
             r_kept = gather_rows(r_ij, keep)
             dist = safe_sqrt(gather_rows(sq, keep))
         return NeighbourPairs(gather_rows(listed.receiver, keep), gather_rows(listed.sender, keep),

@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 
 from torchsph.neighbours.pairs import NeighbourPairs
-from torchsph.neighbours.rows import gather_rows
+from torchsph.neighbours.rows import gather_rows, tracks_derivatives
 
 __all__ = ["sum_over_neighbours", "sum_weighted_senders", "receiver_row_pointer", "prepare_compiled_sums"]
 
@@ -47,7 +47,9 @@ def sum_over_neighbours(values_ij: Tensor, pairs: NeighbourPairs, num_particles:
     if matrix is None:
         out = values_ij.new_zeros((num_particles, *values_ij.shape[1:]))
         return out.index_add(0, pairs.receiver, values_ij)
-    out = _ReceiverSum.apply(flat, matrix, pairs.receiver)
+    # Without derivatives to track, the product itself: autograd.Function.apply binds its arguments
+    # through inspect.signature at every call (about 80 us, a tenth of a sum at 4e4 pairs).
+    out = _ReceiverSum.apply(flat, matrix, pairs.receiver) if tracks_derivatives(flat) else matrix @ flat
     return out.view(num_particles, *values_ij.shape[1:])
 
 
@@ -70,7 +72,11 @@ def sum_weighted_senders(weight_ij: Tensor, values: Tensor, pairs: NeighbourPair
         gathered = gather_rows(values, pairs.sender)
         weights = weight_ij if values.dim() == 1 else weight_ij.unsqueeze(1)
         return sum_over_neighbours(weights * gathered, pairs, values.shape[0])
-    return _WeightedSenderSum.apply(weight_ij, values, rows, _sender_columns(pairs, rows.dtype), pairs)
+    columns = _sender_columns(pairs, rows.dtype)
+    if not (tracks_derivatives(weight_ij) or tracks_derivatives(values)):
+        n = values.shape[0]
+        return _csr(rows, columns, weight_ij, (n, n)) @ values
+    return _WeightedSenderSum.apply(weight_ij, values, rows, columns, pairs)
 
 
 def receiver_row_pointer(pairs: NeighbourPairs) -> Tensor | None:
