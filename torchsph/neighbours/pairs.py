@@ -70,10 +70,13 @@ def default_rows_per_cutoff(dim: int) -> int:
 
 def squared_pair_distance(r_ij: Tensor) -> Tensor:
     """``|r_ij|^2`` over the last axis (``[E, d] -> [E]``), summed axis by axis without fused
-    multiply-adds (``find_pairs`` and ``VerletList.within`` compare exactly this sum)."""
-    sq = r_ij[..., 0] * r_ij[..., 0]
+    multiply-adds (``find_pairs`` and ``VerletList.within`` compare exactly this sum). The squares
+    are one product of the whole rows (contiguous: about half the time of squaring each strided
+    column), the same numbers."""
+    squares = r_ij * r_ij
+    sq = squares[..., 0]
     for k in range(1, r_ij.shape[-1]):
-        sq = sq + r_ij[..., k] * r_ij[..., k]
+        sq = sq + squares[..., k]
     return sq
 
 

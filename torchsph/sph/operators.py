@@ -22,12 +22,15 @@ __all__ = ["PairGeometry", "pair_geometry", "summation_density", "rowwise_dot"]
 def rowwise_dot(a: Tensor, b: Tensor) -> Tensor:
     """``sum_k a[:, k] b[:, k]`` for ``[E, d]`` inputs -> ``[E]``.
 
-    Written out per component: torch's reduction over a last axis of length 2 or 3 is several
-    times slower than d fused multiply-adds on CPU.
+    One product of the whole rows, then its columns summed in order: torch's reduction over a last
+    axis of length 2 or 3 is several times slower on the CPU, and products of single columns
+    (strided) 1.4-2x slower than one contiguous product (4.2e4 float32 rows: 43 against 98 us in
+    2D). The same sums, bitwise.
     """
-    out = a[:, 0] * b[:, 0]
+    products = a * b
+    out = products[:, 0]
     for k in range(1, a.shape[1]):
-        out = out + a[:, k] * b[:, k]
+        out = out + products[:, k]
     return out
 
 
