@@ -451,7 +451,7 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
         # int32 ranks (N < 2^31): the window tables built from them move half the bytes.
         table_bins = rows * (count + 2 * margin)
         start = torch.empty(table_bins + 1, dtype=_BIN_START_DTYPE, device=position.device)
-        start[0] = 0
+        start[:1].zero_()
         torch.cumsum(torch.bincount(cell, minlength=table_bins), 0, dtype=_BIN_START_DTYPE, out=start[1:])
         occupied = sorted_key = None
         x_bins = _XBins(count, width, start, margin)
@@ -476,8 +476,14 @@ def _row_index(position: Tensor, cutoff: float, domain: Domain | None, rows_per_
 
 
 def _ascending(key: Tensor) -> bool:
-    """Whether ``key`` ``[N]`` never decreases (then a stable sort by it is the identity)."""
-    return key.shape[0] < 2 or bool((key[1:] >= key[:-1]).all())
+    """Whether ``key`` ``[N]`` never decreases (then a stable sort by it is the identity); on the CPU
+    in numpy (a view), about a third of the time of the same torch ops at N = 10^4."""
+    if key.shape[0] < 2:
+        return True
+    if key.device.type == "cpu":
+        values = key.numpy()
+        return bool((values[1:] >= values[:-1]).all())
+    return bool((key[1:] >= key[:-1]).all())
 
 
 def _row_strides(axes: list[_Axis], pad: int) -> tuple[list[int], int]:
@@ -579,10 +585,9 @@ def _padded_bin_ranges(index: _RowIndex, stencil: list[tuple[tuple[int, ...], fl
     entries = stencil[: own_entry + 1] + stencil[own_entry:]
     # First and last bins of all windows as one [N, 2 (S + 1)] table (firsts, then lasts): one op
     # per step instead of two. A range's end is the first rank of the bin after its last bin.
-    offset = np.array([sum(step * st for step, st in zip(steps, index.strides)) * bins.row_stride
-                       for steps, _ in entries], dtype=np.float64)
+    offset, half_width = _window_offsets(tuple(entries), tuple(index.strides), bins.row_stride)
     # [2 (S + 1)] shifts, or [levels, 2 (S + 1)] with one row per level.
-    reach = (np.array([(w + slack) / bins.width for _, w in entries]) if index.sorted_level is None else
+    reach = ((half_width + slack) / bins.width if index.sorted_level is None else
              _level_reaches(index.axes, tuple(steps for steps, _ in entries), cutoff, slack, bins.width))
     shift = torch.from_numpy(np.concatenate([offset - reach, offset + 1.0 + reach], axis=-1)).to(device)
     table_x = index.sorted_table_x.unsqueeze(1)
@@ -597,6 +602,20 @@ def _padded_bin_ranges(index: _RowIndex, stencil: list[tuple[tuple[int, ...], fl
     ends[:, own_entry] = rank
     torch.add(rank, 1, out=starts[:, own_entry + 1])
     return starts, ends
+
+
+@functools.lru_cache(maxsize=64)
+def _window_offsets(entries: tuple[tuple[tuple[int, ...], float], ...], strides: tuple[int, ...],
+                    row_stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """``[E]`` bin offsets (float64) of the stencil rows ``entries`` ``(steps, half-width)`` in a table
+    of ``row_stride`` bins per row and row-id ``strides``, and their ``[E]`` half-widths [m]
+    (read-only; cached: they change only with the number of rows)."""
+    offset = np.array([sum(step * st for step, st in zip(steps, strides)) * row_stride for steps, _ in entries],
+                      dtype=np.float64)
+    half_width = np.array([w for _, w in entries], dtype=np.float64)
+    offset.setflags(write=False)
+    half_width.setflags(write=False)
+    return offset, half_width
 
 
 def _level_reaches(axes: list[_Axis], steps: tuple[tuple[int, ...], ...], cutoff: float, slack: float,
@@ -861,7 +880,11 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     # Each range's end among its receiver's candidates (ranges are in stencil-row order).
     local_end = torch.cumsum(counts, 1, dtype=torch.int64)
     per_receiver = local_end[:, -1]
-    total, width = torch.stack([per_receiver.sum(), per_receiver.max()]).tolist()  # one sync for both
+    if per_receiver.device.type == "cpu":  # numpy reads the column in place: a third of torch's time
+        counts_np = per_receiver.numpy()
+        total, width = int(counts_np.sum()), int(counts_np.max())
+    else:
+        total, width = torch.stack([per_receiver.sum(), per_receiver.max()]).tolist()  # one sync for both
     if total == 0:
         empty = torch.zeros(0, dtype=torch.int64, device=position.device)
         return empty, empty.clone(), position.new_zeros(0, d), position.new_zeros(0)
@@ -904,9 +927,9 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     # Outputs sized for every candidate and filled block by block: the pages past the kept pairs
     # are never written, so they cost address space but no memory, and no final concatenation.
     # One buffer each: an output may outlive the others.
-    out_recv, out_send = (_fresh_buffers([(total, torch.int64)], device)[0] for _ in range(2))
-    out_dist = _fresh_buffers([(total, position.dtype)], device)[0]
-    out_r = _fresh_buffers([(total * d, position.dtype)], device)[0].view(total, d)
+    out_recv, out_send = (_fresh_bytes(total * 8, device).view(torch.int64) for _ in range(2))
+    out_dist = _fresh_bytes(total * position.dtype.itemsize, device).view(position.dtype)
+    out_r = _fresh_bytes(total * d * position.dtype.itemsize, device).view(position.dtype).view(total, d)
     # Scratch, one block long, shared by all blocks; in the dense layout also the positions with
     # ``width`` entries at infinity appended (the slots past the last particle read them).
     f, i = position.dtype, _CANDIDATE_DTYPE
