@@ -927,7 +927,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     # Outputs sized for every candidate and filled block by block: the pages past the kept pairs
     # are never written, so they cost address space but no memory, and no final concatenation.
     # One buffer each: an output may outlive the others.
-    out_recv, out_send = (_fresh_bytes(total * 8, device).view(torch.int64) for _ in range(2))
+    out_recv, out_send = (_fresh_bytes(total * torch.int64.itemsize, device).view(torch.int64) for _ in range(2))
     out_dist = _fresh_bytes(total * position.dtype.itemsize, device).view(position.dtype)
     out_r = _fresh_bytes(total * d * position.dtype.itemsize, device).view(position.dtype).view(total, d)
     # Scratch, one block long, shared by all blocks; in the dense layout also the positions with
