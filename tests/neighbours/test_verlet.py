@@ -196,3 +196,23 @@ def test_within_equals_a_fresh_search_at_the_smaller_radius(periodic):
     assert bool((key[1:] > key[:-1]).all())  # still sorted by receiver, then sender
     assert torch.allclose(pairs.dist, pairs.r_ij.norm(dim=1), rtol=0, atol=1e-12)
     assert pairs.cutoff == 1.2 and bool((pairs.dist < 1.2).all())
+
+
+@pytest.mark.parametrize("at_build", [False, True], ids=["moved", "at-build"])
+def test_within_row_pointer_equals_one_built_from_its_receivers(at_build):
+    """The compacted list's receiver rows come from the listed one's by binary search: the same
+    pointer as one counted from the kept receivers, and sums over it equal ``index_add``'s."""
+    from torchsph.neighbours.pairs import _receiver_rows
+    from torchsph.sph.scatter import sum_over_neighbours
+
+    x = 6.0 * torch.rand(400, 2, generator=_gen(11), dtype=F64)
+    x[:5] = x[0]  # coincident particles, and a few particles without any neighbour
+    x[-3:] = torch.tensor([[50.0, 50.0], [60.0, 60.0], [70.0, 70.0]], dtype=F64)
+    verlet = build_verlet_list(x, cutoff=1.0, skin=0.3)
+    position = x if at_build else _move(x, 0.1, seed=12)  # x: the build's own tensor, distances reused
+    pairs = verlet.within(position, 1.1)
+    assert isinstance(pairs.index_cache.row_pointer, torch.Tensor)
+    assert torch.equal(pairs.index_cache.row_pointer, _receiver_rows(pairs.receiver, 400))
+    values = pairs.dist.unsqueeze(1) * pairs.r_ij
+    expected = torch.zeros(400, 2, dtype=F64).index_add_(0, pairs.receiver, values)
+    assert torch.allclose(sum_over_neighbours(values, pairs, 400), expected, rtol=1e-13, atol=1e-13)

@@ -46,7 +46,7 @@ from torchsph.neighbours.domain import Domain
 from torchsph.neighbours.rows import gather_rows, gather_values, indices_at_most, tracks_derivatives
 
 __all__ = ["NeighbourPairs", "PairIndexCache", "find_pairs", "cell_order", "default_rows_per_cutoff", "pair_distance",
-           "squared_pair_distance", "safe_sqrt", "distance_sq_threshold"]
+           "squared_pair_distance", "safe_sqrt", "distance_sq_threshold", "receiver_row_pointer"]
 
 # Relative slack on the search windows: the windows are supersets, the distance filter is exact.
 _WINDOW_SLACK = 1e-6
@@ -1075,6 +1075,30 @@ def _caller_order(order: Tensor, recv: Tensor, send: Tensor) -> tuple[Tensor, Te
     row_length = max(width, 1)
     receiver = _floor_divide(filled, row_length, n * row_length, out=torch.empty_like(filled))
     return receiver, gather_values(senders.view(-1), filled), perm
+
+
+def receiver_row_pointer(pairs: NeighbourPairs) -> Tensor | None:
+    """The receivers' CSR row pointer ``[N + 1]``: the pairs of receiver ``i`` are
+    ``rows[i]:rows[i + 1]``. Cached with the index lists; ``None`` where it does not apply (not the
+    CPU, torch.compile, pairs not sorted by receiver, no pairs)."""
+    if pairs.receiver.device.type != "cpu" or torch.compiler.is_compiling() or pairs.num_pairs == 0:
+        return None
+    cache = pairs.index_cache
+    if cache.row_pointer is None:
+        cache.row_pointer = _receiver_rows(pairs.receiver, pairs.num_particles)
+    return cache.row_pointer if isinstance(cache.row_pointer, Tensor) else None
+
+
+def _receiver_rows(receiver: Tensor, num_particles: int) -> Tensor | bool:
+    """CSR row pointer of sorted receivers (int32 where it fits); ``False`` unless sorted and in range."""
+    with torch.no_grad():
+        e = receiver.shape[0]
+        if bool((receiver[1:] < receiver[:-1]).any()) or int(receiver[0]) < 0 or int(receiver[-1]) >= num_particles:
+            return False
+        index_dtype = torch.int32 if max(e, num_particles) < 2**31 - 1 else torch.int64
+        rows = torch.zeros(num_particles + 1, dtype=index_dtype)
+        rows[1:] = torch.cumsum(torch.bincount(receiver, minlength=num_particles), 0)
+        return rows
 
 
 def _empty_pairs(position: Tensor, cutoff: float, domain: Domain | None) -> NeighbourPairs:

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
 from torch import Tensor
 
 from torchsph.neighbours.domain import Domain
 from torchsph.neighbours.rows import gather_rows, indices_at_most, true_indices
-from torchsph.neighbours.pairs import (NeighbourPairs, distance_sq_threshold, find_pairs, safe_sqrt,
-                                      squared_pair_distance)
+from torchsph.neighbours.pairs import (NeighbourPairs, PairIndexCache, distance_sq_threshold, find_pairs,
+                                      receiver_row_pointer, safe_sqrt, squared_pair_distance)
 
 __all__ = ["VerletList", "build_verlet_list"]
 
@@ -85,7 +86,21 @@ class VerletList:
             dist = safe_sqrt(gather_rows(sq, keep))
         return NeighbourPairs(gather_rows(listed.receiver, keep), gather_rows(listed.sender, keep),
                               r_kept, dist, listed.num_particles, float(radius), listed.domain, position,
-                              position._version)
+                              position._version, _kept_index_cache(listed, keep))
+
+
+def _kept_index_cache(listed: NeighbourPairs, keep: Tensor) -> PairIndexCache:
+    """The index cache of the pairs ``keep`` (ascending) of ``listed``, with the receivers' CSR row
+    pointer where ``listed`` has one (``receiver_row_pointer``, built once per list): the kept pairs
+    of receiver ``i`` begin after the kept pairs before ``listed``'s row ``i``, one binary search per
+    particle instead of a sortedness check, a count and a cumulative sum over the kept pairs (the
+    same pointer)."""
+    cache = PairIndexCache()
+    rows = receiver_row_pointer(listed)
+    if rows is not None and keep.shape[0] > 0:
+        dtype = torch.int32 if max(keep.shape[0], listed.num_particles) < 2**31 - 1 else torch.int64
+        cache.row_pointer = torch.searchsorted(keep, rows.to(keep.dtype)).to(dtype)
+    return cache
 
 
 def build_verlet_list(position: Tensor, *, cutoff: float, skin: float, domain: Domain | None = None,

@@ -22,7 +22,7 @@ import warnings
 import torch
 from torch import Tensor
 
-from torchsph.neighbours.pairs import NeighbourPairs
+from torchsph.neighbours.pairs import NeighbourPairs, receiver_row_pointer
 from torchsph.neighbours.rows import gather_rows, tracks_derivatives
 
 __all__ = ["sum_over_neighbours", "sum_weighted_senders", "receiver_row_pointer", "prepare_compiled_sums"]
@@ -79,18 +79,6 @@ def sum_weighted_senders(weight_ij: Tensor, values: Tensor, pairs: NeighbourPair
     return _WeightedSenderSum.apply(weight_ij, values, rows, columns, pairs)
 
 
-def receiver_row_pointer(pairs: NeighbourPairs) -> Tensor | None:
-    """The receivers' CSR row pointer ``[N + 1]``: the pairs of receiver ``i`` are
-    ``rows[i]:rows[i + 1]``. Cached with the index lists; ``None`` where it does not apply (not the
-    CPU, torch.compile, pairs not sorted by receiver, no pairs)."""
-    if pairs.receiver.device.type != "cpu" or torch.compiler.is_compiling() or pairs.num_pairs == 0:
-        return None
-    cache = pairs.index_cache
-    if cache.row_pointer is None:
-        cache.row_pointer = _receiver_rows(pairs.receiver, pairs.num_particles)
-    return cache.row_pointer if isinstance(cache.row_pointer, Tensor) else None
-
-
 def prepare_compiled_sums(pairs: NeighbourPairs) -> tuple[Tensor, ...]:
     """Build, outside a compiled region, what the compiled sums over ``pairs`` read: the receivers'
     row pointer, the senders as CSR columns and the pair indices ``0..E-1`` (int32 where they fit).
@@ -125,18 +113,6 @@ def _row_pointer(values_ij: Tensor, pairs: NeighbourPairs, num_particles: int) -
             or num_particles != pairs.num_particles or values_ij.shape[0] != pairs.num_pairs):
         return None
     return receiver_row_pointer(pairs)
-
-
-def _receiver_rows(receiver: Tensor, num_particles: int) -> Tensor | bool:
-    """CSR row pointer of sorted receivers (int32 where it fits); ``False`` unless sorted and in range."""
-    with torch.no_grad():
-        e = receiver.shape[0]
-        if bool((receiver[1:] < receiver[:-1]).any()) or int(receiver[0]) < 0 or int(receiver[-1]) >= num_particles:
-            return False
-        index_dtype = torch.int32 if max(e, num_particles) < 2**31 - 1 else torch.int64
-        rows = torch.zeros(num_particles + 1, dtype=index_dtype)
-        rows[1:] = torch.cumsum(torch.bincount(receiver, minlength=num_particles), 0)
-        return rows
 
 
 def _sender_columns(pairs: NeighbourPairs, index_dtype: torch.dtype) -> Tensor:
