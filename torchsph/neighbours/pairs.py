@@ -1089,14 +1089,18 @@ def receiver_row_pointer(pairs: NeighbourPairs) -> Tensor | None:
     return cache.row_pointer if isinstance(cache.row_pointer, Tensor) else None
 
 
+def row_pointer_dtype(num_pairs: int, num_particles: int) -> torch.dtype:
+    """int32 for a CSR row pointer (and column indices) where every index fits, else int64."""
+    return torch.int32 if max(num_pairs, num_particles) < 2**31 - 1 else torch.int64
+
+
 def _receiver_rows(receiver: Tensor, num_particles: int) -> Tensor | bool:
     """CSR row pointer of sorted receivers (int32 where it fits); ``False`` unless sorted and in range."""
     with torch.no_grad():
         e = receiver.shape[0]
         if bool((receiver[1:] < receiver[:-1]).any()) or int(receiver[0]) < 0 or int(receiver[-1]) >= num_particles:
             return False
-        index_dtype = torch.int32 if max(e, num_particles) < 2**31 - 1 else torch.int64
-        rows = torch.zeros(num_particles + 1, dtype=index_dtype)
+        rows = torch.zeros(num_particles + 1, dtype=row_pointer_dtype(e, num_particles))
         rows[1:] = torch.cumsum(torch.bincount(receiver, minlength=num_particles), 0)
         return rows
 

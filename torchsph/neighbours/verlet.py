@@ -10,7 +10,8 @@ from torch import Tensor
 from torchsph.neighbours.domain import Domain
 from torchsph.neighbours.rows import gather_rows, indices_at_most, true_indices
 from torchsph.neighbours.pairs import (NeighbourPairs, PairIndexCache, distance_sq_threshold, find_pairs,
-                                      receiver_row_pointer, safe_sqrt, squared_pair_distance)
+                                      receiver_row_pointer, row_pointer_dtype, safe_sqrt,
+                                      squared_pair_distance)
 
 __all__ = ["VerletList", "build_verlet_list"]
 
@@ -98,7 +99,7 @@ def _kept_index_cache(listed: NeighbourPairs, keep: Tensor) -> PairIndexCache:
     cache = PairIndexCache()
     rows = receiver_row_pointer(listed)
     if rows is not None and keep.shape[0] > 0:
-        dtype = torch.int32 if max(keep.shape[0], listed.num_particles) < 2**31 - 1 else torch.int64
+        dtype = row_pointer_dtype(keep.shape[0], listed.num_particles)
         cache.row_pointer = torch.searchsorted(keep, rows.to(keep.dtype)).to(dtype)
     return cache
 

@@ -47,9 +47,7 @@ def sum_over_neighbours(values_ij: Tensor, pairs: NeighbourPairs, num_particles:
     if matrix is None:
         out = values_ij.new_zeros((num_particles, *values_ij.shape[1:]))
         return out.index_add(0, pairs.receiver, values_ij)
-    # Without derivatives to track, the product itself: autograd.Function.apply binds its arguments
-    # through inspect.signature at every call (about 80 us, a tenth of a sum at 4e4 pairs).
-    out = _ReceiverSum.apply(flat, matrix, pairs.receiver) if tracks_derivatives(flat) else matrix @ flat
+    out = _call(_ReceiverSum, (flat,), flat, matrix, pairs.receiver)
     return out.view(num_particles, *values_ij.shape[1:])
 
 
@@ -72,11 +70,17 @@ def sum_weighted_senders(weight_ij: Tensor, values: Tensor, pairs: NeighbourPair
         gathered = gather_rows(values, pairs.sender)
         weights = weight_ij if values.dim() == 1 else weight_ij.unsqueeze(1)
         return sum_over_neighbours(weights * gathered, pairs, values.shape[0])
-    columns = _sender_columns(pairs, rows.dtype)
-    if not (tracks_derivatives(weight_ij) or tracks_derivatives(values)):
-        n = values.shape[0]
-        return _csr(rows, columns, weight_ij, (n, n)) @ values
-    return _WeightedSenderSum.apply(weight_ij, values, rows, columns, pairs)
+    return _call(_WeightedSenderSum, (weight_ij, values), weight_ij, values, rows,
+                 _sender_columns(pairs, rows.dtype), pairs)
+
+
+def _call(function: type[torch.autograd.Function], differentiable: tuple[Tensor, ...], *args):
+    """``function.apply(*args)``, or its ``forward`` alone where none of the ``differentiable``
+    inputs has a derivative to trace: ``apply`` binds its arguments through ``inspect.signature``
+    at every call (about 80 us, a tenth of a sum at 4e4 pairs)."""
+    if any(tracks_derivatives(t) for t in differentiable):
+        return function.apply(*args)
+    return function.forward(*args)
 
 
 def prepare_compiled_sums(pairs: NeighbourPairs) -> tuple[Tensor, ...]:
