@@ -429,15 +429,25 @@ def measure_memory(method: str, dim: int, n_target: int, threads: int, allocator
 
 
 def cpu_model() -> str:
-    """The CPU's model name from ``/proc/cpuinfo`` (Linux), else what ``platform`` knows."""
+    """The CPU's model name from ``/proc/cpuinfo`` (Linux) with its family and model numbers (a VM
+    may show only "AMD EPYC": family 23 is Zen 1/2, 25 is Zen 3/4), else what ``platform`` knows."""
+    fields = {}
     try:
         with open("/proc/cpuinfo") as fh:
             for line in fh:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key in ("model name", "cpu family", "model") and key not in fields:
+                    fields[key] = value.strip()
+                if not line.strip() and fields:
+                    break  # the first processor's block is enough
     except OSError:
         pass
-    return platform.processor() or platform.machine() or "unknown"
+    if "model name" not in fields:
+        return platform.processor() or platform.machine() or "unknown"
+    if "cpu family" in fields and "model" in fields:
+        return f"{fields['model name']} (family {fields['cpu family']}, model {fields['model']})"
+    return fields["model name"]
 
 
 def machine_info(threads: int) -> dict:
