@@ -7,7 +7,7 @@ import torch
 
 from torchsph.neighbours import rows as rows_module
 from torchsph.neighbours.pairs import distance_sq_threshold
-from torchsph.neighbours.rows import gather_rows, gather_values, indices_at_most, scaled_rows, true_indices
+from torchsph.neighbours.rows import gather_rows, gather_values, indices_at_most, scaled_rows, true_indices, where_rows
 
 
 def _gen(seed: int) -> torch.Generator:
@@ -110,6 +110,47 @@ def test_scaled_rows_of_a_view_and_of_zero_rows():
     scale = torch.linspace(-1.0, 1.0, 200)
     assert torch.equal(scaled_rows(scale, base[:, :2]), scale.unsqueeze(1) * base[:, :2])
     assert scaled_rows(torch.empty(0), torch.empty(0, 2)).shape == (0, 2)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_where_rows_equals_the_broadcast_where_bitwise(dtype, d):
+    rows = _rows(3000, d, dtype)
+    other = _rows(3000, d, dtype, seed=8)
+    rows[5, 0], rows[6, -1] = -0.0, math.nan  # signed zeros and NaNs are kept as they are
+    mask = _rows(3000, 1, torch.float64, seed=9).squeeze(1) > 0
+    col = mask.unsqueeze(1)
+    for a, b in [(where_rows(mask, rows, other), torch.where(col, rows, other)),
+                 (where_rows(mask, rows, 0.0), torch.where(col, rows, torch.zeros_like(rows))),
+                 (where_rows(mask, rows, other[0]), torch.where(col, rows, other[0])),  # one row for all
+                 (where_rows(mask[:2000], rows[1000:], other[:2000]), torch.where(col[:2000], rows[1000:], other[:2000]))]:
+        assert a.dtype == b.dtype and a.shape == b.shape
+        assert torch.equal(a.view(torch.int64 if dtype == torch.float64 else torch.int32),
+                           b.view(torch.int64 if dtype == torch.float64 else torch.int32))
+
+
+def test_where_rows_of_views_that_cannot_be_complex_and_of_no_rows():
+    base = _rows(200, 3, torch.float64)
+    mask = torch.arange(200) % 3 == 0
+    assert torch.equal(where_rows(mask, base[:, 1:], base[:, :2]), torch.where(mask[:, None], base[:, 1:], base[:, :2]))
+    assert torch.equal(where_rows(mask, base[:, ::2], 1.5), torch.where(mask[:, None], base[:, ::2], 1.5))
+    assert where_rows(torch.zeros(0, dtype=torch.bool), torch.empty(0, 2), 0.0).shape == (0, 2)
+
+
+def test_where_rows_gradients_equal_those_of_the_broadcast_where():
+    for dtype in (torch.float32, torch.float64):
+        rows = _rows(300, 2, dtype).requires_grad_()
+        other = _rows(300, 2, dtype, seed=10).requires_grad_()
+        mask = _rows(300, 1, torch.float64, seed=11).squeeze(1) > 0
+        weight = _rows(300, 2, dtype, seed=12)
+        fast = torch.autograd.grad((where_rows(mask, rows, other) * weight).sum(), (rows, other))
+        plain = torch.autograd.grad((torch.where(mask[:, None], rows, other) * weight).sum(), (rows, other))
+        for a, b in zip(fast, plain):
+            assert torch.equal(a, b)
+    rows = _rows(20, 2, torch.float64).requires_grad_()
+    other = _rows(20, 2, torch.float64, seed=13).requires_grad_()
+    mask = torch.arange(20) % 2 == 0
+    assert torch.autograd.gradcheck(lambda a, b: where_rows(mask, a, b), (rows, other))
 
 
 def test_gradients_equal_those_of_the_plain_operations():

@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from torchsph.neighbours.pairs import NeighbourPairs
-from torchsph.neighbours.rows import gather_rows, scaled_rows, true_indices
+from torchsph.neighbours.rows import gather_rows, scaled_rows, true_indices, where_rows
 from torchsph.sph.operators import PairGeometry, rowwise_dot
 from torchsph.sph.scatter import receiver_row_pointer, sum_over_neighbours
 
@@ -87,7 +87,7 @@ def adami_wall_state(
     hydrostatic = rowwise_dot(body_acceleration, sums[:, 2:2 + d])
     p_wall = torch.where(has_fluid, (sums[:, 1] + hydrostatic) / safe, torch.zeros_like(w_sum))
     smoothed = sums[:, 2 + d:] / safe.unsqueeze(1)
-    ghost = torch.where(has_fluid.unsqueeze(1), 2.0 * velocity - smoothed, velocity)
+    ghost = where_rows(has_fluid, 2.0 * velocity - smoothed, velocity)
     return WallState(pressure=p_wall, ghost_velocity=ghost)
 
 

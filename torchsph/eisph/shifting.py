@@ -6,7 +6,7 @@ import torch
 from torch import Tensor
 
 from torchsph.neighbours.pairs import pair_distance
-from torchsph.neighbours.rows import gather_rows, scaled_rows
+from torchsph.neighbours.rows import gather_rows, scaled_rows, where_rows
 from torchsph.sph.kernels import Kernel
 from torchsph.sph.operators import PairGeometry, rowwise_dot
 from torchsph.sph.scatter import sum_over_neighbours
@@ -48,7 +48,7 @@ def fickian_shift(
     shift = -(coefficient * h * dt) * speed.unsqueeze(1) * grad_c
     length = torch.sqrt((shift * shift).sum(dim=1)).clamp_min(1e-300)
     shift = shift * (0.2 * h / length).clamp(max=1.0).unsqueeze(1)
-    return torch.where(is_fluid.unsqueeze(1), shift, torch.zeros_like(shift))
+    return where_rows(is_fluid, shift, 0.0)
 
 
 def shifted_velocity_correction(velocity: Tensor, volume: Tensor, geometry: PairGeometry, shift: Tensor) -> Tensor:

@@ -34,6 +34,7 @@ from torchsph.eisph.config import EISPHConfig, WallSlip
 from torchsph.eisph.forces import viscous_acceleration
 from torchsph.eisph.map_boundaries import MapContact, boundary_pressure_sums
 from torchsph.eisph.pressure import jacobi_sweep, poisson_system, pressure_acceleration
+from torchsph.neighbours.rows import where_rows
 from torchsph.particles.state import ParticleState
 from torchsph.sph.operators import PairGeometry
 
@@ -92,7 +93,7 @@ class NonPressureAcceleration(nn.Module):
             if wall is None:
                 sender_velocity, sender_weight = velocity, None
             elif self.config.wall_slip is WallSlip.NO_SLIP:
-                sender_velocity = torch.where(state.is_fluid.unsqueeze(1), velocity, wall.ghost_velocity)
+                sender_velocity = where_rows(state.is_fluid, velocity, wall.ghost_velocity)
                 sender_weight = None
             else:
                 sender_velocity, sender_weight = velocity, state.is_fluid.to(velocity.dtype)

@@ -19,6 +19,7 @@ from torchsph.eisph.shifting import fickian_shift, shifted_velocity_correction
 from torchsph.eisph.stages import (AdamiWalls, ExplicitPressure, NonPressureAcceleration, PressureGradientAcceleration,
                                    PressureInputs, PressureStage)
 from torchsph.neighbours.pairs import NeighbourPairs
+from torchsph.neighbours.rows import where_rows
 from torchsph.particles.state import ParticleState
 from torchsph.sph.kernels import Kernel
 from torchsph.sph.operators import pair_geometry
@@ -232,7 +233,6 @@ class EISPHStep(nn.Module):
         pairs = pairs.at(state.position)
         geometry = pair_geometry(pairs, kernel, eta_sq=cfg.eta_sq_ratio * h * h)
         fluid = state.is_fluid
-        fluid_col = fluid.unsqueeze(1)
         # Under torch.compile the wall pass always runs (no wall particle: it adds zeros), since
         # branching on tensor data would break the graph.
         has_walls = torch.compiler.is_compiling() or bool((~fluid).any())
@@ -272,9 +272,9 @@ class EISPHStep(nn.Module):
         # Walls take the body force too: their extrapolated pressure (Adami) carries the gradient
         # rho (g - a_w) that holds them at their prescribed velocity, so in the divergence of u*
         # they move with u_w + dt g, and a fluid at rest next to a wall sees no false source.
-        non_pressure = torch.where(fluid_col, non_pressure, g)
+        non_pressure = where_rows(fluid, non_pressure, g)
         velocity_star = state.velocity + dt_col * non_pressure
-        non_pressure = torch.where(fluid_col, non_pressure, torch.zeros_like(non_pressure))
+        non_pressure = where_rows(fluid, non_pressure, 0.0)
 
         # 2. intermediate density from the continuity equation with u*.
         div_u, div_r = velocity_and_position_divergence(velocity_star, volume, geometry)
@@ -297,7 +297,7 @@ class EISPHStep(nn.Module):
         if contact is not None:
             a_p = a_p + boundary_pressure_acceleration(pressure, density_star, g, rho0, contact,
                                                        clamp=cfg.free_surface)
-        a_p = torch.where(fluid_col, a_p, torch.zeros_like(a_p))
+        a_p = where_rows(fluid, a_p, 0.0)
         shift = (fickian_shift(state.velocity, volume, fluid, geometry, kernel, dt=dt_col, coefficient=cfg.shifting)
                  if cfg.shifting > 0 else None)
         fields = EISPHFields(
@@ -373,15 +373,14 @@ def advance(
 
     Periodic axes of ``pairs.domain`` wrap the new positions.
     """
-    fluid_col = state.is_fluid.unsqueeze(1)
     dt_col = time_step_column(particle_time_step(dt, state))
-    velocity = torch.where(fluid_col, state.velocity + dt_col * du_dt, state.velocity)
+    velocity = where_rows(state.is_fluid, state.velocity + dt_col * du_dt, state.velocity)
     rate = velocity if dx_dt is None else dx_dt
     position = state.position + dt_col * rate
     if acc.fields.shift is not None:
         position = position + acc.fields.shift
         velocity = velocity + acc.fields.shift_velocity
-    position = torch.where(fluid_col, position, state.position)
+    position = where_rows(state.is_fluid, position, state.position)
     if pairs.domain is not None:
         position = pairs.domain.wrap(position)
     return state.replace(

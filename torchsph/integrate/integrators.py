@@ -13,11 +13,11 @@ import dataclasses
 
 from typing import Sequence
 
-import torch
 from torch import Tensor, nn
 
 from torchsph.eisph.step import Acceleration, EISPHStep, StepResult, TimeStep, advance, particle_time_step, time_step_column
 from torchsph.neighbours.pairs import NeighbourPairs
+from torchsph.neighbours.rows import where_rows
 from torchsph.particles.state import ParticleState
 
 __all__ = ["Integrator", "SymplecticEuler", "Heun", "RK4", "INTEGRATORS", "integrator_from_name"]
@@ -52,11 +52,10 @@ class SymplecticEuler(Integrator):
 def _stage_state(state: ParticleState, pairs: NeighbourPairs, dt: TimeStep, dx: Tensor, du: Tensor) -> ParticleState:
     """``x + dt dx``, ``u + dt du`` on fluid particles (the tableau's c is in dx, du); pressure stays at p^n."""
     c_dt = time_step_column(particle_time_step(dt, state))
-    fluid_col = state.is_fluid.unsqueeze(1)
-    position = torch.where(fluid_col, state.position + c_dt * dx, state.position)
+    position = where_rows(state.is_fluid, state.position + c_dt * dx, state.position)
     if pairs.domain is not None:
         position = pairs.domain.wrap(position)
-    velocity = torch.where(fluid_col, state.velocity + c_dt * du, state.velocity)
+    velocity = where_rows(state.is_fluid, state.velocity + c_dt * du, state.velocity)
     return state.replace(position=position, velocity=velocity)
 
 

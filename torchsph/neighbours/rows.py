@@ -29,7 +29,8 @@ import torch
 from torch import Tensor
 from torch.autograd import forward_ad
 
-__all__ = ["gather_rows", "gather_values", "indices_at_most", "scaled_rows", "tracks_derivatives", "true_indices"]
+__all__ = ["gather_rows", "gather_values", "indices_at_most", "scaled_rows", "tracks_derivatives", "true_indices",
+           "where_rows"]
 
 # torch.func's wrapper test is not public API; without it every tensor counts as possibly wrapped.
 _is_functorch_wrapped = getattr(getattr(torch._C, "_functorch", None), "is_functorch_wrapped_tensor",
@@ -53,15 +54,18 @@ def _as_complex(rows: Tensor, dtypes: tuple[torch.dtype, ...]) -> Tensor | None:
     return torch.view_as_complex(rows)
 
 
-# Gathers at least this long are split into one row per thread (``gather_values``).
-_PARALLEL_GATHER = 1 << 16
+# Gathers at least this long are split into one row per thread (``gather_values``): torch's own
+# parallel grain. On this project's benchmark machine (2 threads) the split takes 0.64-0.86x the
+# time of ``index_select`` at 4e4 indices in isolation and about the same at 2e4 (in the default dam
+# break, about 4e4 pairs, 0.89-1.03x its time against 2^16: within the noise of those runs).
+_PARALLEL_GATHER = 1 << 15
 
 
 def gather_values(values: Tensor, index: Tensor, *, out: Tensor | None = None) -> Tensor:
     """``values.index_select(0, index)`` for 1-D ``values`` and ``index`` (int32 or int64), optionally
     into ``out`` (then not differentiable).
 
-    On the CPU, with several threads and at least ``2^16`` indices, ``gather`` on ``values`` expanded
+    On the CPU, with several threads and at least ``2^15`` indices, ``gather`` on ``values`` expanded
     to one row per thread: 0.55-0.7x the time of ``index_select`` on this project's benchmark
     machine (2 threads, 3.4e5 values). The same values, bitwise; differentiable with respect to
     ``values`` (without ``out``).
@@ -113,6 +117,25 @@ def scaled_rows(scale: Tensor, vectors: Tensor) -> Tensor:
     if z is None:
         return scale.unsqueeze(-1) * vectors
     return torch.view_as_real(z * scale)
+
+
+def where_rows(mask: Tensor, rows: Tensor, other: Tensor | float) -> Tensor:
+    """``torch.where(mask[:, None], rows, other)``: the ``[N, d]`` rows where the ``[N]`` bool ``mask``
+    holds, else ``other`` (``[N, d]`` rows like ``rows``, or a Python number for every entry).
+
+    ``[N, 2]`` float32 / float64 rows on the CPU select one complex number per row: the same values,
+    bitwise, in about 0.4x the time of the broadcast ``[N, 1]`` mask (2120 rows: 7.7 against 19 us).
+    Differentiable in ``rows`` and ``other``.
+    """
+    z = _as_complex(rows, (torch.float32, torch.float64)) if mask.dim() == 1 else None
+    if z is not None:
+        if isinstance(other, Tensor):
+            other_z = _as_complex(other, (rows.dtype,)) if other.shape == rows.shape else None
+        else:
+            other_z = float(other)
+        if other_z is not None:
+            return torch.view_as_real(torch.where(mask, z, other_z))
+    return torch.where(mask.unsqueeze(-1), rows, other)
 
 
 def true_indices(mask: Tensor) -> Tensor:
