@@ -1,4 +1,4 @@
-"""Row gathers and row scalings of ``[N, 2]`` / ``[E, 2]`` tensors at the cost of ``[N]`` / ``[E]`` ones.
+"""Row gathers, scalings and selections of ``[N, 2]`` / ``[E, 2]`` tensors at the cost of ``[N]`` / ``[E]`` ones.
 
 On the CPU, torch moves and broadcasts short rows one row at a time: gathering ``[N, 2]`` rows
 costs about twice as much as gathering ``[N]`` values (AMD EPYC, 2 threads, 4.4e5 pairs: 0.68 ms
@@ -15,7 +15,9 @@ splits the same copies across the threads: ``gather_values`` does that for long 
 ``gather_rows`` gathers its complex rows with it.
 
 Every SPH pair pass gathers velocities at the senders and receivers and scales ``[E, d]`` pair
-vectors by a per-pair factor, so these functions are used wherever that happens.
+vectors by a per-pair factor, and every step keeps the fluid's rows of ``[N, d]`` fields
+(``torch.where`` of an ``[N, 1]`` mask, broadcast row by row), so these functions are used wherever
+that happens.
 
 Selecting pairs goes the same way: torch's CPU ``nonzero`` takes five times numpy's
 ``flatnonzero`` and ``torch.le`` three times numpy's comparison, so ``true_indices`` and
