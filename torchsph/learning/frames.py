@@ -27,10 +27,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import torch
 from torch import Tensor, nn
 
 from torchsph.neighbours.pairs import NeighbourPairs
+from torchsph.neighbours.rows import where_rows
 from torchsph.particles.state import ParticleState
 
 __all__ = ["FrameUnits", "PerFrameAcceleration", "FrameStep", "FrameStepResult"]
@@ -133,10 +133,9 @@ class FrameStep(nn.Module):
         if output.shape != state.position.shape:
             raise ValueError(f"the model must return [N, d] = {list(state.position.shape)}, got {list(output.shape)}")
         velocity = frame_state.velocity + output if self.predicts == "acceleration" else output
-        fluid_col = state.is_fluid.unsqueeze(1)
-        position = torch.where(fluid_col, state.position + velocity, state.position)
+        position = where_rows(state.is_fluid, state.position + velocity, state.position)
         if pairs.domain is not None:
             position = pairs.domain.wrap(position)
-        velocity_si = torch.where(fluid_col, self.units.velocity_to_si(velocity), state.velocity)
+        velocity_si = where_rows(state.is_fluid, self.units.velocity_to_si(velocity), state.velocity)
         new_state = state.replace(position=position, velocity=velocity_si, time=state.time + interval)
         return FrameStepResult(state=new_state, output=output, dt=interval)

@@ -43,7 +43,7 @@ import torch
 from torch import Tensor
 
 from torchsph.neighbours.domain import Domain
-from torchsph.neighbours.rows import gather_rows, gather_values, indices_at_most, tracks_derivatives
+from torchsph.neighbours.rows import gather_rows, gather_values, indices_at_most, rowwise_dot, tracks_derivatives
 
 __all__ = ["NeighbourPairs", "PairIndexCache", "find_pairs", "cell_order", "default_rows_per_cutoff", "pair_distance",
            "squared_pair_distance", "safe_sqrt", "distance_sq_threshold", "receiver_row_pointer"]
@@ -70,14 +70,9 @@ def default_rows_per_cutoff(dim: int) -> int:
 
 def squared_pair_distance(r_ij: Tensor) -> Tensor:
     """``|r_ij|^2`` over the last axis (``[E, d] -> [E]``), summed axis by axis without fused
-    multiply-adds (``find_pairs`` and ``VerletList.within`` compare exactly this sum). The squares
-    are one product of the whole rows (contiguous: about half the time of squaring each strided
-    column), the same numbers."""
-    squares = r_ij * r_ij
-    sq = squares[..., 0]
-    for k in range(1, r_ij.shape[-1]):
-        sq = sq + squares[..., k]
-    return sq
+    multiply-adds (``rowwise_dot(r_ij, r_ij)``; ``find_pairs`` and ``VerletList.within`` compare
+    exactly this sum)."""
+    return rowwise_dot(r_ij, r_ij)
 
 
 def safe_sqrt(sq: Tensor) -> Tensor:
@@ -1098,7 +1093,7 @@ def _receiver_rows(receiver: Tensor, num_particles: int) -> Tensor | bool:
     """CSR row pointer of sorted receivers (int32 where it fits); ``False`` unless sorted and in range."""
     with torch.no_grad():
         e = receiver.shape[0]
-        if bool((receiver[1:] < receiver[:-1]).any()) or int(receiver[0]) < 0 or int(receiver[-1]) >= num_particles:
+        if not _ascending(receiver) or int(receiver[0]) < 0 or int(receiver[-1]) >= num_particles:
             return False
         rows = torch.zeros(num_particles + 1, dtype=row_pointer_dtype(e, num_particles))
         rows[1:] = torch.cumsum(torch.bincount(receiver, minlength=num_particles), 0)

@@ -12,26 +12,11 @@ from dataclasses import dataclass
 from torch import Tensor
 
 from torchsph.neighbours.pairs import NeighbourPairs
-from torchsph.neighbours.rows import gather_rows, scaled_rows
+from torchsph.neighbours.rows import gather_rows, rowwise_dot, scaled_rows
 from torchsph.sph.kernels import Kernel
 from torchsph.sph.scatter import sum_over_neighbours
 
 __all__ = ["PairGeometry", "pair_geometry", "summation_density", "rowwise_dot"]
-
-
-def rowwise_dot(a: Tensor, b: Tensor) -> Tensor:
-    """``sum_k a[:, k] b[:, k]`` for ``[E, d]`` inputs -> ``[E]``.
-
-    One product of the whole rows, then its columns summed in order: torch's reduction over a last
-    axis of length 2 or 3 is several times slower on the CPU, and products of single columns
-    (strided) 1.4-2x slower than one contiguous product (4.2e4 float32 rows: 43 against 98 us in
-    2D). The same sums, bitwise.
-    """
-    products = a * b
-    out = products[:, 0]
-    for k in range(1, a.shape[1]):
-        out = out + products[:, k]
-    return out
 
 
 @dataclass(frozen=True)
