@@ -205,11 +205,17 @@ def _plot(rows: list[dict], out: Path) -> None:
         plt.close(fig)
 
 
+
+def _machine_line(machine: dict) -> str:
+    """The machine a results table was measured on, as its first line."""
+    return (f"Machine: {machine['cpu']}, {machine['threads']} thread(s), torch {machine['torch']}, "
+            f"{machine['date']}.")
+
 def _save(rows: list[dict], out: Path, name: str) -> None:
     machine = {"cpu": cpu_model(), "threads": torch.get_num_threads(),
                "torch": torch.__version__, "date": time.strftime("%Y-%m-%d")}
     for suffix, text in ((".json", json.dumps({"machine": machine, "rows": rows}, indent=1)),
-                         (".md", _summary(rows) + "\n" + _table(rows) + "\n")):
+                         (".md", _machine_line(machine) + "\n\n" + _summary(rows) + "\n" + _table(rows) + "\n")):
         atomic_write_text(out / f"{name}{suffix}", text)
 
 

@@ -430,6 +430,12 @@ def _tables(rows: list[dict]) -> str:
     return "\n\n".join(parts)
 
 
+
+def _machine_line(machine: dict) -> str:
+    """The machine a results table was measured on, as its first line."""
+    return (f"Machine: {machine['cpu']}, {machine['threads']} thread(s), torch {machine['torch']}, "
+            f"{machine['date']}.")
+
 def _save(rows: list[dict], args: argparse.Namespace, started: float) -> None:
     machine = {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
                "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
@@ -441,7 +447,7 @@ def _save(rows: list[dict], args: argparse.Namespace, started: float) -> None:
                 or (r["section"] == "sweep" and r["case"] not in args.sweep_cases)]
         rows = kept + rows
     payload = {"machine": machine, "summary": sweep_summary(rows), "rows": rows}
-    for suffix, text in ((".json", json.dumps(payload, indent=1, default=float)), (".md", _tables(rows) + "\n")):
+    for suffix, text in ((".json", json.dumps(payload, indent=1, default=float)), (".md", _machine_line(machine) + "\n\n" + _tables(rows) + "\n")):
         atomic_write_text(args.out / f"{name}{suffix}", text)  # an interrupted run never leaves half a table
 
 

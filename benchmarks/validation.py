@@ -115,6 +115,12 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+
+def _machine_line(machine: dict) -> str:
+    """The machine a results table was measured on, as its first line."""
+    return (f"Machine: {machine['cpu']}, {machine['threads']} thread(s), torch {machine['torch']}, "
+            f"{machine['date']}.")
+
 def _save(rows: list[dict], args: argparse.Namespace) -> None:
     machine = {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
                "torch": torch.__version__, "date": time.strftime("%Y-%m-%d")}
@@ -125,7 +131,7 @@ def _save(rows: list[dict], args: argparse.Namespace) -> None:
         kept = [r for r in json.loads(previous.read_text())["rows"] if r["case"] not in ran]
         rows = kept + rows
     for suffix, text in ((".json", json.dumps({"machine": machine, "rows": rows}, indent=1)),
-                         (".md", _table(rows) + "\n")):
+                         (".md", _machine_line(machine) + "\n\n" + _table(rows) + "\n")):
         atomic_write_text(args.out / f"{name}{suffix}", text)
 
 
