@@ -1,4 +1,4 @@
-"""Every code block in the README runs.
+"""Every code block in the README and in ``docs/`` runs.
 
 ``python`` blocks are executed as they stand (they are written short). ``toml`` blocks are scene
 files: each is loaded and run for a few steps. ``bash`` blocks are executed command by command
@@ -21,13 +21,22 @@ import torchsph
 from torchsph.cli import build_parser, main
 
 ROOT = Path(__file__).parents[1]
-README = (ROOT / "README.md").read_text()
-BLOCKS = [(m.group(1), m.group(2), README[: m.start()].count("\n") + 1)
-          for m in re.finditer(r"^```(\w+)\n(.*?)^```", README, flags=re.S | re.M)]
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 
 
-def _blocks(language: str) -> list[tuple[str, int]]:
-    return [(code, line) for lang, code, line in BLOCKS if lang == language]
+def _page_blocks(page: Path) -> list[tuple[str, str, str]]:
+    """``(language, code, "page:line")`` of every fenced block of a page."""
+    text = page.read_text()
+    name = page.relative_to(ROOT).as_posix()
+    return [(m.group(1), m.group(2), f"{name}:{text[: m.start()].count(chr(10)) + 1}")
+            for m in re.finditer(r"^```(\w+)\n(.*?)^```", text, flags=re.S | re.M)]
+
+
+BLOCKS = [block for page in PAGES for block in _page_blocks(page)]
+
+
+def _blocks(language: str) -> list[tuple[str, str]]:
+    return [(code, where) for lang, code, where in BLOCKS if lang == language]
 
 
 def _commands(code: str) -> list[list[str]]:
@@ -47,27 +56,28 @@ def _commands(code: str) -> list[list[str]]:
 
 
 def test_readme_has_blocks_of_each_kind():
-    languages = {lang for lang, _, _ in BLOCKS}
-    assert {"python", "bash", "toml"} <= languages
+    in_readme = {lang for lang, _, where in BLOCKS if where.startswith("README.md:")}
+    assert {"python", "bash"} <= in_readme
+    assert "toml" in {lang for lang, _, _ in BLOCKS}  # the scene-file example, docs/scene-files.md
 
 
-@pytest.mark.parametrize("code,line", _blocks("python"), ids=lambda v: str(v) if isinstance(v, int) else "")
-def test_python_block_runs(code, line, tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("code,where", _blocks("python"), ids=lambda v: v if isinstance(v, str) and ".md:" in v else "")
+def test_python_block_runs(code, where, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     monkeypatch.syspath_prepend(str(ROOT))
-    exec(compile(code, f"README.md:{line}", "exec"), {"__name__": "__readme__"})
+    exec(compile(code, where, "exec"), {"__name__": "__readme__"})
 
 
-@pytest.mark.parametrize("code,line", _blocks("toml"), ids=lambda v: str(v) if isinstance(v, int) else "")
-def test_toml_block_is_a_scene_that_runs(code, line, tmp_path):
+@pytest.mark.parametrize("code,where", _blocks("toml"), ids=lambda v: v if isinstance(v, str) and ".md:" in v else "")
+def test_toml_block_is_a_scene_that_runs(code, where, tmp_path):
     path = tmp_path / "scene.toml"
     path.write_text(code)
     result = torchsph.run(path, max_steps=3)
     assert result.summary["steps"] == 3
 
 
-@pytest.mark.parametrize("code,line", _blocks("bash"), ids=lambda v: str(v) if isinstance(v, int) else "")
-def test_bash_block_commands_run(code, line, tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("code,where", _blocks("bash"), ids=lambda v: v if isinstance(v, str) and ".md:" in v else "")
+def test_bash_block_commands_run(code, where, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     for name in ("examples", "datasets"):  # the commands name files relative to the project
         (tmp_path / name).symlink_to(ROOT / name)
@@ -82,6 +92,6 @@ def test_bash_block_commands_run(code, line, tmp_path, monkeypatch, capsys):
         if redirect is not None:
             target = tmp_path / args[redirect + 1]
             args = args[:redirect]
-        assert main(args) == 0, f"README.md:{line}: torchsph {' '.join(args)}"
+        assert main(args) == 0, f"{where}: torchsph {' '.join(args)}"
         if redirect is not None:
             target.write_text(capsys.readouterr().out)
