@@ -26,7 +26,7 @@ Writes ``benchmarks/results/boundaries{_quick}.{json,md}`` (atomically) and
 ``benchmarks/results/boundaries{_quick}_*.png``.
 
     .venv/bin/python benchmarks/boundaries.py --quick    # small versions (a few minutes)
-    .venv/bin/python benchmarks/boundaries.py            # the README table (about 15 CPU minutes)
+    .venv/bin/python benchmarks/boundaries.py            # the tables of docs/performance.md §9 (about 15 CPU minutes)
 """
 
 from __future__ import annotations

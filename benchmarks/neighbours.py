@@ -568,7 +568,7 @@ def main(argv: list[str] | None = None) -> int:
     for dim in (2, 3):
         for n_target in sizes[dim]:
             # Peak memory first, each build in a fresh process. The vesin run doubles as a crash
-            # probe: vesin 0.6.2 dies with SIGFPE on large flat (2D) systems, see the README note
+            # probe: vesin 0.6.2 dies with SIGFPE on large flat (2D) systems, see docs/performance.md §3
             # in the output; such a size then has no vesin numbers.
             memory = {}
             measure = not args.no_memory and (not args.quick or n_target == sizes[dim][-1])

@@ -69,7 +69,7 @@ def test_link_check_sees_links():
     assert "docs/scheme.md" in _relative_links(README)
 
 
-FORBIDDEN = re.compile(r"algorithms\.md|design notes|\.\./shared|/work/shared", re.IGNORECASE)
+FORBIDDEN = re.compile(r"algorithms\.md|design notes|\bthe notes\b|\.\./shared|/work/shared", re.IGNORECASE)
 
 
 @pytest.mark.xfail(strict=False, reason="applied at merge")
