@@ -1,4 +1,4 @@
-"""retain_freed_memory: freed large blocks are reused instead of faulted in again (torchsph.memory)."""
+"""retain_freed_memory: freed large blocks are reused instead of faulted in again (torchsph.backend.memory)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from torchsph.memory import retain_freed_memory
+from torchsph.backend import retain_freed_memory
 
 # Fill a 64 MiB tensor five times; print the page faults of fills 2-5. glibc serves a block that
 # large with a fresh mmap each time (above its 32 MiB ceiling for the dynamic threshold), so by
@@ -17,7 +17,7 @@ from torchsph.memory import retain_freed_memory
 # heap then holds two blocks, and every later fill reuses one of them.
 _SCRIPT = """
 import resource, sys, torch
-from torchsph.memory import retain_freed_memory
+from torchsph.backend import retain_freed_memory
 if sys.argv[1] == "retain":
     assert retain_freed_memory()
 later = 0

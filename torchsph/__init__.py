@@ -10,7 +10,7 @@ from torchsph.eisph import EISPHConfig, EISPHStep, StepResult, ViscosityForm, Wa
 from torchsph.integrate.integrators import RK4, Heun, SymplecticEuler, integrator_from_name
 from torchsph.integrate.loop import SimulationError, simulate
 from torchsph.learning import PhysicalParameters, rollout
-from torchsph.memory import retain_freed_memory
+from torchsph.backend import retain_freed_memory
 from torchsph.neighbours import Domain, NeighbourPairs, VerletList, build_verlet_list, cell_order, find_pairs
 from torchsph.particles import ParticleKind, ParticleState
 from torchsph.scene.scenes import SCENES, Scene, build_scene, default_config

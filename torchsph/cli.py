@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from torchsph._version import __version__
-from torchsph.memory import retain_freed_memory
+from torchsph.backend import retain_freed_memory
 
 
 
@@ -206,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING if getattr(args, "quiet", False) else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
     if args.command in ("run", "dataset"):
-        retain_freed_memory()  # a process of its own: freed step temporaries are reused (torchsph.memory)
+        retain_freed_memory()  # a process of its own: freed step temporaries are reused (torchsph.backend.memory)
     try:
         if args.command == "run":
             return _run(args)

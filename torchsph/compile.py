@@ -48,6 +48,7 @@ from typing import Any, Callable, Literal
 import torch
 from torch import Tensor, nn
 
+from torchsph.backend import mark_dynamic
 from torchsph.eisph.step import StepResult
 from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.particles.state import ParticleState
@@ -248,7 +249,7 @@ class CompiledStep(nn.Module):
             csr = prepare_compiled_sums(prepared)
             if prepared.num_pairs >= 2:  # dynamo specialises sizes 0 and 1 whatever the marks
                 for t in (prepared.receiver, prepared.sender, prepared.r_ij, prepared.dist, *csr):
-                    torch._dynamo.mark_dynamic(t, 0)
+                    mark_dynamic(t, 0)
         self._source, self._prepared = pairs, prepared
         self.stats.pair_lists += 1
         return prepared

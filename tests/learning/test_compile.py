@@ -134,7 +134,8 @@ def test_padded_buffer_overflow_regrows_and_matches_eager(tiny, backend) -> None
 def test_padding_adds_exact_zeros_in_eager(tiny, monkeypatch) -> None:
     # Both lists through index_add (the padded one is not receiver-sorted, so it never takes the
     # CSR product): the padding's terms then add exact zeros after the real ones.
-    monkeypatch.setattr(scatter, "_row_pointer", lambda *args: None)
+    monkeypatch.setattr(scatter, "receiver_sum", lambda *args: None)
+    monkeypatch.setattr(scatter, "weighted_sender_sum", lambda *args: None)
     pairs = _pairs(tiny, 1)(tiny.state.position)
     buffer = PairBuffer(factor=1.5)
     padded = buffer.pack(pairs)

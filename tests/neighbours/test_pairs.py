@@ -16,8 +16,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from torchsph.neighbours import Domain, NeighbourPairs, brute_force_pairs, cell_order, find_pairs, pair_distance
-import torchsph.neighbours.pairs as pairs_module
-from torchsph.neighbours.pairs import _pairs_in_rank_order, _row_index, default_rows_per_cutoff
+import torchsph.neighbours.candidates as candidates_module
+import torchsph.neighbours.cells as cells_module
+from torchsph.neighbours.candidates import _pairs_in_rank_order
+from torchsph.neighbours.cells import _row_index, default_rows_per_cutoff
 
 F32, F64 = torch.float32, torch.float64
 DTYPES = pytest.mark.parametrize("dtype", [F32, F64], ids=["f32", "f64"])
@@ -32,12 +34,12 @@ ROWS = pytest.mark.parametrize("rows_per_cutoff", [1, 2, 3])
 @pytest.fixture(autouse=True, params=["bins", "bins-dense-rows", "bins-flat", "search"])
 def window_lookup(request, monkeypatch):
     if request.param == "search":
-        monkeypatch.setattr(pairs_module, "_MAX_BINS_PER_PARTICLE", 0)
-        monkeypatch.setattr(pairs_module, "_MIN_BINS", 0)
+        monkeypatch.setattr(cells_module, "_MAX_BINS_PER_PARTICLE", 0)
+        monkeypatch.setattr(cells_module, "_MIN_BINS", 0)
     elif request.param == "bins-dense-rows":
-        monkeypatch.setattr(pairs_module, "_DENSE_SLOTS_PER_CANDIDATE", math.inf)
+        monkeypatch.setattr(candidates_module, "_DENSE_SLOTS_PER_CANDIDATE", math.inf)
     elif request.param == "bins-flat":
-        monkeypatch.setattr(pairs_module, "_DENSE_SLOTS_PER_CANDIDATE", 0.0)
+        monkeypatch.setattr(candidates_module, "_DENSE_SLOTS_PER_CANDIDATE", 0.0)
     return request.param
 
 
@@ -230,11 +232,11 @@ def test_pairs_on_the_edge_of_level_narrowed_windows(dtype, rows_per_cutoff, win
     level and row boundaries, senders in the neighbouring rows just inside and just outside the
     cutoff at the end of the chord the narrowed window must still hold."""
     if window_lookup != "search":
-        monkeypatch.setattr(pairs_module, "_MAX_BINS_PER_PARTICLE", 10**6)  # the dense, levelled table
+        monkeypatch.setattr(cells_module, "_MAX_BINS_PER_PARTICLE", 10**6)  # the dense, levelled table
     cutoff = 1.0
     domain = Domain((-2.0,) * 3, (30.0, 6.0, 6.0))
-    height = cutoff / rows_per_cutoff * (1.0 + pairs_module._WINDOW_SLACK)
-    level = height / pairs_module._ROW_LEVELS
+    height = cutoff / rows_per_cutoff * (1.0 + cells_module._WINDOW_SLACK)
+    level = height / cells_module._ROW_LEVELS
     gen = _gen(17)
     receivers, senders = [], []
     for k in range(35):
@@ -787,7 +789,7 @@ def test_floor_divide_matches_torch(n):
     """The dense rows' receivers (multiply and shift) against torch's division."""
     got = torch.sort(torch.randint(0, n, (n,), generator=_gen(n)))[0]
     out = torch.empty_like(got)
-    assert torch.equal(pairs_module._floor_divide(got, 34, n, out=out), torch.div(got, 34, rounding_mode="floor"))
+    assert torch.equal(candidates_module._floor_divide(got, 34, n, out=out), torch.div(got, 34, rounding_mode="floor"))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -796,7 +798,7 @@ def test_distance_sq_threshold_against_vectorised_sqrt(dtype, cutoff):
     """The squared-distance threshold against torch's vectorised ``sqrt`` (the one ``dist`` comes
     from) on the 400 values around it: ``s <= threshold`` exactly where ``sqrt(s) < cutoff``. This
     holds because that ``sqrt`` is monotone there; it need not be correctly rounded."""
-    threshold = pairs_module.distance_sq_threshold(cutoff, dtype)
+    threshold = candidates_module.distance_sq_threshold(cutoff, dtype)
     bits = torch.int32 if dtype == torch.float32 else torch.int64
     ladder = (threshold.reshape(1).view(bits) + torch.arange(-200, 201, dtype=bits)).view(dtype)
     below = torch.sqrt(ladder) < torch.tensor(cutoff, dtype=dtype)
@@ -815,5 +817,5 @@ def test_floor_divide_by_multiplication_is_exact(divisor, bound):
                         torch.randint(0, bound, (1000,), generator=_gen(divisor + bound % 97))])
     values = values[(values >= 0) & (values < bound)]
     out = torch.empty_like(values)
-    got = pairs_module._floor_divide(values, divisor, bound, out=out)
+    got = candidates_module._floor_divide(values, divisor, bound, out=out)
     assert got is out and torch.equal(got, torch.div(values, divisor, rounding_mode="floor"))

@@ -202,7 +202,7 @@ def test_within_equals_a_fresh_search_at_the_smaller_radius(periodic):
 def test_within_row_pointer_equals_one_built_from_its_receivers(at_build):
     """The compacted list's receiver rows come from the listed one's by binary search: the same
     pointer as one counted from the kept receivers, and sums over it equal ``index_add``'s."""
-    from torchsph.neighbours.pairs import _receiver_rows
+    from torchsph.neighbours.csr import _receiver_rows
     from torchsph.sph.scatter import sum_over_neighbours
 
     x = 6.0 * torch.rand(400, 2, generator=_gen(11), dtype=F64)

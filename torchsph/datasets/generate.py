@@ -90,7 +90,7 @@ from torchsph.datasets.frames import wrap_into_box
 from torchsph.datasets.lagrangebench import SPLITS, LagrangeBenchWriter, lagrangebench_name
 from torchsph.datasets.metadata import METADATA_FILENAME, DatasetMetadata, default_connectivity_radius
 from torchsph.integrate.loop import RunStats, SimulationError, simulate
-from torchsph.memory import retain_freed_memory
+from torchsph.backend import retain_freed_memory
 from torchsph.particles.state import ParticleState
 from torchsph.scene.files import config_from_dict, config_to_dict, with_overrides
 from torchsph.scene.scenes import Scene, build_scene
@@ -623,7 +623,7 @@ _WORKER_SLOT = 0
 def _init_worker(counter: Any) -> None:
     global _WORKER_SLOT
     torch.set_num_threads(1)
-    retain_freed_memory()  # torchsph's own process: freed step temporaries are reused (torchsph.memory)
+    retain_freed_memory()  # torchsph's own process: freed step temporaries are reused (torchsph.backend.memory)
     with counter.get_lock():
         _WORKER_SLOT = counter.value
         counter.value += 1

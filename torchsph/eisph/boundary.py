@@ -8,9 +8,10 @@ import torch
 from torch import Tensor
 
 from torchsph.neighbours.pairs import NeighbourPairs
-from torchsph.neighbours.rows import gather_rows, scaled_rows, true_indices, where_rows
+from torchsph.backend import gather_rows, scaled_rows, true_indices, where_rows
 from torchsph.sph.operators import PairGeometry, rowwise_dot
-from torchsph.sph.scatter import receiver_row_pointer, sum_over_neighbours
+from torchsph.neighbours.csr import receiver_row_pointer
+from torchsph.sph.scatter import sum_over_neighbours
 
 __all__ = ["WallState", "adami_wall_state", "wall_fluid_pairs"]
 
@@ -102,7 +103,7 @@ def _wall_fluid_mask(pairs: NeighbourPairs, is_fluid: Tensor) -> Tensor:
 def wall_fluid_pairs(pairs: NeighbourPairs, is_fluid: Tensor) -> Tensor:
     """``[P]`` int64 indices, in pair order, of the pairs with a wall receiver and a fluid sender.
 
-    With the receivers' CSR rows (``torchsph.sph.scatter.receiver_row_pointer``) and at least 1e5
+    With the receivers' CSR rows (``torchsph.neighbours.csr.receiver_row_pointer``) and at least 1e5
     pairs, only the walls' rows are read, O(wall pairs) instead of two gathers and a mask over all E
     pairs; the same indices either way.
     """

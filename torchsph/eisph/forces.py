@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from torchsph.eisph.config import ViscosityForm
-from torchsph.neighbours.rows import gather_rows, scaled_rows
+from torchsph.backend import gather_rows, scaled_rows
 from torchsph.sph.operators import PairGeometry, rowwise_dot
 from torchsph.sph.scatter import sum_over_neighbours
 

@@ -34,7 +34,7 @@ from torchsph.eisph.config import EISPHConfig, WallSlip
 from torchsph.eisph.forces import viscous_acceleration
 from torchsph.eisph.map_boundaries import MapContact, boundary_pressure_sums
 from torchsph.eisph.pressure import jacobi_sweep, poisson_system, pressure_acceleration
-from torchsph.neighbours.rows import where_rows
+from torchsph.backend import where_rows
 from torchsph.particles.state import ParticleState
 from torchsph.sph.operators import PairGeometry
 

@@ -19,7 +19,7 @@ from torchsph.eisph.shifting import fickian_shift, shifted_velocity_correction
 from torchsph.eisph.stages import (AdamiWalls, ExplicitPressure, NonPressureAcceleration, PressureGradientAcceleration,
                                    PressureInputs, PressureStage)
 from torchsph.neighbours.pairs import NeighbourPairs
-from torchsph.neighbours.rows import where_rows
+from torchsph.backend import where_rows
 from torchsph.particles.state import ParticleState
 from torchsph.sph.kernels import Kernel
 from torchsph.sph.operators import pair_geometry

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from torch import Tensor, nn
 
 from torchsph.neighbours.pairs import NeighbourPairs
-from torchsph.neighbours.rows import where_rows
+from torchsph.backend import where_rows
 from torchsph.particles.state import ParticleState
 
 __all__ = ["FrameUnits", "PerFrameAcceleration", "FrameStep", "FrameStepResult"]

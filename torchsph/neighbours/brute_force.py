@@ -6,7 +6,8 @@ import torch
 from torch import Tensor
 
 from torchsph.neighbours.domain import Domain
-from torchsph.neighbours.pairs import NeighbourPairs, pair_distance
+from torchsph.neighbours.distance import pair_distance
+from torchsph.neighbours.pairs import NeighbourPairs
 
 __all__ = ["brute_force_pairs"]
 

@@ -90,8 +90,18 @@ class Domain:
         r_ij = x_i - x_j
         return self.minimum_image(r_ij)
 
-    def minimum_image(self, r_ij: Tensor) -> Tensor:
-        """Wrap displacements ``[E, d]`` into ``(-L/2, L/2]`` on periodic axes (no-op elsewhere)."""
+    def minimum_image(self, r_ij: Tensor, *, axis: int | None = None) -> Tensor:
+        """Wrap displacements ``[E, d]`` into ``(-L/2, L/2]`` on periodic axes (no-op elsewhere); with
+        ``axis``, ``r_ij`` ``[E]`` holds the components along that axis alone.
+
+        The one minimum image of the package: the neighbour search, the pair lists and the Verlet
+        lists all call it, so a pair's ``r_ij`` is the same number wherever it is formed.
+        """
+        if axis is not None:
+            if not self.periodic[axis]:
+                return r_ij
+            length = self.size[axis]
+            return r_ij - length * torch.round(r_ij * (1.0 / length))
         if not self.any_periodic:
             return r_ij
         length = self._tensor([s if p else 0.0 for s, p in zip(self.size, self.periodic)], r_ij)

@@ -7,11 +7,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from torchsph.backend import PairIndexCache, gather_rows, indices_at_most, row_pointer_dtype, true_indices
+from torchsph.neighbours.csr import receiver_row_pointer
+from torchsph.neighbours.distance import distance_sq_threshold, safe_sqrt, squared_pair_distance
 from torchsph.neighbours.domain import Domain
-from torchsph.neighbours.rows import gather_rows, indices_at_most, true_indices
-from torchsph.neighbours.pairs import (NeighbourPairs, PairIndexCache, distance_sq_threshold, find_pairs,
-                                      receiver_row_pointer, row_pointer_dtype, safe_sqrt,
-                                      squared_pair_distance)
+from torchsph.neighbours.pairs import NeighbourPairs, find_pairs
 
 __all__ = ["VerletList", "build_verlet_list"]
 

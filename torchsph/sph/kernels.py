@@ -43,7 +43,7 @@ from typing import ClassVar
 
 import torch
 
-from torchsph.neighbours.rows import scaled_rows
+from torchsph.backend import scaled_rows
 
 __all__ = [
     "Kernel",

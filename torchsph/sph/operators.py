@@ -11,8 +11,9 @@ from dataclasses import dataclass
 
 from torch import Tensor
 
+from torchsph.backend import gather_rows, scaled_rows
+from torchsph.neighbours.distance import rowwise_dot
 from torchsph.neighbours.pairs import NeighbourPairs
-from torchsph.neighbours.rows import gather_rows, rowwise_dot, scaled_rows
 from torchsph.sph.kernels import Kernel
 from torchsph.sph.scatter import sum_over_neighbours
 

@@ -5,9 +5,9 @@ import math
 import pytest
 import torch
 
-from torchsph.neighbours import rows as rows_module
-from torchsph.neighbours.pairs import distance_sq_threshold
-from torchsph.neighbours.rows import gather_rows, gather_values, indices_at_most, scaled_rows, true_indices, where_rows
+from torchsph.backend import cpu as rows_module
+from torchsph.neighbours import distance_sq_threshold
+from torchsph.backend import gather_rows, gather_values, indices_at_most, scaled_rows, true_indices, where_rows
 
 
 def _gen(seed: int) -> torch.Generator:

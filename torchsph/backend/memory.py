@@ -3,15 +3,14 @@
 Every SPH step allocates pair-sized temporaries (``[E]`` and ``[E, d]``, 80 MB each at 10⁶ particles
 in float32) and frees them before the next step. glibc's ``malloc`` serves blocks that large with
 fresh ``mmap`` s and returns them to the kernel on ``free``, so every step faults all of its memory
-in again, page by page, and the kernel zeroes each page: at 10⁶ particles that doubled the cost of a
-step (``benchmarks/scaling.py``). ``retain_freed_memory`` makes ``malloc`` keep what it frees and
-hand it out again.
+in again, page by page, and the kernel zeroes each page. ``retain_freed_memory`` makes ``malloc``
+keep what it frees and hand it out again.
 
 It changes the whole process (every later allocation, torch's and everyone else's); the process's
-resident memory then stays at its peak, and the peak grows as the heap fragments (at 10⁶ particles in
-2D, 5.8 GiB against 3.7 GiB; at 10⁵ in 3D, 4.4 against 2.1). So torchsph never calls it on a user's
-behalf from library code: the ``torchsph`` command line (a process of its own) and the dataset generator's worker
-processes (torchsph's own) call it; a script or notebook may call it once at start-up.
+resident memory then stays at its peak, and the peak grows as the heap fragments. So torchsph never
+calls it on a user's behalf from library code: the ``torchsph`` command line (a process of its own)
+and the dataset generator's worker processes (torchsph's own) call it; a script or notebook may call
+it once at start-up.
 """
 
 from __future__ import annotations
