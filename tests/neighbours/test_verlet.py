@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from torchsph.backend import fast_paths_enabled
 from torchsph.neighbours import Domain, VerletList, build_verlet_list, find_pairs
 
 F64 = torch.float64
@@ -211,8 +212,11 @@ def test_within_row_pointer_equals_one_built_from_its_receivers(at_build):
     verlet = build_verlet_list(x, cutoff=1.0, skin=0.3)
     position = x if at_build else _move(x, 0.1, seed=12)  # x: the build's own tensor, distances reused
     pairs = verlet.within(position, 1.1)
-    assert isinstance(pairs.index_cache.row_pointer, torch.Tensor)
-    assert torch.equal(pairs.index_cache.row_pointer, _receiver_rows(pairs.receiver, 400))
+    if fast_paths_enabled():  # the row pointer is the CPU fast paths' (none on the reference path)
+        assert isinstance(pairs.index_cache.row_pointer, torch.Tensor)
+        assert torch.equal(pairs.index_cache.row_pointer, _receiver_rows(pairs.receiver, 400))
+    else:
+        assert pairs.index_cache.row_pointer is None
     values = pairs.dist.unsqueeze(1) * pairs.r_ij
     expected = torch.zeros(400, 2, dtype=F64).index_add_(0, pairs.receiver, values)
     assert torch.allclose(sum_over_neighbours(values, pairs, 400), expected, rtol=1e-13, atol=1e-13)

@@ -5,8 +5,12 @@ import dataclasses
 import pytest
 import torch
 
+from torchsph.backend import fast_paths_enabled
 from torchsph.neighbours import NeighbourPairs, find_pairs
 from torchsph.sph.scatter import sum_over_neighbours
+
+# The CSR products are the CPU fast path: tests of their internals do not apply to the reference path.
+fast_path_only = pytest.mark.skipif(not fast_paths_enabled(), reason="tests the CPU fast path (reference forced)")
 
 
 def _cloud(n=300, d=2, dtype=torch.float64, seed=0):
@@ -32,7 +36,8 @@ def test_sum_equals_a_loop_over_pairs(dtype, trailing):
     # float32: each sum of ~30 terms of size 1 rounds to a few ulps
     tol = 1e-5 if dtype == torch.float32 else 1e-12
     torch.testing.assert_close(got.double(), _loop_sum(values, pairs, pairs.num_particles), rtol=0, atol=tol)
-    assert pairs.index_cache.row_sum_matrix is not None  # the CPU path was the CSR product
+    # On the CPU's fast path the sum was the CSR product; on the reference path index_add.
+    assert (pairs.index_cache.row_sum_matrix is not None) == fast_paths_enabled()
 
 
 def test_unsorted_pairs_fall_back_to_index_add():
@@ -46,6 +51,7 @@ def test_unsorted_pairs_fall_back_to_index_add():
     assert shuffled.index_cache.row_sum_matrix is None
 
 
+@fast_path_only
 def test_the_cache_is_shared_by_reevaluations_and_follows_the_dtype():
     pairs = _cloud()
     sum_over_neighbours(pairs.dist, pairs, pairs.num_particles)
@@ -78,6 +84,7 @@ def test_gradients_first_second_and_forward_mode():
     torch.testing.assert_close(jvp, sum_over_neighbours(tangent, dataclasses.replace(pairs), pairs.num_particles))
 
 
+@fast_path_only
 def test_the_compiled_sums_operators_equal_the_eager_sums_and_pass_opcheck():
     from torchsph.sph.scatter import prepare_compiled_sums, sum_weighted_senders
 
@@ -103,6 +110,7 @@ def test_the_compiled_sums_operators_equal_the_eager_sums_and_pass_opcheck():
                            pairs.receiver, pairs.sender))
 
 
+@fast_path_only
 def test_compiled_sums_gradients_equal_a_gather_and_its_adjoint():
     from torchsph.sph.scatter import prepare_compiled_sums
 

@@ -6,16 +6,17 @@ to force the reference path everywhere:
 
 * the environment variable ``TORCHSPH_REFERENCE=1`` (read once, when ``torchsph`` is imported), e.g.
   ``TORCHSPH_REFERENCE=1 python -m pytest`` runs the whole test suite on the reference path;
-* ``with torchsph.backend.reference_path(): ...`` (or ``use_fast_paths(False)``) for a block of code,
-  in this thread or task only (a ``contextvars.ContextVar``).
+* ``with torchsph.backend.reference_path(): ...`` (or ``use_fast_paths(False)``) for a block of code
+  (process-wide while the block runs; ``torch.compile`` guards on the choice, so a compiled step
+  traced on one path is traced again on the other).
 
-This module owns the choice; nothing else keeps a flag.
+This module owns the choice (one attribute of one object, which ``torch.compile`` can read where a
+``ContextVar`` would break its graph); nothing else keeps a flag.
 """
 
 from __future__ import annotations
 
 import contextlib
-import contextvars
 import os
 from typing import Iterator
 
@@ -27,28 +28,36 @@ __all__ = ["REFERENCE_VARIABLE", "fast_paths", "fast_paths_enabled", "reference_
 REFERENCE_VARIABLE = "TORCHSPH_REFERENCE"
 
 _FORCED_BY_ENVIRONMENT = os.environ.get(REFERENCE_VARIABLE, "").strip().lower() in ("1", "true", "yes", "on")
-_ENABLED: contextvars.ContextVar[bool] = contextvars.ContextVar("torchsph_fast_paths",
-                                                                default=not _FORCED_BY_ENVIRONMENT)
+
+
+class _Choice:
+    """The one record of the choice: ``fast`` is whether the fast paths may be taken."""
+
+    def __init__(self, fast: bool) -> None:
+        self.fast = fast
+
+
+_CHOICE = _Choice(not _FORCED_BY_ENVIRONMENT)
 
 
 def fast_paths_enabled() -> bool:
     """Whether the fast paths may be taken here (not forced off by the environment or a context)."""
-    return _ENABLED.get()
+    return _CHOICE.fast
 
 
 def fast_paths(tensor: Tensor) -> bool:
     """Whether an operation on ``tensor`` takes its fast path: enabled, and ``tensor`` on the CPU."""
-    return tensor.device.type == "cpu" and _ENABLED.get()
+    return tensor.device.type == "cpu" and _CHOICE.fast
 
 
 @contextlib.contextmanager
 def use_fast_paths(enabled: bool) -> Iterator[None]:
     """Within the block, take the fast paths (``True``, on CPU tensors) or the reference path (``False``)."""
-    token = _ENABLED.set(bool(enabled))
+    before, _CHOICE.fast = _CHOICE.fast, bool(enabled)
     try:
         yield
     finally:
-        _ENABLED.reset(token)
+        _CHOICE.fast = before
 
 
 def reference_path() -> contextlib.AbstractContextManager[None]:
