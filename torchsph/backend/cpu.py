@@ -101,7 +101,7 @@ def where_rows(mask: Tensor, rows: Tensor, other: Tensor | float) -> Tensor:
         if isinstance(other, Tensor):
             other_z = complex_rows(other, (rows.dtype,)) if other.shape == rows.shape else None
         else:
-            other_z = float(other)
+            other_z = complex(float(other), float(other))  # the number in both parts of every row
         if other_z is not None:
             return torch.view_as_real(torch.where(mask, z, other_z))
     return reference.where_rows(mask, rows, other)
