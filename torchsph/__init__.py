@@ -5,12 +5,12 @@ Data flow: scene -> particles -> neighbour pairs -> EISPH step -> integrator -> 
 
 from torchsph._version import __version__
 from torchsph.api import RunResult, run
+from torchsph.backend import retain_freed_memory
 from torchsph.compile import CompiledStep, compile_step
 from torchsph.eisph import EISPHConfig, EISPHStep, StepResult, ViscosityForm, WallSlip
 from torchsph.integrate.integrators import RK4, Heun, SymplecticEuler, integrator_from_name
 from torchsph.integrate.loop import SimulationError, simulate
 from torchsph.learning import PhysicalParameters, rollout
-from torchsph.backend import retain_freed_memory
 from torchsph.neighbours import Domain, NeighbourPairs, VerletList, build_verlet_list, cell_order, find_pairs
 from torchsph.particles import ParticleKind, ParticleState
 from torchsph.scene.scenes import SCENES, Scene, build_scene, default_config

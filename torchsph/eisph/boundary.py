@@ -7,10 +7,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.backend import gather_rows, scaled_rows, true_indices, where_rows
-from torchsph.sph.operators import PairGeometry, rowwise_dot
 from torchsph.neighbours.csr import receiver_row_pointer
+from torchsph.neighbours.pairs import NeighbourPairs
+from torchsph.sph.operators import PairGeometry, rowwise_dot
 from torchsph.sph.scatter import sum_over_neighbours
 
 __all__ = ["WallState", "adami_wall_state", "wall_fluid_pairs"]
@@ -107,8 +107,7 @@ def wall_fluid_pairs(pairs: NeighbourPairs, is_fluid: Tensor) -> Tensor:
     pairs, only the walls' rows are read, O(wall pairs) instead of two gathers and a mask over all E
     pairs; the same indices either way.
     """
-    # About 18 small ops against 3 over all pairs: the rows pay from about 1e5 pairs on (AMD EPYC, 2
-    # threads: 0.44 against 0.35 ms at 3.6e4 pairs, 1.26 against 1.79 ms at 4.4e5).
+    # About 18 small ops against 3 over all pairs: the rows pay from about 1e5 pairs on.
     rows = receiver_row_pointer(pairs) if pairs.num_pairs >= _ROWS_FROM_PAIRS else None
     if rows is None:
         return true_indices(_wall_fluid_mask(pairs, is_fluid))

@@ -7,8 +7,8 @@ from typing import Callable, Sequence, Union
 import torch
 from torch import Tensor
 
-from torchsph.eisph.config import ViscosityForm
 from torchsph.backend import gather_rows, scaled_rows
+from torchsph.eisph.config import ViscosityForm
 from torchsph.sph.operators import PairGeometry, rowwise_dot
 from torchsph.sph.scatter import sum_over_neighbours
 

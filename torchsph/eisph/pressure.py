@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.backend import gather_rows, scaled_rows
+from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.sph.operators import PairGeometry, rowwise_dot
 from torchsph.sph.scatter import sum_over_neighbours, sum_weighted_senders
 

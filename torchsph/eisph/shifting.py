@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from torchsph.neighbours.distance import pair_distance
 from torchsph.backend import gather_rows, scaled_rows, where_rows
+from torchsph.neighbours.distance import pair_distance
 from torchsph.sph.kernels import Kernel
 from torchsph.sph.operators import PairGeometry, rowwise_dot
 from torchsph.sph.scatter import sum_over_neighbours

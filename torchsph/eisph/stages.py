@@ -29,12 +29,12 @@ from typing import Protocol, Union
 import torch
 from torch import Tensor, nn
 
+from torchsph.backend import where_rows
 from torchsph.eisph.boundary import WallState, adami_wall_state
 from torchsph.eisph.config import EISPHConfig, WallSlip
 from torchsph.eisph.forces import viscous_acceleration
 from torchsph.eisph.map_boundaries import MapContact, boundary_pressure_sums
 from torchsph.eisph.pressure import jacobi_sweep, poisson_system, pressure_acceleration
-from torchsph.backend import where_rows
 from torchsph.particles.state import ParticleState
 from torchsph.sph.operators import PairGeometry
 

@@ -8,6 +8,7 @@ from typing import Sequence, Union
 import torch
 from torch import Tensor, nn
 
+from torchsph.backend import where_rows
 from torchsph.eisph.config import EISPHConfig
 from torchsph.eisph.forces import BodyForce, as_body_force
 from torchsph.eisph.map_boundaries import (MapBoundaries, MapBoundary, MapContact, boundary_position_divergence,
@@ -19,7 +20,6 @@ from torchsph.eisph.shifting import fickian_shift, shifted_velocity_correction
 from torchsph.eisph.stages import (AdamiWalls, ExplicitPressure, NonPressureAcceleration, PressureGradientAcceleration,
                                    PressureInputs, PressureStage)
 from torchsph.neighbours.pairs import NeighbourPairs
-from torchsph.backend import where_rows
 from torchsph.particles.state import ParticleState
 from torchsph.sph.kernels import Kernel
 from torchsph.sph.operators import pair_geometry

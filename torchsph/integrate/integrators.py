@@ -15,9 +15,9 @@ from typing import Sequence
 
 from torch import Tensor, nn
 
+from torchsph.backend import where_rows
 from torchsph.eisph.step import Acceleration, EISPHStep, StepResult, TimeStep, advance, particle_time_step, time_step_column
 from torchsph.neighbours.pairs import NeighbourPairs
-from torchsph.backend import where_rows
 from torchsph.particles.state import ParticleState
 
 __all__ = ["Integrator", "SymplecticEuler", "Heun", "RK4", "INTEGRATORS", "integrator_from_name"]

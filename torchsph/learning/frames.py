@@ -29,8 +29,8 @@ from dataclasses import dataclass
 
 from torch import Tensor, nn
 
-from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.backend import where_rows
+from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.particles.state import ParticleState
 
 __all__ = ["FrameUnits", "PerFrameAcceleration", "FrameStep", "FrameStepResult"]

@@ -318,10 +318,8 @@ def _expansion_jumps(starts: Tensor, ends: Tensor, *, across_receivers: bool = T
 
 
 # Dense slot rows (every receiver gets the same number of slots) are used while they hold at most
-# this many slots per candidate; beyond that (uneven counts) the flat candidate list is used. The
-# two cost the same at about 1.37 slots per candidate in 2D and 1.42 in 3D on this project's
-# benchmark machine (alternated, float64, search order: dense 0.92-0.95x flat at 1.21 in 2D and
-# 0.97x at 1.38 in 3D; flat 0.79x dense at 1.82-1.91 in 2D and 0.94-0.96x at 1.48-1.55 in 3D).
+# this many slots per candidate; beyond that (uneven counts) the flat candidate list is used: near
+# this ratio the two layouts cost the same (``benchmarks/neighbours.py``).
 _DENSE_SLOTS_PER_CANDIDATE = 1.4
 
 # Candidates per block: the block's temporaries (a few arrays of this length) stay in cache.
@@ -344,8 +342,8 @@ def _fresh_buffers(specs: list[tuple[int, torch.dtype]], device: torch.device) -
 
 def _floor_divide(values: Tensor, divisor: int, bound: int, *, out: Tensor) -> Tensor:
     """``values // divisor`` for int64 ``0 <= values < bound`` into ``out``, by one multiplication and
-    one shift where that is exact (``bound * 2^s < 2^62``): 0.55x the time of numpy's scalar
-    division and 0.2x that of ``torch.div`` on this project's benchmark machine (2e5 values).
+    one shift where that is exact (``bound * 2^s < 2^62``), cheaper than an integer division on
+    every device.
 
     With ``s = bit_length(bound) + ceil(log2(divisor))`` and ``m = ceil(2^s / divisor)``,
     ``(x * m) >> s == x // divisor`` for ``0 <= x < 2^bit_length(bound)``: the excess

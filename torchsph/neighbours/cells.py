@@ -35,9 +35,8 @@ _BIN_START_DTYPE = torch.int32
 def default_rows_per_cutoff(dim: int) -> int:
     """Rows per cutoff ``find_pairs`` and ``cell_order`` use in ``dim`` dimensions: 3 in 2D, else 2.
 
-    Measured on this project's benchmark machine (alternated, jittered lattice, each in its own
-    search order): a third of the cutoff takes 0.93-0.98x the time of half at N = 10^4 in 2D
-    (0.90x in float32), 0.95-1.0x at 10^5, 0.92x at 10^6; in 3D it takes 1.05x.
+    A third of the cutoff costs less than half in 2D (fewer candidates per kept pair), more in 3D,
+    where its 49 stencil rows cost more than the candidates they save (``benchmarks/neighbours.py``).
     """
     return 3 if dim == 2 else 2
 
