@@ -28,6 +28,7 @@ import pytest
 import torch
 from torch._dynamo.utils import counters
 
+from torchsph.backend import fast_paths_enabled
 from torchsph.compile import CompiledStep, PairBuffer, capacity_bucket, compile_step
 from torchsph.eisph import PhysicalParameters
 from torchsph.integrate.integrators import Heun, SymplecticEuler
@@ -102,9 +103,10 @@ def test_compiled_equals_eager_without_recompiles(tiny, integrator) -> None:
     assert compiles[0] <= 1 and compiles[-1] == compiles[0], compiles
     assert _graph_breaks() == breaks
     assert compiled_step.stats.calls == STEPS and compiled_step.stats.pair_lists == STEPS // REBUILD_EVERY
-    # The sums ran as CSR products (torchsph::receiver_sum), not index_add: their indices were built.
+    # The sums ran as CSR products (torchsph::receiver_sum), not index_add: their indices were built
+    # (the CPU fast path; the reference path keeps index_add).
     cache = compiled_step.prepare_pairs(compiled_step._source).index_cache
-    assert cache.pair_columns is not None and cache.sender_columns is not None
+    assert (cache.pair_columns is not None and cache.sender_columns is not None) == fast_paths_enabled()
     _assert_close(compiled, eager)
 
 
@@ -134,7 +136,8 @@ def test_padded_buffer_overflow_regrows_and_matches_eager(tiny, backend) -> None
 def test_padding_adds_exact_zeros_in_eager(tiny, monkeypatch) -> None:
     # Both lists through index_add (the padded one is not receiver-sorted, so it never takes the
     # CSR product): the padding's terms then add exact zeros after the real ones.
-    monkeypatch.setattr(scatter, "_row_pointer", lambda *args: None)
+    monkeypatch.setattr(scatter, "receiver_sum", lambda *args: None)
+    monkeypatch.setattr(scatter, "weighted_sender_sum", lambda *args: None)
     pairs = _pairs(tiny, 1)(tiny.state.position)
     buffer = PairBuffer(factor=1.5)
     padded = buffer.pack(pairs)
