@@ -8,7 +8,8 @@ from torchsph.api import RunResult, run
 from torchsph.compile import CompiledStep, compile_step
 from torchsph.eisph import EISPHConfig, EISPHStep, StepResult, ViscosityForm, WallSlip
 from torchsph.integrate.integrators import RK4, Heun, SymplecticEuler, integrator_from_name
-from torchsph.integrate.loop import SimulationError, simulate
+from torchsph.integrate.loop import simulate
+from torchsph.trajectory import SimulationError
 from torchsph.learning import PhysicalParameters, rollout
 from torchsph.memory import retain_freed_memory
 from torchsph.neighbours import Domain, NeighbourPairs, VerletList, build_verlet_list, cell_order, find_pairs

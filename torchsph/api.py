@@ -2,22 +2,21 @@
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Sequence
 
-import torch
 
-from torchsph.integrate.loop import LoopCheckpoint, RunStats, SimulationError, simulate
-from torchsph.io.atomic import remove_dead_temporaries
-from torchsph.io.runfile import Frame, RunFileWriter, partial_path
+from torchsph.integrate.loop import simulate
+from torchsph.io.resume import checkpoint_path, open_run_file
+from torchsph.io.runfile import RunFileFrames, partial_path
 from torchsph.io.xdmf import write_xdmf
 from torchsph.scene.custom import OutputSettings
 from torchsph.scene.files import config_to_dict, load_scene_file, with_overrides
 from torchsph.scene.scenes import SCENES, Scene, build_scene, default_config
 from torchsph.scene.validation import dam_break_front, scene_metrics
+from torchsph.trajectory import Frame, RunStats, SimulationError
 
 __all__ = ["RunResult", "run", "resolve_config", "checkpoint_path"]
 
@@ -30,13 +29,14 @@ class RunResult:
 
     Attributes:
         scene: the built scene.
-        frames: frames in time order (rows in particle_id order; positions ``[N, d]`` [m]).
+        frames: frames in time order (rows in particle_id order; positions ``[N, d]`` [m]): a list, or
+            with ``run(out=...)`` by default a ``RunFileFrames`` that reads the run file on access.
         summary: wall time [s], steps, particle-steps per second and the scene's validation metric.
         path: the run file written, if any.
     """
 
     scene: Scene
-    frames: list[Frame]
+    frames: Sequence[Frame]
     summary: dict
     path: Path | None = None
 
@@ -64,17 +64,19 @@ def run(
     progress: bool = False,
     max_steps: int | None = None,
     resume: bool = False,
+    keep_frames: bool | None = None,
     **overrides: Any,
 ) -> RunResult:
     """Run a built-in scene (``"dam-break"``), a scene file or a config.
 
-    With ``out``, frames stream into ``<out>.partial`` and, after each frame, a checkpoint of the
-    loop goes to ``<out>.resume.pt`` (``checkpoint_path``); a clean finish moves the partial file
-    onto ``out`` and deletes the checkpoint. An interrupted run (Ctrl-C, a kill, a lost machine)
-    leaves both; ``resume=True`` continues it from its last complete frame, with frames and steps
-    bitwise identical to an uninterrupted run (on CPU with the same thread count; on a GPU only as
-    deterministic as the scatter-adds of the run itself). A blow-up
-    (``SimulationError``) deletes both: resuming would fail at the same step.
+    With ``out``, frames stream into ``<out>.partial`` (one frame in memory at a time) and, after each
+    frame, a checkpoint of the loop goes to ``<out>.resume.pt`` (``checkpoint_path``); a clean finish
+    moves the partial file onto ``out`` and deletes the checkpoint. An interrupted run (Ctrl-C, a
+    kill, a lost machine) leaves both; ``resume=True`` continues it from its last complete frame,
+    with frames and steps bitwise identical to an uninterrupted run (on CPU with the same thread
+    count; on a GPU only as deterministic as the scatter-adds of the run itself). A blow-up
+    (``SimulationError``) deletes both: resuming would fail at the same step. The summary's metrics
+    and the pictures are computed from the run file, read back one frame at a time.
 
     Args:
         scene: name, TOML path or typed config.
@@ -89,12 +91,17 @@ def run(
         resume: continue the interrupted run at ``out`` (needs ``out``). The config, ``t_end`` and
             ``frame_interval`` must be the interrupted run's (else ``ValueError`` naming what differs,
             and the partial file is kept). Without a partial file and checkpoint it starts from t = 0.
-            The summary's ``wall_time_s`` adds up all sessions; frames before the resume point come
-            back from the run file, at its storage precision (float32), so metrics over all frames may
-            differ from an uninterrupted run's in the last float32 digits.
+            The summary's ``wall_time_s`` adds up all sessions.
+        keep_frames: keep every frame in memory as ``RunResult.frames`` (a list). Default: without
+            ``out``, yes; with ``out``, no: ``RunResult.frames`` then reads the run file one frame at a
+            time on access, at its storage precision (float32) converted to the scene's dtype. With
+            ``out`` and ``keep_frames=True``, frames before a resume point come back from the file.
         **overrides: scene keys (``resolution=30``) and solver keys (``kernel="cubic_spline"``).
 
     Without ``resume``, an earlier partial file and checkpoint at ``out`` are replaced.
+
+    Raises:
+        ValueError: ``resume`` or ``keep_frames=False`` without ``out``; a resume that does not fit.
 
     Example:
         >>> result = torchsph.run("dam-break", resolution=10, t_end=0.01)  # doctest: +SKIP
@@ -107,29 +114,29 @@ def run(
         frame_interval = built.t_end / output.frames
     if resume and out is None:
         raise ValueError("resume=True needs out=, the run file of the interrupted run")
+    keep_frames = out is None if keep_frames is None else bool(keep_frames)
+    if not keep_frames and out is None:
+        raise ValueError("keep_frames=False needs out=: the summary's metrics are computed from the frames")
+    like = built.state.position  # the dtype and device of the frames simulate yields
     stats = RunStats()
-    frames: list[Frame] = []
-    writer = None
-    checkpoint: LoopCheckpoint | None = None
-    save_checkpoint: Callable[[LoopCheckpoint], None] | None = None
+    output_file = None
     if out is not None:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
-        remove_dead_temporaries(checkpoint_path(out))  # of a run killed while checkpointing
-        kinds = built.state.kind[built.state.particle_id.argsort()]
-        config_dict = config_to_dict(config)
-        if resume:
-            writer, checkpoint, frames = _reopen(Path(out), built, kinds, config_dict)
-        if writer is None:
-            # A stale checkpoint must never be paired with the new partial file.
-            checkpoint_path(out).unlink(missing_ok=True)
-            writer = RunFileWriter(out, particle_type=kinds, config=config_dict)
-        save_checkpoint = _checkpoint_saver(writer, checkpoint_path(out))
+        output_file = open_run_file(out, particle_type=built.state.kind[built.state.particle_id.argsort()],
+                                    config=config_to_dict(config), resume=resume, device=like.device)
+    checkpoint = None if output_file is None else output_file.checkpoint
+    frames: list[Frame] | None = None
+    if keep_frames:
+        frames = [] if checkpoint is None else list(output_file.writer.frames(like=like))
     try:
         for frame in simulate(built, frame_interval=frame_interval, progress=progress, max_steps=max_steps,
-                              stats=stats, resume_from=checkpoint, on_checkpoint=save_checkpoint):
-            frames.append(frame)
-            if writer is not None:
-                writer.append(frame)
+                              stats=stats, resume_from=checkpoint,
+                              on_checkpoint=None if output_file is None else output_file.save):
+            if output_file is not None:
+                output_file.writer.append(frame)
+            if frames is not None:
+                frames.append(frame)
+        series = frames if output_file is None else output_file.writer.frames(like=like)
         summary = {
             "scene": built.name,
             "num_particles": built.state.num_particles,
@@ -141,28 +148,22 @@ def run(
             "particle_steps_per_s": stats.particle_steps_per_second,
             "min_dt_s": stats.min_dt,
             "max_dt_s": stats.max_dt,
-            "simulated_time_s": frames[-1].time,
+            "simulated_time_s": series[-1].time,
             "resumed_from_step": None if checkpoint is None else checkpoint.step,
-            "metrics": scene_metrics(built, frames),
+            "metrics": scene_metrics(built, series),
         }
-        if writer is not None:
-            writer.set_summary(summary)
-            writer.close()
-            checkpoint_path(out).unlink(missing_ok=True)
+        if output_file is not None:
+            output_file.writer.set_summary(summary)
+            output_file.finish()
     except SimulationError:
-        if writer is not None:  # a resume would blow up at the same step: keep nothing
-            writer.abort()
-            checkpoint_path(out).unlink(missing_ok=True)
+        if output_file is not None:
+            output_file.discard()
         raise
     except BaseException:
-        if writer is not None:
-            if checkpoint_path(out).exists():
-                writer.suspend()
-                logger.warning("run interrupted: kept %s and %s; run again with resume=True (torchsph run ... "
-                               "--resume) to continue from the last checkpointed frame", partial_path(out),
-                               checkpoint_path(out))
-            else:
-                writer.abort()
+        if output_file is not None and output_file.interrupt():
+            logger.warning("run interrupted: kept %s and %s; run again with resume=True (torchsph run ... "
+                           "--resume) to continue from the last checkpointed frame", partial_path(out),
+                           checkpoint_path(out))
         raise
     path = Path(out) if out is not None else None
     if path is not None:
@@ -170,83 +171,18 @@ def run(
             write_xdmf(path)
         except ValueError as exc:  # e.g. a ':' in the file name; the run file is what matters
             logger.warning("no XDMF index written: %s", exc)
-        _save_pictures(built, frames, path)
-    return RunResult(built, frames, summary, path)
+        _save_pictures(built, RunFileFrames(path, like=like), path)
+    return RunResult(built, frames if frames is not None else RunFileFrames(path, like=like), summary, path)
 
 
-def _checkpoint_saver(writer: RunFileWriter, path: Path) -> Callable[[LoopCheckpoint], None]:
-    def save(loop_checkpoint: LoopCheckpoint) -> None:
-        # The frame reaches the disk before the checkpoint that counts it: a crash in between
-        # leaves one frame more in the partial file than the checkpoint, which a resume drops.
-        writer.sync()
-        loop_checkpoint.save(path)
-
-    return save
-
-
-def checkpoint_path(out: str | Path) -> Path:
-    """The loop checkpoint kept beside the run file ``out`` while it is written: ``<out>.resume.pt``."""
-    out = Path(out)
-    return out.with_name(f"{out.name}.resume.pt")
-
-
-def _reopen(out: Path, scene: Scene, kinds: torch.Tensor,
-            config: dict) -> tuple[RunFileWriter | None, LoopCheckpoint | None, list[Frame]]:
-    """The writer, checkpoint and frames so far of the interrupted run at ``out``; ``None``s if there is none.
-
-    Raises:
-        ValueError: the partial file holds another config (naming the keys), is damaged, or does not
-            match its checkpoint; the partial file and checkpoint are then left as they are.
-    """
-    partial, saved = partial_path(out), checkpoint_path(out)
-    if not (partial.exists() and saved.exists()):
-        missing = " and ".join(str(p) for p in (partial, saved) if not p.exists())
-        logger.info("nothing to resume (no %s): starting %s from t = 0", missing, out)
-        return None, None, []
-    checkpoint = LoopCheckpoint.load(saved, device=scene.state.position.device)
-    writer = RunFileWriter.reopen(out, particle_type=kinds, config=config, num_frames=checkpoint.frames)
-    try:
-        try:
-            stored = writer.read_frames()
-        except OSError as exc:
-            raise ValueError(f"the partial run file {partial} is damaged ({exc}); rerun without resuming") from exc
-        _check_matches_checkpoint(stored[-1], checkpoint, partial, saved)
-    except BaseException:
-        writer.suspend()
-        raise
-    like = scene.state.position  # the dtype and device of the frames simulate yields
-    frames = [dataclasses.replace(f, position=f.position.to(like), velocity=f.velocity.to(like),
-                                  pressure=f.pressure.to(like), density=f.density.to(like)) for f in stored]
-    logger.info("resuming %s at t = %.6g s (step %d, frame %d)", out, checkpoint.state.time, checkpoint.step,
-                checkpoint.frames)
-    return writer, checkpoint, frames
-
-
-def _check_matches_checkpoint(stored: Frame, checkpoint: LoopCheckpoint, partial: Path, saved: Path) -> None:
-    """Raise ``ValueError`` unless the partial file's last kept frame is the checkpoint's state.
-
-    Appending a frame can rewrite the chunk that holds the previous ones; this catches a file a crash
-    left half-updated, which would otherwise continue silently with wrong early frames.
-    """
-    state = checkpoint.state.in_id_order()
-    same = stored.time == state.time and stored.step == checkpoint.step and all(
-        torch.equal(getattr(stored, name), getattr(state, name).cpu().to(getattr(stored, name).dtype))
-        for name in ("position", "velocity", "pressure", "density"))
-    if not same:
-        raise ValueError(f"frame {checkpoint.frames - 1} of the partial run file {partial} does not match the "
-                         f"checkpoint {saved} (t = {checkpoint.state.time:.6g} s, "
-                         f"step {checkpoint.step}): the files are damaged or from different runs; rerun without "
-                         f"resuming")
-
-
-def _save_pictures(scene: Scene, frames: list[Frame], path: Path) -> None:
+def _save_pictures(scene: Scene, frames: Sequence[Frame], path: Path) -> None:
     try:
         from torchsph.io.plots import plot_frame, plot_front
         from torchsph.io.runfile import read_run_file
     except ImportError:  # matplotlib missing: the run file is what matters
         logger.warning("matplotlib not installed; no PNG written (pip install torchsph[viz])")
         return
-    plot_frame(read_run_file(path), path.with_suffix(".png"), color_by="pressure")
+    plot_frame(read_run_file(path, frames=slice(-1, None)), path.with_suffix(".png"), color_by="pressure")
     if scene.name == "dam-break":
         from torchsph.scene.metrics import martin_moyce_front
         times, front = dam_break_front(scene, frames)

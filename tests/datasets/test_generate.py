@@ -28,8 +28,8 @@ from torchsph.datasets.generate import (
     trajectory_path,
 )
 from torchsph.datasets.lagrangebench import SPLITS, read_lagrangebench
-from torchsph.integrate.loop import SimulationError
-from torchsph.io import atomic
+from torchsph.trajectory import SimulationError
+from torchsph.trajectory import atomic
 from torchsph.loader import TrajectoryDataset
 from torchsph.scene.scenes import build_scene
 

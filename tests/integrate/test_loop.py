@@ -10,7 +10,9 @@ import torch
 
 from torchsph.eisph import EISPHStep
 from torchsph.integrate.integrators import integrator_from_name
-from torchsph.integrate.loop import SPEED_LIMIT_FACTOR, RunStats, SimulationError, simulate
+from torchsph.integrate.loop import simulate
+from torchsph.integrate.policies import SPEED_LIMIT_FACTOR
+from torchsph.trajectory import RunStats, SimulationError
 from torchsph.neighbours import cell_order
 from torchsph.neighbours.brute_force import brute_force_pairs
 from torchsph.scene.scenes import DamBreakConfig, build_scene
@@ -263,7 +265,7 @@ def test_fluid_outside_the_bounds_below_the_wall_top_is_a_blow_up(scene) -> None
 
 
 def test_resume_after_a_spill_continues_bitwise(scene, tmp_path) -> None:
-    from torchsph.integrate.loop import LoopCheckpoint
+    from torchsph.trajectory import LoopCheckpoint
 
     state, spray = _spray_over_the_left_wall(scene)
     run = dict(state=state, t_end=6e-3, frame_interval=1e-3, progress=False)

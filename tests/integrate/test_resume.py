@@ -19,9 +19,10 @@ import pytest
 import torch
 
 import torchsph
-from torchsph.api import checkpoint_path
+from torchsph.io.resume import checkpoint_path
 from torchsph.cli import main
-from torchsph.integrate.loop import LoopCheckpoint, RunStats, SimulationError, simulate
+from torchsph.integrate.loop import simulate
+from torchsph.trajectory import LoopCheckpoint, RunStats, SimulationError
 from torchsph.io.runfile import RunFileWriter, partial_path, read_run_file
 from torchsph.scene.scenes import DamBreakConfig, build_scene
 
@@ -208,7 +209,7 @@ def test_resume_needs_out() -> None:
 
 def test_resume_with_nothing_to_resume_starts_from_zero(straight, tmp_path, caplog) -> None:
     out = tmp_path / "run.h5"
-    with caplog.at_level(logging.INFO, logger="torchsph.api"):
+    with caplog.at_level(logging.INFO, logger="torchsph.io.resume"):
         result = torchsph.run("dam-break", out=out, resume=True, **CASE)
     assert "nothing to resume" in caplog.text
     assert result.summary["resumed_from_step"] is None

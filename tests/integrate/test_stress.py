@@ -12,7 +12,7 @@ import pytest
 import torch
 
 import torchsph
-from torchsph.integrate.loop import SimulationError
+from torchsph.trajectory import SimulationError
 from torchsph.io.runfile import read_run_file
 from torchsph.scene.scenes import DamBreakConfig, TaylorGreenConfig, build_scene
 

@@ -25,7 +25,7 @@ from typing import Any, Sequence, Union
 import h5py
 import numpy as np
 
-from torchsph.io.atomic import building
+from torchsph.trajectory.atomic import building
 from torchsph.datasets.lagrangebench import lagrangebench_particle_type, split_path
 
 __all__ = ["prepare_positions", "write_trajectory_file", "read_trajectory_attrs", "FrameSegments",

@@ -48,7 +48,7 @@ segment boundary whether or not it was interrupted, so a resumed run equals an u
 
 **Resume**: rerunning the same command skips every committed trajectory and every recorded
 failure and finishes the rest; files reach their final names only through
-:mod:`torchsph.io.atomic`. Blown-up seeds are replaced by the next seeds (at most
+:mod:`torchsph.trajectory.atomic`. Blown-up seeds are replaced by the next seeds (at most
 ``max_extra_seeds``); the splits take the first successful seeds in seed order, so the result
 does not depend on which process finished first. ``metadata.json`` lists ``seeds`` (split
 order) and ``failed_seeds``.
@@ -83,13 +83,14 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from torchsph.io.atomic import atomic_write_text, building, remove_dead_temporaries, remove_dead_temporaries_in
+from torchsph.trajectory.atomic import atomic_write_text, building, remove_dead_temporaries, remove_dead_temporaries_in
 from torchsph.datasets.bulk import FrameSegments, prepare_positions, write_lagrangebench_split, write_trajectory_file
 from torchsph.datasets.cases import CaseExport, case_export, randomised_state
 from torchsph.datasets.frames import wrap_into_box
 from torchsph.datasets.lagrangebench import SPLITS, LagrangeBenchWriter, lagrangebench_name
 from torchsph.datasets.metadata import METADATA_FILENAME, DatasetMetadata, default_connectivity_radius
-from torchsph.integrate.loop import RunStats, SimulationError, simulate
+from torchsph.integrate.loop import simulate
+from torchsph.trajectory import RunStats, SimulationError
 from torchsph.memory import retain_freed_memory
 from torchsph.particles.state import ParticleState
 from torchsph.scene.files import config_from_dict, config_to_dict, with_overrides

@@ -36,7 +36,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 from torch import Tensor
 
-from torchsph.io.atomic import atomic_write_text, building
+from torchsph.trajectory.atomic import atomic_write_text, building
 from torchsph.datasets._fields import (
     as_numpy,
     json_object,

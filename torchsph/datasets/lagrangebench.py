@@ -52,7 +52,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torchsph.io.atomic import atomic_write_text, building
+from torchsph.trajectory.atomic import atomic_write_text, building
 from torchsph.datasets._fields import as_numpy, map_codes
 from torchsph.datasets.frames import frame_displacement
 from torchsph.datasets.metadata import (

@@ -53,7 +53,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torchsph.io.atomic import atomic_write_text
+from torchsph.trajectory.atomic import atomic_write_text
 from torchsph.datasets._fields import (
     json_object,
     normalise_fields,

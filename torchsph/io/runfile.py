@@ -30,13 +30,14 @@ interrupted run can continue it (:meth:`RunFileWriter.reopen`).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator, Sequence
 
 import h5py
 import numpy as np
@@ -44,9 +45,10 @@ import torch
 from torch import Tensor
 
 from torchsph._version import __version__
-from torchsph.io.atomic import fsync_path as _fsync
+from torchsph.trajectory import Frame
+from torchsph.trajectory.atomic import fsync_path as _fsync
 
-__all__ = ["Frame", "RunFile", "RunFileWriter", "partial_path", "read_run_file"]
+__all__ = ["Frame", "RunFile", "RunFileFrames", "RunFileWriter", "partial_path", "read_run_file"]
 
 logger = logging.getLogger(__name__)
 
@@ -58,27 +60,6 @@ _GZIP_LEVEL = 4
 #: at every append, and a process killed during that write damaged frames already flushed.
 _CHUNK_BYTES_MAX = 1024 * 1024
 _TIME_CHUNK = 1024
-
-
-@dataclass(frozen=True, eq=False)
-class Frame:
-    """One saved frame, rows in ``particle_id`` order.
-
-    Attributes:
-        time: Simulated time [s].
-        step: Solver step index.
-        position: Positions [N, d] in [m].
-        velocity: Velocities [N, d] in [m/s].
-        pressure: Pressure [N] in [Pa].
-        density: Density [N] in [kg/m^3].
-    """
-
-    time: float
-    step: int
-    position: Tensor
-    velocity: Tensor
-    pressure: Tensor
-    density: Tensor
 
 
 @dataclass(frozen=True, eq=False)
@@ -179,8 +160,63 @@ def _as_numpy(value: Any) -> np.ndarray:
     return np.asarray(value)
 
 
+class RunFileFrames(Sequence):
+    """The frames of a run file as a sequence that reads each frame from the file when asked.
+
+    Holds no frame: iterating over a long run keeps one frame in memory at a time (metrics and
+    pictures of a streamed run are computed this way). Indexing accepts negative indices.
+
+    Args:
+        source: a run file path, or an open ``h5py.File`` (e.g. a writer's partial file, which must
+            stay open while the view is used).
+        num_frames: frames to expose (default: all in the file).
+        like: convert the fields to this tensor's dtype and device (default: the storage dtype, CPU).
+    """
+
+    def __init__(self, source: str | os.PathLike[str] | h5py.File, *, num_frames: int | None = None,
+                 like: Tensor | None = None) -> None:
+        self._source = source
+        self._like = like
+        if num_frames is None:
+            with self._open() as f:
+                num_frames = int(f["time"].shape[0])
+        self._num_frames = int(num_frames)
+
+    @contextlib.contextmanager
+    def _open(self) -> Iterator[h5py.File]:
+        if isinstance(self._source, h5py.File):
+            yield self._source
+        else:
+            with h5py.File(self._source, "r") as f:
+                yield f
+
+    def __len__(self) -> int:
+        return self._num_frames
+
+    def _read(self, f: h5py.File, index: int) -> Frame:
+        fields = {name: torch.from_numpy(np.asarray(f[name][index])) for name in _FIELD_NDIM}
+        if self._like is not None:
+            fields = {name: value.to(self._like) for name, value in fields.items()}
+        step = int(f["step"][index]) if "step" in f else -1
+        return Frame(time=float(f["time"][index]), step=step, **fields)
+
+    def __getitem__(self, index):  # type: ignore[override]
+        if isinstance(index, slice):
+            return [self[i] for i in range(*index.indices(self._num_frames))]
+        t = self._num_frames
+        if not -t <= index < t:
+            raise IndexError(f"frame index {index} out of range for a run file with {t} frames")
+        with self._open() as f:
+            return self._read(f, index % t)
+
+    def __iter__(self) -> Iterator[Frame]:
+        with self._open() as f:
+            for index in range(self._num_frames):
+                yield self._read(f, index)
+
+
 class RunFileWriter:
-    """Writes a run file (HDF5, root level), atomically.
+    """Writes a run file (HDF5, root level), atomically; a ``torchsph.trajectory.FrameWriter``.
 
     Datasets: ``time`` [T] float64, ``step`` [T] int64, ``position`` and
     ``velocity`` [T, N, d], ``pressure`` and ``density`` [T, N] (float32 by
@@ -415,15 +451,24 @@ class RunFileWriter:
         Raises:
             RuntimeError: If the writer is closed.
         """
+        return list(self.frames())
+
+    def frame(self, index: int) -> Frame:
+        """Frame ``index`` as stored (negative indices count from the end), CPU tensors of the storage dtype."""
+        return self.frames()[index]
+
+    def frames(self, *, like: Tensor | None = None) -> RunFileFrames:
+        """The frames appended so far, read back from the file one at a time on access (none kept).
+
+        Args:
+            like: convert the fields to this tensor's dtype and device (default: the storage dtype, CPU).
+
+        Raises:
+            RuntimeError: If the writer is closed (the view is good only while the writer is open).
+        """
         self._check_open()
         assert self._file is not None
-        f = self._file
-        if self._num_frames == 0:
-            return []
-        data = {name: np.asarray(f[name][: self._num_frames]) for name in ("time", "step", *_FIELD_NDIM)}
-        return [Frame(time=float(data["time"][t]), step=int(data["step"][t]),
-                      **{name: torch.from_numpy(np.array(data[name][t])) for name in _FIELD_NDIM})
-                for t in range(self._num_frames)]
+        return RunFileFrames(self._file, num_frames=self._num_frames, like=like)
 
     def sync(self) -> None:
         """Flush and ``fsync`` the partial file: the frames appended so far survive a crash of the machine.
@@ -596,11 +641,12 @@ def _config_difference(stored: Any, wanted: Any, prefix: str = "") -> str:
     return f"{prefix.rstrip('.')}: {stored!r} in the file, {wanted!r} now"
 
 
-def read_run_file(path: str | os.PathLike[str]) -> RunFile:
-    """Read a whole run file into memory.
+def read_run_file(path: str | os.PathLike[str], *, frames: slice | None = None) -> RunFile:
+    """Read a run file into memory: every frame, or those of ``frames``.
 
     Args:
         path: A file written by :class:`RunFileWriter`.
+        frames: the frames to read, e.g. ``slice(-1, None)`` for the last one only; default all.
 
     Returns:
         The :class:`RunFile`: ``time`` [T], ``position``/``velocity``
@@ -621,8 +667,9 @@ def read_run_file(path: str | os.PathLike[str]) -> RunFile:
         if missing or "config" not in f.attrs:
             what = missing + ([] if "config" in f.attrs else ["attr 'config'"])
             raise ValueError(f"{path} is not a torchsph run file (missing {', '.join(what)})")
-        data = {name: np.asarray(f[name][()]) for name in required}
-        step = np.asarray(f["step"][()], dtype=np.int64) if "step" in f else None
+        pick = slice(None) if frames is None else slice(*frames.indices(int(f["time"].shape[0])))
+        data = {name: np.asarray(f[name][()] if name == "particle_type" else f[name][pick]) for name in required}
+        step = np.asarray(f["step"][pick], dtype=np.int64) if "step" in f else None
         config = json.loads(_attr_str(f.attrs["config"]))
         summary = json.loads(_attr_str(f.attrs["summary"])) if "summary" in f.attrs else None
 

@@ -36,7 +36,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from torchsph.io.atomic import building
+from torchsph.trajectory.atomic import building
 
 __all__ = ["write_xdmf", "write_vtu"]
 

@@ -1,4 +1,4 @@
-"""Temporary names and the sweep of temporaries left by killed processes (torchsph.io.atomic)."""
+"""Temporary names and the sweep of temporaries left by killed processes (torchsph.trajectory.atomic)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from torchsph.io import atomic
-from torchsph.io.atomic import (building, remove_dead_temporaries, remove_dead_temporaries_in,
+from torchsph.trajectory import atomic
+from torchsph.trajectory.atomic import (building, remove_dead_temporaries, remove_dead_temporaries_in,
                                 temporary_sibling)
 
 

@@ -1,0 +1,169 @@
+"""Resumable output: a frame writer streaming to its partial file, and the loop checkpoint beside it.
+
+The one resume mechanism of torchsph: ``torchsph run --resume`` (:func:`open_run_file`) and dataset
+generation (``torchsph.datasets.generate``) both go through :class:`ResumableOutput`. After each
+frame the loop hands out a ``LoopCheckpoint`` (``simulate(on_checkpoint=...)``); :meth:`ResumableOutput.save`
+first makes the frames written so far durable (``writer.sync()``), then commits the checkpoint
+atomically. A crash between the two leaves one frame more in the partial file than the checkpoint
+counts, which a resume drops. Resuming reopens the writer after ``checkpoint.frames`` frames, checks
+that its last kept frame is the checkpoint's state, and continues ``simulate(resume_from=checkpoint)``:
+frames and steps bitwise those of an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from typing import Callable, Generic, Protocol, TypeVar
+
+import numpy as np
+import torch
+
+from torchsph.io.runfile import RunFileWriter, partial_path
+from torchsph.trajectory import Frame, FrameWriter, LoopCheckpoint
+from torchsph.trajectory.atomic import remove_dead_temporaries
+
+__all__ = ["ResumableWriter", "ResumableOutput", "checkpoint_path", "open_resumable", "open_run_file"]
+
+logger = logging.getLogger(__name__)
+
+
+class ResumableWriter(FrameWriter, Protocol):
+    """A ``FrameWriter`` whose partial file outlives an interruption (``suspend``) and can be reopened."""
+
+    def suspend(self) -> None: ...
+
+    def frame(self, index: int) -> Frame:
+        """Frame ``index`` as stored (negative indices count from the end)."""
+        ...
+
+
+W = TypeVar("W", bound=ResumableWriter)
+
+
+def checkpoint_path(out: str | os.PathLike[str]) -> Path:
+    """The loop checkpoint kept beside the output ``out`` while it is written: ``<out>.resume.pt``."""
+    out = Path(out)
+    return out.with_name(f"{out.name}.resume.pt")
+
+
+class ResumableOutput(Generic[W]):
+    """A writer and its loop checkpoint file; ``checkpoint`` is where a resumed run continues (else ``None``).
+
+    Pass :meth:`save` as ``simulate(on_checkpoint=...)`` and ``checkpoint`` as ``resume_from``; end with
+    :meth:`finish` (commit the output, delete the checkpoint), :meth:`discard` (a blow-up: a resume
+    would fail at the same step, keep nothing) or :meth:`interrupt` (keep both for a resume).
+    """
+
+    def __init__(self, writer: W, checkpoint_file: Path, checkpoint: LoopCheckpoint | None) -> None:
+        self.writer = writer
+        self.checkpoint_file = Path(checkpoint_file)
+        self.checkpoint = checkpoint
+
+    def save(self, loop_checkpoint: LoopCheckpoint) -> None:
+        """Make the frames so far durable, then commit ``loop_checkpoint`` (which counts them)."""
+        self.writer.sync()
+        loop_checkpoint.save(self.checkpoint_file)
+
+    def finish(self) -> None:
+        """Commit the output atomically and delete the checkpoint."""
+        self.writer.close()
+        self.checkpoint_file.unlink(missing_ok=True)
+
+    def discard(self) -> None:
+        """Delete the partial output and the checkpoint."""
+        self.writer.abort()
+        self.checkpoint_file.unlink(missing_ok=True)
+
+    def interrupt(self) -> bool:
+        """Keep the partial output for a resume if a checkpoint counts its frames (else discard it);
+        whether it was kept."""
+        if self.checkpoint_file.exists():
+            self.writer.suspend()
+            return True
+        self.writer.abort()
+        return False
+
+
+def open_resumable(checkpoint_file: Path, *, resume: bool, has_partial: bool, create: Callable[[], W],
+                   reopen: Callable[[int], W], device: torch.device | str | None = None,
+                   what: str = "output") -> ResumableOutput[W]:
+    """A new output, or with ``resume`` the interrupted one (its partial file and checkpoint both present).
+
+    Args:
+        checkpoint_file: where the loop checkpoint is kept.
+        resume: continue an interrupted output if there is one.
+        has_partial: whether the writer's partial file exists.
+        create: a new writer (an earlier partial file is replaced).
+        reopen: the writer reopened after its first ``num_frames`` frames.
+        device: where the checkpoint's tensors go (the scene's device).
+        what: the output's name in messages.
+
+    Raises:
+        ValueError: the partial file does not match its checkpoint, or is damaged; both are left as they are.
+    """
+    checkpoint_file = Path(checkpoint_file)
+    remove_dead_temporaries(checkpoint_file)  # of a run killed while checkpointing
+    if resume:
+        if has_partial and checkpoint_file.exists():
+            checkpoint = LoopCheckpoint.load(checkpoint_file, device=device)
+            writer = reopen(checkpoint.frames)
+            try:
+                try:
+                    stored = writer.frame(-1) if checkpoint.frames else None
+                except OSError as exc:
+                    raise ValueError(f"the partial {what} is damaged ({exc}); rerun without resuming") from exc
+                _check_matches_checkpoint(stored, checkpoint, what, checkpoint_file)
+            except BaseException:
+                writer.suspend()
+                raise
+            logger.info("resuming %s at t = %.6g s (step %d, frame %d)", what, checkpoint.state.time,
+                        checkpoint.step, checkpoint.frames)
+            return ResumableOutput(writer, checkpoint_file, checkpoint)
+        missing = " and ".join(name for name, present in (("partial file", has_partial),
+                                                          (str(checkpoint_file), checkpoint_file.exists()))
+                               if not present)
+        logger.info("nothing to resume (no %s): starting %s from t = 0", missing, what)
+    # A stale checkpoint must never be paired with the new partial file.
+    checkpoint_file.unlink(missing_ok=True)
+    return ResumableOutput(create(), checkpoint_file, None)
+
+
+def _check_matches_checkpoint(stored: Frame | None, checkpoint: LoopCheckpoint, what: str, saved: Path) -> None:
+    """Raise ``ValueError`` unless the partial output's last kept frame is the checkpoint's state.
+
+    A crash can leave a file half-updated; this catches it before a resume would continue silently
+    with wrong early frames.
+    """
+    state = checkpoint.state if checkpoint.spilled is None else checkpoint.state.joined(checkpoint.spilled)
+    state = state.in_id_order()
+    same = stored is not None and stored.time == state.time and stored.step == checkpoint.step and all(
+        torch.equal(getattr(stored, name), _as_stored(getattr(state, name), getattr(stored, name)))
+        for name in ("position", "velocity", "pressure", "density"))
+    if not same:
+        raise ValueError(f"frame {checkpoint.frames - 1} of the partial {what} does not match the "
+                         f"checkpoint {saved} (t = {checkpoint.state.time:.6g} s, "
+                         f"step {checkpoint.step}): the files are damaged or from different runs; rerun without "
+                         f"resuming")
+
+
+def _as_stored(value: torch.Tensor, stored: torch.Tensor) -> torch.Tensor:
+    return value.detach().cpu().to(stored.dtype)
+
+
+def open_run_file(out: str | os.PathLike[str], *, particle_type: torch.Tensor, config: dict, resume: bool,
+                  device: torch.device | str | None = None, dtype=np.float32) -> ResumableOutput[RunFileWriter]:
+    """The resumable run file at ``out`` (``RunFileWriter``), checkpoint at :func:`checkpoint_path`.
+
+    Raises:
+        ValueError: resuming a partial file written with another config (naming the keys), a damaged one,
+            or one that does not match its checkpoint; the partial file and checkpoint are kept.
+    """
+    out = Path(out)
+    return open_resumable(
+        checkpoint_path(out), resume=resume, has_partial=partial_path(out).exists(),
+        create=lambda: RunFileWriter(out, particle_type=particle_type, config=config, dtype=dtype),
+        reopen=lambda frames: RunFileWriter.reopen(out, particle_type=particle_type, config=config,
+                                                   num_frames=frames),
+        device=device, what=f"run file {partial_path(out)}")
