@@ -45,8 +45,8 @@ import torch
 from torch import Tensor
 
 from torchsph._version import __version__
+from torchsph.io.h5frames import FrameStore, partial_path
 from torchsph.trajectory import Frame
-from torchsph.trajectory.atomic import fsync_path as _fsync
 
 __all__ = ["Frame", "RunFile", "RunFileFrames", "RunFileWriter", "partial_path", "read_run_file"]
 
@@ -54,12 +54,6 @@ logger = logging.getLogger(__name__)
 
 #: Fields stored per frame with the float storage dtype, with their rank per frame.
 _FIELD_NDIM: dict[str, int] = {"position": 2, "velocity": 2, "pressure": 1, "density": 1}
-_GZIP_LEVEL = 4
-#: Compressed chunks hold one frame each (large frames split along the particle axis): appending
-#: a frame then writes new chunks only. A chunk shared by several frames is rewritten, compressed,
-#: at every append, and a process killed during that write damaged frames already flushed.
-_CHUNK_BYTES_MAX = 1024 * 1024
-_TIME_CHUNK = 1024
 
 
 @dataclass(frozen=True, eq=False)
@@ -226,15 +220,15 @@ class RunFileWriter:
     :meth:`set_summary` was called, ``summary`` (JSON string, written at
     close).
 
-    Frames stream into ``<path>.partial`` in the same directory
-    (resizable chunked datasets, gzip level 4 for the float fields, flushed
-    after every frame; an earlier partial file there is replaced);
-    :meth:`close` renames it onto ``path`` with :func:`os.replace`.  A crash
-    or exception leaves at ``path`` either the complete old file or none,
-    never a partial one.  :meth:`abort` deletes the partial file,
-    :meth:`suspend` keeps it for :meth:`reopen`.  As a context manager, an
-    exception in the ``with`` block removes the partial file and writes
-    nothing at ``path``; a clean exit calls :meth:`close`.
+    Frames stream into ``<path>.partial`` in the same directory through
+    :class:`torchsph.io.h5frames.FrameStore` (one frame per gzip chunk,
+    flushed after every frame; an earlier partial file there is replaced);
+    :meth:`close` renames it onto ``path`` atomically.  A crash or exception
+    leaves at ``path`` either the complete old file or none, never a partial
+    one.  :meth:`abort` deletes the partial file, :meth:`suspend` keeps it for
+    :meth:`reopen`.  As a context manager, an exception in the ``with`` block
+    removes the partial file and writes nothing at ``path``; a clean exit
+    calls :meth:`close`.
 
     Args:
         path: Target file path; its directory must exist.
@@ -262,15 +256,15 @@ class RunFileWriter:
         config_json = _to_json(config, "config")
         if self.tmp_path.exists():
             logger.info("replacing the partial run file %s left by an earlier, unfinished run", self.tmp_path)
-        self._file = h5py.File(self.tmp_path, "w")
+        self._store = FrameStore.create(self.path)
         try:
-            f = self._file
+            f = self._store.file
             f.attrs["config"] = config_json
             f.attrs["torchsph_version"] = __version__
             f.attrs["num_particles"] = self._n
             f.create_dataset("particle_type", data=self._particle_type)
-            f.create_dataset("time", shape=(0,), maxshape=(None,), dtype=np.float64, chunks=(_TIME_CHUNK,))
-            f.create_dataset("step", shape=(0,), maxshape=(None,), dtype=np.int64, chunks=(_TIME_CHUNK,))
+            self._store.add_series("time", np.float64)
+            self._store.add_series("step", np.int64)
             f.flush()
         except BaseException:
             self.abort()
@@ -295,9 +289,7 @@ class RunFileWriter:
 
         self._summary_json: str | None = None
         self._dim: int | None = None
-        self._num_frames = 0
-        self._closed = False
-        self._file: h5py.File | None = None
+        self._store: FrameStore | None = None
 
     @classmethod
     def reopen(
@@ -330,14 +322,9 @@ class RunFileWriter:
         writer = cls.__new__(cls)
         writer._setup(path, particle_type, np.float32)
         partial = writer.tmp_path
-        if not partial.exists():
-            raise FileNotFoundError(f"no partial run file {partial} to resume")
+        store = FrameStore.reopen(writer.path, what="run file")
         try:
-            f = h5py.File(partial, "r+")
-        except OSError as exc:
-            raise ValueError(f"partial run file {partial} cannot be opened ({exc}); rerun without resuming") from exc
-        writer._file = f
-        try:
+            f = store.file
             if "config" not in f.attrs or "time" not in f or "particle_type" not in f:
                 raise ValueError(f"{partial} is not a torchsph run file (no config, time or particle_type)")
             stored = json.loads(_attr_str(f.attrs["config"]))
@@ -348,7 +335,7 @@ class RunFileWriter:
                                  f"or resume with the config it was started with")
             if not np.array_equal(np.asarray(f["particle_type"][()]), writer._particle_type):
                 raise ValueError(f"the partial run file {partial} holds other particle types than this run")
-            have = int(f["time"].shape[0])
+            have = store.frames_in_file("time")
             if not 0 <= num_frames <= have:
                 raise ValueError(f"num_frames must be in [0, {have}] (the frames in {partial}), got {num_frames}")
             if "position" in f:
@@ -357,16 +344,11 @@ class RunFileWriter:
             if have > num_frames:
                 logger.info("dropping %d frame(s) of %s written after the last checkpoint", have - num_frames,
                             partial)
-                for name in ("time", "step", *_FIELD_NDIM):
-                    if name in f:
-                        f[name].resize(num_frames, axis=0)
-                f.flush()
-            writer._num_frames = num_frames
+            store.keep(num_frames)
         except BaseException:
-            f.close()
-            writer._file = None
-            writer._closed = True  # never delete the partial file of a refused resume
+            store.refuse()  # never delete the partial file of a refused resume
             raise
+        writer._store = store
         logger.info("continuing run file %s after frame %d (%s)", writer.path, num_frames, partial)
         return writer
 
@@ -375,7 +357,7 @@ class RunFileWriter:
     @property
     def num_frames(self) -> int:
         """Number of frames appended so far."""
-        return self._num_frames
+        return 0 if self._store is None else self._store.num_frames
 
     def append(self, frame: Frame) -> None:
         """Validate and append one frame, then flush it to the temporary file.
@@ -434,10 +416,14 @@ class RunFileWriter:
             arrays[name] = stored
 
         assert dim is not None
+        assert self._store is not None
         try:
             if self._dim is None:
-                self._create_frame_datasets(dim)
-            self._write_frame(time, step, arrays)
+                for name, ndim in _FIELD_NDIM.items():
+                    self._store.add_field(name, (self._n, dim) if ndim == 2 else (self._n,), self._dtype)
+                self._store.file.attrs["dim"] = dim
+                self._dim = dim
+            self._store.append({"time": time, "step": step, **arrays})
         except Exception:
             logger.error("writing frame at t=%.6g s to %s failed; discarding the run file", time, self.tmp_path)
             self.abort()
@@ -467,8 +453,8 @@ class RunFileWriter:
             RuntimeError: If the writer is closed (the view is good only while the writer is open).
         """
         self._check_open()
-        assert self._file is not None
-        return RunFileFrames(self._file, num_frames=self._num_frames, like=like)
+        assert self._store is not None
+        return RunFileFrames(self._store.file, num_frames=self._store.num_frames, like=like)
 
     def sync(self) -> None:
         """Flush and ``fsync`` the partial file: the frames appended so far survive a crash of the machine.
@@ -477,27 +463,18 @@ class RunFileWriter:
             RuntimeError: If the writer is closed.
         """
         self._check_open()
-        assert self._file is not None
-        self._file.flush()
-        handle = self._file.id.get_vfd_handle()
-        if isinstance(handle, int):  # the POSIX driver's file descriptor; other drivers: flush only
-            os.fsync(handle)
+        assert self._store is not None
+        self._store.sync()
 
     def suspend(self) -> None:
         """Close the file but keep ``<path>.partial`` for :meth:`reopen` (an interrupted run); ``path`` is untouched.
 
         Safe to call on a closed writer (it does nothing then).
         """
-        if self._closed:
+        if self._store is None or self._store.closed:
             return
-        if self._file is not None:
-            try:
-                self._file.close()
-            except Exception:  # noqa: BLE001 - best effort on the way out; reopen checks the file
-                logger.warning("closing %s failed; it may not be resumable", self.tmp_path, exc_info=True)
-            self._file = None
-        self._closed = True
-        logger.info("kept the partial run file %s (%d frames)", self.tmp_path, self._num_frames)
+        self._store.suspend()
+        logger.info("kept the partial run file %s (%d frames)", self.tmp_path, self.num_frames)
 
     def set_summary(self, summary: dict) -> None:
         """Set the ``summary`` attribute (JSON), written at :meth:`close`.
@@ -524,49 +501,27 @@ class RunFileWriter:
             OSError: If the rename fails; the complete temporary file is
                 then left in place (and logged) so no data is lost.
         """
-        if self._closed:
+        if self._store is None or self._store.closed:
             return
-        if self._num_frames == 0:
+        if self.num_frames == 0:
             self.abort()
             raise ValueError(f"run file {self.path}: no frames appended; nothing written")
-        assert self._file is not None
         try:
             if self._summary_json is not None:
-                self._file.attrs["summary"] = self._summary_json
-            self._file.close()
+                self._store.file.attrs["summary"] = self._summary_json
         except BaseException:
             self.abort()
             raise
-        self._file = None
-        self._closed = True
-        _fsync(self.tmp_path)
-        try:
-            os.replace(self.tmp_path, self.path)
-        except OSError:
-            logger.error("could not move %s onto %s; the complete file is left at the temporary path",
-                         self.tmp_path, self.path)
-            raise
-        logger.info("wrote run file %s (%d frames, N=%d, d=%d)", self.path, self._num_frames, self._n, self._dim)
+        self._store.commit()
+        logger.info("wrote run file %s (%d frames, N=%d, d=%d)", self.path, self.num_frames, self._n, self._dim)
 
     def abort(self) -> None:
         """Discard the run: close and delete the temporary file; ``path`` is untouched.
 
         Safe to call more than once and after a failed :meth:`close`.
         """
-        if self._file is not None:
-            try:
-                self._file.close()
-            except Exception:  # noqa: BLE001 - best effort on the way out
-                logger.debug("closing %s during abort failed", self.tmp_path, exc_info=True)
-            self._file = None
-        if not self._closed:
-            try:
-                os.remove(self.tmp_path)
-            except FileNotFoundError:
-                pass
-            except OSError:
-                logger.warning("could not remove temporary run file %s", self.tmp_path, exc_info=True)
-        self._closed = True
+        if self._store is not None:
+            self._store.abort()
 
     def __enter__(self) -> RunFileWriter:
         return self
@@ -581,48 +536,8 @@ class RunFileWriter:
     # ------------------------------------------------------------ internals
 
     def _check_open(self) -> None:
-        if self._closed or self._file is None:
+        if self._store is None or self._store.closed:
             raise RuntimeError(f"run file writer for {self.path} is closed")
-
-    def _create_frame_datasets(self, dim: int) -> None:
-        assert self._file is not None
-        f = self._file
-        item = self._dtype.itemsize
-        for name, ndim in _FIELD_NDIM.items():
-            row = (dim,) if ndim == 2 else ()
-            row_bytes = item * (dim if ndim == 2 else 1)
-            rows_per_chunk = max(1, min(self._n, _CHUNK_BYTES_MAX // row_bytes))
-            f.create_dataset(
-                name,
-                shape=(0, self._n, *row),
-                maxshape=(None, self._n, *row),
-                dtype=self._dtype,
-                chunks=(1, rows_per_chunk, *row),
-                compression="gzip",
-                compression_opts=_GZIP_LEVEL,
-                shuffle=True,
-            )
-        f.attrs["dim"] = dim
-        self._dim = dim
-
-    def _write_frame(self, time: float, step: int, arrays: dict[str, np.ndarray]) -> None:
-        assert self._file is not None
-        f = self._file
-        t = self._num_frames
-        for name in ("time", "step", *_FIELD_NDIM):
-            f[name].resize(t + 1, axis=0)
-        f["time"][t] = time
-        f["step"][t] = step
-        for name, arr in arrays.items():
-            f[name][t] = arr
-        f.flush()
-        self._num_frames = t + 1
-
-
-def partial_path(path: str | os.PathLike[str]) -> Path:
-    """Where :class:`RunFileWriter` streams the run file ``path`` until it is complete: ``<path>.partial``."""
-    path = Path(path)
-    return path.with_name(f"{path.name}.partial")
 
 
 def _config_difference(stored: Any, wanted: Any, prefix: str = "") -> str:

@@ -1,0 +1,199 @@
+"""The one HDF5 writing path of trajectories: frames appended to a file under a partial name.
+
+Run files (:mod:`torchsph.io.runfile`) and dataset trajectory files (``torchsph.datasets.bulk``)
+both stream through :class:`FrameStore`: resizable datasets with the frame axis first, one frame
+per compressed chunk (large frames split along the particle axis), flushed after every frame, in
+``<path>.partial`` beside the target; :meth:`FrameStore.commit` moves the finished file onto the
+target atomically (``torchsph.trajectory.atomic.commit_temporary``). Appending a frame writes new
+chunks only: a chunk shared by several frames would be rewritten, compressed, at every append, and
+a process killed during that write would damage frames already flushed. The partial file has a
+stable name, so an interrupted writer can continue it (:meth:`FrameStore.reopen`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import h5py
+import numpy as np
+
+from torchsph.trajectory.atomic import commit_temporary
+
+__all__ = ["FrameStore", "partial_path"]
+
+logger = logging.getLogger(__name__)
+
+_GZIP_LEVEL = 4
+_CHUNK_BYTES_MAX = 1024 * 1024
+_SERIES_CHUNK = 1024
+
+
+def partial_path(path: str | os.PathLike[str]) -> Path:
+    """Where a :class:`FrameStore` streams the file ``path`` until it is complete: ``<path>.partial``."""
+    path = Path(path)
+    return path.with_name(f"{path.name}.partial")
+
+
+class FrameStore:
+    """An HDF5 file being written frame by frame under ``partial_path(path)``.
+
+    Use :meth:`create` or :meth:`reopen`; declare the per-frame datasets with :meth:`add_series`
+    (one value per frame) and :meth:`add_field` (an array per frame), write other datasets and
+    attributes through :attr:`file`, then :meth:`append` frames and end with :meth:`commit`,
+    :meth:`suspend` (keep the partial file) or :meth:`abort` (delete it).
+    """
+
+    def __init__(self, path: Path, file: h5py.File, num_frames: int) -> None:
+        self.path = Path(path)
+        self.tmp_path = partial_path(self.path)
+        self._file: h5py.File | None = file
+        self._num_frames = num_frames
+        self._closed = False
+
+    @classmethod
+    def create(cls, path: str | os.PathLike[str]) -> "FrameStore":
+        """A new, empty partial file (an earlier one at that name is replaced)."""
+        return cls(Path(path), h5py.File(partial_path(path), "w"), 0)
+
+    @classmethod
+    def reopen(cls, path: str | os.PathLike[str], *, what: str = "file") -> "FrameStore":
+        """The partial file of an interrupted writer, open for appending; call :meth:`keep` next.
+
+        Raises:
+            FileNotFoundError: there is no partial file.
+            ValueError: it cannot be opened (damaged).
+        """
+        partial = partial_path(path)
+        if not partial.exists():
+            raise FileNotFoundError(f"no partial {what} {partial} to resume")
+        try:
+            file = h5py.File(partial, "r+")
+        except OSError as exc:
+            raise ValueError(f"partial {what} {partial} cannot be opened ({exc}); rerun without resuming") from exc
+        return cls(Path(path), file, 0)
+
+    @property
+    def file(self) -> h5py.File:
+        """The open HDF5 file (root group)."""
+        if self._closed or self._file is None:
+            raise RuntimeError(f"writer for {self.path} is closed")
+        return self._file
+
+    @property
+    def num_frames(self) -> int:
+        return self._num_frames
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def frames_in_file(self, name: str) -> int:
+        """Frames stored in the per-frame dataset ``name`` (after :meth:`reopen`)."""
+        return int(self.file[name].shape[0])
+
+    def keep(self, num_frames: int) -> None:
+        """Drop every frame after the first ``num_frames`` from each per-frame dataset (those resizable
+        along the frame axis) and continue after them."""
+        f = self.file
+        for name, dataset in f.items():
+            if isinstance(dataset, h5py.Dataset) and dataset.maxshape and dataset.maxshape[0] is None \
+                    and dataset.shape[0] > num_frames:
+                dataset.resize(num_frames, axis=0)
+        f.flush()
+        self._num_frames = num_frames
+
+    def add_series(self, name: str, dtype: Any) -> None:
+        """A per-frame scalar dataset ``[T]``."""
+        self.file.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype, chunks=(_SERIES_CHUNK,))
+
+    def add_field(self, name: str, row_shape: tuple[int, ...], dtype: Any) -> None:
+        """A per-frame array dataset ``[T, *row_shape]`` (``row_shape[0]`` = N), gzip with shuffle, one
+        frame per chunk (at most about 1 MiB, split along the particle axis)."""
+        dtype = np.dtype(dtype)
+        n, row = row_shape[0], tuple(row_shape[1:])
+        row_bytes = dtype.itemsize * int(np.prod(row, dtype=np.int64))
+        rows_per_chunk = max(1, min(n, _CHUNK_BYTES_MAX // max(1, row_bytes)))
+        self.file.create_dataset(name, shape=(0, n, *row), maxshape=(None, n, *row), dtype=dtype,
+                                 chunks=(1, rows_per_chunk, *row), compression="gzip", compression_opts=_GZIP_LEVEL,
+                                 shuffle=True)
+
+    def append(self, values: Mapping[str, Any]) -> None:
+        """Write one frame: ``values[name]`` goes to row ``num_frames`` of the per-frame dataset ``name``;
+        then flush."""
+        f = self.file
+        t = self._num_frames
+        for name in values:
+            f[name].resize(t + 1, axis=0)
+        for name, value in values.items():
+            f[name][t] = value
+        f.flush()
+        self._num_frames = t + 1
+
+    def sync(self) -> None:
+        """Flush and ``fsync``: the frames appended so far survive a crash of the machine."""
+        f = self.file
+        f.flush()
+        handle = f.id.get_vfd_handle()
+        if isinstance(handle, int):  # the POSIX driver's file descriptor; other drivers: flush only
+            os.fsync(handle)
+
+    def suspend(self) -> None:
+        """Close the file but keep the partial file for :meth:`reopen`; the target is untouched."""
+        if self._closed:
+            return
+        if self._file is not None:
+            try:
+                self._file.close()
+            except Exception:  # noqa: BLE001 - best effort on the way out; reopen checks the file
+                logger.warning("closing %s failed; it may not be resumable", self.tmp_path, exc_info=True)
+            self._file = None
+        self._closed = True
+
+    def refuse(self) -> None:
+        """Close a reopened file that is not to be continued, keeping it as it is."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+        self._closed = True
+
+    def commit(self) -> None:
+        """Close the file and move it onto the target atomically.
+
+        Raises:
+            OSError: the rename failed; the complete partial file is then left in place (and logged).
+        """
+        if self._closed:
+            return
+        try:
+            self.file.close()
+        except BaseException:
+            self.abort()
+            raise
+        self._file = None
+        self._closed = True
+        try:
+            commit_temporary(self.tmp_path, self.path)
+        except OSError:
+            logger.error("could not move %s onto %s; the complete file is left at the temporary path",
+                         self.tmp_path, self.path)
+            raise
+
+    def abort(self) -> None:
+        """Close and delete the partial file; the target is untouched. Safe to call more than once."""
+        if self._file is not None:
+            try:
+                self._file.close()
+            except Exception:  # noqa: BLE001 - best effort on the way out
+                logger.debug("closing %s during abort failed", self.tmp_path, exc_info=True)
+            self._file = None
+        if not self._closed:
+            try:
+                os.remove(self.tmp_path)
+            except FileNotFoundError:
+                pass
+            except OSError:
+                logger.warning("could not remove temporary file %s", self.tmp_path, exc_info=True)
+        self._closed = True
