@@ -28,7 +28,10 @@ from torchsph.datasets.generate import (
     trajectory_path,
 )
 from torchsph.datasets.lagrangebench import SPLITS, read_lagrangebench
-from torchsph.trajectory import SimulationError
+from torchsph.datasets.bulk import TrajectoryFileWriter
+from torchsph.io.h5frames import partial_path
+from torchsph.io.resume import checkpoint_path
+from torchsph.trajectory import LoopCheckpoint, SimulationError
 from torchsph.trajectory import atomic
 from torchsph.loader import TrajectoryDataset
 from torchsph.scene.scenes import build_scene
@@ -172,18 +175,20 @@ def test_time_split_resume_equals_an_uninterrupted_run(tmp_path, monkeypatch):
     generate_dataset(recipe, whole, progress=False)
 
     resumed = tmp_path / "resumed" / "2D_RPF_128_tiny"
-    original_building = gen.building
+    original = TrajectoryFileWriter.append
 
-    def building(target):
-        if target.name == "segment-00002.h5":
+    def append(self, frame):
+        if self.num_frames == 8:  # checkpoints after frames 3 and 6; frames 6 and 7 are past the last one
             raise KeyboardInterrupt
-        return original_building(target)
+        original(self, frame)
 
-    monkeypatch.setattr(gen, "building", building)
+    monkeypatch.setattr(TrajectoryFileWriter, "append", append)
     with pytest.raises(KeyboardInterrupt):
         generate_dataset(recipe, resumed, progress=False)
-    monkeypatch.setattr(gen, "building", original_building)
-    assert gen._completed_segments(resumed / "trajectories" / "seed-000000-run") == 2
+    monkeypatch.setattr(TrajectoryFileWriter, "append", original)
+    run = gen._long_run_path(resumed, 0)
+    assert not run.exists() and partial_path(run).exists()
+    assert LoopCheckpoint.load(checkpoint_path(run)).frames == 6
     generate_dataset(recipe, resumed, progress=False)
     assert_same_dataset(whole, resumed)
     meta = read_lagrangebench(whole).metadata

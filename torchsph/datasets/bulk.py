@@ -3,10 +3,11 @@
 :meth:`LagrangeBenchWriter.append <torchsph.datasets.lagrangebench.LagrangeBenchWriter.append>`
 copies the whole split file per trajectory, which is quadratic in the split size. Generation instead
 
-1. commits every finished trajectory as its own small HDF5 file (:func:`write_trajectory_file`:
-   ``position`` float32 ``[T, N, d]`` gzip and ``particle_type`` int32 ``[N]`` at the root, the
-   LagrangeBench group layout, plus provenance attributes), atomically (temporary sibling, fsync,
-   ``os.replace``), so an interrupted run leaves only complete files; then
+1. streams every trajectory into its own small HDF5 file (:class:`TrajectoryFileWriter`, a
+   ``torchsph.trajectory.FrameWriter``: ``position`` float32 ``[T, N, d]`` gzip and
+   ``particle_type`` int32 ``[N]`` at the root, the LagrangeBench group layout, plus provenance
+   attributes), committed atomically (``<path>.partial``, fsync, ``os.replace``), so an interrupted
+   run leaves only complete files; then
 2. builds each ``<split>.h5`` once (:func:`write_lagrangebench_split`), copying the trajectories'
    datasets into groups ``00000, 00001, ...`` of one temporary file that replaces the split file
    atomically; a long time-split run is streamed in from its segments (:class:`FrameSegments`).
@@ -20,15 +21,17 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence, Union
+from typing import Any, Callable, Sequence, Union
 
 import h5py
 import numpy as np
 
+from torchsph.io.h5frames import FrameStore
+from torchsph.trajectory import Frame
 from torchsph.trajectory.atomic import building
 from torchsph.datasets.lagrangebench import lagrangebench_particle_type, split_path
 
-__all__ = ["prepare_positions", "write_trajectory_file", "read_trajectory_attrs", "FrameSegments",
+__all__ = ["prepare_positions", "TrajectoryFileWriter", "write_trajectory_file", "read_trajectory_attrs", "FrameSegments",
            "write_lagrangebench_split"]
 
 
@@ -55,6 +58,126 @@ def prepare_positions(position: np.ndarray, periodic_box: Sequence[float] | None
     return stored
 
 
+class TrajectoryFileWriter:
+    """Streams one dataset trajectory into its own HDF5 file; a ``torchsph.trajectory.FrameWriter``.
+
+    Each appended frame's positions go through ``transform`` (e.g. the shift to the dataset's bounds,
+    the periodic wrap and the wall rows kept), then the checks of :func:`prepare_positions`, into
+    ``position`` float32 ``[T, N, d]`` (gzip, one frame per chunk) beside ``particle_type`` int32
+    ``[N]`` (LagrangeBench codes) at the root, through :class:`torchsph.io.h5frames.FrameStore`:
+    ``<path>.partial`` until :meth:`close` commits it onto ``path`` atomically. O(1) frames in
+    memory; :meth:`suspend` and :meth:`reopen` continue an interrupted trajectory
+    (``torchsph.io.resume``).
+
+    Args:
+        path: target file.
+        particle_type: ParticleKind codes ``[N]`` of the stored rows.
+        transform: ``position [N_run, d] -> [N, d]`` numpy, the rows to store [m]; default as is.
+        periodic_box: side lengths [m] of a periodic dataset (positions checked inside ``[0, L)``), or ``None``.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], particle_type: np.ndarray, *,
+                 transform: Callable[[Any], np.ndarray] | None = None,
+                 periodic_box: Sequence[float] | None = None, _store: FrameStore | None = None) -> None:
+        self.path = Path(path)
+        self._codes = lagrangebench_particle_type(particle_type).astype(np.int32)
+        self._transform = transform if transform is not None else (lambda position: np.asarray(position))
+        self._box = periodic_box
+        self._attrs: dict[str, Any] = {}
+        if _store is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            _store = FrameStore.create(self.path)
+            try:
+                _store.file.create_dataset("particle_type", data=self._codes)
+            except BaseException:
+                _store.abort()
+                raise
+        self._store = _store
+
+    @classmethod
+    def reopen(cls, path: str | os.PathLike[str], particle_type: np.ndarray, *, num_frames: int,
+               transform: Callable[[Any], np.ndarray] | None = None,
+               periodic_box: Sequence[float] | None = None) -> "TrajectoryFileWriter":
+        """Continue the partial file of an interrupted trajectory after its first ``num_frames`` frames.
+
+        Raises:
+            FileNotFoundError: no partial file. ValueError: it is damaged, holds other particle types or
+                fewer than ``num_frames`` frames (the partial file is then kept).
+        """
+        store = FrameStore.reopen(path, what="trajectory")
+        try:
+            f = store.file
+            codes = lagrangebench_particle_type(particle_type).astype(np.int32)
+            if "particle_type" not in f or not np.array_equal(f["particle_type"][()], codes):
+                raise ValueError(f"the partial trajectory {store.tmp_path} holds other particle types than this run")
+            have = store.frames_in_file("position") if "position" in f else 0
+            if not 0 <= num_frames <= have:
+                raise ValueError(f"num_frames must be in [0, {have}] (the frames in {store.tmp_path}), "
+                                 f"got {num_frames}")
+            store.keep(num_frames)
+        except BaseException:
+            store.refuse()
+            raise
+        return cls(path, particle_type, transform=transform, periodic_box=periodic_box, _store=store)
+
+    @property
+    def num_frames(self) -> int:
+        return self._store.num_frames
+
+    def _stored(self, position: Any) -> np.ndarray:
+        try:
+            return prepare_positions(self._transform(position)[None], self._box)[0]
+        except ValueError as exc:
+            raise ValueError(f"{self.path}, frame {self.num_frames}: {exc}") from exc
+
+    def append(self, frame: Frame) -> None:
+        """Store ``frame.position`` (the other fields are rebuilt from positions by the loaders)."""
+        self.append_position(self._stored(frame.position))
+
+    def append_position(self, position: np.ndarray) -> None:
+        """Store one frame's positions, float32 ``[N, d]`` already checked by :func:`prepare_positions`."""
+        if position.dtype != np.float32 or position.ndim != 2 or position.shape[0] != self._codes.shape[0]:
+            raise ValueError(f"position must be float32 [N, d] with N = {self._codes.shape[0]}, got "
+                             f"{position.dtype} {position.shape}")
+        if "position" not in self._store.file:
+            self._store.add_field("position", tuple(position.shape), np.float32)
+        self._store.append({"position": position})
+
+    def last_frame_matches(self, frame: Frame) -> bool:
+        """Whether the last stored frame is ``frame`` as this writer stores it (a resume's check)."""
+        if self.num_frames == 0:
+            return False
+        return bool(np.array_equal(self._store.file["position"][self.num_frames - 1], self._stored(frame.position)))
+
+    def set_attrs(self, attrs: dict[str, Any]) -> None:
+        """Root attributes (provenance: seed, steps, wall time, ...) written at :meth:`close`."""
+        self._attrs.update(attrs)
+
+    def sync(self) -> None:
+        self._store.sync()
+
+    def suspend(self) -> None:
+        self._store.suspend()
+
+    def abort(self) -> None:
+        self._store.abort()
+
+    def close(self) -> None:
+        """Write the attributes and commit the file onto ``path`` atomically.
+
+        Raises:
+            ValueError: no frame was appended (the partial file is removed).
+        """
+        if self._store.closed:
+            return
+        if self.num_frames == 0:
+            self.abort()
+            raise ValueError(f"trajectory {self.path}: no frames appended; nothing written")
+        for key, value in self._attrs.items():
+            self._store.file.attrs[key] = value
+        self._store.commit()
+
+
 def write_trajectory_file(path: Path, position: np.ndarray, particle_type: np.ndarray, *,
                           attrs: dict[str, Any] | None = None) -> Path:
     """Commit one trajectory atomically: root datasets ``position`` (float32 gzip) and ``particle_type`` (int32).
@@ -70,13 +193,15 @@ def write_trajectory_file(path: Path, position: np.ndarray, particle_type: np.nd
     codes = lagrangebench_particle_type(particle_type)
     if codes.shape != (position.shape[1],):
         raise ValueError(f"particle_type must have shape [N] = ({position.shape[1]},), got {codes.shape}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with building(path) as temporary:
-        with h5py.File(temporary, "w") as f:
-            f.create_dataset("position", data=position, compression="gzip")
-            f.create_dataset("particle_type", data=codes.astype(np.int32))
-            for key, value in (attrs or {}).items():
-                f.attrs[key] = value
+    writer = TrajectoryFileWriter(path, particle_type)
+    try:
+        for frame in position:
+            writer.append_position(frame)
+        writer.set_attrs(attrs or {})
+        writer.close()
+    except BaseException:
+        writer.abort()
+        raise
     return path
 
 

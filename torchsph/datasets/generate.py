@@ -36,15 +36,17 @@ error), so finite differences of the stored positions are the particle velocitie
 **Layout of the output directory** ``DIR``::
 
     DIR/generation.json                 the resolved recipe and its fingerprint (resume guard)
-    DIR/trajectories/seed-000007.h5     one committed trajectory per seed (atomic)
+    DIR/trajectories/seed-000007.h5     one committed trajectory per seed (streamed, committed atomically)
     DIR/trajectories/seed-000007.failed.json   a blow-up: seed, step, time, cause
-    DIR/trajectories/seed-000000-run/segment-00012.h5   time-split runs: frames + restart state
+    DIR/trajectories/seed-000000-run.h5 the long run of a time-split recipe (while it runs: its
+                                        .partial file and .resume.pt loop checkpoint)
     DIR/{train,valid,test}.h5, metadata.json, force.py   written by the final merge
 
 **Determinism**: trajectory k draws everything from ``torch.Generator().manual_seed(seed + k)``
 and runs with one intra-op thread and deterministic algorithms, so its arrays do not depend on
-the number of workers or ranks. A long time-split run restarts from its stored state at every
-segment boundary whether or not it was interrupted, so a resumed run equals an uninterrupted one.
+the number of workers or ranks. A long time-split run keeps a loop checkpoint beside its partial
+file every ``checkpoint_frames`` frames and resumes from it through :mod:`torchsph.io.resume` (the
+mechanism of ``torchsph run --resume``), so a resumed run equals an uninterrupted one bitwise.
 
 **Resume**: rerunning the same command skips every committed trajectory and every recorded
 failure and finishes the rest; files reach their final names only through
@@ -78,18 +80,19 @@ from datetime import timedelta
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
-import h5py
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from torchsph.trajectory.atomic import atomic_write_text, building, remove_dead_temporaries, remove_dead_temporaries_in
-from torchsph.datasets.bulk import FrameSegments, prepare_positions, write_lagrangebench_split, write_trajectory_file
+from torchsph.trajectory.atomic import atomic_write_text, remove_dead_temporaries, remove_dead_temporaries_in
+from torchsph.datasets.bulk import FrameSegments, TrajectoryFileWriter, write_lagrangebench_split
 from torchsph.datasets.cases import CaseExport, case_export, randomised_state
 from torchsph.datasets.frames import wrap_into_box
 from torchsph.datasets.lagrangebench import SPLITS, LagrangeBenchWriter, lagrangebench_name
 from torchsph.datasets.metadata import METADATA_FILENAME, DatasetMetadata, default_connectivity_radius
 from torchsph.integrate.loop import simulate
+from torchsph.io.h5frames import partial_path
+from torchsph.io.resume import checkpoint_path, open_resumable
 from torchsph.trajectory import RunStats, SimulationError
 from torchsph.memory import retain_freed_memory
 from torchsph.particles.state import ParticleState
@@ -217,7 +220,7 @@ class DatasetRecipe:
         relax_coefficient: D / h^2 of the relaxation shift, in (0, 0.5].
         vary: ``(key, low, high)`` scene keys drawn uniformly per seed, in order.
         max_extra_seeds: seeds tried beyond the needed ones to replace blow-ups (>= 0).
-        checkpoint_frames: frames per segment of a time-split run (>= 1).
+        checkpoint_frames: frames between the loop checkpoints of a time-split run (>= 1).
     """
 
     name: str
@@ -412,18 +415,15 @@ def failure_path(directory: Path, seed: int) -> Path:
     return Path(directory) / TRAJECTORY_DIR / f"seed-{seed:06d}.failed.json"
 
 
-def _run_dir(directory: Path, seed: int) -> Path:
-    return Path(directory) / TRAJECTORY_DIR / f"seed-{seed:06d}-run"
-
-
-def _segment_path(run_dir: Path, index: int) -> Path:
-    return run_dir / f"segment-{index:05d}.h5"
+def _long_run_path(directory: Path, seed: int) -> Path:
+    """The committed long run of a time-split recipe (``position`` of every frame, ``first_frame`` = 0)."""
+    return Path(directory) / TRAJECTORY_DIR / f"seed-{seed:06d}-run.h5"
 
 
 def _is_finished(directory: Path, recipe: DatasetRecipe, seed: int) -> bool:
     if recipe.time_split is None:
         return trajectory_path(directory, seed).exists()
-    return (_run_dir(directory, seed) / "complete.json").exists()
+    return _long_run_path(directory, seed).exists()
 
 
 # ---------------------------------------------------------------------------------------------- one run
@@ -501,101 +501,80 @@ def _frame_bar(total: int, seed: int, progress: bool, slot: int) -> tqdm:
 def _generate_trajectory(recipe: DatasetRecipe, directory: Path, seed: int, *, progress: bool, slot: int) -> RunOutcome:
     scene, export, state = _prepare_run(recipe, seed)
     stats = RunStats()
-    frames: list[np.ndarray] = []
+    writer = _trajectory_writer(trajectory_path(directory, seed), scene, export)
     bar = _frame_bar(recipe.num_frames, seed, progress, slot)
     try:
         for frame in simulate(scene, state=state, t_end=recipe.run_end, frame_interval=recipe.frame_spacing,
                               dt=recipe.dt, progress=False, stats=stats):
-            frames.append(_export_frame(frame.position, export))
+            writer.append(frame)
             bar.update()
+        if writer.num_frames != recipe.num_frames:
+            raise RuntimeError(f"seed {seed}: the run gave {writer.num_frames} frames, expected {recipe.num_frames}")
+        writer.set_attrs({"seed": seed, "steps": stats.steps, "wall_time_s": stats.wall_time,
+                          "num_particles_simulated": scene.state.num_particles})
+        writer.close()
     except SimulationError as exc:
+        writer.abort()
         return _write_failure(directory, seed, exc)
+    except BaseException:
+        writer.abort()
+        raise
     finally:
         bar.close()
-    if len(frames) != recipe.num_frames:
-        raise RuntimeError(f"seed {seed}: the run gave {len(frames)} frames, expected {recipe.num_frames}")
-    position = prepare_positions(np.stack(frames), _periodic_box(export))
+    return RunOutcome(seed, "generated", steps=stats.steps, frames=recipe.num_frames,
+                      num_particles=int(export.keep.sum()), wall_time=stats.wall_time)
+
+
+def _trajectory_writer(path: Path, scene: Scene, export: CaseExport, *,
+                       num_frames: int | None = None) -> TrajectoryFileWriter:
+    """The writer of a seed's exported positions at ``path``; with ``num_frames``, its partial file
+    reopened after that many frames."""
     kinds = scene.state.in_id_order().kind[export.keep].numpy()
-    write_trajectory_file(trajectory_path(directory, seed), position, kinds,
-                          attrs={"seed": seed, "steps": stats.steps, "wall_time_s": stats.wall_time,
-                                 "num_particles_simulated": scene.state.num_particles})
-    return RunOutcome(seed, "generated", steps=stats.steps, frames=len(frames), num_particles=position.shape[1],
-                      wall_time=stats.wall_time)
-
-
-def _state_from_frame(frame: Any, template: ParticleState) -> ParticleState:
-    return ParticleState(position=frame.position, velocity=frame.velocity, mass=template.mass,
-                         density=frame.density, pressure=frame.pressure, kind=template.kind,
-                         particle_id=template.particle_id, time=float(frame.time))
-
-
-def _load_checkpoint(path: Path, template: ParticleState) -> ParticleState:
-    with h5py.File(path, "r") as f:
-        group = f["state"]
-        arrays = {k: torch.from_numpy(group[k][()]) for k in ("position", "velocity", "pressure", "density")}
-        return ParticleState(mass=template.mass, kind=template.kind, particle_id=template.particle_id,
-                             time=float(group.attrs["time"]), **arrays)
-
-
-def _completed_segments(run_dir: Path) -> int:
-    """Number of consecutive readable segments from 0 (a half-written one never has its final name)."""
-    count = 0
-    while _segment_path(run_dir, count).exists():
-        count += 1
-    return count
+    options = dict(transform=lambda position: _export_frame(position, export), periodic_box=_periodic_box(export))
+    if num_frames is None:
+        return TrajectoryFileWriter(path, kinds, **options)
+    return TrajectoryFileWriter.reopen(path, kinds, num_frames=num_frames, **options)
 
 
 def _generate_long_run(recipe: DatasetRecipe, directory: Path, seed: int, *, progress: bool, slot: int) -> RunOutcome:
+    """The one long run of a time-split recipe, resumable (``torchsph.io.resume``): frames stream into
+    its partial file and a loop checkpoint beside it every ``checkpoint_frames`` frames; rerunning
+    continues from the last checkpoint, bitwise as if never interrupted."""
     assert recipe.time_split is not None
     scene, export, initial = _prepare_run(recipe, seed)
-    run_dir = _run_dir(directory, seed)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    template = initial  # id order: mass, kind and ids never change
+    path = _long_run_path(directory, seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
     total = recipe.time_split.total_frames
-    per_segment = recipe.checkpoint_frames
-    num_segments = max(1, math.ceil((total - 1) / per_segment))
-    done = _completed_segments(run_dir)
-    state = initial if done == 0 else _load_checkpoint(_segment_path(run_dir, done - 1), template)
-    kinds = template.kind[export.keep].numpy()
-    box = _periodic_box(export)
+    output = open_resumable(
+        checkpoint_path(path), resume=True, has_partial=partial_path(path).exists(),
+        create=lambda: _trajectory_writer(path, scene, export),
+        reopen=lambda frames: _trajectory_writer(path, scene, export, num_frames=frames),
+        device=scene.state.position.device, what=f"trajectory {partial_path(path)}", every=recipe.checkpoint_frames)
     stats = RunStats()
-    steps = 0
     started = wall_clock.perf_counter()
     bar = _frame_bar(total, seed, progress, slot)
-    bar.update(min(total, done * per_segment + 1) if done else 0)
+    bar.update(output.writer.num_frames)
     try:
-        for j in range(done, num_segments):
-            first = 0 if j == 0 else j * per_segment + 1
-            last = min((j + 1) * per_segment, total - 1)
-            frames: list[np.ndarray] = []
-            last_frame = None
-            for frame in simulate(scene, state=state, t_end=last * recipe.frame_spacing,
-                                  frame_interval=recipe.frame_spacing, dt=recipe.dt, progress=False, stats=stats):
-                if j > 0 and frame.step == 0:
-                    continue  # the restart frame repeats the previous segment's last one
-                frames.append(_export_frame(frame.position, export))
-                last_frame = frame
-                bar.update()
-            steps += stats.steps
-            if len(frames) != last - first + 1:
-                raise RuntimeError(f"seed {seed}, segment {j}: {len(frames)} frames, expected {last - first + 1}")
-            state = _state_from_frame(last_frame, template)
-            target = _segment_path(run_dir, j)
-            with building(target) as temporary:
-                with h5py.File(temporary, "w") as f:
-                    f.create_dataset("position", data=prepare_positions(np.stack(frames), box), compression="gzip")
-                    f.create_dataset("particle_type", data=kinds.astype(np.int32))
-                    f.attrs["first_frame"] = first
-                    group = f.create_group("state")
-                    for key in ("position", "velocity", "pressure", "density"):
-                        group.create_dataset(key, data=getattr(state, key).numpy())
-                    group.attrs["time"] = state.time
+        for frame in simulate(scene, state=None if output.checkpoint is not None else initial,
+                              resume_from=output.checkpoint, t_end=(total - 1) * recipe.frame_spacing,
+                              frame_interval=recipe.frame_spacing, dt=recipe.dt, progress=False, stats=stats,
+                              on_checkpoint=output.save):
+            output.writer.append(frame)
+            bar.update()
+        if output.writer.num_frames != total:
+            raise RuntimeError(f"seed {seed}: the run gave {output.writer.num_frames} frames, expected {total}")
+        output.writer.set_attrs({"seed": seed, "first_frame": 0, "steps": stats.steps,
+                                 "wall_time_s": stats.wall_time})
+        output.finish()
     except SimulationError as exc:
+        output.discard()
         return _write_failure(directory, seed, exc)
+    except BaseException:
+        output.interrupt()
+        raise
     finally:
         bar.close()
-    atomic_write_text(run_dir / "complete.json", json.dumps({"seed": seed, "frames": total}) + "\n")
-    return RunOutcome(seed, "generated", steps=steps, frames=total, num_particles=int(kinds.shape[0]),
+    return RunOutcome(seed, "generated", steps=stats.steps, frames=total, num_particles=int(export.keep.sum()),
                       wall_time=wall_clock.perf_counter() - started)
 
 
@@ -608,8 +587,7 @@ def _run_seed(recipe: DatasetRecipe, directory: Path, seed: int, progress: bool,
     # Temporaries of this seed's files left by a killed worker of this machine (never another's).
     remove_dead_temporaries(trajectory_path(directory, seed))
     remove_dead_temporaries(failure_path(directory, seed))
-    if _run_dir(directory, seed).is_dir():
-        remove_dead_temporaries_in(_run_dir(directory, seed))
+    remove_dead_temporaries(checkpoint_path(_long_run_path(directory, seed)))
     with _reproducible():
         if recipe.time_split is None:
             return _generate_trajectory(recipe, directory, seed, progress=progress, slot=slot)
@@ -764,8 +742,7 @@ def _merge(directory: Path, recipe: DatasetRecipe, split_seeds: dict[str, tuple[
             write_lagrangebench_split(directory, split, [trajectory_path(directory, s) for s in split_seeds[split]])
     else:
         (seed,) = split_seeds["train"]
-        run_dir = _run_dir(directory, seed)
-        paths = tuple(_segment_path(run_dir, j) for j in range(_completed_segments(run_dir)))
+        paths = (_long_run_path(directory, seed),)
         for split in SPLITS:
             start, stop = recipe.time_split.frame_range(split)
             write_lagrangebench_split(directory, split, [FrameSegments(paths, start, stop)])

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from torchsph.io.runfile import RunFileWriter, partial_path
-from torchsph.trajectory import Frame, FrameWriter, LoopCheckpoint
+from torchsph.trajectory import Frame, FrameWriter, LoopCheckpoint, frame_of
 from torchsph.trajectory.atomic import remove_dead_temporaries
 
 __all__ = ["ResumableWriter", "ResumableOutput", "checkpoint_path", "open_resumable", "open_run_file"]
@@ -34,8 +34,8 @@ class ResumableWriter(FrameWriter, Protocol):
 
     def suspend(self) -> None: ...
 
-    def frame(self, index: int) -> Frame:
-        """Frame ``index`` as stored (negative indices count from the end)."""
+    def last_frame_matches(self, frame: Frame) -> bool:
+        """Whether the last stored frame is ``frame`` as this writer stores it."""
         ...
 
 
@@ -56,13 +56,18 @@ class ResumableOutput(Generic[W]):
     would fail at the same step, keep nothing) or :meth:`interrupt` (keep both for a resume).
     """
 
-    def __init__(self, writer: W, checkpoint_file: Path, checkpoint: LoopCheckpoint | None) -> None:
+    def __init__(self, writer: W, checkpoint_file: Path, checkpoint: LoopCheckpoint | None, *,
+                 every: int = 1) -> None:
         self.writer = writer
         self.checkpoint_file = Path(checkpoint_file)
         self.checkpoint = checkpoint
+        self.every = every
 
     def save(self, loop_checkpoint: LoopCheckpoint) -> None:
-        """Make the frames so far durable, then commit ``loop_checkpoint`` (which counts them)."""
+        """Make the frames so far durable, then commit ``loop_checkpoint`` (which counts them); only at
+        every ``every``-th frame (a resume drops the frames written after the last checkpoint)."""
+        if loop_checkpoint.frames % self.every:
+            return
         self.writer.sync()
         loop_checkpoint.save(self.checkpoint_file)
 
@@ -88,7 +93,7 @@ class ResumableOutput(Generic[W]):
 
 def open_resumable(checkpoint_file: Path, *, resume: bool, has_partial: bool, create: Callable[[], W],
                    reopen: Callable[[int], W], device: torch.device | str | None = None,
-                   what: str = "output") -> ResumableOutput[W]:
+                   what: str = "output", every: int = 1) -> ResumableOutput[W]:
     """A new output, or with ``resume`` the interrupted one (its partial file and checkpoint both present).
 
     Args:
@@ -99,6 +104,7 @@ def open_resumable(checkpoint_file: Path, *, resume: bool, has_partial: bool, cr
         reopen: the writer reopened after its first ``num_frames`` frames.
         device: where the checkpoint's tensors go (the scene's device).
         what: the output's name in messages.
+        every: checkpoint at every ``every``-th frame only.
 
     Raises:
         ValueError: the partial file does not match its checkpoint, or is damaged; both are left as they are.
@@ -111,45 +117,27 @@ def open_resumable(checkpoint_file: Path, *, resume: bool, has_partial: bool, cr
             writer = reopen(checkpoint.frames)
             try:
                 try:
-                    stored = writer.frame(-1) if checkpoint.frames else None
+                    same = writer.last_frame_matches(frame_of(checkpoint.state, checkpoint.spilled, checkpoint.step))
                 except OSError as exc:
                     raise ValueError(f"the partial {what} is damaged ({exc}); rerun without resuming") from exc
-                _check_matches_checkpoint(stored, checkpoint, what, checkpoint_file)
+                if not same:
+                    raise ValueError(f"frame {checkpoint.frames - 1} of the partial {what} does not match the "
+                                     f"checkpoint {checkpoint_file} (t = {checkpoint.state.time:.6g} s, step "
+                                     f"{checkpoint.step}): the files are damaged or from different runs; rerun "
+                                     f"without resuming")
             except BaseException:
                 writer.suspend()
                 raise
             logger.info("resuming %s at t = %.6g s (step %d, frame %d)", what, checkpoint.state.time,
                         checkpoint.step, checkpoint.frames)
-            return ResumableOutput(writer, checkpoint_file, checkpoint)
+            return ResumableOutput(writer, checkpoint_file, checkpoint, every=every)
         missing = " and ".join(name for name, present in (("partial file", has_partial),
                                                           (str(checkpoint_file), checkpoint_file.exists()))
                                if not present)
         logger.info("nothing to resume (no %s): starting %s from t = 0", missing, what)
     # A stale checkpoint must never be paired with the new partial file.
     checkpoint_file.unlink(missing_ok=True)
-    return ResumableOutput(create(), checkpoint_file, None)
-
-
-def _check_matches_checkpoint(stored: Frame | None, checkpoint: LoopCheckpoint, what: str, saved: Path) -> None:
-    """Raise ``ValueError`` unless the partial output's last kept frame is the checkpoint's state.
-
-    A crash can leave a file half-updated; this catches it before a resume would continue silently
-    with wrong early frames.
-    """
-    state = checkpoint.state if checkpoint.spilled is None else checkpoint.state.joined(checkpoint.spilled)
-    state = state.in_id_order()
-    same = stored is not None and stored.time == state.time and stored.step == checkpoint.step and all(
-        torch.equal(getattr(stored, name), _as_stored(getattr(state, name), getattr(stored, name)))
-        for name in ("position", "velocity", "pressure", "density"))
-    if not same:
-        raise ValueError(f"frame {checkpoint.frames - 1} of the partial {what} does not match the "
-                         f"checkpoint {saved} (t = {checkpoint.state.time:.6g} s, "
-                         f"step {checkpoint.step}): the files are damaged or from different runs; rerun without "
-                         f"resuming")
-
-
-def _as_stored(value: torch.Tensor, stored: torch.Tensor) -> torch.Tensor:
-    return value.detach().cpu().to(stored.dtype)
+    return ResumableOutput(create(), checkpoint_file, None, every=every)
 
 
 def open_run_file(out: str | os.PathLike[str], *, particle_type: torch.Tensor, config: dict, resume: bool,

@@ -443,6 +443,16 @@ class RunFileWriter:
         """Frame ``index`` as stored (negative indices count from the end), CPU tensors of the storage dtype."""
         return self.frames()[index]
 
+    def last_frame_matches(self, frame: Frame) -> bool:
+        """Whether the last frame in the file is ``frame`` at the storage precision (a resume's check:
+        appending can rewrite the chunk of the previous frames, and a crash then leaves them damaged)."""
+        if self.num_frames == 0:
+            return False
+        stored = self.frame(-1)
+        return stored.time == float(frame.time) and stored.step == int(frame.step) and all(
+            torch.equal(getattr(stored, name), getattr(frame, name).detach().cpu().to(getattr(stored, name).dtype))
+            for name in _FIELD_NDIM)
+
     def frames(self, *, like: Tensor | None = None) -> RunFileFrames:
         """The frames appended so far, read back from the file one at a time on access (none kept).
 
