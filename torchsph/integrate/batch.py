@@ -24,7 +24,8 @@ from typing import Callable, Sequence
 
 import torch
 
-from torchsph.neighbours import Domain, find_pairs
+from torchsph.integrate.policies import PairSearch
+from torchsph.neighbours import Domain
 from torchsph.particles.state import ParticleState
 
 __all__ = ["concatenate_states", "split_states", "run_batched"]
@@ -113,8 +114,8 @@ def run_batched(
     state = concatenate_states(states)
     if not isinstance(dt, (int, float)):
         dt = torch.tensor(values, dtype=state.position.dtype, device=state.position.device)
+    search = PairSearch(cutoff, domain)  # the loop's policy; state.batch keeps the scenes apart
     with torch.no_grad():
         for _ in range(num_steps):
-            pairs = find_pairs(state.position, cutoff=cutoff, domain=domain, batch=state.batch)
-            state = step(state, pairs, dt).state
+            state = step(state, search(state), dt).state
     return split_states(state)

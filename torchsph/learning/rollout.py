@@ -40,8 +40,9 @@ from typing import Callable, Protocol, Sequence
 import torch
 from torch import Tensor, nn
 
+from torchsph.integrate.policies import PairSearch
 from torchsph.neighbours.domain import Domain
-from torchsph.neighbours.pairs import NeighbourPairs, find_pairs
+from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.particles.state import ParticleState
 
 __all__ = ["rollout", "RolloutResult", "rebuild_pairs", "fixed_pairs", "detach_state", "PairsFn", "StepFn"]
@@ -70,13 +71,9 @@ class RolloutResult:
 
 
 def rebuild_pairs(cutoff: float, *, domain: Domain | None = None) -> PairsFn:
-    """A ``pairs_fn`` that searches the pairs within ``cutoff`` [m] at every step (``find_pairs``)."""
-    cutoff = float(cutoff)
-
-    def pairs_fn(state: ParticleState) -> NeighbourPairs:
-        return find_pairs(state.position.detach(), cutoff=cutoff, domain=domain)
-
-    return pairs_fn
+    """A ``pairs_fn`` that searches the pairs within ``cutoff`` [m] at every step: the run loop's
+    ``PairSearch`` policy (``find_pairs`` on the detached positions; the scenes of a batch apart)."""
+    return PairSearch(float(cutoff), domain)
 
 
 def fixed_pairs(pairs: NeighbourPairs) -> PairsFn:

@@ -1,0 +1,139 @@
+"""The run loop's policies (torchsph.integrate.policies) and the resumable output they feed."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from torchsph.integrate.policies import FluidGuard, FrameSchedule, NeighbourRebuild, PairSearch, TimeStepRule
+from torchsph.integrate.batch import concatenate_states
+from torchsph.integrate.timestep import time_step_limits
+from torchsph.io.resume import ResumableOutput
+from torchsph.particles.state import ParticleState
+from torchsph.scene.scenes import build_scene, default_config
+from torchsph.scene.files import with_overrides
+from torchsph.trajectory import LoopCheckpoint, RunStats, SimulationError
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return build_scene(with_overrides(default_config("dam-break"), resolution=8))
+
+
+def test_frame_schedule_hands_out_every_interval_and_the_last_state() -> None:
+    frames = FrameSchedule(t_end=1.0, interval=0.25, next_time=0.0)
+    assert frames.due(0.0, 0, done=False) and frames.stop == 0.0
+    frames.taken(0.0, 0)
+    assert frames.next_time == 0.25 and frames.stop == 0.25
+    assert not frames.due(0.2, 3, done=False)
+    assert frames.due(0.2, 3, done=True)  # a run stopped by max_steps ends with a frame
+    frames.taken(0.2, 3)
+    assert not frames.due(0.2, 3, done=True)  # never twice for one step
+    frames.taken(0.9, 9)
+    assert frames.next_time == 1.0 and frames.stop == 1.0
+
+
+def test_time_step_rule_lands_on_the_stop_with_whole_steps() -> None:
+    rule = TimeStepRule(smoothing_length=0.01, reference_speed=1.0, viscosity=1e-6, max_body_acceleration=9.81,
+                        cfl=0.1)
+    limit = time_step_limits(smoothing_length=0.01, max_speed=0.5, reference_speed=1.0, viscosity=1e-6,
+                             max_body_acceleration=9.81, cfl=0.1)
+    dt, limiting = rule(0.5, time=0.0, stop=0.0105, first=True)
+    assert limiting == limit.limiting and dt <= limit.dt
+    steps = 0.0105 / dt
+    assert math.isclose(steps, round(steps), rel_tol=1e-9) and round(steps) == math.ceil(0.0105 / limit.dt)
+    fixed = TimeStepRule(smoothing_length=0.01, reference_speed=1.0, viscosity=1e-6, max_body_acceleration=9.81,
+                         cfl=0.1, fixed_dt=1e-4)
+    assert fixed(0.5, time=0.0, stop=1.0, first=False) == (1e-4, None)
+    with pytest.warns(RuntimeWarning, match="exceeds the") as caught:
+        TimeStepRule(smoothing_length=0.01, reference_speed=1.0, viscosity=1e-6, max_body_acceleration=9.81,
+                     cfl=0.1, fixed_dt=1.0)(0.5, time=0.0, stop=10.0, first=True)
+    assert {str(w.message).split(" the ")[1].split(" ")[0] for w in caught} == {"advective", "body_force"}
+
+
+def test_neighbour_rebuild_restored_from_its_reference_positions_gives_the_same_pairs(scene) -> None:
+    support = scene.step.kernel.support_radius
+    rebuild = NeighbourRebuild(support=support, skin=0.3 * support, domain=scene.domain, stage_reach=1.0)
+    state, pairs, rebuilt = rebuild.pairs(scene.state, 1e-4, 1.0)
+    assert rebuilt and rebuild.reference_position is not None
+    moved = state.replace(position=state.position + 0.01 * support)
+    moved, again, rebuilt = rebuild.pairs(moved, 1e-4, 1.0)
+    assert not rebuilt  # well within half the skin: the list is reused
+    restored = NeighbourRebuild(support=support, skin=0.3 * support, domain=scene.domain, stage_reach=1.0)
+    restored.restore(rebuild.reference_position)
+    _, same, rebuilt = restored.pairs(moved, 1e-4, 1.0)
+    assert not rebuilt
+    assert torch.equal(same.receiver, again.receiver) and torch.equal(same.sender, again.sender)
+    far = moved.replace(position=moved.position + 0.2 * support)
+    _, _, rebuilt = rebuild.pairs(far, 1e-4, 1.0)
+    assert rebuilt
+    rebuild.invalidate()
+    assert rebuild.reference_position is None
+
+
+def test_pair_search_keeps_the_scenes_of_a_batch_apart(scene) -> None:
+    search = PairSearch(scene.step.kernel.support_radius, scene.domain)
+    alone = search(scene.state)
+    both = search(concatenate_states([scene.state, scene.state]))
+    assert both.num_pairs == 2 * alone.num_pairs
+    batch = concatenate_states([scene.state, scene.state]).batch
+    assert torch.equal(batch[both.receiver], batch[both.sender])
+
+
+def test_fluid_guard_takes_spilled_fluid_out_and_raises_on_a_blow_up(scene) -> None:
+    state = scene.state
+    lower, upper = scene.bounds
+    fluid = int(torch.nonzero(state.is_fluid)[0])
+    position = state.position.clone()
+    position[fluid] = torch.tensor([upper[0] + 3 * scene.particle_spacing, 0.2], dtype=position.dtype)
+    guard = FluidGuard(bounds=scene.bounds, spill_height=0.1, particle_spacing=scene.particle_spacing,
+                       reference_speed=scene.reference_speed)
+    stats = RunStats()
+    kept, _, taken_out = guard(state.replace(position=position), 5, stats)
+    assert taken_out and kept.num_particles == state.num_particles - 1 and stats.spilled == 1
+    assert guard.spilled.num_particles == 1 and float(guard.spilled.velocity.abs().max()) == 0.0
+    closed = FluidGuard(bounds=scene.bounds, spill_height=None, particle_spacing=scene.particle_spacing,
+                        reference_speed=scene.reference_speed)
+    with pytest.raises(SimulationError, match="left the closed domain"):
+        closed(state.replace(position=position), 5, RunStats())
+    fast = state.velocity.clone()
+    fast[fluid, 0] = 100.0 * scene.reference_speed
+    with pytest.raises(SimulationError, match="exceeds"):
+        closed(state.replace(velocity=fast), 5, RunStats())
+
+
+class _Writer:
+    def __init__(self) -> None:
+        self.synced = 0
+        self.state = "open"
+
+    def sync(self) -> None:
+        self.synced += 1
+
+    def close(self) -> None:
+        self.state = "closed"
+
+    def abort(self) -> None:
+        self.state = "aborted"
+
+    def suspend(self) -> None:
+        self.state = "suspended"
+
+
+def _checkpoint(scene, frames: int) -> LoopCheckpoint:
+    return LoopCheckpoint(state=scene.state, step=frames, next_frame_time=0.0, verlet_reference_position=None,
+                          t_end=1.0, frame_interval=0.1, stats=RunStats(frames=frames))
+
+
+def test_resumable_output_checkpoints_every_k_frames_after_syncing(scene, tmp_path) -> None:
+    writer = _Writer()
+    output = ResumableOutput(writer, tmp_path / "c.pt", None, every=3)
+    for frames in range(1, 8):
+        output.save(_checkpoint(scene, frames))
+    assert writer.synced == 2 and LoopCheckpoint.load(tmp_path / "c.pt").frames == 6
+    assert output.interrupt() and writer.state == "suspended"
+    output.discard()
+    assert writer.state == "aborted" and not (tmp_path / "c.pt").exists()
+    assert not ResumableOutput(_Writer(), tmp_path / "none.pt", None).interrupt()  # nothing counts its frames
