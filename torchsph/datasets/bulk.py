@@ -74,12 +74,16 @@ class TrajectoryFileWriter:
         particle_type: ParticleKind codes ``[N]`` of the stored rows.
         transform: ``position [N_run, d] -> [N, d]`` numpy, the rows to store [m]; default as is.
         periodic_box: side lengths [m] of a periodic dataset (positions checked inside ``[0, L)``), or ``None``.
+        resumable: one frame per chunk, so that a reopened file's earlier frames are never rewritten;
+            otherwise small frames share chunks of about 64 KiB (a file committed whole).
     """
 
     def __init__(self, path: str | os.PathLike[str], particle_type: np.ndarray, *,
                  transform: Callable[[Any], np.ndarray] | None = None,
-                 periodic_box: Sequence[float] | None = None, _store: FrameStore | None = None) -> None:
+                 periodic_box: Sequence[float] | None = None, resumable: bool = False,
+                 _store: FrameStore | None = None) -> None:
         self.path = Path(path)
+        self._resumable = resumable
         self._codes = lagrangebench_particle_type(particle_type).astype(np.int32)
         self._transform = transform if transform is not None else (lambda position: np.asarray(position))
         self._box = periodic_box
@@ -118,7 +122,7 @@ class TrajectoryFileWriter:
         except BaseException:
             store.refuse()
             raise
-        return cls(path, particle_type, transform=transform, periodic_box=periodic_box, _store=store)
+        return cls(path, particle_type, transform=transform, periodic_box=periodic_box, resumable=True, _store=store)
 
     @property
     def num_frames(self) -> int:
@@ -140,7 +144,8 @@ class TrajectoryFileWriter:
             raise ValueError(f"position must be float32 [N, d] with N = {self._codes.shape[0]}, got "
                              f"{position.dtype} {position.shape}")
         if "position" not in self._store.file:
-            self._store.add_field("position", tuple(position.shape), np.float32)
+            packed = 1 if self._resumable else max(1, min(1024, 65536 // max(1, position.nbytes)))
+            self._store.add_field("position", tuple(position.shape), np.float32, frames_per_chunk=packed)
         self._store.append({"position": position})
 
     def last_frame_matches(self, frame: Frame) -> bool:

@@ -525,14 +525,14 @@ def _generate_trajectory(recipe: DatasetRecipe, directory: Path, seed: int, *, p
                       num_particles=int(export.keep.sum()), wall_time=stats.wall_time)
 
 
-def _trajectory_writer(path: Path, scene: Scene, export: CaseExport, *,
+def _trajectory_writer(path: Path, scene: Scene, export: CaseExport, *, resumable: bool = False,
                        num_frames: int | None = None) -> TrajectoryFileWriter:
     """The writer of a seed's exported positions at ``path``; with ``num_frames``, its partial file
     reopened after that many frames."""
     kinds = scene.state.in_id_order().kind[export.keep].numpy()
     options = dict(transform=lambda position: _export_frame(position, export), periodic_box=_periodic_box(export))
     if num_frames is None:
-        return TrajectoryFileWriter(path, kinds, **options)
+        return TrajectoryFileWriter(path, kinds, resumable=resumable, **options)
     return TrajectoryFileWriter.reopen(path, kinds, num_frames=num_frames, **options)
 
 
@@ -547,7 +547,7 @@ def _generate_long_run(recipe: DatasetRecipe, directory: Path, seed: int, *, pro
     total = recipe.time_split.total_frames
     output = open_resumable(
         checkpoint_path(path), resume=True, has_partial=partial_path(path).exists(),
-        create=lambda: _trajectory_writer(path, scene, export),
+        create=lambda: _trajectory_writer(path, scene, export, resumable=True),
         reopen=lambda frames: _trajectory_writer(path, scene, export, num_frames=frames),
         device=scene.state.position.device, what=f"trajectory {partial_path(path)}", every=recipe.checkpoint_frames)
     stats = RunStats()

@@ -21,12 +21,13 @@ Every trajectory of a split must have the same T: LagrangeBench reads T from
 ``00000/position`` only.  Only positions are stored; velocities and accelerations
 are rebuilt from finite differences (:mod:`torchsph.datasets.frames`).
 
-Resume and atomicity: :meth:`LagrangeBenchWriter.append` rebuilds the split file
-as a whole — copy the current ``<split>.h5`` byte for byte to a temporary sibling,
-add the new group there, fsync, and :func:`os.replace` it onto ``<split>.h5``.  An
-interrupted append therefore leaves the previous file, with every earlier
-trajectory, intact (at worst a ``.<split>.h5.tmp-<pid>`` leftover that may be
-deleted).  To resume, construct a new writer on the same directory, ask
+Resume and atomicity: :meth:`LagrangeBenchWriter.append` (or the frame-by-frame
+:meth:`LagrangeBenchWriter.trajectory`, a ``torchsph.trajectory.FrameWriter``) rebuilds
+the split file as a whole — copy the current ``<split>.h5`` byte for byte to
+``<split>.h5.partial``, stream the new group there (:mod:`torchsph.io.h5frames`, the
+writing path of run files too), fsync, and :func:`os.replace` it onto ``<split>.h5``.
+An interrupted append therefore leaves the previous file, with every earlier
+trajectory, intact (at worst a ``<split>.h5.partial`` leftover that may be deleted).  To resume, construct a new writer on the same directory, ask
 :meth:`LagrangeBenchWriter.num_trajectories` how many trajectories each split
 already holds, and skip those; new ones are appended with the next index.  The cost
 is one raw file copy (and fsync) per append, O(n²) bytes over a split -- about
@@ -42,7 +43,6 @@ import dataclasses
 import math
 import os
 import re
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence, Union
@@ -52,7 +52,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torchsph.trajectory.atomic import atomic_write_text, building
+from torchsph.io.h5frames import FrameStore
+from torchsph.trajectory import Frame
+from torchsph.trajectory.atomic import atomic_write_text
 from torchsph.datasets._fields import as_numpy, map_codes
 from torchsph.datasets.frames import frame_displacement
 from torchsph.datasets.metadata import (
@@ -73,6 +75,7 @@ __all__ = [
     "LagrangeBenchTrajectory",
     "LagrangeBenchData",
     "LagrangeBenchWriter",
+    "LagrangeBenchTrajectoryWriter",
     "ConstantBodyForce",
     "ReversePoiseuilleBodyForce",
     "BodyForce",
@@ -471,6 +474,29 @@ class LagrangeBenchWriter:
         """Trajectories already in ``<split>.h5`` (0 if it does not exist): the resume point."""
         return _split_summary(split_path(self.directory, split)).num_trajectories
 
+    def trajectory(
+        self,
+        split: str,
+        particle_type: Tensor | np.ndarray,
+        *,
+        keep: Tensor | np.ndarray | None = None,
+    ) -> "LagrangeBenchTrajectoryWriter":
+        """A ``FrameWriter`` that streams one trajectory into ``<split>.h5`` as its next group.
+
+        Frames (``Frame`` or, with ``append_position``, ``[N, d]`` arrays) go into a copy of the split
+        file, ``<split>.h5.partial``; ``close`` checks T and replaces the split file with it atomically.
+
+        Args:
+            split: ``"train"``, ``"valid"`` or ``"test"``.
+            particle_type: ParticleKind codes [N] (0 fluid, 1 wall, 2 moving wall).
+            keep: Optional bool mask [N] of particles to store (:func:`innermost_wall_layer`); it may
+                drop wall particles only.
+
+        Raises:
+            ValueError: On a bad split name, kind code or mask, or a ``keep`` that drops a fluid particle.
+        """
+        return LagrangeBenchTrajectoryWriter(self, split, particle_type, keep=keep)
+
     def append(
         self,
         split: str,
@@ -480,6 +506,8 @@ class LagrangeBenchWriter:
         keep: Tensor | np.ndarray | None = None,
     ) -> int:
         """Add one trajectory to ``<split>.h5`` as the next group; atomic at the file level.
+
+        The whole-array form of :meth:`trajectory` (the same checks and writing path).
 
         Args:
             split: ``"train"``, ``"valid"`` or ``"test"``.
@@ -508,65 +536,21 @@ class LagrangeBenchWriter:
             )
         if not np.issubdtype(pos.dtype, np.floating):
             raise ValueError(f"position must be a float array, got dtype {pos.dtype}")
-        num_frames, num_particles, dim = (int(s) for s in pos.shape)
+        num_frames, num_particles, _ = (int(s) for s in pos.shape)
         if num_frames < 3:
             raise ValueError(f"position needs T >= 3 frames (one acceleration), got T = {num_frames}")
         kinds = as_numpy(particle_type)
         if kinds.shape != (num_particles,):
             raise ValueError(f"particle_type must have shape [N] = ({num_particles},), got {tuple(kinds.shape)}")
-        codes = lagrangebench_particle_type(kinds)
-
-        if keep is not None:
-            mask = as_numpy(keep)
-            if mask.dtype != np.bool_ or mask.shape != (num_particles,):
-                raise ValueError(
-                    f"keep must be a bool mask of shape [N] = ({num_particles},), got {mask.dtype} {tuple(mask.shape)}"
-                )
-            dropped_fluid = int(np.count_nonzero(~mask & (codes == LAGRANGEBENCH_FLUID)))
-            if dropped_fluid:
-                raise ValueError(f"keep may drop wall particles only, but it drops {dropped_fluid} fluid particle(s)")
-            pos = pos[:, mask]
-            codes = codes[mask]
-        if codes.shape[0] == 0:
-            raise ValueError("no particles left to store")
-
-        with np.errstate(over="ignore", invalid="ignore"):
-            stored = np.ascontiguousarray(pos, dtype=np.float32)
-        if not np.isfinite(stored).all():
-            raise ValueError("position holds non-finite values (as float32); refusing to store a blown-up run")
-        box = self.metadata.periodic_box
-        if box is not None:
-            side = np.asarray(box, dtype=np.float32)
-            # A position just below L, wrapped in float64, can round up to exactly L in
-            # float32; jax-md's mod maps L to 0, so store that directly.
-            stored = np.where(stored == side, np.float32(0.0), stored)
-            outside = (stored < 0) | (stored >= side)
-            if outside.any():
-                t, i, axis = (int(v) for v in np.argwhere(outside)[0])
-                raise ValueError(
-                    f"position[{t}, {i}, {axis}] = {float(stored[t, i, axis])!r} lies outside [0, {box[axis]!r}); "
-                    "a periodic LagrangeBench dataset needs positions wrapped into [0, L)"
-                )
-
-        target = split_path(self.directory, split)
-        summary = _split_summary(target)
-        if summary.num_frames is not None and summary.num_frames != num_frames:
-            raise ValueError(
-                f"every trajectory of a split must have the same T (LagrangeBench reads T from 00000 only): "
-                f"{split} has T = {summary.num_frames}, got T = {num_frames}"
-            )
-        index = summary.num_trajectories
-        if index >= _MAX_TRAJECTORIES:
-            raise ValueError(f"a split holds at most {_MAX_TRAJECTORIES} trajectories (5-digit group names)")
-
-        with building(target) as temporary:
-            if target.exists():
-                shutil.copyfile(target, temporary)
-            with h5py.File(temporary, "a") as f:
-                group = f.create_group(f"{index:05d}")
-                group.create_dataset("position", data=stored, compression="gzip")
-                group.create_dataset("particle_type", data=codes.astype(np.int32))
-        return index
+        writer = self.trajectory(split, kinds, keep=keep)
+        try:
+            writer.check_length(num_frames)
+            for frame in pos:
+                writer.append_position(frame)
+            return writer.close()
+        except BaseException:
+            writer.abort()
+            raise
 
     def finalize(self) -> DatasetMetadata:
         """Compute the derived keys from the files, write ``force.py`` and ``metadata.json``.
@@ -618,3 +602,127 @@ class LagrangeBenchWriter:
         write_metadata(self.directory, metadata)
         self.metadata = metadata
         return metadata
+
+
+class LagrangeBenchTrajectoryWriter:
+    """One trajectory streamed into a LagrangeBench split file; a ``torchsph.trajectory.FrameWriter``.
+
+    Made by :meth:`LagrangeBenchWriter.trajectory`. Writes through
+    :class:`torchsph.io.h5frames.FrameStore` into a byte copy of ``<split>.h5`` (group
+    ``f"{index:05d}"``: ``position`` float32 ``[T, N, d]`` gzip, ``particle_type`` int32 ``[N]``);
+    :meth:`close` replaces the split file with it atomically and returns the index.
+    """
+
+    def __init__(self, owner: LagrangeBenchWriter, split: str, particle_type: Tensor | np.ndarray, *,
+                 keep: Tensor | np.ndarray | None = None) -> None:
+        _check_split(split)
+        kinds = as_numpy(particle_type)
+        if kinds.ndim != 1:
+            raise ValueError(f"particle_type must have shape [N], got {tuple(kinds.shape)}")
+        num_particles = int(kinds.shape[0])
+        codes = lagrangebench_particle_type(kinds)
+        mask = None
+        if keep is not None:
+            mask = as_numpy(keep)
+            if mask.dtype != np.bool_ or mask.shape != (num_particles,):
+                raise ValueError(
+                    f"keep must be a bool mask of shape [N] = ({num_particles},), got {mask.dtype} {tuple(mask.shape)}"
+                )
+            dropped_fluid = int(np.count_nonzero(~mask & (codes == LAGRANGEBENCH_FLUID)))
+            if dropped_fluid:
+                raise ValueError(f"keep may drop wall particles only, but it drops {dropped_fluid} fluid particle(s)")
+            codes = codes[mask]
+        if codes.shape[0] == 0:
+            raise ValueError("no particles left to store")
+        self.split = split
+        self._dim = owner.metadata.dim
+        self._box = owner.metadata.periodic_box
+        self._num_particles = num_particles
+        self._mask = mask
+        self._target = split_path(owner.directory, split)
+        summary = _split_summary(self._target)
+        self._split_frames = summary.num_frames
+        self.index = summary.num_trajectories
+        if self.index >= _MAX_TRAJECTORIES:
+            raise ValueError(f"a split holds at most {_MAX_TRAJECTORIES} trajectories (5-digit group names)")
+        self._store = FrameStore.create(self._target, base=self._target if self._target.exists() else None,
+                                        group=f"{self.index:05d}")
+        try:
+            self._store.root.create_dataset("particle_type", data=codes.astype(np.int32))
+        except BaseException:
+            self._store.abort()
+            raise
+
+    @property
+    def num_frames(self) -> int:
+        return self._store.num_frames
+
+    def check_length(self, num_frames: int) -> None:
+        """Raise ``ValueError`` unless a trajectory of ``num_frames`` frames fits the split."""
+        if self._split_frames is not None and self._split_frames != num_frames:
+            raise ValueError(
+                f"every trajectory of a split must have the same T (LagrangeBench reads T from 00000 only): "
+                f"{self.split} has T = {self._split_frames}, got T = {num_frames}"
+            )
+
+    def append(self, frame: Frame) -> None:
+        """Store ``frame.position`` (rows in particle order; the mask applied)."""
+        self.append_position(frame.position)
+
+    def append_position(self, position: Tensor | np.ndarray) -> None:
+        """Store one frame's positions ``[N, d]`` [m] as float32, checked finite and, when periodic,
+        inside ``[0, L)``."""
+        pos = as_numpy(position)
+        if pos.shape != (self._num_particles, self._dim) or not np.issubdtype(pos.dtype, np.floating):
+            raise ValueError(f"a frame's position must be a float [N, d] = ({self._num_particles}, {self._dim}) "
+                             f"array, got {pos.dtype} {tuple(pos.shape)}")
+        if self._mask is not None:
+            pos = pos[self._mask]
+        t = self.num_frames
+        with np.errstate(over="ignore", invalid="ignore"):
+            stored = np.ascontiguousarray(pos, dtype=np.float32)
+        if not np.isfinite(stored).all():
+            raise ValueError("position holds non-finite values (as float32); refusing to store a blown-up run")
+        if self._box is not None:
+            side = np.asarray(self._box, dtype=np.float32)
+            # A position just below L, wrapped in float64, can round up to exactly L in float32;
+            # jax-md's mod maps L to 0, so store that directly.
+            stored = np.where(stored == side, np.float32(0.0), stored)
+            outside = (stored < 0) | (stored >= side)
+            if outside.any():
+                i, axis = (int(v) for v in np.argwhere(outside)[0])
+                raise ValueError(
+                    f"position[{t}, {i}, {axis}] = {float(stored[i, axis])!r} lies outside [0, {self._box[axis]!r}); "
+                    "a periodic LagrangeBench dataset needs positions wrapped into [0, L)"
+                )
+        if t == 0:  # a split file is committed whole: small frames share chunks of about 64 KiB
+            frames_per_chunk = max(1, min(1024, 65536 // max(1, stored.nbytes)))
+            self._store.add_field("position", tuple(stored.shape), np.float32, frames_per_chunk=frames_per_chunk)
+        self._store.append({"position": stored})
+
+    def sync(self) -> None:
+        self._store.sync()
+
+    def abort(self) -> None:
+        self._store.abort()
+
+    def close(self) -> int:
+        """Check T and replace ``<split>.h5`` with the file holding the new group, atomically.
+
+        Returns:
+            The trajectory's index in the split.
+
+        Raises:
+            ValueError: T < 3, or a T different from the split's first trajectory (nothing is written).
+        """
+        if self._store.closed:
+            return self.index
+        try:
+            if self.num_frames < 3:
+                raise ValueError(f"position needs T >= 3 frames (one acceleration), got T = {self.num_frames}")
+            self.check_length(self.num_frames)
+        except ValueError:
+            self.abort()
+            raise
+        self._store.commit()
+        return self.index

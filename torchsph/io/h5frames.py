@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -46,17 +47,36 @@ class FrameStore:
     :meth:`suspend` (keep the partial file) or :meth:`abort` (delete it).
     """
 
-    def __init__(self, path: Path, file: h5py.File, num_frames: int) -> None:
+    def __init__(self, path: Path, file: h5py.File, num_frames: int, group: str | None = None) -> None:
         self.path = Path(path)
         self.tmp_path = partial_path(self.path)
         self._file: h5py.File | None = file
+        self._group = group
         self._num_frames = num_frames
         self._closed = False
 
     @classmethod
-    def create(cls, path: str | os.PathLike[str]) -> "FrameStore":
-        """A new, empty partial file (an earlier one at that name is replaced)."""
-        return cls(Path(path), h5py.File(partial_path(path), "w"), 0)
+    def create(cls, path: str | os.PathLike[str], *, base: str | os.PathLike[str] | None = None,
+               group: str | None = None) -> "FrameStore":
+        """A new partial file (an earlier one at that name is replaced).
+
+        Args:
+            path: the target.
+            base: start from a byte copy of this file (e.g. the target itself, to add a group to it).
+            group: write the per-frame datasets into this new group instead of the root.
+        """
+        partial = partial_path(path)
+        if base is not None:
+            shutil.copyfile(base, partial)
+        file = h5py.File(partial, "a" if base is not None else "w")
+        try:
+            if group is not None:
+                file.create_group(group)
+        except BaseException:
+            file.close()
+            partial.unlink(missing_ok=True)
+            raise
+        return cls(Path(path), file, 0, group)
 
     @classmethod
     def reopen(cls, path: str | os.PathLike[str], *, what: str = "file") -> "FrameStore":
@@ -83,6 +103,11 @@ class FrameStore:
         return self._file
 
     @property
+    def root(self) -> h5py.Group:
+        """The group the per-frame datasets live in (the root unless ``create(group=...)``)."""
+        return self.file if self._group is None else self.file[self._group]
+
+    @property
     def num_frames(self) -> int:
         return self._num_frames
 
@@ -92,44 +117,47 @@ class FrameStore:
 
     def frames_in_file(self, name: str) -> int:
         """Frames stored in the per-frame dataset ``name`` (after :meth:`reopen`)."""
-        return int(self.file[name].shape[0])
+        return int(self.root[name].shape[0])
 
     def keep(self, num_frames: int) -> None:
         """Drop every frame after the first ``num_frames`` from each per-frame dataset (those resizable
         along the frame axis) and continue after them."""
-        f = self.file
-        for name, dataset in f.items():
+        for name, dataset in self.root.items():
             if isinstance(dataset, h5py.Dataset) and dataset.maxshape and dataset.maxshape[0] is None \
                     and dataset.shape[0] > num_frames:
                 dataset.resize(num_frames, axis=0)
-        f.flush()
+        self.file.flush()
         self._num_frames = num_frames
 
     def add_series(self, name: str, dtype: Any) -> None:
         """A per-frame scalar dataset ``[T]``."""
-        self.file.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype, chunks=(_SERIES_CHUNK,))
+        self.root.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype, chunks=(_SERIES_CHUNK,))
 
-    def add_field(self, name: str, row_shape: tuple[int, ...], dtype: Any) -> None:
+    def add_field(self, name: str, row_shape: tuple[int, ...], dtype: Any, *, frames_per_chunk: int = 1) -> None:
         """A per-frame array dataset ``[T, *row_shape]`` (``row_shape[0]`` = N), gzip with shuffle, one
-        frame per chunk (at most about 1 MiB, split along the particle axis)."""
+        frame per chunk (at most about 1 MiB, split along the particle axis).
+
+        ``frames_per_chunk > 1`` packs small frames together, for files that are committed whole and
+        never continued (a crash while a shared chunk is rewritten would damage its earlier frames).
+        """
         dtype = np.dtype(dtype)
         n, row = row_shape[0], tuple(row_shape[1:])
         row_bytes = dtype.itemsize * int(np.prod(row, dtype=np.int64))
         rows_per_chunk = max(1, min(n, _CHUNK_BYTES_MAX // max(1, row_bytes)))
-        self.file.create_dataset(name, shape=(0, n, *row), maxshape=(None, n, *row), dtype=dtype,
-                                 chunks=(1, rows_per_chunk, *row), compression="gzip", compression_opts=_GZIP_LEVEL,
-                                 shuffle=True)
+        self.root.create_dataset(name, shape=(0, n, *row), maxshape=(None, n, *row), dtype=dtype,
+                                 chunks=(max(1, int(frames_per_chunk)), rows_per_chunk, *row), compression="gzip",
+                                 compression_opts=_GZIP_LEVEL, shuffle=True)
 
     def append(self, values: Mapping[str, Any]) -> None:
         """Write one frame: ``values[name]`` goes to row ``num_frames`` of the per-frame dataset ``name``;
         then flush."""
-        f = self.file
+        root = self.root
         t = self._num_frames
         for name in values:
-            f[name].resize(t + 1, axis=0)
+            root[name].resize(t + 1, axis=0)
         for name, value in values.items():
-            f[name][t] = value
-        f.flush()
+            root[name][t] = value
+        self.file.flush()
         self._num_frames = t + 1
 
     def sync(self) -> None:
