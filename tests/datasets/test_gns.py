@@ -147,3 +147,25 @@ def test_metadata_json_validation():
         GNSMetadata.from_json(json.dumps(dict(base, vel_std=[0.0, 1.0])))
     with pytest.raises(ValueError, match=r"GNSMetadata.dim must be an int"):
         GNSMetadata.from_json(json.dumps(dict(base, dim="2")))
+
+
+def test_split_writer_streams_frames_into_the_same_npz(tmp_path) -> None:
+    from torchsph.datasets import GNSSplitWriter
+    from torchsph.trajectory import Frame, FrameWriter
+
+    trajectories = _trajectories()
+    write_gns_split(tmp_path / "whole", "train", trajectories)
+    split = GNSSplitWriter(tmp_path / "streamed", "train")
+    for position, kinds in trajectories:
+        writer = split.trajectory(kinds)
+        assert isinstance(writer, FrameWriter)
+        for t, p in enumerate(torch.as_tensor(position)):
+            writer.append(Frame(time=0.1 * t, step=t, position=p, velocity=torch.zeros_like(p),
+                                pressure=torch.zeros(p.shape[0]), density=torch.ones(p.shape[0])))
+        writer.close()
+    split.close()
+    whole, streamed = read_gns_split(tmp_path / "whole", "train"), read_gns_split(tmp_path / "streamed", "train")
+    assert len(whole) == len(streamed) == 2
+    for a, b in zip(whole, streamed):
+        np.testing.assert_array_equal(a.position, b.position)
+        np.testing.assert_array_equal(a.particle_type, b.particle_type)

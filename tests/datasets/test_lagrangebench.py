@@ -357,3 +357,25 @@ def test_constant_force_py(tmp_path, monkeypatch):
         LagrangeBenchWriter(tmp_path / "x", _metadata(), body_force=ConstantBodyForce((0.0, 0.0, -1.0)))
     with pytest.raises(ValueError, match="ConstantBodyForce.vector"):
         ConstantBodyForce((0.0,))
+
+
+def test_trajectory_writer_streams_the_same_group_as_append(tmp_path):
+    from torchsph.trajectory import Frame, FrameWriter
+
+    position, kinds = make_tiny.rotating_trajectory(0.3)
+    LagrangeBenchWriter(tmp_path / "whole", _metadata()).append("train", position, kinds)
+    writer = LagrangeBenchWriter(tmp_path / "streamed", _metadata()).trajectory("train", kinds)
+    assert isinstance(writer, FrameWriter)
+    for t, p in enumerate(torch.as_tensor(np.asarray(position))):
+        writer.append(Frame(time=0.04 * t, step=t, position=p, velocity=torch.zeros_like(p),
+                            pressure=torch.zeros(p.shape[0]), density=torch.ones(p.shape[0])))
+    assert not (tmp_path / "streamed" / "train.h5").exists()  # nothing at the target before close
+    assert writer.close() == 0
+    with h5py.File(tmp_path / "whole" / "train.h5", "r") as a, h5py.File(tmp_path / "streamed" / "train.h5") as b:
+        np.testing.assert_array_equal(a["00000/position"][()], b["00000/position"][()])
+        np.testing.assert_array_equal(a["00000/particle_type"][()], b["00000/particle_type"][()])
+    short = LagrangeBenchWriter(tmp_path / "short", _metadata()).trajectory("train", kinds)
+    short.append_position(np.asarray(position)[0])
+    with pytest.raises(ValueError, match="T >= 3"):
+        short.close()
+    assert sorted(p.name for p in (tmp_path / "short").iterdir()) == []

@@ -81,3 +81,20 @@ def test_run_file_frames_read_on_access(tmp_path) -> None:
         frames[len(frames)]
     tail = read_run_file(tmp_path / "run.h5", frames=slice(-1, None))
     assert tail.num_frames == 1 and np.array_equal(tail.position[0], stored.position[-1])
+
+
+def test_the_writers_implement_the_one_writer_interface(tmp_path) -> None:
+    from torchsph.datasets.bulk import TrajectoryFileWriter
+    from torchsph.io import RunFileWriter
+    from torchsph.trajectory import FrameWriter
+
+    run_file = RunFileWriter(tmp_path / "run.h5", particle_type=torch.zeros(3, dtype=torch.int64), config={})
+    trajectory = TrajectoryFileWriter(tmp_path / "seed.h5", np.zeros(3, dtype=np.int64))
+    for writer in (run_file, trajectory):
+        assert isinstance(writer, FrameWriter)
+        p = torch.rand(3, 2, dtype=torch.float64)
+        writer.append(Frame(time=0.0, step=0, position=p, velocity=p, pressure=torch.zeros(3),
+                            density=torch.ones(3)))
+        assert writer.num_frames == 1
+        writer.close()
+    assert (tmp_path / "run.h5").exists() and (tmp_path / "seed.h5").exists()

@@ -36,6 +36,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 from torch import Tensor
 
+from torchsph.trajectory import Frame
 from torchsph.trajectory.atomic import atomic_write_text, building
 from torchsph.datasets._fields import (
     as_numpy,
@@ -54,6 +55,8 @@ __all__ = [
     "GNS_KINEMATIC",
     "GNS_WATER",
     "GNSTrajectory",
+    "GNSSplitWriter",
+    "GNSTrajectoryWriter",
     "GNSMetadata",
     "gns_particle_type",
     "kind_from_gns_type",
@@ -187,6 +190,102 @@ def write_gns_split(
         with open(temporary, "wb") as fh:  # a file object, so numpy does not append ".npz"
             np.savez_compressed(fh, gns_data=items)
     return target
+
+
+class GNSSplitWriter:
+    """The trajectories of one gns split, each streamed frame by frame through a
+    ``torchsph.trajectory.FrameWriter`` (:meth:`trajectory`); :meth:`close` writes ``<split>.npz``.
+
+    An npz split is one pickled object array and cannot be appended to, so the positions wait in
+    memory (float32, as stored) until :meth:`close` writes the split whole through
+    :func:`write_gns_split`, atomically.
+
+    Usage::
+
+        split = GNSSplitWriter(directory, "train")
+        for scene in scenes:
+            writer = split.trajectory(kinds)          # ParticleKind codes [N]
+            for frame in torchsph.simulate(scene):
+                writer.append(frame)
+            writer.close()
+        split.close()
+    """
+
+    def __init__(self, directory: str | os.PathLike[str], split: str) -> None:
+        self.path = gns_split_path(directory, split)
+        self.directory = Path(directory)
+        self.split = split
+        self._trajectories: list[tuple[np.ndarray, np.ndarray]] = []
+        self._materials: list[np.ndarray | None] = []
+
+    @property
+    def num_trajectories(self) -> int:
+        """Trajectories closed so far."""
+        return len(self._trajectories)
+
+    def trajectory(self, particle_type: Tensor | np.ndarray, *,
+                   material_property: Tensor | np.ndarray | None = None) -> "GNSTrajectoryWriter":
+        """A writer for the split's next trajectory (``particle_type``: ParticleKind codes [N])."""
+        return GNSTrajectoryWriter(self, particle_type, material_property)
+
+    def _add(self, position: np.ndarray, particle_type: np.ndarray, material: np.ndarray | None) -> None:
+        self._trajectories.append((position, particle_type))
+        self._materials.append(material)
+
+    def close(self) -> Path:
+        """Write ``<split>.npz`` from the closed trajectories (:func:`write_gns_split`'s checks)."""
+        materials = None
+        if any(m is not None for m in self._materials):
+            if not all(m is not None for m in self._materials):
+                raise ValueError("give material_property for every trajectory of a split or for none")
+            materials = self._materials
+        return write_gns_split(self.directory, self.split, self._trajectories, material_property=materials)
+
+
+class GNSTrajectoryWriter:
+    """One gns trajectory, frames in; made by :meth:`GNSSplitWriter.trajectory`. A
+    ``torchsph.trajectory.FrameWriter``: :meth:`close` hands the trajectory to its split."""
+
+    def __init__(self, split: GNSSplitWriter, particle_type: Tensor | np.ndarray,
+                 material_property: Tensor | np.ndarray | None) -> None:
+        self._split = split
+        self._kinds = as_numpy(particle_type)
+        gns_particle_type(self._kinds)  # unknown kinds fail here, before any frame
+        self._material = None if material_property is None else as_numpy(material_property)
+        self._frames: list[np.ndarray] = []
+        self._closed = False
+
+    @property
+    def num_frames(self) -> int:
+        return len(self._frames)
+
+    def append(self, frame: Frame) -> None:
+        """Store ``frame.position`` ``[N, d]`` [m] as float32 (rows in particle order)."""
+        if self._closed:
+            raise RuntimeError("gns trajectory writer is closed")
+        position = np.ascontiguousarray(as_numpy(frame.position), dtype=np.float32)
+        if position.ndim != 2 or position.shape[0] != self._kinds.shape[0]:
+            raise ValueError(f"a frame's position must be [N, d] with N = {self._kinds.shape[0]}, got "
+                             f"{tuple(position.shape)}")
+        if not np.isfinite(position).all():
+            raise ValueError(f"frame {len(self._frames)}: position holds non-finite values (as float32)")
+        self._frames.append(position)
+
+    def sync(self) -> None:
+        """Nothing to make durable: the split is written whole at its close."""
+
+    def abort(self) -> None:
+        self._frames = []
+        self._closed = True
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        if len(self._frames) < 2:
+            raise ValueError(f"a gns trajectory needs T >= 2 frames, got {len(self._frames)}")
+        self._split._add(np.stack(self._frames), self._kinds, self._material)
+        self._frames = []
+        self._closed = True
 
 
 def _trajectory_from_tuple(entry: Any, where: str) -> GNSTrajectory:
