@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -137,3 +138,16 @@ def test_resumable_output_checkpoints_every_k_frames_after_syncing(scene, tmp_pa
     output.discard()
     assert writer.state == "aborted" and not (tmp_path / "c.pt").exists()
     assert not ResumableOutput(_Writer(), tmp_path / "none.pt", None).interrupt()  # nothing counts its frames
+
+
+def test_simulate_takes_the_step_to_integrate(scene) -> None:
+    from torchsph.integrate.loop import simulate
+
+    default = list(simulate(scene, t_end=0.004, frame_interval=0.002, progress=False))
+    given = list(simulate(scene, step=scene.step, t_end=0.004, frame_interval=0.002, progress=False))
+    assert len(default) == len(given) == 3
+    assert all(torch.equal(a.position, b.position) and a.step == b.step for a, b in zip(default, given))
+    heavier = scene.step.replace(config=dataclasses.replace(scene.step.config,
+                                                            viscosity=10 * scene.step.config.viscosity))
+    other = list(simulate(scene, step=heavier, t_end=0.004, frame_interval=0.002, progress=False))
+    assert not torch.equal(other[-1].velocity, default[-1].velocity)
