@@ -30,13 +30,14 @@ interrupted run can continue it (:meth:`RunFileWriter.reopen`).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator, Sequence
 
 import h5py
 import numpy as np
@@ -44,41 +45,15 @@ import torch
 from torch import Tensor
 
 from torchsph._version import __version__
-from torchsph.io.atomic import fsync_path as _fsync
+from torchsph.io.h5frames import FrameStore, partial_path
+from torchsph.trajectory import Frame
 
-__all__ = ["Frame", "RunFile", "RunFileWriter", "partial_path", "read_run_file"]
+__all__ = ["Frame", "RunFile", "RunFileFrames", "RunFileWriter", "partial_path", "read_run_file"]
 
 logger = logging.getLogger(__name__)
 
 #: Fields stored per frame with the float storage dtype, with their rank per frame.
 _FIELD_NDIM: dict[str, int] = {"position": 2, "velocity": 2, "pressure": 1, "density": 1}
-_GZIP_LEVEL = 4
-#: Compressed chunks hold one frame each (large frames split along the particle axis): appending
-#: a frame then writes new chunks only. A chunk shared by several frames is rewritten, compressed,
-#: at every append, and a process killed during that write damaged frames already flushed.
-_CHUNK_BYTES_MAX = 1024 * 1024
-_TIME_CHUNK = 1024
-
-
-@dataclass(frozen=True, eq=False)
-class Frame:
-    """One saved frame, rows in ``particle_id`` order.
-
-    Attributes:
-        time: Simulated time [s].
-        step: Solver step index.
-        position: Positions [N, d] in [m].
-        velocity: Velocities [N, d] in [m/s].
-        pressure: Pressure [N] in [Pa].
-        density: Density [N] in [kg/m^3].
-    """
-
-    time: float
-    step: int
-    position: Tensor
-    velocity: Tensor
-    pressure: Tensor
-    density: Tensor
 
 
 @dataclass(frozen=True, eq=False)
@@ -179,8 +154,63 @@ def _as_numpy(value: Any) -> np.ndarray:
     return np.asarray(value)
 
 
+class RunFileFrames(Sequence):
+    """The frames of a run file as a sequence that reads each frame from the file when asked.
+
+    Holds no frame: iterating over a long run keeps one frame in memory at a time (metrics and
+    pictures of a streamed run are computed this way). Indexing accepts negative indices.
+
+    Args:
+        source: a run file path, or an open ``h5py.File`` (e.g. a writer's partial file, which must
+            stay open while the view is used).
+        num_frames: frames to expose (default: all in the file).
+        like: convert the fields to this tensor's dtype and device (default: the storage dtype, CPU).
+    """
+
+    def __init__(self, source: str | os.PathLike[str] | h5py.File, *, num_frames: int | None = None,
+                 like: Tensor | None = None) -> None:
+        self._source = source
+        self._like = like
+        if num_frames is None:
+            with self._open() as f:
+                num_frames = int(f["time"].shape[0])
+        self._num_frames = int(num_frames)
+
+    @contextlib.contextmanager
+    def _open(self) -> Iterator[h5py.File]:
+        if isinstance(self._source, h5py.File):
+            yield self._source
+        else:
+            with h5py.File(self._source, "r") as f:
+                yield f
+
+    def __len__(self) -> int:
+        return self._num_frames
+
+    def _read(self, f: h5py.File, index: int) -> Frame:
+        fields = {name: torch.from_numpy(np.asarray(f[name][index])) for name in _FIELD_NDIM}
+        if self._like is not None:
+            fields = {name: value.to(self._like) for name, value in fields.items()}
+        step = int(f["step"][index]) if "step" in f else -1
+        return Frame(time=float(f["time"][index]), step=step, **fields)
+
+    def __getitem__(self, index):  # type: ignore[override]
+        if isinstance(index, slice):
+            return [self[i] for i in range(*index.indices(self._num_frames))]
+        t = self._num_frames
+        if not -t <= index < t:
+            raise IndexError(f"frame index {index} out of range for a run file with {t} frames")
+        with self._open() as f:
+            return self._read(f, index % t)
+
+    def __iter__(self) -> Iterator[Frame]:
+        with self._open() as f:
+            for index in range(self._num_frames):
+                yield self._read(f, index)
+
+
 class RunFileWriter:
-    """Writes a run file (HDF5, root level), atomically.
+    """Writes a run file (HDF5, root level), atomically; a ``torchsph.trajectory.FrameWriter``.
 
     Datasets: ``time`` [T] float64, ``step`` [T] int64, ``position`` and
     ``velocity`` [T, N, d], ``pressure`` and ``density`` [T, N] (float32 by
@@ -190,15 +220,15 @@ class RunFileWriter:
     :meth:`set_summary` was called, ``summary`` (JSON string, written at
     close).
 
-    Frames stream into ``<path>.partial`` in the same directory
-    (resizable chunked datasets, gzip level 4 for the float fields, flushed
-    after every frame; an earlier partial file there is replaced);
-    :meth:`close` renames it onto ``path`` with :func:`os.replace`.  A crash
-    or exception leaves at ``path`` either the complete old file or none,
-    never a partial one.  :meth:`abort` deletes the partial file,
-    :meth:`suspend` keeps it for :meth:`reopen`.  As a context manager, an
-    exception in the ``with`` block removes the partial file and writes
-    nothing at ``path``; a clean exit calls :meth:`close`.
+    Frames stream into ``<path>.partial`` in the same directory through
+    :class:`torchsph.io.h5frames.FrameStore` (one frame per gzip chunk,
+    flushed after every frame; an earlier partial file there is replaced);
+    :meth:`close` renames it onto ``path`` atomically.  A crash or exception
+    leaves at ``path`` either the complete old file or none, never a partial
+    one.  :meth:`abort` deletes the partial file, :meth:`suspend` keeps it for
+    :meth:`reopen`.  As a context manager, an exception in the ``with`` block
+    removes the partial file and writes nothing at ``path``; a clean exit
+    calls :meth:`close`.
 
     Args:
         path: Target file path; its directory must exist.
@@ -226,15 +256,15 @@ class RunFileWriter:
         config_json = _to_json(config, "config")
         if self.tmp_path.exists():
             logger.info("replacing the partial run file %s left by an earlier, unfinished run", self.tmp_path)
-        self._file = h5py.File(self.tmp_path, "w")
+        self._store = FrameStore.create(self.path)
         try:
-            f = self._file
+            f = self._store.file
             f.attrs["config"] = config_json
             f.attrs["torchsph_version"] = __version__
             f.attrs["num_particles"] = self._n
             f.create_dataset("particle_type", data=self._particle_type)
-            f.create_dataset("time", shape=(0,), maxshape=(None,), dtype=np.float64, chunks=(_TIME_CHUNK,))
-            f.create_dataset("step", shape=(0,), maxshape=(None,), dtype=np.int64, chunks=(_TIME_CHUNK,))
+            self._store.add_series("time", np.float64)
+            self._store.add_series("step", np.int64)
             f.flush()
         except BaseException:
             self.abort()
@@ -259,9 +289,7 @@ class RunFileWriter:
 
         self._summary_json: str | None = None
         self._dim: int | None = None
-        self._num_frames = 0
-        self._closed = False
-        self._file: h5py.File | None = None
+        self._store: FrameStore | None = None
 
     @classmethod
     def reopen(
@@ -294,14 +322,9 @@ class RunFileWriter:
         writer = cls.__new__(cls)
         writer._setup(path, particle_type, np.float32)
         partial = writer.tmp_path
-        if not partial.exists():
-            raise FileNotFoundError(f"no partial run file {partial} to resume")
+        store = FrameStore.reopen(writer.path, what="run file")
         try:
-            f = h5py.File(partial, "r+")
-        except OSError as exc:
-            raise ValueError(f"partial run file {partial} cannot be opened ({exc}); rerun without resuming") from exc
-        writer._file = f
-        try:
+            f = store.file
             if "config" not in f.attrs or "time" not in f or "particle_type" not in f:
                 raise ValueError(f"{partial} is not a torchsph run file (no config, time or particle_type)")
             stored = json.loads(_attr_str(f.attrs["config"]))
@@ -312,7 +335,7 @@ class RunFileWriter:
                                  f"or resume with the config it was started with")
             if not np.array_equal(np.asarray(f["particle_type"][()]), writer._particle_type):
                 raise ValueError(f"the partial run file {partial} holds other particle types than this run")
-            have = int(f["time"].shape[0])
+            have = store.frames_in_file("time")
             if not 0 <= num_frames <= have:
                 raise ValueError(f"num_frames must be in [0, {have}] (the frames in {partial}), got {num_frames}")
             if "position" in f:
@@ -321,16 +344,11 @@ class RunFileWriter:
             if have > num_frames:
                 logger.info("dropping %d frame(s) of %s written after the last checkpoint", have - num_frames,
                             partial)
-                for name in ("time", "step", *_FIELD_NDIM):
-                    if name in f:
-                        f[name].resize(num_frames, axis=0)
-                f.flush()
-            writer._num_frames = num_frames
+            store.keep(num_frames)
         except BaseException:
-            f.close()
-            writer._file = None
-            writer._closed = True  # never delete the partial file of a refused resume
+            store.refuse()  # never delete the partial file of a refused resume
             raise
+        writer._store = store
         logger.info("continuing run file %s after frame %d (%s)", writer.path, num_frames, partial)
         return writer
 
@@ -339,7 +357,7 @@ class RunFileWriter:
     @property
     def num_frames(self) -> int:
         """Number of frames appended so far."""
-        return self._num_frames
+        return 0 if self._store is None else self._store.num_frames
 
     def append(self, frame: Frame) -> None:
         """Validate and append one frame, then flush it to the temporary file.
@@ -398,10 +416,14 @@ class RunFileWriter:
             arrays[name] = stored
 
         assert dim is not None
+        assert self._store is not None
         try:
             if self._dim is None:
-                self._create_frame_datasets(dim)
-            self._write_frame(time, step, arrays)
+                for name, ndim in _FIELD_NDIM.items():
+                    self._store.add_field(name, (self._n, dim) if ndim == 2 else (self._n,), self._dtype)
+                self._store.file.attrs["dim"] = dim
+                self._dim = dim
+            self._store.append({"time": time, "step": step, **arrays})
         except Exception:
             logger.error("writing frame at t=%.6g s to %s failed; discarding the run file", time, self.tmp_path)
             self.abort()
@@ -415,15 +437,34 @@ class RunFileWriter:
         Raises:
             RuntimeError: If the writer is closed.
         """
+        return list(self.frames())
+
+    def frame(self, index: int) -> Frame:
+        """Frame ``index`` as stored (negative indices count from the end), CPU tensors of the storage dtype."""
+        return self.frames()[index]
+
+    def last_frame_matches(self, frame: Frame) -> bool:
+        """Whether the last frame in the file is ``frame`` at the storage precision (a resume's check:
+        appending can rewrite the chunk of the previous frames, and a crash then leaves them damaged)."""
+        if self.num_frames == 0:
+            return False
+        stored = self.frame(-1)
+        return stored.time == float(frame.time) and stored.step == int(frame.step) and all(
+            torch.equal(getattr(stored, name), getattr(frame, name).detach().cpu().to(getattr(stored, name).dtype))
+            for name in _FIELD_NDIM)
+
+    def frames(self, *, like: Tensor | None = None) -> RunFileFrames:
+        """The frames appended so far, read back from the file one at a time on access (none kept).
+
+        Args:
+            like: convert the fields to this tensor's dtype and device (default: the storage dtype, CPU).
+
+        Raises:
+            RuntimeError: If the writer is closed (the view is good only while the writer is open).
+        """
         self._check_open()
-        assert self._file is not None
-        f = self._file
-        if self._num_frames == 0:
-            return []
-        data = {name: np.asarray(f[name][: self._num_frames]) for name in ("time", "step", *_FIELD_NDIM)}
-        return [Frame(time=float(data["time"][t]), step=int(data["step"][t]),
-                      **{name: torch.from_numpy(np.array(data[name][t])) for name in _FIELD_NDIM})
-                for t in range(self._num_frames)]
+        assert self._store is not None
+        return RunFileFrames(self._store.file, num_frames=self._store.num_frames, like=like)
 
     def sync(self) -> None:
         """Flush and ``fsync`` the partial file: the frames appended so far survive a crash of the machine.
@@ -432,27 +473,18 @@ class RunFileWriter:
             RuntimeError: If the writer is closed.
         """
         self._check_open()
-        assert self._file is not None
-        self._file.flush()
-        handle = self._file.id.get_vfd_handle()
-        if isinstance(handle, int):  # the POSIX driver's file descriptor; other drivers: flush only
-            os.fsync(handle)
+        assert self._store is not None
+        self._store.sync()
 
     def suspend(self) -> None:
         """Close the file but keep ``<path>.partial`` for :meth:`reopen` (an interrupted run); ``path`` is untouched.
 
         Safe to call on a closed writer (it does nothing then).
         """
-        if self._closed:
+        if self._store is None or self._store.closed:
             return
-        if self._file is not None:
-            try:
-                self._file.close()
-            except Exception:  # noqa: BLE001 - best effort on the way out; reopen checks the file
-                logger.warning("closing %s failed; it may not be resumable", self.tmp_path, exc_info=True)
-            self._file = None
-        self._closed = True
-        logger.info("kept the partial run file %s (%d frames)", self.tmp_path, self._num_frames)
+        self._store.suspend()
+        logger.info("kept the partial run file %s (%d frames)", self.tmp_path, self.num_frames)
 
     def set_summary(self, summary: dict) -> None:
         """Set the ``summary`` attribute (JSON), written at :meth:`close`.
@@ -479,49 +511,27 @@ class RunFileWriter:
             OSError: If the rename fails; the complete temporary file is
                 then left in place (and logged) so no data is lost.
         """
-        if self._closed:
+        if self._store is None or self._store.closed:
             return
-        if self._num_frames == 0:
+        if self.num_frames == 0:
             self.abort()
             raise ValueError(f"run file {self.path}: no frames appended; nothing written")
-        assert self._file is not None
         try:
             if self._summary_json is not None:
-                self._file.attrs["summary"] = self._summary_json
-            self._file.close()
+                self._store.file.attrs["summary"] = self._summary_json
         except BaseException:
             self.abort()
             raise
-        self._file = None
-        self._closed = True
-        _fsync(self.tmp_path)
-        try:
-            os.replace(self.tmp_path, self.path)
-        except OSError:
-            logger.error("could not move %s onto %s; the complete file is left at the temporary path",
-                         self.tmp_path, self.path)
-            raise
-        logger.info("wrote run file %s (%d frames, N=%d, d=%d)", self.path, self._num_frames, self._n, self._dim)
+        self._store.commit()
+        logger.info("wrote run file %s (%d frames, N=%d, d=%d)", self.path, self.num_frames, self._n, self._dim)
 
     def abort(self) -> None:
         """Discard the run: close and delete the temporary file; ``path`` is untouched.
 
         Safe to call more than once and after a failed :meth:`close`.
         """
-        if self._file is not None:
-            try:
-                self._file.close()
-            except Exception:  # noqa: BLE001 - best effort on the way out
-                logger.debug("closing %s during abort failed", self.tmp_path, exc_info=True)
-            self._file = None
-        if not self._closed:
-            try:
-                os.remove(self.tmp_path)
-            except FileNotFoundError:
-                pass
-            except OSError:
-                logger.warning("could not remove temporary run file %s", self.tmp_path, exc_info=True)
-        self._closed = True
+        if self._store is not None:
+            self._store.abort()
 
     def __enter__(self) -> RunFileWriter:
         return self
@@ -536,48 +546,8 @@ class RunFileWriter:
     # ------------------------------------------------------------ internals
 
     def _check_open(self) -> None:
-        if self._closed or self._file is None:
+        if self._store is None or self._store.closed:
             raise RuntimeError(f"run file writer for {self.path} is closed")
-
-    def _create_frame_datasets(self, dim: int) -> None:
-        assert self._file is not None
-        f = self._file
-        item = self._dtype.itemsize
-        for name, ndim in _FIELD_NDIM.items():
-            row = (dim,) if ndim == 2 else ()
-            row_bytes = item * (dim if ndim == 2 else 1)
-            rows_per_chunk = max(1, min(self._n, _CHUNK_BYTES_MAX // row_bytes))
-            f.create_dataset(
-                name,
-                shape=(0, self._n, *row),
-                maxshape=(None, self._n, *row),
-                dtype=self._dtype,
-                chunks=(1, rows_per_chunk, *row),
-                compression="gzip",
-                compression_opts=_GZIP_LEVEL,
-                shuffle=True,
-            )
-        f.attrs["dim"] = dim
-        self._dim = dim
-
-    def _write_frame(self, time: float, step: int, arrays: dict[str, np.ndarray]) -> None:
-        assert self._file is not None
-        f = self._file
-        t = self._num_frames
-        for name in ("time", "step", *_FIELD_NDIM):
-            f[name].resize(t + 1, axis=0)
-        f["time"][t] = time
-        f["step"][t] = step
-        for name, arr in arrays.items():
-            f[name][t] = arr
-        f.flush()
-        self._num_frames = t + 1
-
-
-def partial_path(path: str | os.PathLike[str]) -> Path:
-    """Where :class:`RunFileWriter` streams the run file ``path`` until it is complete: ``<path>.partial``."""
-    path = Path(path)
-    return path.with_name(f"{path.name}.partial")
 
 
 def _config_difference(stored: Any, wanted: Any, prefix: str = "") -> str:
@@ -596,11 +566,12 @@ def _config_difference(stored: Any, wanted: Any, prefix: str = "") -> str:
     return f"{prefix.rstrip('.')}: {stored!r} in the file, {wanted!r} now"
 
 
-def read_run_file(path: str | os.PathLike[str]) -> RunFile:
-    """Read a whole run file into memory.
+def read_run_file(path: str | os.PathLike[str], *, frames: slice | None = None) -> RunFile:
+    """Read a run file into memory: every frame, or those of ``frames``.
 
     Args:
         path: A file written by :class:`RunFileWriter`.
+        frames: the frames to read, e.g. ``slice(-1, None)`` for the last one only; default all.
 
     Returns:
         The :class:`RunFile`: ``time`` [T], ``position``/``velocity``
@@ -621,8 +592,9 @@ def read_run_file(path: str | os.PathLike[str]) -> RunFile:
         if missing or "config" not in f.attrs:
             what = missing + ([] if "config" in f.attrs else ["attr 'config'"])
             raise ValueError(f"{path} is not a torchsph run file (missing {', '.join(what)})")
-        data = {name: np.asarray(f[name][()]) for name in required}
-        step = np.asarray(f["step"][()], dtype=np.int64) if "step" in f else None
+        pick = slice(None) if frames is None else slice(*frames.indices(int(f["time"].shape[0])))
+        data = {name: np.asarray(f[name][()] if name == "particle_type" else f[name][pick]) for name in required}
+        step = np.asarray(f["step"][pick], dtype=np.int64) if "step" in f else None
         config = json.loads(_attr_str(f.attrs["config"]))
         summary = json.loads(_attr_str(f.attrs["summary"])) if "summary" in f.attrs else None
 
