@@ -4,7 +4,8 @@ Data flow: scene -> particles -> neighbour pairs -> EISPH step -> integrator -> 
 """
 
 from torchsph._version import __version__
-from torchsph.api import RunResult, run
+from torchsph.api import RunResult, build_scene, run
+from torchsph.cases import CASES, Case, default_config
 from torchsph.compile import CompiledStep, compile_step
 from torchsph.eisph import EISPHConfig, EISPHStep, StepResult, ViscosityForm, WallSlip
 from torchsph.integrate.integrators import RK4, Heun, SymplecticEuler, integrator_from_name
@@ -13,7 +14,7 @@ from torchsph.learning import PhysicalParameters, rollout
 from torchsph.memory import retain_freed_memory
 from torchsph.neighbours import Domain, NeighbourPairs, VerletList, build_verlet_list, cell_order, find_pairs
 from torchsph.particles import ParticleKind, ParticleState
-from torchsph.scene.scenes import SCENES, Scene, build_scene, default_config
+from torchsph.scene.scene import Scene, SolverSettings
 from torchsph.sph import (
     KERNELS,
     CubicSpline,
@@ -24,6 +25,13 @@ from torchsph.sph import (
     kernel_from_name,
     sum_over_neighbours,
 )
+
+def __getattr__(name: str) -> object:
+    # SCENES: the registry as ``{name: (config class, builder)}``, read from ``CASES`` each time.
+    if name == "SCENES":
+        return {case_name: (case.config, case.build) for case_name, case in CASES.items()}
+    raise AttributeError(f"module 'torchsph' has no attribute {name!r}")
+
 
 __all__ = [
     "__version__",
@@ -37,7 +45,10 @@ __all__ = [
     "PhysicalParameters",
     "SimulationError",
     "Scene",
+    "SolverSettings",
     "SCENES",
+    "CASES",
+    "Case",
     "build_scene",
     "default_config",
     "ParticleState",

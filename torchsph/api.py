@@ -14,12 +14,13 @@ from torchsph.integrate.loop import LoopCheckpoint, RunStats, SimulationError, s
 from torchsph.io.atomic import remove_dead_temporaries
 from torchsph.io.runfile import Frame, RunFileWriter, partial_path
 from torchsph.io.xdmf import write_xdmf
-from torchsph.scene.custom import OutputSettings
-from torchsph.scene.files import config_to_dict, load_scene_file, with_overrides
-from torchsph.scene.scenes import SCENES, Scene, build_scene, default_config
-from torchsph.scene.validation import dam_break_front, scene_metrics
+from torchsph.cases import CASES, build_scene, case_named, default_config, load_scene_file
+from torchsph.cases.custom import OutputSettings
+from torchsph.scene.files import config_from_dict, config_to_dict, with_overrides
+from torchsph.scene.scene import Scene
 
-__all__ = ["RunResult", "run", "resolve_config", "checkpoint_path"]
+__all__ = ["RunResult", "run", "resolve_config", "checkpoint_path", "build_scene", "scene_metrics",
+           "plot_validation", "validation_scenes"]
 
 logger = logging.getLogger(__name__)
 
@@ -43,12 +44,12 @@ class RunResult:
 
 def resolve_config(scene: str | Path | object, **overrides: Any) -> object:
     """A typed config from a built-in name, a TOML file or a config object, with overrides applied."""
-    if isinstance(scene, (str, Path)) and str(scene) in SCENES:
+    if isinstance(scene, (str, Path)) and str(scene) in CASES:
         config = default_config(str(scene))
     elif isinstance(scene, (str, Path)):
         path = Path(scene)
         if not path.exists():
-            raise ValueError(f"{scene!r} is neither a built-in scene ({', '.join(SCENES)}) nor a scene file")
+            raise ValueError(f"{scene!r} is neither a built-in scene ({', '.join(CASES)}) nor a scene file")
         config = load_scene_file(path)
     else:
         config = scene
@@ -239,15 +240,68 @@ def _check_matches_checkpoint(stored: Frame, checkpoint: LoopCheckpoint, partial
                          f"resuming")
 
 
+def scene_metrics(scene: Scene, frames: list[Frame]) -> dict:
+    """The scene's validation figures (its case's ``metrics``; empty for a case without a reference)."""
+    case = case_named(scene.name)
+    return case.metrics(scene, frames) if case.metrics is not None else {}
+
+
 def _save_pictures(scene: Scene, frames: list[Frame], path: Path) -> None:
     try:
-        from torchsph.io.plots import plot_frame, plot_front
+        from torchsph.io.plots import plot_frame
         from torchsph.io.runfile import read_run_file
     except ImportError:  # matplotlib missing: the run file is what matters
         logger.warning("matplotlib not installed; no PNG written (pip install torchsph[viz])")
         return
     plot_frame(read_run_file(path), path.with_suffix(".png"), color_by="pressure")
-    if scene.name == "dam-break":
-        from torchsph.scene.metrics import martin_moyce_front
-        times, front = dam_break_front(scene, frames)
-        plot_front(times, front, martin_moyce_front(), path.with_name(path.stem + "_front.png"))
+    pictures = case_named(scene.name).pictures
+    if pictures is not None:
+        pictures(scene, frames, path)
+
+
+def validation_scenes() -> tuple[str, ...]:
+    """Scenes whose run files :func:`plot_validation` can compare with a reference."""
+    return tuple(name for name, case in CASES.items() if case.plot is not None)
+
+
+def plot_validation(run_file_path: str | Path, out: str | Path, *, size: tuple[float, float] = (6, 4),
+                    dpi: float = 120) -> Path:
+    """The scene's validation curve against its reference, from a run file, as a PNG.
+
+    The scene is rebuilt from the config stored in the run file (its ``config`` attribute) and its
+    case's ``plot`` draws the same figures as its ``metrics``: the dam break's surge front against
+    Martin & Moyce (1952), Poiseuille's velocity profiles against the series solution (Morris et
+    al. 1997), Taylor–Green's kinetic-energy decay against ``exp(2 b t)``, the hydrostatic pressure
+    against ``rho g (H - y)``, the cavity's centrelines against Ghia et al. (1982) at Re = 100.
+
+    Args:
+        run_file_path: A run file of one of :func:`validation_scenes`.
+        out: Output PNG path.
+        size: Figure size (width, height) in inches.
+        dpi: Resolution; the PNG is ``size[0]*dpi`` x ``size[1]*dpi`` pixels.
+
+    Returns:
+        The path written.
+
+    Raises:
+        FileNotFoundError: If the run file does not exist.
+        ValueError: If its scene has no reference curve (the message lists the scenes that have one),
+            or the rebuilt scene does not have the run file's particles.
+        ImportError: If matplotlib is not installed.
+    """
+    from torchsph.io.runfile import read_run_file
+
+    run = read_run_file(run_file_path)
+    name = run.config.get("scene")
+    case = CASES.get(name)
+    if case is None or case.plot is None:
+        raise ValueError(f"scene {name!r} of {run_file_path} has no reference curve to plot against; "
+                         f"validation plots exist for {', '.join(validation_scenes())}")
+    scene = case.build(config_from_dict(run.config, {name: case.config}))
+    if scene.state.num_particles != run.num_particles:
+        raise ValueError(f"{run_file_path}: its config builds {scene.state.num_particles} particles, the file holds "
+                         f"{run.num_particles}; it was written by another version of the {name} scene")
+    try:
+        return case.plot(scene, run, Path(out), size=size, dpi=dpi)
+    except ValueError as exc:
+        raise ValueError(f"{run_file_path}: {exc}") from None

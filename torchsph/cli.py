@@ -14,9 +14,9 @@ from torchsph.memory import retain_freed_memory
 
 
 def _scene_help() -> str:
-    from torchsph.scene.scenes import SCENES
+    from torchsph.cases import CASES
 
-    return f"a built-in scene ({', '.join(SCENES)}) or a TOML scene file"
+    return f"a built-in scene ({', '.join(CASES)}) or a TOML scene file"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -83,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _output(args: argparse.Namespace, config: object, name: str) -> tuple[Path, int]:
     """The run file and frame count: the command line's, else the scene's ``[output]`` table's, else defaults."""
-    from torchsph.scene.custom import OutputSettings
+    from torchsph.cases.custom import OutputSettings
 
     output = getattr(config, "output", None)
     output = output if isinstance(output, OutputSettings) else None
@@ -109,7 +109,7 @@ def _run(args: argparse.Namespace) -> int:
     name = scene_name(config)
     out, frames = _output(args, config, name)
     out.parent.mkdir(parents=True, exist_ok=True)
-    from torchsph.scene.scenes import build_scene
+    from torchsph.cases import build_scene
     t_end = build_scene(config).t_end if args.t_end is None else args.t_end
     try:
         result = run(config, out=out, frame_interval=t_end / max(frames, 1), progress=not args.quiet,
@@ -131,10 +131,11 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _dataset(args: argparse.Namespace) -> int:
+    from torchsph.cases import CASES
     from torchsph.datasets.generate import generate_dataset
 
     report = generate_dataset(args.recipe, args.out, trajectories=args.trajectories, seed=args.seed,
-                              workers=args.workers, progress=not args.quiet)
+                              workers=args.workers, progress=not args.quiet, cases=CASES)
     if report.metadata is None:  # a torchrun rank other than 0: rank 0 reports
         return 0
     summary = {
@@ -184,7 +185,7 @@ def _render(args: argparse.Namespace) -> int:
 
 
 def _plot(args: argparse.Namespace) -> int:
-    from torchsph.io.plots import plot_validation
+    from torchsph.api import plot_validation
 
     _check_run_file(args.run_file)
     out = args.out if args.out is not None else args.run_file.with_name(f"{args.run_file.stem}_validation.png")

@@ -23,7 +23,7 @@ A **recipe** is a TOML scene file (``scene = "taylor-green"``, scene keys, ``[so
     # valid = 10001
     # test = 10001
 
-    [dataset.initial]                  # per-seed initial condition (torchsph.datasets.cases)
+    [dataset.initial]                  # per-seed initial condition (torchsph.datasets.export)
     jitter = 0.25                      # Gaussian std of the lattice jitter [dx]
     relax_iterations = 100             # relaxation shifts after the jitter
 
@@ -76,7 +76,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Iterator, Mapping, Sequence
 
 import h5py
 import numpy as np
@@ -85,7 +85,7 @@ from tqdm.auto import tqdm
 
 from torchsph.io.atomic import atomic_write_text, building, remove_dead_temporaries, remove_dead_temporaries_in
 from torchsph.datasets.bulk import FrameSegments, prepare_positions, write_lagrangebench_split, write_trajectory_file
-from torchsph.datasets.cases import CaseExport, case_export, randomised_state
+from torchsph.datasets.export import CaseExport, DatasetCase, randomised_state
 from torchsph.datasets.frames import wrap_into_box
 from torchsph.datasets.lagrangebench import SPLITS, LagrangeBenchWriter, lagrangebench_name
 from torchsph.datasets.metadata import METADATA_FILENAME, DatasetMetadata, default_connectivity_radius
@@ -93,7 +93,7 @@ from torchsph.integrate.loop import RunStats, SimulationError, simulate
 from torchsph.memory import retain_freed_memory
 from torchsph.particles.state import ParticleState
 from torchsph.scene.files import config_from_dict, config_to_dict, with_overrides
-from torchsph.scene.scenes import Scene, build_scene
+from torchsph.scene.scene import Scene
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -217,6 +217,8 @@ class DatasetRecipe:
         vary: ``(key, low, high)`` scene keys drawn uniformly per seed, in order.
         max_extra_seeds: seeds tried beyond the needed ones to replace blow-ups (>= 0).
         checkpoint_frames: frames per segment of a time-split run (>= 1).
+        case: the scene's case (``torchsph.cases``): how it is built, exported and randomised; not
+            part of the recipe's description (``to_dict``).
     """
 
     name: str
@@ -233,6 +235,7 @@ class DatasetRecipe:
     vary: tuple[tuple[str, float, float], ...] = ()
     max_extra_seeds: int = 0
     checkpoint_frames: int = 500
+    case: DatasetCase | None = dataclasses.field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -267,6 +270,11 @@ class DatasetRecipe:
             raise ValueError("dataset runs keep particles moving with their velocity: shifting must be 0")
         if getattr(self.scene.solver, "dt", None) != self.dt:
             raise ValueError(f"solver.dt = {self.scene.solver.dt!r} differs from dataset.dt = {self.dt!r}")
+        if self.case is None or not isinstance(self.scene, self.case.config):
+            raise ValueError(f"a recipe needs the case of its scene config {type(self.scene).__name__}, got "
+                             f"{self.case!r}")
+        if self.case.export is None:
+            raise ValueError(f"scene {self.case.name!r} cannot be exported as a dataset")
 
     @property
     def frame_spacing(self) -> float:
@@ -310,7 +318,7 @@ class DatasetRecipe:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able description (scene as a scene-file dict)."""
-        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "case"}
         out["scene"] = config_to_dict(self.scene)
         out["splits"] = dataclasses.asdict(self.splits) if self.splits is not None else None
         out["time_split"] = dataclasses.asdict(self.time_split) if self.time_split is not None else None
@@ -330,8 +338,9 @@ _DATASET_KEYS = ("name", "dt", "write_every", "frame_spacing", "t_end", "seed", 
                  "checkpoint_frames", "splits", "time_split", "initial", "vary")
 
 
-def recipe_from_dict(data: dict) -> DatasetRecipe:
-    """A recipe from a parsed TOML document (scene keys, ``[solver]``, ``[dataset]``)."""
+def recipe_from_dict(data: dict, cases: Mapping[str, DatasetCase]) -> DatasetRecipe:
+    """A recipe from a parsed TOML document (scene keys, ``[solver]``, ``[dataset]``); ``cases``: the
+    cases by scene name (``torchsph.cases.CASES``)."""
     data = dict(data)
     if "dataset" not in data:
         raise ValueError("a recipe needs a [dataset] table (name, dt, write_every, t_end, splits or time_split)")
@@ -358,7 +367,11 @@ def recipe_from_dict(data: dict) -> DatasetRecipe:
     if data.get("shifting", 0.0) not in (0, 0.0):
         raise ValueError("shifting must be 0 in a dataset recipe: shifted particles do not move with their "
                          "velocity, and finite differences of positions would not be velocities")
-    scene = config_from_dict(data)
+    exportable = {name: case for name, case in cases.items() if case.export is not None}
+    if data.get("scene") in cases and data.get("scene") not in exportable:
+        raise ValueError(f"scene {data['scene']!r} cannot be exported as a dataset; supported scenes: "
+                         f"{', '.join(exportable)}")
+    scene = config_from_dict(data, {name: case.config for name, case in cases.items()})
     if hasattr(scene, "shifting"):
         scene = dataclasses.replace(scene, shifting=0.0)
 
@@ -385,17 +398,18 @@ def recipe_from_dict(data: dict) -> DatasetRecipe:
         jitter=initial.get("jitter", 0.0), relax_iterations=initial.get("relax_iterations", 0),
         relax_coefficient=initial.get("relax_coefficient", 0.1), vary=tuple(vary),
         max_extra_seeds=table.get("max_extra_seeds", 0), checkpoint_frames=table.get("checkpoint_frames", 500),
+        case=cases[data["scene"]],
     )
 
 
-def load_recipe(path: str | os.PathLike[str]) -> DatasetRecipe:
-    """Read a TOML recipe (a scene file with a ``[dataset]`` table)."""
+def load_recipe(path: str | os.PathLike[str], cases: Mapping[str, DatasetCase]) -> DatasetRecipe:
+    """Read a TOML recipe (a scene file with a ``[dataset]`` table); ``cases`` as ``recipe_from_dict``."""
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML: {exc}") from exc
-    return recipe_from_dict(data)
+    return recipe_from_dict(data, cases)
 
 
 # ---------------------------------------------------------------------------------------------- paths
@@ -457,18 +471,19 @@ def _reproducible(threads: int = 1) -> Iterator[None]:
 
 
 def _check_lagrangian(scene: Scene) -> None:
-    if scene.step.config.shifting != 0.0:
-        raise ValueError(f"scene {scene.name!r} shifts particles (shifting = {scene.step.config.shifting}); "
+    if scene.physics.shifting != 0.0:
+        raise ValueError(f"scene {scene.name!r} shifts particles (shifting = {scene.physics.shifting}); "
                          "dataset runs need shifting = 0")
 
 
 def _prepare_run(recipe: DatasetRecipe, seed: int) -> tuple[Scene, CaseExport, ParticleState]:
     generator = torch.Generator().manual_seed(seed)
-    scene = build_scene(recipe.draw_scene(generator))
+    scene = recipe.case.build(recipe.draw_scene(generator))
     _check_lagrangian(scene)
-    export = case_export(scene)
+    export = recipe.case.export(scene)
     state = randomised_state(scene, generator=generator, jitter=recipe.jitter,
-                             relax_iterations=recipe.relax_iterations, relax_coefficient=recipe.relax_coefficient)
+                             relax_iterations=recipe.relax_iterations, relax_coefficient=recipe.relax_coefficient,
+                             initial_fields=recipe.case.initial_fields)
     return scene, export, state
 
 
@@ -746,8 +761,8 @@ def _base_metadata(recipe: DatasetRecipe, scene: Scene, export: CaseExport, seed
         periodic_boundary_conditions=pbc, case=export.case, solver="EISPH", density_evolution=False,
         t_end=recipe.t_end if recipe.time_split is None else (recipe.time_split.total_frames - 1) * recipe.frame_spacing,
         viscosity=export.viscosity, g_ext_magnitude=export.g_ext_magnitude,
-        artificial_alpha=solver.artificial_viscosity, free_slip=scene.step.config.wall_slip.value == "free-slip",
-        is_bc_trick=export.walls, scheme="EISPH", kernel=solver.kernel, rho0=scene.step.config.rest_density,
+        artificial_alpha=solver.artificial_viscosity, free_slip=scene.physics.wall_slip.value == "free-slip",
+        is_bc_trick=export.walls, scheme="EISPH", kernel=solver.kernel, rho0=scene.physics.rest_density,
         u_ref=export.reference_speed, h_factor=solver.smoothing_length_ratio, seeds=tuple(seeds),
         failed_seeds=tuple(failed),
     )
@@ -768,8 +783,8 @@ def _merge(directory: Path, recipe: DatasetRecipe, split_seeds: dict[str, tuple[
         for split in SPLITS:
             start, stop = recipe.time_split.frame_range(split)
             write_lagrangebench_split(directory, split, [FrameSegments(paths, start, stop)])
-    scene = build_scene(recipe.scene)
-    export = case_export(scene)
+    scene = recipe.case.build(recipe.scene)
+    export = recipe.case.export(scene)
     used = [s for split in SPLITS for s in split_seeds[split]]
     if recipe.time_split is not None:
         used = used[:1]
@@ -788,6 +803,7 @@ def generate_dataset(
     seed: int | None = None,
     workers: int = 1,
     progress: bool = True,
+    cases: Mapping[str, DatasetCase] | None = None,
 ) -> GenerationReport:
     """Generate (or resume) the dataset of ``recipe`` into ``out_dir``.
 
@@ -799,6 +815,7 @@ def generate_dataset(
         seed: base seed instead of the recipe's.
         workers: local worker processes (>= 1).
         progress: tqdm bars per trajectory and overall.
+        cases: the cases by scene name (``torchsph.cases.CASES``), to read a recipe path with.
 
     Returns:
         A :class:`GenerationReport`.
@@ -808,7 +825,9 @@ def generate_dataset(
         RuntimeError: If too many seeds blew up to fill the splits (raise ``max_extra_seeds``).
     """
     if not isinstance(recipe, DatasetRecipe):
-        recipe = load_recipe(recipe)
+        if cases is None:
+            raise ValueError("generate_dataset: a recipe path needs cases= (torchsph.cases.CASES) to read it")
+        recipe = load_recipe(recipe, cases)
     recipe = recipe.with_trajectories(trajectories).with_seed(seed)
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be an integer >= 1, got {workers!r}")

@@ -22,7 +22,8 @@ from torchsph.io.runfile import Frame
 from torchsph.neighbours.pairs import cell_order
 from torchsph.neighbours.verlet import VerletList, build_verlet_list
 from torchsph.particles.state import ParticleState
-from torchsph.scene.scenes import Scene
+from torchsph.integrate.setup import build_step
+from torchsph.scene.scene import Scene
 
 __all__ = ["SimulationError", "RunStats", "LoopCheckpoint", "simulate"]
 
@@ -209,6 +210,11 @@ def _take_out(state: ParticleState, over_wall: torch.Tensor, spilled: ParticleSt
     return state.select(~over_wall), spilled
 
 
+def _scene_step(scene: Scene) -> torch.nn.Module:
+    """The step that runs ``scene`` (built once per run)."""
+    return build_step(scene)
+
+
 def simulate(
     scene: Scene,
     *,
@@ -269,17 +275,17 @@ def simulate(
     if integrator is None:
         integrator = scene.solver.integrator
     if isinstance(integrator, str):
-        integrator = integrator_from_name(integrator, scene.step)
+        integrator = integrator_from_name(integrator, _scene_step(scene))
     if compile and not isinstance(integrator, CompiledStep):
         integrator = compile_step(integrator)
     fixed_dt = dt if dt is not None else scene.solver.dt
     stage_reach = _stage_reach(integrator)
     stats = stats if stats is not None else RunStats()
-    kernel = scene.step.kernel
+    kernel = scene.kernel
     support = kernel.support_radius
     skin = scene.solver.skin_ratio * support
     h = kernel.smoothing_length
-    viscosity = scene.step.config.viscosity
+    viscosity = scene.physics.viscosity
 
     verlet: VerletList | None = None
     spilled: ParticleState | None = None  # fluid gone over the walls, frozen where it left

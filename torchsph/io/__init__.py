@@ -7,7 +7,7 @@ PNG plots and GIF/MP4 animations.
 
 from __future__ import annotations
 
-from torchsph.io.plots import plot_curves, plot_frame, plot_front, plot_validation
+from torchsph.io.plots import plot_curves, plot_frame, plot_front
 from torchsph.io.render import render_run
 from torchsph.io.runfile import Frame, RunFile, RunFileWriter, read_run_file
 from torchsph.io.xdmf import write_vtu, write_xdmf
@@ -20,7 +20,6 @@ __all__ = [
     "plot_frame",
     "plot_front",
     "plot_curves",
-    "plot_validation",
     "render_run",
     "write_xdmf",
     "write_vtu",

@@ -1,4 +1,4 @@
-"""PNG plots of run files and validation curves (matplotlib, Agg canvas).
+"""PNG plots of run files and curves (matplotlib, Agg canvas); a case's validation plot uses them.
 
 matplotlib is an optional dependency (the ``viz`` extra) and is imported
 lazily inside the functions, so :mod:`torchsph.io` imports without it.  The
@@ -20,7 +20,7 @@ import numpy as np
 
 from torchsph.io.runfile import RunFile
 
-__all__ = ["plot_frame", "plot_front", "plot_curves", "plot_validation", "VALIDATION_SCENES"]
+__all__ = ["plot_frame", "plot_front", "plot_curves"]
 
 logger = logging.getLogger(__name__)
 
@@ -246,136 +246,3 @@ def plot_curves(
     if curves:
         ax.legend()
     return _save(fig, path, dpi)
-
-
-#: Scenes whose run files :func:`plot_validation` can compare with a reference.
-VALIDATION_SCENES = ("dam-break", "poiseuille", "taylor-green", "hydrostatic", "lid-driven-cavity")
-
-
-def plot_validation(
-    run_file_path: str | os.PathLike[str],
-    out: str | os.PathLike[str],
-    *,
-    size: tuple[float, float] = (6, 4),
-    dpi: float = 120,
-) -> Path:
-    """The scene's validation curve against its reference, from a run file, as a PNG.
-
-    The scene is rebuilt from the config stored in the run file (its
-    ``config`` attribute) and the same figures as
-    :func:`torchsph.scene.validation.scene_metrics` are drawn:
-
-    * ``dam-break``: surge front ``Z = z/a`` against ``T = t sqrt(2g/a)``,
-      with Martin & Moyce (1952) as markers (:func:`plot_front`);
-    * ``poiseuille``: velocity profiles ``u_x(y)`` [m/s] of the fluid
-      particles at up to five frames (the frames nearest the reference
-      times 0.0225 ... 0.45 s and the last one) against the transient
-      series solution (Morris et al. 1997);
-    * ``taylor-green``: kinetic-energy ratio ``E(t)/E(0)`` against
-      ``exp(2 b t)``, ``b = -8 pi^2 nu`` [1/s], on a log axis;
-    * ``hydrostatic``: pressure [Pa] of the fluid particles against height
-      ``y`` [m] at the last frame, with ``rho g (H - y)``.
-    * ``lid-driven-cavity``: the centreline velocities ``u(0.5, y)`` and
-      ``v(x, 0.5)`` over the lid speed, averaged over the last quarter of
-      the run, against Ghia, Ghia & Shin (1982) (Re = 100 only).
-
-    Args:
-        run_file_path: A run file of one of :data:`VALIDATION_SCENES`.
-        out: Output PNG path.
-        size: Figure size (width, height) in inches.
-        dpi: Resolution; the PNG is ``size[0]*dpi`` x ``size[1]*dpi`` pixels.
-
-    Returns:
-        The path written.
-
-    Raises:
-        FileNotFoundError: If the run file does not exist.
-        ValueError: If its scene has no reference curve (the message lists
-            the scenes that have one), or the rebuilt scene does not have
-            the run file's particles.
-        ImportError: If matplotlib is not installed.
-    """
-    # Imported here: torchsph.scene imports torchsph.io, which imports this module.
-    from torchsph.io.runfile import read_run_file
-    from torchsph.scene import metrics
-    from torchsph.scene.files import config_from_dict
-    from torchsph.scene.scenes import build_scene
-    from torchsph.scene.validation import POISEUILLE_TIMES, cavity_errors, dam_break_front, scene_metrics
-
-    run = read_run_file(run_file_path)
-    name = run.config.get("scene")
-    if name not in VALIDATION_SCENES:
-        raise ValueError(f"scene {name!r} of {run_file_path} has no reference curve to plot against; "
-                         f"validation plots exist for {', '.join(VALIDATION_SCENES)}")
-    scene = build_scene(config_from_dict(run.config))
-    if scene.state.num_particles != run.num_particles:
-        raise ValueError(f"{run_file_path}: its config builds {scene.state.num_particles} particles, the file holds "
-                         f"{run.num_particles}; it was written by another version of the {name} scene")
-    cfg = scene.config
-    frames = [run.frame(i) for i in range(run.num_frames)]
-    first_last = [frames[0], frames[-1]]
-    fluid = np.asarray(run.particle_type) == 0
-
-    if name == "dam-break":
-        times, front = dam_break_front(scene, frames)
-        return plot_front(times, front, metrics.martin_moyce_front(), out, size=size, dpi=dpi)
-
-    if name == "poiseuille":
-        t_last = float(run.time[-1])
-        targets = [t for t in POISEUILLE_TIMES if t <= t_last] + [t_last]
-        picks = sorted({int(np.argmin(np.abs(run.time - t))) for t in targets} - {0})
-        if len(picks) < 3:  # a short run: spread the profiles over it instead
-            picks = sorted({int(i) for i in np.linspace(0, run.num_frames - 1, 5)[1:].round()} - {0}) or [0]
-        y_exact = np.linspace(0.0, cfg.channel_width, 101)
-        curves = []
-        for k, i in enumerate(picks):
-            t = float(run.time[i])
-            color = f"C{k % 10}"
-            curves.append((f"t = {t:.4g} s", run.position[i, fluid, 1], run.velocity[i, fluid, 0],
-                           {"marker": "o", "linestyle": "none", "markersize": 3, "alpha": 0.6, "color": color}))
-            exact = metrics.poiseuille_velocity(y_exact, t, width=cfg.channel_width, body_force=cfg.body_force,
-                                                viscosity=cfg.viscosity)
-            # One legend entry for all the series curves (labels starting with "_" are left out).
-            curves.append(("series solution (Morris et al. 1997)" if k == 0 else "_series", y_exact, exact,
-                           {"linestyle": "-", "color": color}))
-        error = scene_metrics(scene, first_last)["profile_max_error_over_umax"]
-        return plot_curves(curves, out, xlabel=r"$y$ [m]", ylabel=r"$u_x$ [m/s]",
-                           title=f"Poiseuille: max$|u - u_{{exact}}|/u_{{max}}$ = {error:.3g} at t = {t_last:.4g} s",
-                           size=size, dpi=dpi)
-
-    if name == "taylor-green":
-        ratio = [1.0] + [scene_metrics(scene, [frames[0], f])["kinetic_energy_ratio"] for f in frames[1:]]
-        t_exact = np.linspace(0.0, float(run.time[-1]), 200)
-        error = scene_metrics(scene, first_last)["kinetic_energy_relative_error"]
-        curves = [("torchsph", run.time, ratio, {"marker": "o", "markersize": 3, "color": "C0"}),
-                  (r"analytic $e^{2bt}$", t_exact, np.exp(2.0 * cfg.decay_rate * t_exact), "k--")]
-        return plot_curves(curves, out, xlabel=r"$t$ [s]", ylabel=r"$E_k(t)\,/\,E_k(0)$", logy=True,
-                           title=f"Taylor–Green: relative energy error {error:.3g} at t = {run.time[-1]:.4g} s",
-                           size=size, dpi=dpi)
-
-    if name == "lid-driven-cavity":
-        errors = cavity_errors(scene, frames)
-        if errors is None:
-            raise ValueError(f"{run_file_path}: Ghia et al.'s centrelines are for Re = 100, the run has "
-                             f"Re = {cfg.reynolds:g}")
-        curves = []
-        for k, (key, label) in enumerate((("u_at_x_0.5", "u(x = 0.5, y) / U"), ("v_at_y_0.5", "v(x, y = 0.5) / U"))):
-            coordinate, sph, ghia = errors["profiles"][key]
-            curves.append((f"{label}, torchsph", coordinate, sph, {"marker": "o", "markersize": 3, "color": f"C{k}"}))
-            curves.append((f"{label}, Ghia et al. (1982)", coordinate, ghia,
-                           {"marker": "s", "linestyle": "none", "color": "k", "markersize": 3}))
-        return plot_curves(curves, out, xlabel="y (u) or x (v) / L", ylabel="velocity / U",
-                           title=f"cavity, Re = 100: RMS {errors['rms']:.3g} U, t = {errors['averaged_from']:.3g}"
-                                 f"–{run.time[-1]:.3g} s", size=size, dpi=dpi)
-
-    # hydrostatic
-    y = run.position[-1, fluid, 1]
-    y_exact = np.linspace(0.0, cfg.depth, 101)
-    error = scene_metrics(scene, first_last)["pressure_l2_error"]
-    curves = [("torchsph", y, run.pressure[-1, fluid],
-               {"marker": "o", "linestyle": "none", "markersize": 3, "alpha": 0.6, "color": "C0"}),
-              (r"hydrostatic $\rho g (H - y)$", y_exact, cfg.rest_density * cfg.gravity * (cfg.depth - y_exact),
-               "k-")]
-    return plot_curves(curves, out, xlabel=r"$y$ [m]", ylabel=r"pressure $p$ [Pa]",
-                       title=f"hydrostatic: L2$(p)/(\\rho g H)$ = {error:.3g} at t = {run.time[-1]:.4g} s",
-                       size=size, dpi=dpi)

@@ -10,7 +10,7 @@ A scene file names a built-in scene and overrides any of its documented keys::
     kernel = "wendland_c2"
     integrator = "rk2"
 
-or describes a whole case with ``scene = "custom"`` (``torchsph.scene.custom.CustomSceneConfig``)::
+or describes a whole case with ``scene = "custom"`` (``torchsph.cases.custom.CustomSceneConfig``)::
 
     scene = "custom"
     dimension = 2
@@ -38,6 +38,12 @@ A custom file must give ``dimension``, ``spacing``, ``[domain]`` and at least on
 Unknown keys and values of the wrong type or outside their range are errors that name the key path
 (``fluid[1].shape``, counting blocks from 0) and what is allowed. ``torchsph run SCENE --print-config``
 prints a complete file to start from.
+
+This module knows no case: a config class names its scene in its ``SCENE`` class variable, and
+``config_from_dict`` / ``load_scene_file`` take the table of config classes by scene name
+(``torchsph.cases`` passes its registry's). A config class whose file must describe it whole lists
+the keys a file must give in ``FILE_REQUIRED`` (a custom scene: its geometry never comes from the
+default scene); its arrays of tables a file leaves out are then empty.
 """
 
 from __future__ import annotations
@@ -49,10 +55,9 @@ import sys
 import types
 import typing
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
-from torchsph.scene.custom import CustomSceneConfig
-from torchsph.scene.scenes import SCENES, SolverSettings
+from torchsph.scene.scene import SolverSettings
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -63,15 +68,14 @@ __all__ = ["config_from_dict", "config_to_dict", "config_to_toml", "load_scene_f
            "scene_name"]
 
 _SCALARS = {int: "int", float: "float", str: "str", bool: "bool"}
-#: keys a custom scene file must give (the defaults of the others are a complete scene)
-_CUSTOM_REQUIRED = ("dimension", "spacing", "domain", "fluid")
 
 
 def scene_name(config: object) -> str:
-    for name, (cls, _) in SCENES.items():
-        if isinstance(config, cls):
-            return name
-    raise ValueError(f"not a scene config: {type(config).__name__}")
+    """The scene a config describes: its class's ``SCENE``."""
+    name = getattr(type(config), "SCENE", None)
+    if not isinstance(name, str) or not dataclasses.is_dataclass(config):
+        raise ValueError(f"not a scene config: {type(config).__name__}")
+    return name
 
 
 def _join(path: str, name: str) -> str:
@@ -167,13 +171,14 @@ def _build(cls: type, path: str, data: dict, *, label: str | None = None) -> obj
         raise
 
 
-def config_from_dict(data: dict) -> object:
-    """A typed scene config from a dict: key ``scene`` names the built-in scene, table ``solver`` optional."""
+def config_from_dict(data: dict, configs: Mapping[str, type]) -> object:
+    """A typed scene config from a dict: key ``scene`` names one of ``configs`` (config classes by scene
+    name), table ``solver`` optional."""
     data = dict(data)
     name = data.pop("scene", None)
-    if name not in SCENES:
-        raise ValueError(f"key 'scene' must name a built-in scene ({', '.join(SCENES)}), got {name!r}")
-    cls = SCENES[name][0]
+    if name not in configs:
+        raise ValueError(f"key 'scene' must name a built-in scene ({', '.join(configs)}), got {name!r}")
+    cls = configs[name]
     if "solver" in data and isinstance(data["solver"], dict):
         # Start from the scene's own solver defaults, then apply the file's.
         defaults = dataclasses.asdict(cls().solver)
@@ -181,25 +186,28 @@ def config_from_dict(data: dict) -> object:
         if unknown:
             raise ValueError(f"unknown key(s) {', '.join(unknown)} in [solver]; valid keys: {', '.join(defaults)}")
         data["solver"] = {**defaults, **data["solver"]}
-    if cls is CustomSceneConfig:
-        # A custom file describes the whole case: its geometry never comes from the default scene.
-        missing = [key for key in _CUSTOM_REQUIRED if key not in data]
+    required = getattr(cls, "FILE_REQUIRED", None)
+    if required is not None:
+        # A file that describes the whole case: its geometry never comes from the default scene.
+        missing = [key for key in required if key not in data]
         if missing:
-            raise ValueError(f"a custom scene needs the key(s) {', '.join(missing)} (dimension, spacing, a "
-                             "[domain] table and at least one [[fluid]] block)")
-        data.setdefault("wall", [])
+            raise ValueError(f"a {name} scene needs the key(s) {', '.join(missing)} "
+                             f"({getattr(cls, 'FILE_REQUIRED_HELP', ', '.join(required))})")
+        for f in dataclasses.fields(cls):
+            if _kind(cls, f.name) == "array":
+                data.setdefault(f.name, [])
         return _build(cls, "", data)
     return _build(cls, "", data, label=name)
 
 
-def load_scene_file(path: str | Path) -> object:
-    """Read a TOML scene file into a typed config."""
+def load_scene_file(path: str | Path, configs: Mapping[str, type]) -> object:
+    """Read a TOML scene file into a typed config (``configs``: config classes by scene name)."""
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML: {exc}") from exc
-    return config_from_dict(data)
+    return config_from_dict(data, configs)
 
 
 def config_to_dict(config: object) -> dict:

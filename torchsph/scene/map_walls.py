@@ -3,7 +3,8 @@
 A scene config's ``walls`` field picks the model of its tank walls (``WallModel``): layers of
 particles (Adami et al. 2012), a density map (Koschier & Bender 2017) or a volume map (Bender et
 al. 2019). The map of a tank is built once for the scene's kernel, ``h`` and a grid spacing of
-``MAP_SPACING_RATIO dx`` and cached on disk (``map_cache_dir``).
+``MAP_SPACING_RATIO dx`` and cached on disk (``torchsph.integrate.setup.map_cache_dir``). A scene holds
+its map walls as data (``MapWall``); ``torchsph.integrate.setup.build_step`` builds their maps.
 
 References:
     Koschier & Bender (2017), Density maps for improved SPH boundary handling, Proc. ACM
@@ -16,21 +17,18 @@ References:
 from __future__ import annotations
 
 import enum
-import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 from torch import Tensor
 
-from torchsph.boundary.maps import MapKind, build_map
+from torchsph.boundary.maps import MapKind
 from torchsph.boundary.sdf import HalfSpace, SignedDistance, Union
 from torchsph.eisph.config import WallSlip
-from torchsph.eisph.map_boundaries import MapBoundary
 from torchsph.sph.kernels import Kernel
 
-__all__ = ["WallModel", "MAP_SPACING_RATIO", "MAP_CLEARANCE_RATIO", "map_cache_dir", "open_tank",
-           "RoundBottomTank", "tank_map_bounds", "map_boundary"]
+__all__ = ["WallModel", "MapWall", "MAP_SPACING_RATIO", "MAP_CLEARANCE_RATIO", "open_tank", "RoundBottomTank",
+           "tank_map_bounds"]
 
 #: Map grid spacing / dx. Measured on the tank floor (benchmarks/boundaries.py, map against the exact
 #: plane integral, / full value): 2.8e-2 at dx (interpolation-bound), 2.3e-3 at dx / 2, where it is down
@@ -40,8 +38,6 @@ MAP_SPACING_RATIO = 0.5
 #: Anti-penetration clearance / dx: SPlisHSPlasH projects at phi <= 0.1 r_p = 0.05 dx; the first lattice
 #: layer sits at 0.5 dx, so this never touches a particle that a wall force holds.
 MAP_CLEARANCE_RATIO = 0.05
-
-_CACHE_ENV = "TORCHSPH_MAP_CACHE"
 
 
 class WallModel(str, enum.Enum):
@@ -56,12 +52,26 @@ class WallModel(str, enum.Enum):
         return {WallModel.DENSITY_MAP: MapKind.DENSITY, WallModel.VOLUME_MAP: MapKind.VOLUME}.get(self)
 
 
-def map_cache_dir() -> Path | None:
-    """Folder of cached maps: ``$TORCHSPH_MAP_CACHE`` (empty: no cache), default ``~/.cache/torchsph/maps``."""
-    value = os.environ.get(_CACHE_ENV)
-    if value is None:
-        return Path("~/.cache/torchsph/maps").expanduser()
-    return Path(value).expanduser() if value.strip() else None
+@dataclass(frozen=True)
+class MapWall:
+    """A wall represented by a map: its shape, wall model, viscous condition and the region its map covers.
+
+    Attributes:
+        shape: the boundary (``phi > 0`` in the fluid).
+        model: ``WallModel.DENSITY_MAP`` or ``WallModel.VOLUME_MAP``.
+        bounds: ``(lower, upper)`` [m] the map covers (see ``tank_map_bounds``).
+        slip: the viscous wall condition.
+    """
+
+    shape: SignedDistance
+    model: WallModel
+    bounds: tuple[tuple[float, ...], tuple[float, ...]]
+    slip: WallSlip = WallSlip.NO_SLIP
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "model", WallModel(self.model))
+        if self.model.map_kind is None:
+            raise ValueError(f"MapWall needs a map wall model, got {self.model.value!r}")
 
 
 def open_tank(length: float, dim: int = 2) -> SignedDistance:
@@ -126,24 +136,3 @@ def tank_map_bounds(length: float, wall_height: float, kernel: Kernel, spacing: 
     ``[-e, wall_height]``, ``e`` = support + stencil reach + dx)."""
     e = kernel.support_radius + 2.0 * MAP_SPACING_RATIO * spacing * kernel.dim ** 0.5 + spacing
     return (-e, -e), (length + e, wall_height)
-
-
-def map_boundary(shape: SignedDistance, kernel: Kernel, model: WallModel, *, spacing: float,
-                 bounds: tuple[tuple[float, ...], tuple[float, ...]], slip: WallSlip = WallSlip.NO_SLIP,
-                 ) -> MapBoundary:
-    """The ``MapBoundary`` of ``shape`` for a map wall model; the map is built or loaded from the cache.
-
-    Args:
-        shape: the boundary (positive in the fluid).
-        kernel: the scene's kernel.
-        model: ``WallModel.DENSITY_MAP`` or ``WallModel.VOLUME_MAP``.
-        spacing: the particle spacing dx [m]; the map grid is ``MAP_SPACING_RATIO dx``.
-        bounds: ``(lower, upper)`` [m] the map covers (see ``tank_map_bounds``).
-        slip: the viscous wall condition.
-    """
-    model = WallModel(model)
-    if model.map_kind is None:
-        raise ValueError(f"map_boundary needs a map wall model, got {model.value!r}")
-    wall_map = build_map(shape, kernel, kind=model.map_kind, spacing=MAP_SPACING_RATIO * spacing, bounds=bounds,
-                         cache_dir=map_cache_dir())
-    return MapBoundary(wall_map, slip=slip, clearance=MAP_CLEARANCE_RATIO * spacing)

@@ -1,42 +1,42 @@
-"""The LagrangeBench cases as our scenes: export geometry and per-seed initial conditions.
+"""How a scene becomes a LagrangeBench dataset: export geometry and per-seed initial conditions.
 
-For every scene a dataset can be made of, :func:`case_export` gives what the exported files need
-that the solver does not: the three-letter case code, the shift that puts the outer wall corner
-at 0 (LagrangeBench ``bounds`` start at 0), the bounds and periodic flags, the mask of particles
-exported (all fluid, only the innermost wall layer), and the body force for ``force.py``.
+For every scene a dataset can be made of, its case's ``export`` (``torchsph.cases``) gives a
+:class:`CaseExport`: what the exported files need that the solver does not: the three-letter case
+code, the shift that puts the outer wall corner at 0 (LagrangeBench ``bounds`` start at 0), the
+bounds and periodic flags, the mask of particles exported (all fluid, only the innermost wall
+layer), and the body force for ``force.py``. This module holds the case-agnostic parts.
 
 :func:`randomised_state` makes the initial state of one seed: Gaussian jitter of the fluid
 lattice, an optional relaxation that spreads the particles evenly again (a constant-coefficient
 Fickian shift, Lind et al. 2012, with temporary walls around the fluid on closed axes so a free
 surface stays put), and the scene's initial velocity and pressure re-evaluated at the new
-positions. All randomness comes from the ``torch.Generator`` passed in.
+positions (the case's ``initial_fields``). All randomness comes from the ``torch.Generator`` passed in.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable, Protocol
+
 import torch
 from torch import Tensor
 
-from torchsph.datasets.lagrangebench import BodyForce, ConstantBodyForce, ReversePoiseuilleBodyForce
+from torchsph.datasets.lagrangebench import BodyForce
 from torchsph.neighbours.domain import Domain
 from torchsph.neighbours.pairs import find_pairs
 from torchsph.particles.kinds import ParticleKind
 from torchsph.particles.state import ParticleState
-from torchsph.scene.dataset_scenes import (
-    DamBreakTankConfig,
-    LidDrivenCavity3DConfig,
-    ReversePoiseuilleConfig,
-    TaylorGreen3DConfig,
-    taylor_green_3d_fields,
-)
 from torchsph.scene.sampling import lattice_block
-from torchsph.scene.scenes import LidDrivenCavityConfig, Scene, TaylorGreenConfig, taylor_green_velocity
+from torchsph.scene.scene import Scene
+from torchsph.sph.kernels import WendlandC2
 from torchsph.sph.operators import pair_geometry
 
-__all__ = ["CaseExport", "case_export", "supported_scenes", "randomised_state", "relax_positions",
-           "innermost_layer_mask"]
+__all__ = ["CaseExport", "DatasetCase", "InitialFields", "randomised_state", "relax_positions", "innermost_layer_mask",
+           "wall_thickness"]
+
+#: ``(scene, fluid_position [F, d]) -> (velocity [F, d] [m/s], pressure [F] [Pa])`` of a case's initial condition
+InitialFields = Callable[[Scene, Tensor], tuple[Tensor, Tensor]]
 
 
 @dataclass(frozen=True, eq=False)
@@ -68,6 +68,16 @@ class CaseExport:
     walls: bool
 
 
+class DatasetCase(Protocol):
+    """What dataset generation needs of a case (``torchsph.cases.case.Case`` is one)."""
+
+    name: str
+    config: type
+    build: Callable[..., Scene]
+    export: Callable[[Scene], CaseExport] | None
+    initial_fields: InitialFields | None
+
+
 def innermost_layer_mask(position: Tensor, kind: Tensor, lower: tuple[float, ...], upper: tuple[float, ...],
                          spacing: float, periodic: tuple[bool, ...]) -> Tensor:
     """``[N]`` bool: fluid particles and wall particles less than one spacing outside the box ``[lower, upper]``.
@@ -76,104 +86,34 @@ def innermost_layer_mask(position: Tensor, kind: Tensor, lower: tuple[float, ...
     the innermost layer are kept and the second layer (1.5 spacings out) is not. Decided from the
     geometry, not from where the fluid is at t = 0 (a dam-break column touches two walls only).
     """
-    lo = torch.tensor(lower, dtype=position.dtype)
-    hi = torch.tensor(upper, dtype=position.dtype)
+    lo = torch.tensor(lower, dtype=position.dtype, device=position.device)
+    hi = torch.tensor(upper, dtype=position.dtype, device=position.device)
     outside = torch.maximum(lo - position, position - hi).clamp_min(0.0)
-    closed = torch.tensor([not p for p in periodic])
+    closed = torch.tensor([not p for p in periodic], device=position.device)
     distance = torch.where(closed, outside, torch.zeros_like(outside)).amax(dim=1)
     fluid = kind == int(ParticleKind.FLUID)
     return fluid | ((distance > 0) & (distance < spacing))
 
 
-def _layers(scene: Scene, lower: tuple[float, ...], upper: tuple[float, ...]) -> float:
-    """Thickness of the wall layers [m]: the distance from the box to the outermost wall particle + dx/2."""
+def wall_thickness(scene: Scene, lower: tuple[float, ...]) -> float:
+    """Thickness of the wall layers [m]: the distance from the box corner ``lower`` to the outermost wall
+    particle + dx/2."""
     kind = scene.state.kind
     walls = scene.state.position[kind != int(ParticleKind.FLUID)]
-    lo = torch.tensor(lower, dtype=walls.dtype)
+    lo = torch.tensor(lower, dtype=walls.dtype, device=walls.device)
     return float((lo - walls).amax()) + 0.5 * scene.particle_spacing
-
-
-def _id_order(scene: Scene) -> ParticleState:
-    return scene.state.in_id_order()
-
-
-def case_export(scene: Scene) -> CaseExport:
-    """The export rules of ``scene`` (see module docstring).
-
-    Raises:
-        ValueError: If the scene is not one of :func:`supported_scenes`.
-    """
-    cfg = scene.config
-    state = _id_order(scene)
-    position, kind = state.position, state.kind
-    dx = scene.particle_spacing
-    all_fluid = torch.ones(state.num_particles, dtype=torch.bool)
-    if isinstance(cfg, TaylorGreenConfig):
-        return CaseExport("TGV", (0.0, 0.0), ((0.0, 1.0), (0.0, 1.0)), (True, True, True), all_fluid, None, 0.0,
-                          cfg.viscosity, cfg.velocity, False)
-    if isinstance(cfg, TaylorGreen3DConfig):
-        side = cfg.side
-        return CaseExport("TGV", (0.0,) * 3, ((0.0, side),) * 3, (True, True, True), all_fluid, None, 0.0,
-                          cfg.viscosity, cfg.velocity, False)
-    if isinstance(cfg, ReversePoiseuilleConfig):
-        return CaseExport("RPF", (0.0,) * cfg.dim, tuple((0.0, b) for b in cfg.box), (True, True, True), all_fluid,
-                          ReversePoiseuilleBodyForce(cfg.dim, cfg.body_force, 0.5 * cfg.height), cfg.body_force,
-                          cfg.viscosity, 1.0, False)
-    if isinstance(cfg, LidDrivenCavityConfig):
-        thick = _layers(scene, (0.0, 0.0), (1.0, 1.0))
-        keep = innermost_layer_mask(position, kind, (0.0, 0.0), (1.0, 1.0), dx, (False, False))
-        # jax-sph keeps the lid row across the full box width (2708 particles in LDC 2D).
-        lid = (kind == int(ParticleKind.MOVING_WALL)) & (position[:, 1] - 1.0 < dx)
-        return CaseExport("LDC", (thick, thick), ((0.0, 1.0 + 2 * thick),) * 2, (False, False, False), keep | lid,
-                          None, 0.0, cfg.lid_velocity / cfg.reynolds, cfg.lid_velocity, True)
-    if isinstance(cfg, LidDrivenCavity3DConfig):
-        thick = _layers(scene, (0.0, 0.0, -math.inf), (1.0, 1.0, math.inf))
-        periodic = (False, False, True)
-        keep = innermost_layer_mask(position, kind, (0.0, 0.0, 0.0), (1.0, 1.0, cfg.depth), dx, periodic)
-        lid = (kind == int(ParticleKind.MOVING_WALL)) & (position[:, 1] - 1.0 < dx)
-        return CaseExport("LDC", (thick, thick, 0.0),
-                          ((0.0, 1.0 + 2 * thick), (0.0, 1.0 + 2 * thick), (0.0, cfg.depth)), periodic, keep | lid,
-                          None, 0.0, cfg.lid_velocity / cfg.reynolds, cfg.lid_velocity, True)
-    if isinstance(cfg, DamBreakTankConfig):
-        upper = (cfg.tank_length, cfg.tank_height)
-        thick = _layers(scene, (0.0, 0.0), upper)
-        keep = innermost_layer_mask(position, kind, (0.0, 0.0), upper, dx, (False, False))
-        return CaseExport("DAM", (thick, thick), tuple((0.0, u + 2 * thick) for u in upper), (False, False, False),
-                          keep, ConstantBodyForce((0.0, -cfg.gravity)), cfg.gravity, cfg.viscosity,
-                          cfg.reference_speed, True)
-    raise ValueError(f"scene {scene.name!r} cannot be exported as a dataset; supported scenes: "
-                     f"{', '.join(supported_scenes())}")
-
-
-def supported_scenes() -> tuple[str, ...]:
-    """Scene names :func:`case_export` knows."""
-    return ("taylor-green", "reverse-poiseuille", "lid-driven-cavity", "dam-break-tank", "taylor-green-3d",
-            "lid-driven-cavity-3d")
 
 
 # ------------------------------------------------------------------------------ initial conditions
 
 
-def _initial_fields(scene: Scene, fluid_position: Tensor) -> tuple[Tensor, Tensor]:
-    """Velocity ``[F, d]`` and pressure ``[F]`` of the scene's initial condition at ``fluid_position``."""
-    cfg = scene.config
-    if isinstance(cfg, TaylorGreenConfig):
-        velocity = taylor_green_velocity(fluid_position, cfg.velocity)
-        x, y = fluid_position[:, 0] * (4 * math.pi), fluid_position[:, 1] * (4 * math.pi)
-        pressure = (-0.25 * cfg.rest_density * cfg.velocity**2 * (torch.cos(x) + torch.cos(y))
-                    + cfg.background_pressure)
-        return velocity, pressure
-    if isinstance(cfg, TaylorGreen3DConfig):
-        return taylor_green_3d_fields(fluid_position, cfg.velocity, cfg.rest_density, cfg.background_pressure)
-    if isinstance(cfg, DamBreakTankConfig):
-        pressure = cfg.rest_density * cfg.gravity * (cfg.column_height - fluid_position[:, 1]).clamp_min(0.0)
-        return torch.zeros_like(fluid_position), pressure
-    # The other scenes start at rest at one pressure level (the cavity's pinned mean): the lattice's.
+def _uniform_fields(scene: Scene, fluid_position: Tensor) -> tuple[Tensor, Tensor]:
+    """Rest at the lattice's one pressure level (the cavity's pinned mean): a case without its own fields."""
     lattice = scene.state
     level = lattice.pressure[lattice.is_fluid]
     if not bool((level == level[0]).all()):
         raise ValueError(f"scene {scene.name!r}: its lattice pressure is not uniform, and a jittered start "
-                         "needs the pressure field as a function of position; give it in _initial_fields")
+                         "needs the pressure field as a function of position; give its case initial_fields")
     return torch.zeros_like(fluid_position), torch.full_like(fluid_position[:, 0], float(level[0]))
 
 
@@ -200,8 +140,6 @@ def relax_positions(position: Tensor, *, spacing: float, support_radius: float, 
     References:
         Lind, Xu, Stansby & Rogers (2012), J. Comput. Phys. 231:1499, doi:10.1016/j.jcp.2011.10.027.
     """
-    from torchsph.sph.kernels import WendlandC2
-
     if iterations <= 0:
         return position
     d = position.shape[1]
@@ -233,7 +171,7 @@ def relax_positions(position: Tensor, *, spacing: float, support_radius: float, 
 
 
 def randomised_state(scene: Scene, *, generator: torch.Generator, jitter: float, relax_iterations: int,
-                     relax_coefficient: float = 0.1) -> ParticleState:
+                     relax_coefficient: float = 0.1, initial_fields: InitialFields | None = None) -> ParticleState:
     """The initial state of one seed: jittered, relaxed fluid with the initial fields at the new positions.
 
     Args:
@@ -242,6 +180,8 @@ def randomised_state(scene: Scene, *, generator: torch.Generator, jitter: float,
         jitter: std of the Gaussian displacement in particle spacings (LagrangeBench: 0.25), >= 0.
         relax_iterations: relaxation iterations after the jitter (0: none).
         relax_coefficient: D / h^2 of the relaxation shift.
+        initial_fields: the case's initial velocity and pressure at the new fluid positions
+            (``Case.initial_fields``); ``None``: rest at the lattice's uniform pressure.
 
     Returns:
         A ``ParticleState`` in particle_id order; walls untouched.
@@ -271,11 +211,11 @@ def randomised_state(scene: Scene, *, generator: torch.Generator, jitter: float,
         margin = 0.25 * dx
         clamped = torch.minimum(torch.maximum(x, lower + margin), upper - margin)
         x = torch.where(torch.tensor(periodic), x, clamped)
-    h = scene.step.kernel.smoothing_length
-    x = relax_positions(x, spacing=dx, support_radius=scene.step.kernel.support_radius, smoothing_length=h,
+    kernel = scene.kernel
+    x = relax_positions(x, spacing=dx, support_radius=kernel.support_radius, smoothing_length=kernel.smoothing_length,
                         lower=lower, upper=upper, periodic=tuple(periodic), iterations=relax_iterations,
                         coefficient=relax_coefficient)
-    velocity, pressure = _initial_fields(scene, x)
+    velocity, pressure = (initial_fields or _uniform_fields)(scene, x)
     position = state.position.clone()
     position[fluid] = x
     new_velocity = state.velocity.clone()

@@ -23,23 +23,25 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable, ClassVar, Sequence
+from typing import ClassVar, Sequence
 
 import torch
 from torch import Tensor
 
 from torchsph.boundary.sdf import Box, Circle, Polygon2D, SignedDistance, Sphere
+from torchsph.cases._common import build_dtype
+from torchsph.cases.case import Case
 from torchsph.eisph.config import EISPHConfig
 from torchsph.neighbours.domain import Domain
 from torchsph.particles.kinds import ParticleKind
+from torchsph.scene.assemble import assemble_state
 from torchsph.scene.sampling import jitter as jitter_positions
 from torchsph.scene.sampling import lattice_block
-from torchsph.scene.scenes import Scene, SolverSettings, _assemble, _make_step, _wall_layers
-from torchsph.sph.kernels import KERNELS
+from torchsph.scene.scene import Scene, SolverSettings, wall_layer_count
 
 __all__ = [
     "DomainSpec", "FluidBlock", "WallBlock", "OutputSettings", "CustomSceneConfig", "build_custom",
-    "FLUID_SHAPES", "WALL_SHAPES", "CUSTOM_SCENES",
+    "FLUID_SHAPES", "WALL_SHAPES", "CASE",
 ]
 
 #: shapes a ``[[fluid]]`` block may take, and the keys each one needs
@@ -59,7 +61,7 @@ _TOL = 1e-9
 
 
 def _need(ok: bool, key: str, allowed: str, value: object) -> None:
-    """``_require`` of ``scenes.py`` for a key path (``fluid[1].radius``) instead of owner + name."""
+    """``torchsph.scene.scene.require`` for a key path (``fluid[1].radius``) instead of owner + name."""
     if not ok:
         raise ValueError(f"{key} must be {allowed}, got {value!r}")
 
@@ -267,7 +269,7 @@ class WallBlock:
 
     def thickness(self, spacing: float, solver: SolverSettings) -> float:
         """The wall thickness [m]: ``layers dx``."""
-        return (self.layers if self.layers is not None else _wall_layers(solver)) * spacing
+        return (self.layers if self.layers is not None else wall_layer_count(solver)) * spacing
 
     def extent(self, spacing: float, solver: SolverSettings) -> tuple[tuple[float, ...], tuple[float, ...]]:
         """``(lower, upper)`` [m] of the box holding the wall's particles."""
@@ -377,6 +379,11 @@ class CustomSceneConfig:
         output: frames and run file of ``torchsph run`` (``OutputSettings``).
     """
 
+    SCENE: ClassVar[str] = "custom"
+    #: keys a custom scene file must give (the defaults of the others are a complete scene)
+    FILE_REQUIRED: ClassVar[tuple[str, ...]] = ("dimension", "spacing", "domain", "fluid")
+    FILE_REQUIRED_HELP: ClassVar[str] = "dimension, spacing, a [domain] table and at least one [[fluid]] block"
+
     dimension: int = 2
     spacing: float = 0.02
     domain: DomainSpec = field(default_factory=lambda: DomainSpec((0.0, 0.0), (1.6, 0.8)))
@@ -434,7 +441,7 @@ class CustomSceneConfig:
 
     def _check_domain(self) -> None:
         dx = self.spacing
-        support = KERNELS[self.solver.kernel](self.solver.smoothing_length_ratio, 2).support_radius * dx
+        support = self.solver.support_ratio() * dx
         search = (1.0 + self.solver.skin_ratio) * support
         for axis, (length, periodic) in enumerate(zip(self.domain.size, self.domain.periodic)):
             if not periodic:
@@ -498,7 +505,7 @@ class CustomSceneConfig:
 # --------------------------------------------------------------------------------------------- build
 
 
-def _scene_lattice(cfg: CustomSceneConfig, dtype: torch.dtype) -> Tensor:
+def _scene_lattice(cfg: CustomSceneConfig, dtype: torch.dtype, device: torch.device | str | None) -> Tensor:
     """Lattice points ``[M, d]`` [m] covering the domain and every wall (just the domain on periodic axes)."""
     dx = cfg.spacing
     anchor = cfg.domain.lower
@@ -521,19 +528,21 @@ def _scene_lattice(cfg: CustomSceneConfig, dtype: torch.dtype) -> Tensor:
                          f"dx = {dx!r} m (at most {MAX_LATTICE_POINTS})")
     # In index space first (i + 1/2 is exact), then anchor + (i + 1/2) dx: points inside the domain are
     # then the very floats lattice_block(domain.lower, ..., dx) gives, as in the built-in scenes.
-    cells = lattice_block(lo_cells, hi_cells, 1.0, dtype=dtype)
-    return torch.tensor(anchor, dtype=dtype) + cells * dx
+    cells = lattice_block(lo_cells, hi_cells, 1.0, dtype=dtype, device=device)
+    return torch.tensor(anchor, dtype=dtype, device=device) + cells * dx
 
 
-def build_custom(cfg: CustomSceneConfig) -> Scene:
+def build_custom(cfg: CustomSceneConfig, *, device: torch.device | str | None = None,
+                 dtype: torch.dtype | None = None) -> Scene:
     """The scene a ``CustomSceneConfig`` describes (see the module docstring for the sampling rules)."""
-    dtype = cfg.solver.torch_dtype
+    dtype = build_dtype(cfg, dtype)
     dx, d = cfg.spacing, cfg.dimension
-    lattice = _scene_lattice(cfg, dtype)
+    lattice = _scene_lattice(cfg, dtype, device)
+    device = lattice.device
 
     # Walls first: fluid is then taken only outside every solid.
-    wall_owner = torch.full((lattice.shape[0],), -1, dtype=torch.int64)
-    in_solid = torch.zeros(lattice.shape[0], dtype=torch.bool)
+    wall_owner = torch.full((lattice.shape[0],), -1, dtype=torch.int64, device=device)
+    in_solid = torch.zeros(lattice.shape[0], dtype=torch.bool, device=device)
     for i, wall in enumerate(cfg.wall):
         layer, solid = wall.masks(lattice, dx, cfg.solver)
         wall_owner[layer & (wall_owner < 0)] = i
@@ -542,7 +551,7 @@ def build_custom(cfg: CustomSceneConfig) -> Scene:
             raise ValueError(f"wall[{i}] holds no lattice point at spacing = {dx!r} m (thinner than the spacing, "
                              "or wholly under earlier walls or beyond a periodic axis)")
 
-    fluid_owner = torch.full((lattice.shape[0],), -1, dtype=torch.int64)
+    fluid_owner = torch.full((lattice.shape[0],), -1, dtype=torch.int64, device=device)
     for i, block in enumerate(cfg.fluid):
         inside = block.signed_distance()(lattice) >= 0
         fluid_owner[inside & ~in_solid & (fluid_owner < 0)] = i
@@ -554,7 +563,8 @@ def build_custom(cfg: CustomSceneConfig) -> Scene:
     fluid = lattice[is_fluid]
     owner = fluid_owner[is_fluid]
     velocity = torch.zeros_like(fluid)
-    pressure = torch.full((fluid.shape[0],), 0.0 if cfg.free_surface else cfg.background_pressure, dtype=dtype)
+    pressure = torch.full((fluid.shape[0],), 0.0 if cfg.free_surface else cfg.background_pressure, dtype=dtype,
+                          device=device)
     # The hydrostatic balance only along closed axes: a periodic axis has no mean pressure gradient.
     a = [0.0 if periodic else v for v, periodic in zip(cfg.body_acceleration, cfg.domain.periodic)]
     magnitude = math.sqrt(sum(v * v for v in a))
@@ -562,10 +572,10 @@ def build_custom(cfg: CustomSceneConfig) -> Scene:
     for i, block in enumerate(cfg.fluid):
         rows = owner == i
         if block.velocity is not None:
-            velocity[rows] = torch.tensor(block.velocity, dtype=dtype)
+            velocity[rows] = torch.tensor(block.velocity, dtype=dtype, device=device)
         if block.hydrostatic and up is not None:
             top = block.height_range(up)[1]
-            height = fluid[rows] @ torch.tensor(up, dtype=dtype)
+            height = fluid[rows] @ torch.tensor(up, dtype=dtype, device=device)
             pressure[rows] += cfg.rest_density * magnitude * (top - height)
     for i, block in enumerate(cfg.fluid):
         if block.jitter > 0:
@@ -576,16 +586,16 @@ def build_custom(cfg: CustomSceneConfig) -> Scene:
         kind = ParticleKind.MOVING_WALL if wall.moving else ParticleKind.WALL
         vel = wall.velocity if wall.velocity is not None else (0.0,) * d
         walls.append((lattice[wall_owner == i], kind, tuple(vel)))
-    state = _assemble(fluid, walls, rest_density=cfg.rest_density, spacing=dx, fluid_velocity=velocity,
-                      fluid_pressure=pressure)
+    state = assemble_state(fluid, walls, rest_density=cfg.rest_density, spacing=dx, fluid_velocity=velocity,
+                           fluid_pressure=pressure)
 
     eisph = EISPHConfig(rest_density=cfg.rest_density, viscosity=cfg.viscosity, free_surface=cfg.free_surface,
                         background_pressure=cfg.background_pressure, shifting=cfg.shifting)
-    step = _make_step(cfg.solver, dx, d, eisph, cfg.body_acceleration)
     domain, bounds = _domain_and_bounds(cfg, lattice)
     reference_speed = cfg.reference_speed if cfg.reference_speed is not None else cfg.derived_reference_speed
     max_body = math.sqrt(sum(v * v for v in cfg.body_acceleration))
-    return Scene("custom", cfg, state, step, domain, bounds, dx, reference_speed, max_body, cfg.t_end, cfg.solver)
+    return Scene("custom", cfg, state, domain, bounds, dx, reference_speed, max_body, cfg.t_end, cfg.solver, eisph,
+                 body_force=cfg.body_acceleration)
 
 
 def _jitter_block(cfg: CustomSceneConfig, block: FluidBlock, fluid: Tensor, rows: Tensor) -> Tensor:
@@ -620,6 +630,4 @@ def _domain_and_bounds(cfg: CustomSceneConfig, lattice: Tensor) -> tuple[Domain 
     return domain, bounds
 
 
-CUSTOM_SCENES: dict[str, tuple[type, Callable[[object], Scene]]] = {
-    "custom": (CustomSceneConfig, build_custom),
-}
+CASE = Case("custom", CustomSceneConfig, build_custom)

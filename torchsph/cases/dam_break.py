@@ -1,0 +1,200 @@
+"""The Martin & Moyce (1952) collapsing water column in an open tank: its surge front against theirs."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from torchsph.cases._common import (build_dtype, fluid_in_id_order, frames_of, run_frames, validation_row,
+                                    with_solver)
+from torchsph.cases.case import Case
+from torchsph.cases.hydrostatic import check_walls, tank_walls
+from torchsph.cases.reference import reference_table
+from torchsph.eisph.config import EISPHConfig
+from torchsph.io.plots import plot_front
+from torchsph.io.runfile import Frame, RunFile
+from torchsph.particles.kinds import ParticleKind
+from torchsph.scene.assemble import assemble_state
+from torchsph.scene.map_walls import WallModel
+from torchsph.scene.sampling import lattice_block, wall_layers_around
+from torchsph.scene.scene import Scene, SolverSettings, require, wall_layer_count
+
+__all__ = ["DamBreakConfig", "build_dam_break", "martin_moyce_front", "surge_front", "front_rms_error",
+           "dam_break_front", "dam_break_metrics", "validate", "plot_dam_break", "CASE"]
+
+
+@dataclass(frozen=True)
+class DamBreakConfig:
+    """The Martin & Moyce (1952) collapsing column: width a, height n^2 a, in a tank.
+
+    Attributes:
+        resolution: particles across the column width a.
+        column_width: a [m] (Martin & Moyce: 2.25 in = 0.05715 m).
+        column_height: [m]; default 2 a (n^2 = 2).
+        tank_length: [m]; default 5.366 a. tank_height: wall height [m]; default 3 a.
+        gravity, rest_density, viscosity: as in the other scenes (SI).
+        t_end: [s]; default T = t sqrt(2 g / a) = 8.
+        walls: ``particles``, ``density-map`` or ``volume-map`` (as ``HydrostaticConfig.walls``).
+    """
+
+    SCENE: ClassVar[str] = "dam-break"
+
+    resolution: int = 25
+    column_width: float = 0.05715
+    column_height: float | None = None
+    tank_length: float | None = None
+    tank_height: float | None = None
+    gravity: float = 9.81
+    rest_density: float = 1000.0
+    viscosity: float = 1e-6
+    t_end: float | None = None
+    walls: str = "particles"
+    # alpha = 0.1 puts the surge front on Martin & Moyce's data (RMS 0.07 at 25 particles across,
+    # 0.20 without: the front then runs ahead, see benchmarks/validation.py).
+    solver: SolverSettings = field(default_factory=lambda: SolverSettings(artificial_viscosity=0.1))
+
+    def __post_init__(self) -> None:
+        require(self.resolution >= 4, "dam-break", "resolution", "an integer >= 4", self.resolution)
+        require(self.column_width > 0, "dam-break", "column_width", "> 0", self.column_width)
+        if self.tank_length is not None:
+            require(self.tank_length >= self.column_width, "dam-break", "tank_length", ">= column_width",
+                    self.tank_length)
+        check_walls("dam-break", self.walls)
+
+    @property
+    def height(self) -> float:
+        return self.column_height if self.column_height is not None else 2.0 * self.column_width
+
+    @property
+    def length(self) -> float:
+        return self.tank_length if self.tank_length is not None else 5.366 * self.column_width
+
+    @property
+    def wall_height(self) -> float:
+        return self.tank_height if self.tank_height is not None else max(3.0 * self.column_width, 1.2 * self.height)
+
+    @property
+    def time_scale(self) -> float:
+        """t sqrt(2 g / a) = T: seconds per unit of Martin & Moyce's time for n^2 = 2."""
+        return 1.0 / math.sqrt(2.0 * self.gravity / self.column_width)
+
+
+def build_dam_break(cfg: DamBreakConfig, *, device: torch.device | str | None = None,
+                    dtype: torch.dtype | None = None) -> Scene:
+    dtype = build_dtype(cfg, dtype)
+    a = cfg.column_width
+    dx = a / cfg.resolution
+    fluid = lattice_block([0.0, 0.0], [a, cfg.height], dx, dtype=dtype, device=device)
+    model = WallModel(cfg.walls)
+    walls = []
+    if model is WallModel.PARTICLES:
+        walls = [(wall_layers_around([0.0, 0.0], [cfg.length, cfg.wall_height], dx, wall_layer_count(cfg.solver),
+                                     dtype=dtype, device=device), ParticleKind.WALL, (0.0, 0.0))]
+    p0 = cfg.rest_density * cfg.gravity * (cfg.height - fluid[:, 1])
+    state = assemble_state(fluid, walls, rest_density=cfg.rest_density, spacing=dx, fluid_pressure=p0)
+    eisph = EISPHConfig(rest_density=cfg.rest_density, viscosity=cfg.viscosity)
+    t_end = cfg.t_end if cfg.t_end is not None else 8.0 * cfg.time_scale
+    # The tank is open: spray thrown over a wall top has left it (the backwash of a full-size run
+    # throws some over the left wall before t = 1 s), which is not a blow-up.
+    return Scene("dam-break", cfg, state, None, ((0.0, 0.0), (cfg.length, math.inf)), dx,
+                 2.0 * math.sqrt(cfg.gravity * cfg.height), cfg.gravity, t_end, cfg.solver, eisph,
+                 body_force=(0.0, -cfg.gravity),
+                 map_walls=tank_walls(model, cfg.solver, dx, cfg.length, cfg.wall_height, eisph),
+                 spill_height=cfg.wall_height)
+
+
+# --------------------------------------------------------------------------------------------- reference
+
+
+def martin_moyce_front(max_time: float | None = None) -> np.ndarray:
+    """Martin & Moyce (1952) surge front, n^2 = 2, a = 2.25 in: ``[K, 2]`` of (T, Z), T = t sqrt(2g/a).
+
+    The tabulated data sets of ``ref_martin_moyce1952_front_n2_2.csv`` (Lethe's table and the third-party
+    Table 2 copy, both for a = 2.25 in), sorted by T.
+    """
+    header, rows = reference_table("ref_martin_moyce1952_front_n2_2.csv")
+    col = {k: i for i, k in enumerate(header)}
+    data = [(float(r[col["T"]]), float(r[col["Z"]])) for r in rows
+            if r[col["a_inch"]] == "2.25" and r[col["dataset"]] in ("lethe_table", "thirdparty_table2")]
+    out = np.array(sorted(data))
+    if max_time is not None:
+        out = out[out[:, 0] <= max_time]
+    return out
+
+
+def surge_front(position: Tensor, is_fluid: Tensor, *, layer: float) -> float:
+    """Furthest fluid x within ``layer`` of the bed (y < layer) [m]; walls at x = 0, bed at y = 0."""
+    x = position[is_fluid]
+    near_bed = x[:, 1] < layer
+    return float(x[near_bed, 0].max()) if bool(near_bed.any()) else 0.0
+
+
+def front_rms_error(times_nd: np.ndarray, front_nd: np.ndarray, reference: np.ndarray) -> float:
+    """RMS of Z_sim - Z_exp at the experiment's times (linear interpolation of the simulation)."""
+    ref = reference[(reference[:, 0] >= times_nd[0]) & (reference[:, 0] <= times_nd[-1])]
+    z = np.interp(ref[:, 0], times_nd, front_nd)
+    return float(np.sqrt(np.mean((z - ref[:, 1]) ** 2)))
+
+
+def dam_break_front(scene: Scene, frames: Sequence[Frame]) -> tuple[np.ndarray, np.ndarray]:
+    """``(T, Z)`` of the surge front, T = t sqrt(2 g / a), Z = z / a; front = furthest fluid particle
+    within 3 dx of the bed."""
+    cfg: DamBreakConfig = scene.config
+    fluid = fluid_in_id_order(scene)
+    times = np.array([f.time / cfg.time_scale for f in frames])
+    front = np.array([surge_front(f.position, fluid.to(f.position.device), layer=3.0 * scene.particle_spacing)
+                      / cfg.column_width for f in frames])
+    return times, front
+
+
+def dam_break_metrics(scene: Scene, frames: Sequence[Frame]) -> dict:
+    """The final front Z and, once T >= 1, its RMS error against Martin & Moyce for T <= 2.5."""
+    times, front = dam_break_front(scene, frames)
+    out = {"front_final_Z": float(front[-1]), "T_final": float(times[-1])}
+    if times[-1] >= 1.0:
+        ref = martin_moyce_front(max_time=min(2.5, float(times[-1])))
+        out["front_rms_error_T_le_2.5"] = front_rms_error(times, front, ref)
+    return out
+
+
+def validate(resolution: int, integrator: str | None = None, t_end_nd: float = 8.0, **solver: Any) -> dict:
+    """RMS of Z against Martin & Moyce for T <= 2.5 (no time shift); the run goes on to T = t_end_nd."""
+    cfg = with_solver(DamBreakConfig(resolution=resolution), integrator, solver)
+    scene = build_dam_break(cfg)
+    frames, stats = run_frames(scene, t_end=t_end_nd * cfg.time_scale, frame_interval=0.05 * cfg.time_scale)
+    times, front = dam_break_front(scene, frames)
+    ref = martin_moyce_front(max_time=2.5)
+    early = times <= 2.5 + 1e-9
+    rms = front_rms_error(times[early], front[early], ref)
+    # No fluid particle inside a wall: walls are x < 0, x > L, y < 0.
+    fluid = fluid_in_id_order(scene)
+    inside = 0
+    for f in frames:
+        x = f.position[fluid]
+        inside = max(inside, int(((x[:, 0] < 0) | (x[:, 0] > cfg.length) | (x[:, 1] < 0)).sum()))
+    return validation_row("dam-break", resolution, scene, "RMS(Z - Z_MM), T <= 2.5", rms, stats,
+                          {"fluid_inside_walls_max": inside, "T_end": float(times[-1]),
+                           "curve": list(zip(times.tolist(), front.tolist()))})
+
+
+def plot_dam_break(scene: Scene, run: RunFile, out: Path, *, size: tuple[float, float] = (6, 4),
+                   dpi: float = 120) -> Path:
+    """Surge front Z = z/a against T = t sqrt(2g/a), with Martin & Moyce (1952) as markers."""
+    times, front = dam_break_front(scene, frames_of(run))
+    return plot_front(times, front, martin_moyce_front(), out, size=size, dpi=dpi)
+
+
+def front_picture(scene: Scene, frames: Sequence[Frame], path: Path) -> None:
+    """``<run>_front.png`` beside a run file: the front against Martin & Moyce."""
+    times, front = dam_break_front(scene, frames)
+    plot_front(times, front, martin_moyce_front(), path.with_name(path.stem + "_front.png"))
+
+
+CASE = Case("dam-break", DamBreakConfig, build_dam_break, metrics=dam_break_metrics, plot=plot_dam_break,
+            pictures=front_picture)

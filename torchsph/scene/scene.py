@@ -1,0 +1,152 @@
+"""A scene as data: the initial particles, the domain, the walls and the solver settings of a run.
+
+A ``Scene`` holds no solver object: ``torchsph.integrate.setup.build_step`` makes the ``EISPHStep``
+from it (its kernel, physics, body force and map walls), in one place.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from torchsph.eisph.config import EISPHConfig
+from torchsph.eisph.forces import BodyForce
+from torchsph.neighbours.domain import Domain
+from torchsph.particles.state import ParticleState
+from torchsph.scene.map_walls import MapWall
+from torchsph.sph.kernels import KERNELS, Kernel, kernel_from_name
+
+__all__ = ["SolverSettings", "Scene", "require", "smoothing_length", "scene_kernel", "wall_layer_count"]
+
+_DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+def require(ok: bool, owner: str, name: str, allowed: str, value: object) -> None:
+    """Raise ``ValueError("owner.name must be allowed, got value")`` unless ``ok``."""
+    if not ok:
+        raise ValueError(f"{owner}.{name} must be {allowed}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """Numerical choices of a run.
+
+    Attributes:
+        kernel: one of ``KERNELS`` (``wendland_c2``, ``wendland_c4``, ``cubic_spline``, ``quintic_spline``).
+        smoothing_length_ratio: h / dx, in (0.8, 3].
+        integrator: ``symplectic-euler``, ``rk2`` or ``rk4``.
+        cfl: advective Courant number C in dt <= C h / max(U, U_ref), in (0, 1].
+        dt: fixed time step [s] instead of the adaptive one (warned about when beyond a limit).
+        viscosity_form: ``cleary`` (design notes, factor 2(d+2)), ``morris`` or ``normalised`` (Morris with
+            the exact second moment, ``ViscosityForm.NORMALISED``).
+        dtype: ``float64`` or ``float32``.
+        skin_ratio: Verlet skin / support radius, in [0, 1].
+        artificial_viscosity: alpha of the artificial viscosity (``EISPHConfig.artificial_viscosity``), >= 0.
+        pressure_sweeps: Jacobi sweeps of the pressure equation per step (``EISPHConfig.pressure_sweeps``),
+            an integer >= 1; 1 is EISPH as published.
+    """
+
+    kernel: str = "wendland_c2"
+    smoothing_length_ratio: float = 1.3
+    integrator: str = "symplectic-euler"
+    cfl: float = 0.1
+    dt: float | None = None
+    viscosity_form: str = "cleary"
+    dtype: str = "float64"
+    skin_ratio: float = 0.4
+    artificial_viscosity: float = 0.0
+    pressure_sweeps: int = 1
+
+    def __post_init__(self) -> None:
+        owner = "solver"
+        require(isinstance(self.pressure_sweeps, int) and not isinstance(self.pressure_sweeps, bool)
+                and self.pressure_sweeps >= 1, owner, "pressure_sweeps", "an integer >= 1", self.pressure_sweeps)
+        require(self.artificial_viscosity >= 0, owner, "artificial_viscosity", ">= 0", self.artificial_viscosity)
+        require(self.kernel in KERNELS, owner, "kernel", f"one of {sorted(KERNELS)}", self.kernel)
+        require(0.8 < self.smoothing_length_ratio <= 3.0, owner, "smoothing_length_ratio", "in (0.8, 3]",
+                self.smoothing_length_ratio)
+        require(self.integrator in ("symplectic-euler", "rk2", "rk4"), owner, "integrator",
+                "one of symplectic-euler, rk2, rk4", self.integrator)
+        require(0 < self.cfl <= 1, owner, "cfl", "in (0, 1]", self.cfl)
+        require(self.dt is None or (self.dt > 0 and math.isfinite(self.dt)), owner, "dt", "a finite value > 0",
+                self.dt)
+        require(self.viscosity_form in ("cleary", "morris", "normalised"), owner, "viscosity_form",
+                "cleary, morris or normalised", self.viscosity_form)
+        require(self.dtype in _DTYPES, owner, "dtype", "float32 or float64", self.dtype)
+        require(0 <= self.skin_ratio <= 1, owner, "skin_ratio", "in [0, 1]", self.skin_ratio)
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return _DTYPES[self.dtype]
+
+    def support_ratio(self) -> float:
+        """The kernel's support radius / dx (in units of the particle spacing)."""
+        return KERNELS[self.kernel](self.smoothing_length_ratio, 2).support_radius
+
+
+def smoothing_length(solver: SolverSettings, spacing: float) -> float:
+    """h = ``smoothing_length_ratio`` dx [m]: the one place a scene's smoothing length is made."""
+    return solver.smoothing_length_ratio * spacing
+
+
+def scene_kernel(solver: SolverSettings, spacing: float, dim: int) -> Kernel:
+    """The kernel of a scene with particle spacing dx [m] in ``dim`` dimensions (h from ``smoothing_length``)."""
+    return kernel_from_name(solver.kernel, smoothing_length(solver, spacing), dim)
+
+
+def wall_layer_count(solver: SolverSettings) -> int:
+    """Layers of wall particles that cover the kernel support: ``ceil(support / dx)``."""
+    return int(math.ceil(solver.support_ratio() - 1e-9))
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A built scene, ready to run: pure data (``torchsph.integrate.setup.build_step`` makes its step).
+
+    Attributes:
+        name: the scene's name (its case in ``torchsph.cases``).
+        config: the typed config it was built from.
+        state: initial particles.
+        domain: neighbour-search domain (periodic axes), or ``None`` for free space.
+        bounds: ``(lower, upper)`` the fluid must stay inside [m], or ``None``.
+        particle_spacing: dx [m].
+        reference_speed: U_ref [m/s]; caps dt and scales the blow-up check.
+        max_body_acceleration: largest body-force magnitude [m/s^2].
+        t_end: default end time [s].
+        solver: numerical settings.
+        physics: the EISPH physics (rest density, viscosity, free surface, ...); the solver's
+            viscosity form, artificial viscosity and pressure sweeps are applied by ``build_step``.
+        body_force: ``[d]`` constant body acceleration [m/s^2], a position-dependent one, or ``None``.
+        map_walls: walls represented by density or volume maps (``MapWall``); wall particles are in
+            ``state``.
+        spill_height: the top [m] of an open tank's walls, along the last axis (up); ``None`` for a
+            closed scene. Fluid outside ``bounds`` above it went over a wall rather than through one:
+            the run takes it out (``simulate`` freezes it where it left and counts it in
+            ``RunStats.spilled``) instead of stopping. Below it, fluid outside ``bounds`` is a blow-up.
+    """
+
+    name: str
+    config: object
+    state: ParticleState
+    domain: Domain | None
+    bounds: tuple[tuple[float, ...], tuple[float, ...]] | None
+    particle_spacing: float
+    reference_speed: float
+    max_body_acceleration: float
+    t_end: float
+    solver: SolverSettings
+    physics: EISPHConfig
+    body_force: BodyForce | tuple[float, ...] | None = None
+    map_walls: tuple[MapWall, ...] = ()
+    spill_height: float | None = None
+
+    @property
+    def dim(self) -> int:
+        return self.state.dim
+
+    @property
+    def kernel(self) -> Kernel:
+        """The scene's kernel: ``solver.kernel`` at h = ``smoothing_length_ratio`` dx."""
+        return scene_kernel(self.solver, self.particle_spacing, self.state.dim)
