@@ -29,7 +29,9 @@ if str(ROOT) not in sys.path:
 from torchsph.io.atomic import atomic_write_text  # noqa: E402
 from torchsph.integrate.batch import run_batched  # noqa: E402
 from torchsph.integrate.integrators import integrator_from_name  # noqa: E402
-from torchsph.scene.scenes import TaylorGreenConfig, build_scene  # noqa: E402
+from torchsph.cases.taylor_green import TaylorGreenConfig
+from torchsph.cases import build_scene
+from torchsph.integrate.setup import build_step
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -47,9 +49,9 @@ def main(argv: list[str] | None = None) -> int:
         noise = 0.1 * scene.particle_spacing * (torch.rand(scene.state.position.shape, generator=g,
                                                            dtype=scene.state.position.dtype) - 0.5)
         states.append(scene.state.replace(position=scene.domain.wrap(scene.state.position + noise)))
-    integrator = integrator_from_name(scene.solver.integrator, scene.step)
-    cutoff = scene.step.kernel.support_radius
-    dt = 0.1 * scene.step.kernel.smoothing_length / scene.reference_speed
+    integrator = integrator_from_name(scene.solver.integrator, build_step(scene))
+    cutoff = scene.kernel.support_radius
+    dt = 0.1 * scene.kernel.smoothing_length / scene.reference_speed
 
     def batched() -> None:
         run_batched(integrator, states, num_steps=steps, dt=dt, cutoff=cutoff, domain=scene.domain)

@@ -55,14 +55,19 @@ from torchsph.eisph.step import EISPHStep
 from torchsph.integrate.loop import RunStats, simulate
 from torchsph.particles.kinds import ParticleKind
 from torchsph.particles.state import ParticleState
-from torchsph.scene import metrics
+from torchsph.cases.dam_break import front_rms_error, martin_moyce_front
+from torchsph.cases.reference import wall_force
 from torchsph.scene.map_walls import (MAP_SPACING_RATIO, RoundBottomTank, WallModel, map_boundary, open_tank,
                                       tank_map_bounds)
 from torchsph.scene.sampling import lattice_block
-from torchsph.scene.scenes import (DamBreakConfig, HydrostaticConfig, Scene, SolverSettings, _assemble,
-                                   _wall_layers, build_scene)
-from torchsph.scene.validation import dam_break_front
+from torchsph.cases.dam_break import DamBreakConfig
+from torchsph.cases.hydrostatic import HydrostaticConfig
+from torchsph.scene.scene import Scene, SolverSettings, wall_layer_count as _wall_layers
+from torchsph.scene.assemble import assemble_state as _assemble
+from torchsph.cases import build_scene
+from torchsph.cases.dam_break import dam_break_front
 from torchsph.sph.kernels import kernel_from_name
+from torchsph.integrate.setup import build_step
 
 WALLS = ("particles", "density-map", "volume-map")
 #: the obstacle's extra variant: tank as particle walls, wedge as a density map
@@ -130,7 +135,7 @@ def _counter(scene, dx: float, min_phi: float) -> dict:
     """The maps' projection counts and the closest approach of a fluid particle to a wall over the run [dx],
     *before* any projection: ``min(phi after the steps, clearance - deepest projected)`` (the second is the
     map's interpolated ``phi``, exact for a plane)."""
-    stage = scene.step.map_boundaries
+    stage = build_step(scene).map_boundaries
     if stage is None:
         return {"projections": 0, "projection_steps": 0, "projected_depth_over_dx": 0.0, "closest_over_dx": min_phi / dx}
     c = stage.counter
@@ -145,7 +150,7 @@ def _run(scene, sdf: SignedDistance, *, t_end: float, frames: int) -> tuple[list
     """Run ``scene`` to ``t_end`` [s] with ``frames`` frames; penetration checked after every step."""
     stats = RunStats()
     watch = PenetrationWatch(sdf, scene.state.num_particles)
-    handle = scene.step.register_forward_hook(watch)
+    handle = build_step(scene).register_forward_hook(watch)
     try:
         out = list(simulate(scene, t_end=t_end, frame_interval=t_end / frames, progress=False, stats=stats))
     finally:
@@ -158,7 +163,7 @@ def _run(scene, sdf: SignedDistance, *, t_end: float, frames: int) -> tuple[list
 
 def _state_at(scene, frame) -> ParticleState:
     """A frame as a ``ParticleState`` (id order) for the force sums."""
-    return ParticleState.create(frame.position, mass=scene.state.mass[0].item(), density=scene.step.config.rest_density,
+    return ParticleState.create(frame.position, mass=scene.state.mass[0].item(), density=scene.physics.rest_density,
                                 velocity=frame.velocity, pressure=frame.pressure, kind=_kinds(scene))
 
 
@@ -251,10 +256,10 @@ def hydrostatic_case(resolution: int, walls: str, t_end_nd: float) -> tuple[dict
     final = _state_at(scene, last)
     weight = float(final.mass[final.is_fluid].sum()) * cfg.gravity
     if walls == "particles":
-        force = metrics.wall_force(final, scene.step.kernel, scene.step.config,
+        force = wall_force(final, scene.kernel, build_step(scene).config,
                                    wall_mask=(~final.is_fluid) & (final.position[:, 1] < 0))
     else:
-        force = map_boundary_forces(scene.step, final)[0]
+        force = map_boundary_forces(build_step(scene), final)[0]
     row = {"case": "hydrostatic", "walls": walls, "resolution": resolution, "T_end": t_end_nd,
            "pressure_l2": float(error.pow(2).mean().sqrt()),
            "bottom_bias": float(error[bottom].mean()), "bottom_l2": float(error[bottom].pow(2).mean().sqrt()),
@@ -273,9 +278,9 @@ def dam_break_case(resolution: int, walls: str, t_end_nd: float) -> tuple[dict, 
     sdf = open_tank(cfg.length)
     frames, stats, row = _run(scene, sdf, t_end=t_end_nd * cfg.time_scale, frames=int(round(20 * t_end_nd)))
     times, front = dam_break_front(scene, frames)
-    reference = metrics.martin_moyce_front(max_time=min(2.5, float(times[-1])))
+    reference = martin_moyce_front(max_time=min(2.5, float(times[-1])))
     row = {"case": "dam-break", "walls": walls, "resolution": resolution, "T_end": t_end_nd,
-           "front_rms_T_le_2_5": metrics.front_rms_error(times, front, reference),
+           "front_rms_T_le_2_5": front_rms_error(times, front, reference),
            "front_Z_T2": float(np.interp(2.0, times, front)), "front_final_Z": float(front[-1]),
            "build_s": build, **row}
     plot = _plot_data(scene, frames, [int(np.argmin(np.abs(times - 2.0))), len(frames) - 1], walls, sdf)
@@ -323,9 +328,9 @@ def obstacle_case(resolution: int, walls: str, t_end_nd: float) -> tuple[dict, d
         state = _state_at(scene, f)
         if walls == "particles":
             mask = (~state.is_fluid) & (wedge(state.position) < tank(state.position))
-            force.append(metrics.wall_force(state, scene.step.kernel, scene.step.config, wall_mask=mask))
+            force.append(wall_force(state, scene.kernel, build_step(scene).config, wall_mask=mask))
         else:
-            force.append(map_boundary_forces(scene.step, state)[-1])
+            force.append(map_boundary_forces(build_step(scene), state)[-1])
     force = torch.stack(force).numpy() / (1000.0 * 9.81 * a * a)
     passed = front >= 3.5  # halfway from the wedge's lee foot to the end wall
     reach = float(np.interp(3.5, front[: int(np.argmax(passed)) + 1], times[: int(np.argmax(passed)) + 1])) \
@@ -432,7 +437,7 @@ def step_time_case(resolution: int, repeats: int) -> list[dict]:
     cases = {}
     for walls in WALLS:
         scene = build_scene(HydrostaticConfig(resolution=resolution, walls=walls))
-        pairs = find_pairs(scene.state.position, cutoff=(1.0 + scene.solver.skin_ratio) * scene.step.support_radius)
+        pairs = find_pairs(scene.state.position, cutoff=(1.0 + scene.solver.skin_ratio) * scene.kernel.support_radius)
         cases[walls] = (scene, pairs)
     best = {w: [math.inf, math.inf, math.inf] for w in WALLS}
     dt = 0.1 * cases["particles"][0].step.kernel.smoothing_length / cases["particles"][0].reference_speed
@@ -441,12 +446,12 @@ def step_time_case(resolution: int, repeats: int) -> list[dict]:
             for walls, (scene, pairs) in cases.items():
                 state = scene.state
                 started = time.perf_counter()
-                result = scene.step(state, pairs, dt)
+                result = build_step(scene)(state, pairs, dt)
                 best[walls][0] = min(best[walls][0], time.perf_counter() - started)
-                stage = scene.step.map_boundaries
+                stage = build_step(scene).map_boundaries
                 if stage is not None:
                     started = time.perf_counter()
-                    contact = stage(state, scene.step.config.rest_density)
+                    contact = stage(state, scene.physics.rest_density)
                     best[walls][1] = min(best[walls][1], time.perf_counter() - started)
                     started = time.perf_counter()
                     stage.project(result.state, previous=state, contact=contact)
@@ -686,7 +691,7 @@ def _front_figure(plots: dict[str, dict], path: Path, obstacle: bool) -> None:
         force.set_title("horizontal force on the wedge (per unit depth)", fontsize=9)
         force.legend(fontsize=7)
     else:
-        ref = metrics.martin_moyce_front()
+        ref = martin_moyce_front()
         ax.plot(ref[:, 0], ref[:, 1], "k.", ms=4, label="Martin & Moyce (1952)")
         ax.set_title("dam break: surge front", fontsize=9)
     ax.set_xlabel("T = t sqrt(2 g / a)")

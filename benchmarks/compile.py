@@ -49,7 +49,9 @@ from torchsph.integrate.integrators import integrator_from_name  # noqa: E402
 from torchsph.integrate.timestep import time_step_limits  # noqa: E402
 from torchsph.neighbours.pairs import cell_order  # noqa: E402
 from torchsph.neighbours.verlet import build_verlet_list  # noqa: E402
-from torchsph.scene.scenes import DamBreakConfig, build_scene  # noqa: E402
+from torchsph.cases.dam_break import DamBreakConfig
+from torchsph.cases import build_scene
+from torchsph.integrate.setup import build_step
 
 #: (name, pair-list mode): "within" = the per-step compacted list ``simulate`` passes, "skin" = the whole
 #: Verlet list (skin pairs included)
@@ -79,9 +81,9 @@ def _graphs() -> int:
 
 def start_time_step(scene) -> float:
     """The scene's time-step limit with the fluid at rest [s] (reference speed, viscosity, body force)."""
-    kernel = scene.step.kernel
+    kernel = scene.kernel
     return time_step_limits(smoothing_length=kernel.smoothing_length, max_speed=0.0,
-                            reference_speed=scene.reference_speed, viscosity=scene.step.config.viscosity,
+                            reference_speed=scene.reference_speed, viscosity=scene.physics.viscosity,
                             max_body_acceleration=scene.max_body_acceleration, cfl=scene.solver.cfl).dt
 
 
@@ -96,10 +98,10 @@ class Workload:
         self.state = self.scene.state.to(dtype=dtype)
         self.steps = steps
         self.rebuild_every = rebuild_every
-        self.support = self.scene.step.kernel.support_radius
+        self.support = self.scene.kernel.support_radius
         self.skin = self.scene.solver.skin_ratio * self.support
         self.dt = start_time_step(self.scene)
-        self.integrator = integrator_from_name(integrator, self.scene.step)
+        self.integrator = integrator_from_name(integrator, build_step(self.scene))
 
     @property
     def num_particles(self) -> int:

@@ -44,6 +44,7 @@ from pathlib import Path
 import torch
 
 from torchsph.io.atomic import atomic_write_text
+from torchsph.integrate.setup import build_step
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -72,16 +73,17 @@ def worker(num_steps: int, checkpoint_every: int | None, out: Path) -> None:
 
     from torchsph.integrate.timestep import time_step_limits
     from torchsph.learning import PhysicalParameters, rollout
-    from torchsph.scene.scenes import DamBreakConfig, build_scene
+    from torchsph.cases.dam_break import DamBreakConfig
+    from torchsph.cases import build_scene
 
     torch.set_num_threads(1)
     scene = build_scene(DamBreakConfig(resolution=RESOLUTION))
-    kernel = scene.step.kernel
+    kernel = scene.kernel
     dt = time_step_limits(smoothing_length=kernel.smoothing_length, max_speed=0.0,
-                          reference_speed=scene.reference_speed, viscosity=scene.step.config.viscosity,
+                          reference_speed=scene.reference_speed, viscosity=scene.physics.viscosity,
                           max_body_acceleration=scene.max_body_acceleration, cfl=scene.solver.cfl).dt
-    viscosity = torch.tensor(scene.step.config.viscosity, dtype=torch.float64, requires_grad=True)
-    step = scene.step.replace(physical_parameters=PhysicalParameters(viscosity=viscosity))
+    viscosity = torch.tensor(scene.physics.viscosity, dtype=torch.float64, requires_grad=True)
+    step = build_step(scene).replace(physical_parameters=PhysicalParameters(viscosity=viscosity))
     state = scene.state
     fluid = state.is_fluid
 

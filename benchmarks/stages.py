@@ -32,7 +32,11 @@ from torch import nn
 from torchsph.io.atomic import atomic_write_text
 from torchsph.integrate.integrators import integrator_from_name
 from torchsph.neighbours.verlet import build_verlet_list
-from torchsph.scene.scenes import DamBreakConfig, HydrostaticConfig, TaylorGreenConfig, build_scene
+from torchsph.cases.dam_break import DamBreakConfig
+from torchsph.cases.hydrostatic import HydrostaticConfig
+from torchsph.cases.taylor_green import TaylorGreenConfig
+from torchsph.cases import build_scene
+from torchsph.integrate.setup import build_step
 
 STAGES = ("walls", "non_pressure", "learned_acceleration", "map_boundaries", "pressure", "pressure_gradient")
 
@@ -73,7 +77,7 @@ def cases() -> list[tuple[str, object, bool, bool]]:
 
 def time_case(config, hook: bool, steps: int, compact: bool = True) -> dict:
     scene = build_scene(config)
-    step = scene.step.replace(learned_acceleration=ZeroCorrection(scene.state.dim)) if hook else scene.step
+    step = build_step(scene).replace(learned_acceleration=ZeroCorrection(scene.state.dim)) if hook else build_step(scene)
     integrator = integrator_from_name("symplectic-euler", step)
     support = step.support_radius
     verlet = build_verlet_list(scene.state.position, cutoff=support, skin=0.4 * support, domain=scene.domain)

@@ -45,13 +45,10 @@ from torchsph.integrate.timestep import time_step_limits
 from torchsph.io.runfile import Frame, RunFileWriter, read_run_file
 from torchsph.neighbours.pairs import find_pairs
 from torchsph.scene.files import config_to_dict
-from torchsph.scene.scenes import (
-    DamBreakConfig,
-    Scene,
-    TaylorGreenConfig,
-    build_scene,
-    taylor_green_velocity,
-)
+from torchsph.cases.dam_break import DamBreakConfig
+from torchsph.scene.scene import Scene
+from torchsph.cases.taylor_green import TaylorGreenConfig, taylor_green_velocity
+from torchsph.cases import build_scene
 
 INTEGRATORS = ("symplectic-euler", "rk2", "rk4")
 #: Courant numbers C = dt U_ref / h of the sweep (with each case's default C added)
@@ -217,7 +214,7 @@ def sweep(quick: bool, directory: Path, report: Callable[[dict], None],
                     cfg, setting = _with_solver(base, integrator=integrator, dt=dt), f"dt = {dt:.3g} s"
                 scene = build_scene(cfg)
                 limits = time_step_limits(smoothing_length=h, max_speed=0.0, reference_speed=scene.reference_speed,
-                                          viscosity=scene.step.config.viscosity,
+                                          viscosity=scene.physics.viscosity,
                                           max_body_acceleration=scene.max_body_acceleration, cfl=min(courant, 1.0))
                 nominal = limits.dt if courant <= 1.0 else courant * h / scene.reference_speed
                 # t_end and frames far apart enough that landing on frame times barely changes dt;
@@ -261,7 +258,7 @@ def long_taylor_green(quick: bool, directory: Path, report: Callable[[dict], Non
     cfg = TaylorGreenConfig(resolution=16)
     scene = build_scene(cfg)
     steps = steps if steps is not None else 1_000 if quick else 100_000
-    h = scene.step.kernel.smoothing_length
+    h = scene.kernel.smoothing_length
     t_end = 1.01 * steps * cfg.solver.cfl * h / scene.reference_speed  # max_steps stops it first
     fluid = _fluid_mask(scene)
     mass = scene.state.mass[scene.state.particle_id.argsort()]
@@ -331,7 +328,7 @@ def long_dam_break(quick: bool, directory: Path, report: Callable[[dict], None])
 def _generic_record(scene: Scene):
     """``(on_frame, detail)``: the largest speed / U_ref, isolated particles and fluid inside walls."""
     fluid = _fluid_mask(scene)
-    support = scene.step.kernel.support_radius
+    support = scene.kernel.support_radius
     cfg = scene.config
     length = cfg.length if isinstance(cfg, DamBreakConfig) else None
     mass = scene.state.mass[scene.state.particle_id.argsort()]

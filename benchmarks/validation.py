@@ -23,10 +23,15 @@ import numpy as np
 import torch
 
 from torchsph.io.atomic import atomic_write_text
-from torchsph.scene import metrics
-from torchsph.scene.scenes import TaylorGreenConfig
-from torchsph.scene.validation import (dam_break, hydrostatic, lid_driven_cavity, lid_driven_cavity_3d, poiseuille,
-                                      taylor_green)
+from torchsph.cases.dam_break import martin_moyce_front
+from torchsph.cases.poiseuille import poiseuille_velocity
+from torchsph.cases.taylor_green import TaylorGreenConfig
+from torchsph.cases.dam_break import validate as dam_break
+from torchsph.cases.hydrostatic import validate as hydrostatic
+from torchsph.cases.lid_driven_cavity import validate as lid_driven_cavity
+from torchsph.cases.lid_driven_cavity_3d import validate as lid_driven_cavity_3d
+from torchsph.cases.poiseuille import validate as poiseuille
+from torchsph.cases.taylor_green import validate as taylor_green
 
 def _table(rows: list[dict]) -> str:
     lines = ["| case | resolution | integrator | kernel, h/dx | metric | error | other | steps | wall s | "
@@ -50,7 +55,7 @@ def _plots(rows: list[dict], out: Path) -> None:
     for r in rows:
         if r["case"] == "dam-break":
             t, z = np.array(r["curve"]).T
-            plot_front(t, z, metrics.martin_moyce_front(), out / f"validation_dam_break_{r['resolution']}.png")
+            plot_front(t, z, martin_moyce_front(), out / f"validation_dam_break_{r['resolution']}.png")
         if r["case"] == "taylor-green":
             t, e = np.array(r["curve"]).T
             b = TaylorGreenConfig().decay_rate
@@ -72,7 +77,7 @@ def _plots(rows: list[dict], out: Path) -> None:
             for i, (label, (y, u)) in enumerate(sorted(r["profiles"].items(), key=lambda kv: float(kv[0]))):
                 y = np.asarray(y)
                 fine = np.linspace(0.0, r["channel_width"], 101)
-                exact = metrics.poiseuille_velocity(fine, float(label), width=r["channel_width"],
+                exact = poiseuille_velocity(fine, float(label), width=r["channel_width"],
                                                     body_force=r["body_force"], viscosity=r["viscosity"])
                 colour = f"C{i % 10}"
                 curves.append((f"t = {label} s", y / r["channel_width"], np.asarray(u) / r["max_velocity"],

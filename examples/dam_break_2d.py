@@ -7,8 +7,8 @@
 import argparse
 
 import torchsph
-from torchsph.scene.metrics import martin_moyce_front
-from torchsph.scene.validation import dam_break_front
+from torchsph.cases.dam_break import martin_moyce_front
+from torchsph.cases.dam_break import dam_break_front
 
 parser = argparse.ArgumentParser()
 parser.add_argument("--resolution", type=int, default=25, help="particles across the column")

@@ -15,7 +15,8 @@ import torch
 
 import torchsph
 from torchsph.learning import rebuild_pairs
-from torchsph.scene.scenes import TaylorGreenConfig
+from torchsph.cases.taylor_green import TaylorGreenConfig
+from torchsph.integrate.setup import build_step
 
 
 def main() -> None:
@@ -25,7 +26,7 @@ def main() -> None:
     iterations = 40 if args.max_steps is None else args.max_steps
     scene = torchsph.build_scene(TaylorGreenConfig(resolution=10, shifting=0.0))
     true_viscosity = scene.config.viscosity
-    pairs_fn = rebuild_pairs(scene.step.support_radius, domain=scene.domain)
+    pairs_fn = rebuild_pairs(scene.kernel.support_radius, domain=scene.domain)
     dt, steps = 5e-3, 8
 
     def positions(step: torch.nn.Module) -> torch.Tensor:
@@ -33,14 +34,14 @@ def main() -> None:
                                 checkpoint_every=4).observations
 
     with torch.no_grad():
-        target = positions(scene.step)
+        target = positions(build_step(scene))
     # Learn log(nu) so the viscosity stays positive.
     log_nu = torch.nn.Parameter(torch.tensor(2.0 * true_viscosity, dtype=torch.float64).log())
     optimiser = torch.optim.Adam([log_nu], lr=0.1)
     schedule = torch.optim.lr_scheduler.ExponentialLR(optimiser, gamma=0.9)  # settle, don't orbit
     for it in range(iterations):
         optimiser.zero_grad()
-        model = scene.step.replace(physical_parameters=torchsph.PhysicalParameters(viscosity=log_nu.exp()))
+        model = build_step(scene).replace(physical_parameters=torchsph.PhysicalParameters(viscosity=log_nu.exp()))
         error = scene.domain.minimum_image((positions(model) - target).reshape(-1, 2))
         loss = error.square().sum(dim=1).mean() / scene.particle_spacing**2
         loss.backward()

@@ -9,7 +9,7 @@ import argparse
 import numpy as np
 
 import torchsph
-from torchsph.scene.metrics import poiseuille_velocity
+from torchsph.cases.poiseuille import poiseuille_velocity
 
 parser = argparse.ArgumentParser()
 parser.add_argument("--resolution", type=int, default=20, help="particles across the channel")

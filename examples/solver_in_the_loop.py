@@ -24,8 +24,9 @@ import torchsph
 from torchsph.learning import rebuild_pairs
 from torchsph.neighbours import NeighbourPairs
 from torchsph.particles import ParticleState
-from torchsph.scene.scenes import PoiseuilleConfig
+from torchsph.cases.poiseuille import PoiseuilleConfig
 from torchsph.sph.scatter import sum_over_neighbours
+from torchsph.integrate.setup import build_step
 
 
 class Correction(nn.Module):
@@ -59,14 +60,14 @@ def main() -> None:
 
     config = PoiseuilleConfig(resolution=10)
     scene = torchsph.build_scene(config)
-    pairs_fn = rebuild_pairs(scene.step.support_radius, domain=scene.domain)
+    pairs_fn = rebuild_pairs(scene.kernel.support_radius, domain=scene.domain)
     # dt at the viscous limit 0.125 h^2 / nu (2.1 ms here): the coarse solver's error is systematic.
     frames, dt, substeps = 60, 2e-3, 4
 
     def observe(state: ParticleState) -> torch.Tensor:
         return state.position
 
-    fine = torchsph.integrator_from_name("rk4", scene.step)
+    fine = torchsph.integrator_from_name("rk4", build_step(scene))
     with torch.no_grad():  # the fine trajectory, one state per frame
         reference = [scene.state]
         for _ in range(frames):
@@ -74,9 +75,9 @@ def main() -> None:
                                               pairs_fn=pairs_fn).state)
     target = torch.stack([s.position for s in reference[1:]])  # [T, N, 2] [m]
 
-    correction = Correction(scene.step.kernel, velocity_scale=config.max_velocity,
+    correction = Correction(scene.kernel, velocity_scale=config.max_velocity,
                             acceleration_scale=config.body_force)
-    coarse = torchsph.integrator_from_name("symplectic-euler", scene.step.replace(learned_acceleration=correction))
+    coarse = torchsph.integrator_from_name("symplectic-euler", build_step(scene).replace(learned_acceleration=correction))
     optimiser = torch.optim.Adam(correction.parameters(), lr=2e-3)
     schedule = torch.optim.lr_scheduler.ExponentialLR(optimiser, gamma=0.95)
 

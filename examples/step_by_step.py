@@ -9,6 +9,7 @@ import torch
 
 import torchsph
 from torchsph.neighbours import build_verlet_list
+from torchsph.integrate.setup import build_step
 
 parser = argparse.ArgumentParser()
 parser.add_argument("--max-steps", type=int, default=50)
@@ -17,8 +18,8 @@ args = parser.parse_args()
 # %%
 scene = torchsph.build_scene(torchsph.default_config("dam-break"))
 state = scene.state  # ParticleState: position [N, 2] [m], velocity, mass, density, pressure, kind
-kernel = scene.step.kernel
-integrator = torchsph.integrator_from_name("rk2", scene.step)  # an nn.Module around EISPHStep
+kernel = scene.kernel
+integrator = torchsph.integrator_from_name("rk2", build_step(scene))  # an nn.Module around EISPHStep
 skin = 0.4 * kernel.support_radius
 verlet = build_verlet_list(state.position, cutoff=kernel.support_radius, skin=skin)
 dt = 1e-4  # [s]

@@ -12,7 +12,7 @@ metrics are then computed here, the same way for every code, with torchsph's own
 * dam break (Martin & Moyce 1952, column a x 2a, tank 5.366a, torchsph's DamBreakConfig geometry
   and lattice): front Z = (furthest fluid x within 3 dx of the bed) / a at T = t sqrt(2g/a) on a
   0.05 grid, RMS of Z - Z_MM over the experiment's points for T <= 2.5
-  (``torchsph.scene.metrics.surge_front`` / ``front_rms_error``, as ``validation.dam_break``);
+  (``torchsph.scene.surge_front`` / ``front_rms_error``, as ``validation.dam_break``);
 * Taylor–Green (Re 100, periodic unit box, U = 1): max over 20 frames of
   |E/E0 - e^{2bt}| / e^{2bt}, E = sum |u|^2 over the fluid, b = -8 pi^2 nu (``validation.taylor_green``).
 
@@ -46,8 +46,9 @@ try:  # the metrics are torchsph's: run under the project's venv
     import numpy as np
     import torch
 
-    from torchsph.scene import metrics
-    from torchsph.scene.scenes import DamBreakConfig, TaylorGreenConfig
+    from torchsph.cases.dam_break import front_rms_error, martin_moyce_front, surge_front
+    from torchsph.cases.dam_break import DamBreakConfig
+    from torchsph.cases.taylor_green import TaylorGreenConfig
 except ImportError:  # pragma: no cover - re-exec under .venv
     venv_python = ROOT / ".venv" / "bin" / "python"
     if venv_python.exists() and Path(sys.executable).resolve() != venv_python.resolve():
@@ -206,14 +207,14 @@ def dam_break_metrics(spec: dict, cfg: DamBreakConfig, data: dict, meta: dict) -
     pos = data["positions"]
     a, dx, ts = cfg.column_width, spec["dx"], cfg.time_scale
     T = times / ts
-    Z = np.array([metrics.surge_front(torch.from_numpy(p.astype(np.float64)), torch.ones(p.shape[0], dtype=torch.bool),
+    Z = np.array([surge_front(torch.from_numpy(p.astype(np.float64)), torch.ones(p.shape[0], dtype=torch.bool),
                                       layer=3.0 * dx) / a for p in pos])
     early = T <= 2.5 + 1e-9
     out = {"T_reached": float(meta.get("t_reached", times[-1]) / ts), "front_final_Z": float(Z[-1]),
            "curve": [[float(t), float(z)] for t, z in zip(T, Z)]}
     if early.sum() >= 2:
-        ref = metrics.martin_moyce_front(max_time=2.5)
-        rms = metrics.front_rms_error(T[early], Z[early], ref)
+        ref = martin_moyce_front(max_time=2.5)
+        rms = front_rms_error(T[early], Z[early], ref)
         out["front_rms_T_le_2.5"] = rms if T[early][-1] >= 2.5 - 0.05 else None
         out["front_rms_partial"] = rms
     R = float(meta.get("support_radius") or 0.0)

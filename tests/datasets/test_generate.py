@@ -17,7 +17,8 @@ import pytest
 import torch
 
 from torchsph.datasets import generate as gen
-from torchsph.datasets.cases import case_export, randomised_state
+from torchsph.cases import case_of as case_export
+from torchsph.datasets.export import randomised_state
 from torchsph.datasets.frames import frame_velocities
 from torchsph.datasets.generate import (
     DatasetRecipe,
@@ -31,7 +32,7 @@ from torchsph.datasets.lagrangebench import SPLITS, read_lagrangebench
 from torchsph.integrate.loop import SimulationError
 from torchsph.io import atomic
 from torchsph.loader import TrajectoryDataset
-from torchsph.scene.scenes import build_scene
+from torchsph.cases import build_scene
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -312,7 +313,7 @@ def test_recipes_match_the_lagrangebench_cases(name):
         assert dataclasses.astuple(recipe.splits) == split[1:]
     else:
         assert dataclasses.astuple(recipe.time_split) == split[1:]
-    assert getattr(scene.step.config, "shifting") == 0.0
+    assert scene.physics.shifting == 0.0
     assert (REPO / "datasets" / name / "README.md").exists()
 
 
@@ -324,7 +325,7 @@ def test_randomised_cavity_starts_at_the_pinned_mean_pressure(name):
     recipe = load_recipe(REPO / "datasets" / name / "recipe.toml")
     scene = build_scene(recipe.scene)
     state = randomised_state(scene, generator=torch.Generator().manual_seed(0), jitter=0.25, relax_iterations=2)
-    level = torch.full((int(state.is_fluid.sum()),), scene.step.config.background_pressure, dtype=state.pressure.dtype)
+    level = torch.full((int(state.is_fluid.sum()),), scene.physics.background_pressure, dtype=state.pressure.dtype)
     lattice = scene.state.in_id_order()
     assert torch.equal(lattice.pressure[lattice.is_fluid], level)
     assert torch.equal(state.pressure[state.is_fluid], level)

@@ -8,7 +8,8 @@ import torch
 import torchsph.eisph.boundary as boundary
 from torchsph.eisph.boundary import wall_fluid_pairs
 from torchsph.neighbours import NeighbourPairs, find_pairs
-from torchsph.scene.scenes import DamBreakConfig, build_scene
+from torchsph.cases.dam_break import DamBreakConfig
+from torchsph.cases import build_scene
 
 
 def _masked(pairs: NeighbourPairs, is_fluid: torch.Tensor) -> torch.Tensor:
@@ -21,7 +22,7 @@ def test_wall_fluid_pairs_from_the_receiver_rows_equal_the_mask(monkeypatch, row
     monkeypatch.setattr(boundary, "_ROWS_FROM_PAIRS", rows_from)
     scene = build_scene(DamBreakConfig(resolution=12))
     state = scene.state
-    pairs = find_pairs(state.position, cutoff=scene.step.support_radius, domain=scene.domain)
+    pairs = find_pairs(state.position, cutoff=scene.kernel.support_radius, domain=scene.domain)
     idx = wall_fluid_pairs(pairs, state.is_fluid)
     expected = _masked(pairs, state.is_fluid)
     assert expected.numel() > 0
@@ -36,7 +37,7 @@ def test_wall_fluid_pairs_of_pairs_not_sorted_by_receiver(monkeypatch):
     monkeypatch.setattr(boundary, "_ROWS_FROM_PAIRS", 0)
     scene = build_scene(DamBreakConfig(resolution=12))
     state = scene.state
-    pairs = find_pairs(state.position, cutoff=scene.step.support_radius, domain=scene.domain)
+    pairs = find_pairs(state.position, cutoff=scene.kernel.support_radius, domain=scene.domain)
     order = torch.randperm(pairs.num_pairs, generator=torch.Generator().manual_seed(0))
     shuffled = NeighbourPairs(pairs.receiver[order], pairs.sender[order], pairs.r_ij[order], pairs.dist[order],
                               pairs.num_particles, pairs.cutoff, pairs.domain)

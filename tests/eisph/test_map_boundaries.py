@@ -27,9 +27,12 @@ from torchsph.neighbours import find_pairs
 from torchsph.particles import ParticleState
 from torchsph.particles.kinds import ParticleKind
 from torchsph.scene.sampling import lattice_block
-from torchsph.scene.scenes import DamBreakConfig, HydrostaticConfig, build_scene
+from torchsph.cases.dam_break import DamBreakConfig
+from torchsph.cases.hydrostatic import HydrostaticConfig
+from torchsph.cases import build_scene
 from torchsph.sph.kernels import WendlandC2
 from torchsph.sph.operators import pair_geometry
+from torchsph.integrate.setup import build_step
 
 F64 = torch.float64
 DX = 0.01
@@ -205,11 +208,12 @@ def settled_tank(tmp_path_factory):
     os.environ["TORCHSPH_MAP_CACHE"] = str(tmp_path_factory.mktemp("maps"))
     cfg = HydrostaticConfig(resolution=12, walls="density-map")
     scene = build_scene(cfg)
-    assert scene.step.map_boundaries is not None and int((~scene.state.is_fluid).sum()) == 0
-    stats = RunStats()
+    step = build_step(scene)
+    assert step.map_boundaries is not None and int((~scene.state.is_fluid).sum()) == 0
     t_end = 3.0 * math.sqrt(cfg.depth / cfg.gravity)
-    frames = list(simulate(scene, t_end=t_end, frame_interval=t_end / 30, progress=False, stats=stats))
-    return cfg, scene, frames, stats
+    frames = list(simulate(scene, t_end=t_end, frame_interval=t_end / 30, progress=False,
+                           integrator=integrator_from_name(scene.solver.integrator, step)))
+    return cfg, scene, frames, step
 
 
 def test_hydrostatic_tank_with_a_density_map(settled_tank):
@@ -226,20 +230,20 @@ def test_hydrostatic_tank_with_a_density_map(settled_tank):
     assert float(last.velocity.norm(dim=1).max()) < 0.02 * math.sqrt(cfg.gravity * cfg.depth)
     # Force of the fluid on the tank (its floor: the side walls' pressure is horizontal) = the weight.
     state = scene.state.in_id_order().replace(position=last.position, velocity=last.velocity, pressure=last.pressure)
-    force = map_boundary_forces(scene.step, state)[0]
+    force = map_boundary_forces(build_step(scene), state)[0]
     weight = float(state.mass.sum()) * cfg.gravity
     assert float(-force[1]) / weight == pytest.approx(1.0, abs=0.03)
     assert abs(float(force[0])) < 0.01 * weight
 
 
 def test_no_fluid_particle_inside_the_walls_over_the_tank_run(settled_tank):
-    cfg, scene, frames, _ = settled_tank
+    cfg, scene, frames, step = settled_tank
     dx = scene.particle_spacing
     for f in frames:
         x = f.position
         distance = torch.minimum(torch.minimum(x[:, 0], cfg.width - x[:, 0]), x[:, 1])
         assert float(distance.min()) > 0.25 * dx, f"a particle came within 0.25 dx of a wall at t = {f.time}"
-    assert scene.step.map_boundaries.counter.particles == 0  # the boundary forces alone held the fluid
+    assert step.map_boundaries.counter.particles == 0  # the boundary forces alone held the fluid
 
 
 # ---------------------------------------------------------------------------------------- impacts
@@ -294,7 +298,7 @@ def test_dam_break_builds_with_maps_and_runs(tmp_path):
     for walls in ("density-map", "volume-map"):
         scene = build_scene(DamBreakConfig(resolution=6, walls=walls))
         assert bool(scene.state.is_fluid.all())
-        assert scene.step.boundaries[0].kind.value == walls.split("-")[0]
+        assert build_step(scene).boundaries[0].kind.value == walls.split("-")[0]
         frames = list(simulate(scene, max_steps=20, progress=False))
         assert bool(torch.isfinite(frames[-1].position).all())
         assert float(frames[-1].position[:, 1].min()) > 0.0
@@ -305,14 +309,14 @@ def test_particle_walls_and_a_map_obstacle_together():
     # both boundary models in one step, and no fluid particle enters the block.
     cfg = DamBreakConfig(resolution=6)
     scene = build_scene(cfg)
-    kernel = scene.step.kernel
+    kernel = scene.kernel
     dx = scene.particle_spacing
     a = cfg.column_width
     block = Box((1.6 * a, -0.5 * a), (2.1 * a, 0.4 * a))
     obstacle = MapBoundary(build_map(block, kernel, kind="density", spacing=0.5 * dx), clearance=0.05 * dx)
-    step = scene.step.replace(boundaries=(obstacle,))
-    scene = dataclasses.replace(scene, step=step)
-    frames = list(simulate(scene, t_end=1.6 * cfg.time_scale, progress=False))
+    step = build_step(scene).replace(boundaries=(obstacle,))
+    frames = list(simulate(scene, t_end=1.6 * cfg.time_scale, progress=False,
+                           integrator=integrator_from_name(scene.solver.integrator, step)))
     fluid = scene.state.in_id_order().is_fluid
     closest = min(float(block(f.position[fluid]).min()) for f in frames)
     assert 0.0 < closest < dx  # the surge hit the block and stayed out of it
@@ -320,12 +324,12 @@ def test_particle_walls_and_a_map_obstacle_together():
 
 def test_scene_map_is_cached(tmp_path, monkeypatch):
     monkeypatch.setenv("TORCHSPH_MAP_CACHE", str(tmp_path / "cache"))
-    build_scene(HydrostaticConfig(resolution=6, walls="volume-map"))
+    build_step(build_scene(HydrostaticConfig(resolution=6, walls="volume-map")))
     files = list((tmp_path / "cache").glob("volume-map-*.pt"))
     assert len(files) == 1
-    build_scene(HydrostaticConfig(resolution=6, walls="volume-map"))  # loads it
+    build_step(build_scene(HydrostaticConfig(resolution=6, walls="volume-map")))  # loads it
     assert list((tmp_path / "cache").glob("volume-map-*.pt")) == files
-    build_scene(HydrostaticConfig(resolution=7, walls="volume-map"))  # another dx: another map
+    build_step(build_scene(HydrostaticConfig(resolution=7, walls="volume-map")))  # another dx: another map
     assert len(list((tmp_path / "cache").glob("volume-map-*.pt"))) == 2
 
 

@@ -18,9 +18,13 @@ from torchsph.integrate.integrators import Integrator, integrator_from_name
 from torchsph.neighbours import Domain, NeighbourPairs, find_pairs
 from torchsph.particles import ParticleState
 from torchsph.scene.sampling import jitter, lattice_block
-from torchsph.scene.scenes import DamBreakConfig, SolverSettings, TaylorGreenConfig, build_scene
+from torchsph.cases.dam_break import DamBreakConfig
+from torchsph.scene.scene import SolverSettings
+from torchsph.cases.taylor_green import TaylorGreenConfig
+from torchsph.cases import build_scene
 from torchsph.sph.kernels import kernel_from_name
 from torchsph.sph.operators import pair_geometry
+from torchsph.integrate.setup import build_step
 
 F64 = torch.float64
 F32 = torch.float32
@@ -38,7 +42,7 @@ def _tensors_of_pairs(pairs: NeighbourPairs) -> dict[str, torch.Tensor]:
 
 
 def _pairs(scene, state: ParticleState) -> NeighbourPairs:
-    return find_pairs(state.position, cutoff=scene.step.kernel.support_radius, domain=scene.domain)
+    return find_pairs(state.position, cutoff=scene.kernel.support_radius, domain=scene.domain)
 
 
 def _periodic_lattice(n: int, h_over_dx: float):
@@ -63,7 +67,7 @@ def dam_break_8():
 def test_forward_is_pure(dam_break_8, viscosity: float) -> None:
     """forward reads its inputs, changes none of them in place and keeps nothing on the module."""
     scene = dam_break_8
-    step = EISPHStep(EISPHConfig(viscosity=viscosity), scene.step.kernel, body_force=(0.0, -9.81))
+    step = EISPHStep(EISPHConfig(viscosity=viscosity), scene.kernel, body_force=(0.0, -9.81))
     # a non-trivial state: moving fluid and a non-zero pressure everywhere
     g = torch.Generator().manual_seed(1)
     fluid = scene.state.is_fluid.unsqueeze(1)
@@ -103,7 +107,7 @@ def test_forward_is_pure(dam_break_8, viscosity: float) -> None:
 
 def test_total_mass_constant_over_dam_break_steps(dam_break_8) -> None:
     scene = dam_break_8
-    integrator = integrator_from_name("symplectic-euler", scene.step)
+    integrator = integrator_from_name("symplectic-euler", build_step(scene))
     state = scene.state
     mass0 = float(state.mass.sum())
     n_fluid0 = int(state.is_fluid.sum())
@@ -135,7 +139,7 @@ def test_momentum_conserved_in_periodic_box(name: str, form: str) -> None:
     position = scene.domain.wrap(jitter(s0.position, 0.1 * scene.particle_spacing, g))
     velocity = s0.velocity + 0.1 * torch.randn(s0.velocity.shape, generator=g, dtype=F64)
     state = s0.replace(position=position, velocity=velocity)
-    integrator = integrator_from_name(name, scene.step)
+    integrator = integrator_from_name(name, build_step(scene))
 
     momentum0 = (state.mass.unsqueeze(1) * state.velocity).sum(dim=0)
     scale = float((state.mass * state.velocity.norm(dim=1)).sum())
@@ -409,7 +413,7 @@ def test_hydrostatic_start_is_nearly_at_rest() -> None:
     state = scene.state
     dx = scene.particle_spacing
     dt = 1e-4
-    result = scene.step(state, _pairs(scene, state), dt)
+    result = build_step(scene)(state, _pairs(scene, state), dt)
     a = (result.state.velocity - state.velocity) / dt
     x = state.position
     width, height = scene.config.column_width, scene.config.height
@@ -419,7 +423,7 @@ def test_hydrostatic_start_is_nearly_at_rest() -> None:
     g = scene.config.gravity
     assert float(a[interior].norm(dim=1).max()) < 0.1 * g
     # and the same through acceleration(): du/dt is what the step applied
-    acc = scene.step.acceleration(state, _pairs(scene, state), dt)
+    acc = build_step(scene).acceleration(state, _pairs(scene, state), dt)
     assert torch.allclose(acc.du_dt[interior], a[interior], rtol=1e-9, atol=1e-9 * g)
 
 
@@ -485,19 +489,20 @@ def test_forward_hooks_fire_with_step_result(dam_break_8) -> None:
     def hook(name):
         return lambda module, inputs, output: seen.append((name, module, inputs, output))
 
-    handle = scene.step.register_forward_hook(hook("step"))
+    step = build_step(scene)
+    handle = step.register_forward_hook(hook("step"))
     try:
-        out = scene.step(scene.state, pairs, 1e-4)
+        out = step(scene.state, pairs, 1e-4)
     finally:
         handle.remove()
     assert len(seen) == 1
     name, module, inputs, output = seen[0]
-    assert module is scene.step and output is out and isinstance(output, StepResult)
+    assert module is step and output is out and isinstance(output, StepResult)
     assert inputs[0] is scene.state and inputs[1] is pairs
 
     for integrator_name in INTEGRATOR_NAMES:
         seen.clear()
-        integrator = integrator_from_name(integrator_name, scene.step)
+        integrator = integrator_from_name(integrator_name, build_step(scene))
         assert isinstance(integrator, Integrator)
         handle = integrator.register_forward_hook(hook(integrator_name))
         try:
@@ -514,8 +519,8 @@ def test_forward_hooks_fire_with_step_result(dam_break_8) -> None:
 def test_float32_state_gives_float32_results(dam_break_8, name: str) -> None:
     scene = dam_break_8
     state = scene.state.to(dtype=F32)
-    pairs = find_pairs(state.position, cutoff=scene.step.kernel.support_radius)
-    result = integrator_from_name(name, scene.step)(state, pairs, 1e-4)
+    pairs = find_pairs(state.position, cutoff=scene.kernel.support_radius)
+    result = integrator_from_name(name, build_step(scene))(state, pairs, 1e-4)
     for field in ("position", "velocity", "mass", "density", "pressure"):
         value = getattr(result.state, field)
         assert value.dtype == F32, field
@@ -527,6 +532,6 @@ def test_float32_state_gives_float32_results(dam_break_8, name: str) -> None:
         assert getattr(result.fields, field).dtype == F32, field
     assert result.fields.free_surface.dtype == torch.bool
     # float32 agrees with float64 to single precision
-    ref = integrator_from_name(name, scene.step)(scene.state, _pairs(scene, scene.state), 1e-4)
+    ref = integrator_from_name(name, build_step(scene))(scene.state, _pairs(scene, scene.state), 1e-4)
     scale = float(ref.state.velocity.abs().max())
     assert float((result.state.velocity.double() - ref.state.velocity).abs().max()) < 1e-3 * scale

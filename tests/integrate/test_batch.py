@@ -8,7 +8,10 @@ import torch
 from torchsph.integrate.batch import concatenate_states, run_batched, split_states
 from torchsph.integrate.integrators import integrator_from_name
 from torchsph.neighbours import find_pairs
-from torchsph.scene.scenes import DamBreakConfig, TaylorGreenConfig, build_scene
+from torchsph.cases.dam_break import DamBreakConfig
+from torchsph.cases.taylor_green import TaylorGreenConfig
+from torchsph.cases import build_scene
+from torchsph.integrate.setup import build_step
 
 F64 = torch.float64
 
@@ -33,9 +36,9 @@ def test_batched_scenes_equal_one_by_one(case, name, per_scene_dt):
     cfg = TaylorGreenConfig(resolution=12) if case == "taylor-green" else DamBreakConfig(resolution=6)
     scene = build_scene(cfg)
     states = [_jittered(scene, seed) for seed in range(3)]
-    integrator = integrator_from_name(name, scene.step)
-    cutoff = scene.step.kernel.support_radius
-    dt = 0.2 * scene.step.kernel.smoothing_length / max(scene.reference_speed, 1e-12)
+    integrator = integrator_from_name(name, build_step(scene))
+    cutoff = scene.kernel.support_radius
+    dt = 0.2 * scene.kernel.smoothing_length / max(scene.reference_speed, 1e-12)
     dts = [dt, 0.7 * dt, 0.4 * dt] if per_scene_dt else [dt] * 3
     together = run_batched(integrator, states, num_steps=5, dt=dts if per_scene_dt else dt, cutoff=cutoff,
                            domain=scene.domain)
@@ -81,12 +84,12 @@ def test_scenes_at_different_times_keep_them():
 def test_per_scene_time_steps_are_checked():
     scene = build_scene(TaylorGreenConfig(resolution=8))
     states = [scene.state, scene.state]
-    cutoff = scene.step.kernel.support_radius
+    cutoff = scene.kernel.support_radius
     with pytest.raises(ValueError, match="one time step per scene"):
-        run_batched(scene.step, states, num_steps=1, dt=[1e-3], cutoff=cutoff, domain=scene.domain)
+        run_batched(build_step(scene), states, num_steps=1, dt=[1e-3], cutoff=cutoff, domain=scene.domain)
     with pytest.raises(ValueError, match="positive and finite"):
-        run_batched(scene.step, states, num_steps=1, dt=[1e-3, float("nan")], cutoff=cutoff, domain=scene.domain)
+        run_batched(build_step(scene), states, num_steps=1, dt=[1e-3, float("nan")], cutoff=cutoff, domain=scene.domain)
     # A [B] time step needs a batched state.
     pairs = find_pairs(scene.state.position, cutoff=cutoff, domain=scene.domain)
     with pytest.raises(ValueError, match="batched state"):
-        scene.step(scene.state, pairs, torch.tensor([1e-3, 1e-3], dtype=F64))
+        build_step(scene)(scene.state, pairs, torch.tensor([1e-3, 1e-3], dtype=F64))

@@ -13,7 +13,9 @@ from torchsph.integrate.integrators import integrator_from_name
 from torchsph.integrate.loop import SPEED_LIMIT_FACTOR, RunStats, SimulationError, simulate
 from torchsph.neighbours import cell_order
 from torchsph.neighbours.brute_force import brute_force_pairs
-from torchsph.scene.scenes import DamBreakConfig, build_scene
+from torchsph.cases.dam_break import DamBreakConfig
+from torchsph.cases import build_scene
+from torchsph.integrate.setup import build_step
 
 F64 = torch.float64
 
@@ -33,7 +35,7 @@ def _first_fluid(scene) -> int:
 def test_frames_in_id_order_and_stats(scene) -> None:
     state0 = scene.state
     # the loop keeps particles in cell order: make sure that is a real reordering of this scene
-    order = cell_order(state0.position, cell_size=scene.step.kernel.support_radius, domain=scene.domain)
+    order = cell_order(state0.position, cell_size=scene.kernel.support_radius, domain=scene.domain)
     assert not torch.equal(order, torch.arange(state0.num_particles))
 
     stats = RunStats()
@@ -73,10 +75,11 @@ def test_every_evaluation_sees_every_pair_within_the_support(name: str) -> None:
     base = build_scene(DamBreakConfig(resolution=8))
     solver = dataclasses.replace(base.solver, cfl=0.5, skin_ratio=0.15)
     scene = build_scene(dataclasses.replace(base.config, solver=solver))
-    integrator = integrator_from_name(name, scene.step)
-    support = scene.step.kernel.support_radius
+    step = build_step(scene)
+    integrator = integrator_from_name(name, step)
+    support = scene.kernel.support_radius
     evaluated = []
-    acceleration = scene.step.acceleration
+    acceleration = step.acceleration
 
     def checked(state, pairs, dt):
         exact = brute_force_pairs(state.position, cutoff=support)
@@ -86,7 +89,7 @@ def test_every_evaluation_sees_every_pair_within_the_support(name: str) -> None:
         evaluated.append(len(have))
         return acceleration(state, pairs, dt)
 
-    scene.step.acceleration = checked
+    step.acceleration = checked
     stats = RunStats()
     list(simulate(scene, t_end=1.0, max_steps=40, integrator=integrator, progress=False, stats=stats))
     assert len(evaluated) == 40 * integrator.stages
@@ -165,15 +168,14 @@ def test_blow_up_during_the_run_names_that_step(scene) -> None:
     """A body force that turns NaN on its third evaluation: the error names step 3 (one evaluation per
     symplectic-Euler step), not the start."""
     calls = {"n": 0}
-    gravity = scene.step.body_force
+    gravity = build_step(scene).body_force
 
     def failing_gravity(position: torch.Tensor) -> torch.Tensor:
         calls["n"] += 1
         g = gravity(position)
         return torch.full_like(g, math.nan) if calls["n"] == 3 else g
 
-    step = EISPHStep(scene.step.config, scene.step.kernel, body_force=failing_gravity)
-    broken = dataclasses.replace(scene, step=step)
+    broken = dataclasses.replace(scene, body_force=failing_gravity)
     with pytest.raises(SimulationError, match=r"step 3\b.*non-finite") as info:
         _run(broken, broken.state, integrator="symplectic-euler")
     assert info.value.step == 3

@@ -11,7 +11,10 @@ import torch
 from torchsph.eisph import EISPHStep
 from torchsph.neighbours import find_pairs
 from torchsph.particles import ParticleState
-from torchsph.scene.scenes import DamBreakConfig, Scene, build_scene
+from torchsph.cases.dam_break import DamBreakConfig
+from torchsph.scene.scene import Scene
+from torchsph.cases import build_scene
+from torchsph.integrate.setup import build_step
 
 F64 = torch.float64
 COLUMN = 0.05715  # Martin & Moyce's column width a [m]
@@ -47,7 +50,7 @@ def tiny_dam_break(seed: int = 0) -> TinyScene:
     """
     scene = build_scene(DamBreakConfig(resolution=4, column_height=1.5 * COLUMN, tank_length=2.0 * COLUMN))
     state = scene.state
-    support = scene.step.kernel.support_radius
+    support = scene.kernel.support_radius
     pairs = find_pairs(state.position, cutoff=1.05 * support)
     fluid = state.is_fluid
     keep = fluid.clone()
@@ -60,7 +63,7 @@ def tiny_dam_break(seed: int = 0) -> TinyScene:
     velocity = 0.05 * (torch.rand(state.position.shape, generator=generator, dtype=F64) - 0.5)
     state = state.replace(position=state.position + jitter * fluid_col, velocity=velocity * fluid_col)
     gravity = 9.81
-    return TinyScene(scene=scene, step=scene.step, state=state, dt=2e-4, spacing=dx,
+    return TinyScene(scene=scene, step=build_step(scene), state=state, dt=2e-4, spacing=dx,
                      speed=math.sqrt(gravity * COLUMN), pressure=1000.0 * gravity * COLUMN)
 
 

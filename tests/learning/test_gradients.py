@@ -22,7 +22,7 @@ import torch
 
 from torchsph.eisph import EISPHStep, PhysicalParameters
 from torchsph.eisph.boundary import adami_wall_state
-from torchsph.integrate.integrators import Heun, RK4
+from torchsph.integrate.integrators import RK4, Heun, integrator_from_name
 from torchsph.integrate.loop import simulate
 from torchsph.learning import rebuild_pairs, rollout
 from torchsph.neighbours import find_pairs
@@ -175,9 +175,10 @@ def test_coincident_particles_give_finite_gradients(tiny) -> None:
 
 def test_simulate_builds_no_graph(tiny) -> None:
     params = PhysicalParameters.from_step(tiny.step, ["viscosity"])
-    scene = dataclasses.replace(tiny.scene, step=tiny.step.replace(physical_parameters=params))
+    step = tiny.step.replace(physical_parameters=params)
     start = tiny.state.replace(position=tiny.state.position.clone().requires_grad_())
-    frames = list(simulate(scene, state=start, t_end=3 * tiny.dt, dt=tiny.dt, progress=False))
+    frames = list(simulate(tiny.scene, state=start, t_end=3 * tiny.dt, dt=tiny.dt, progress=False,
+                           integrator=integrator_from_name(tiny.scene.solver.integrator, step)))
     assert len(frames) >= 2
     for frame in frames[1:]:
         assert not frame.position.requires_grad and frame.position.grad_fn is None

@@ -14,7 +14,9 @@ from torchsph.learning import FrameStep, FrameUnits, PerFrameAcceleration, rebui
 from torchsph.loader.kinematics import rollout_accelerations
 from torchsph.neighbours import NeighbourPairs, find_pairs
 from torchsph.particles import ParticleState
-from torchsph.scene.scenes import TaylorGreenConfig, build_scene
+from torchsph.cases.taylor_green import TaylorGreenConfig
+from torchsph.cases import build_scene
+from torchsph.integrate.setup import build_step
 
 F64 = torch.float64
 STAGES = ("walls", "non_pressure", "learned_acceleration", "pressure", "pressure_gradient")
@@ -113,10 +115,10 @@ def test_training_recovers_a_missing_body_force() -> None:
     # so the correction can represent the missing force exactly.
     scene = build_scene(TaylorGreenConfig(resolution=8, shifting=0.0))
     force = torch.tensor([2.0, -1.0], dtype=F64)  # [m/s^2]
-    fine = scene.step.replace(body_force=force.tolist())
+    fine = build_step(scene).replace(body_force=force.tolist())
     learned = ConstantAcceleration(2, scale=2.0)
-    coarse = scene.step.replace(learned_acceleration=learned)
-    pairs_fn = rebuild_pairs(scene.step.support_radius, domain=scene.domain)
+    coarse = build_step(scene).replace(learned_acceleration=learned)
+    pairs_fn = rebuild_pairs(scene.kernel.support_radius, domain=scene.domain)
     dt, steps = 2e-3, 4
     observe = lambda s: s.position  # noqa: E731
     with torch.no_grad():

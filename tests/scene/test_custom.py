@@ -14,17 +14,15 @@ from torchsph.cli import main
 from torchsph.integrate.loop import simulate
 from torchsph.io.runfile import read_run_file
 from torchsph.particles.kinds import ParticleKind
-from torchsph.scene.custom import CustomSceneConfig, DomainSpec, FluidBlock, WallBlock
-from torchsph.scene.files import config_to_toml, load_scene_file
-from torchsph.scene.scenes import (
-    SCENES,
-    HydrostaticConfig,
-    LidDrivenCavityConfig,
-    PoiseuilleConfig,
-    SolverSettings,
-    build_scene,
-    default_config,
-)
+from torchsph.cases.custom import CustomSceneConfig, DomainSpec, FluidBlock, WallBlock
+from torchsph.cases import load_scene_file
+from torchsph.scene.files import config_to_toml
+from torchsph.cases import CASES as SCENES, build_scene, default_config
+from torchsph.cases.hydrostatic import HydrostaticConfig
+from torchsph.cases.lid_driven_cavity import LidDrivenCavityConfig
+from torchsph.cases.poiseuille import PoiseuilleConfig
+from torchsph.scene.scene import SolverSettings
+from torchsph.integrate.setup import build_step
 
 SCENE_DIR = Path(__file__).parents[2] / "examples" / "scenes"
 SCENE_FILES = sorted(SCENE_DIR.glob("*.toml"))
@@ -159,7 +157,7 @@ def test_lid_driven_cavity_with_a_moving_wall_equals_the_builtin_scene():
     # The built-in scene keeps the resting lid ends as MOVING_WALL (exported as lid, type 2).
     assert kinds(builtin) == (100, 108, 48) and kinds(custom) == (100, 108 + 18, 30)
     assert custom.reference_speed == builtin.reference_speed == 1.0  # from the lid's speed
-    assert builtin.step.config.background_pressure == custom.step.config.background_pressure == 1.0
+    assert builtin.physics.background_pressure == custom.physics.background_pressure == 1.0
 
     def by_position(state):  # the same particles, listed in a different block order
         key = state.position[:, 0] * 1e3 + state.position[:, 1]
@@ -296,5 +294,5 @@ def test_solver_settings_reach_the_step():
     cfg = dataclasses.replace(default_config("custom"), solver=SolverSettings(kernel="cubic_spline",
                                                                               smoothing_length_ratio=1.5))
     scene = build_scene(cfg)
-    assert scene.step.kernel.smoothing_length == pytest.approx(1.5 * 0.02)
-    assert scene.step.config.artificial_viscosity == 0.0
+    assert scene.kernel.smoothing_length == pytest.approx(1.5 * 0.02)
+    assert build_step(scene).config.artificial_viscosity == 0.0

@@ -9,9 +9,12 @@ from pathlib import Path
 
 import pytest
 
-from torchsph.scene.custom import CustomSceneConfig, DomainSpec, FluidBlock, OutputSettings, WallBlock
-from torchsph.scene.files import config_from_dict, config_to_dict, config_to_toml, load_scene_file, with_overrides
-from torchsph.scene.scenes import SCENES, SolverSettings, build_scene, default_config
+from torchsph.cases.custom import CustomSceneConfig, DomainSpec, FluidBlock, OutputSettings, WallBlock
+from torchsph.cases import config_from_dict, load_scene_file
+from torchsph.scene.files import config_to_dict, config_to_toml, with_overrides
+from torchsph.cases import CASES as SCENES, build_scene, default_config
+from torchsph.scene.scene import SolverSettings
+from torchsph.integrate.setup import build_step
 
 SCENE_FILES = sorted((Path(__file__).parents[2] / "examples" / "scenes").glob("*.toml"))
 
@@ -178,7 +181,7 @@ def test_builtin_scene_errors_keep_their_names():
     assert config_from_dict({"scene": "hydrostatic", "solver": {"cfl": 0.2}}).solver.artificial_viscosity == 0.5
     # and the solver's pressure sweeps reach the step's config
     sweeps = config_from_dict({"scene": "dam-break", "resolution": 8, "solver": {"pressure_sweeps": 3}})
-    assert build_scene(sweeps).step.config.pressure_sweeps == 3
+    assert build_step(build_scene(sweeps)).config.pressure_sweeps == 3
 
 
 def _rich_config() -> CustomSceneConfig:

@@ -6,10 +6,10 @@ import torch
 
 from torchsph.io.runfile import Frame
 from torchsph.particles.kinds import ParticleKind
-from torchsph.scene import metrics
-from torchsph.scene.dataset_scenes import LidDrivenCavity3DConfig
-from torchsph.scene.scenes import build_scene
-from torchsph.scene.validation import cavity_errors
+from torchsph.cases._cavity import cavity_centreline_errors
+from torchsph.cases.lid_driven_cavity_3d import LidDrivenCavity3DConfig
+from torchsph.cases import build_scene
+from torchsph.cases._cavity import cavity_errors
 
 
 def test_3d_cavity_centrelines_are_the_z_average_of_its_layers():
@@ -25,8 +25,8 @@ def test_3d_cavity_centrelines_are_the_z_average_of_its_layers():
 
     fluid = state.kind == int(ParticleKind.FLUID)
     z0 = fluid & (x[:, 2] == x[fluid, 2].min())
-    kernel = type(scene.step.kernel)(scene.step.kernel.smoothing_length, 2)
-    layer = metrics.cavity_centreline_errors([x[z0, :2]], [u[z0, :2]], kernel, lid_velocity=1.0)
+    kernel = type(scene.kernel)(scene.kernel.smoothing_length, 2)
+    layer = cavity_centreline_errors([x[z0, :2]], [u[z0, :2]], kernel, lid_velocity=1.0)
     assert torch.isfinite(torch.tensor(errors["rms"]))
     assert abs(errors["rms"] - layer["rms"]) < 1e-12
     assert abs(errors["max"] - layer["max"]) < 1e-12

@@ -11,8 +11,12 @@ import math
 
 import pytest
 
-from torchsph.scene.validation import (dam_break, hydrostatic, lid_driven_cavity, lid_driven_cavity_3d, poiseuille,
-                                      taylor_green)
+from torchsph.cases.dam_break import validate as dam_break
+from torchsph.cases.hydrostatic import validate as hydrostatic
+from torchsph.cases.lid_driven_cavity import validate as lid_driven_cavity
+from torchsph.cases.lid_driven_cavity_3d import validate as lid_driven_cavity_3d
+from torchsph.cases.poiseuille import validate as poiseuille
+from torchsph.cases.taylor_green import validate as taylor_green
 
 
 def test_hydrostatic_tank_settles_to_rho_g_h():

@@ -40,7 +40,9 @@ def main() -> int:
 
         import torchsph
         from torchsph.integrate.loop import RunStats, SimulationError, simulate
-        from torchsph.scene.scenes import DamBreakConfig, TaylorGreenConfig, build_scene
+        from torchsph.cases.dam_break import DamBreakConfig
+        from torchsph.cases.taylor_green import TaylorGreenConfig
+        from torchsph.cases import build_scene
 
         torch.set_num_threads(int(spec["threads"]))
         if spec["case"] == "dam-break":
@@ -63,7 +65,7 @@ def main() -> int:
         meta = holder["meta"]
         meta.update({
             "version": getattr(torchsph, "__version__", "?"), "dtype": cfg.solver.dtype,
-            "support_radius": float(scene.step.kernel.support_radius),
+            "support_radius": float(scene.kernel.support_radius),
             "kernel": f"{cfg.solver.kernel}, h = {cfg.solver.smoothing_length_ratio} dx",
             "integrator": cfg.solver.integrator, "cfl": cfg.solver.cfl,
             "pressure_sweeps": cfg.solver.pressure_sweeps, "skin_ratio": cfg.solver.skin_ratio,
