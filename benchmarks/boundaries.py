@@ -51,13 +51,12 @@ from torchsph.boundary.maps import boundary_values_by_quadrature, build_map
 from torchsph.boundary.sdf import HalfSpace, Polygon2D, SignedDistance, Union
 from torchsph.eisph.config import EISPHConfig, ViscosityForm
 from torchsph.eisph.map_boundaries import map_boundary_forces
-from torchsph.eisph.step import EISPHStep
 from torchsph.integrate.loop import RunStats, simulate
 from torchsph.particles.kinds import ParticleKind
 from torchsph.particles.state import ParticleState
 from torchsph.cases.dam_break import front_rms_error, martin_moyce_front
 from torchsph.cases.reference import wall_force
-from torchsph.scene.map_walls import (MAP_SPACING_RATIO, RoundBottomTank, WallModel, map_boundary, open_tank,
+from torchsph.scene.map_walls import (MAP_SPACING_RATIO, MapWall, RoundBottomTank, WallModel, open_tank,
                                       tank_map_bounds)
 from torchsph.scene.sampling import lattice_block
 from torchsph.cases.dam_break import DamBreakConfig
@@ -67,6 +66,7 @@ from torchsph.scene.assemble import assemble_state as _assemble
 from torchsph.cases import build_scene
 from torchsph.cases.dam_break import dam_break_front
 from torchsph.sph.kernels import kernel_from_name
+from torchsph.integrate.integrators import integrator_from_name
 from torchsph.integrate.setup import build_step
 
 WALLS = ("particles", "density-map", "volume-map")
@@ -131,11 +131,11 @@ class PenetrationWatch:
                 "depth_over_dx": max(0.0, -self.min_phi) / dx}
 
 
-def _counter(scene, dx: float, min_phi: float) -> dict:
+def _counter(step, dx: float, min_phi: float) -> dict:
     """The maps' projection counts and the closest approach of a fluid particle to a wall over the run [dx],
     *before* any projection: ``min(phi after the steps, clearance - deepest projected)`` (the second is the
     map's interpolated ``phi``, exact for a plane)."""
-    stage = build_step(scene).map_boundaries
+    stage = step.map_boundaries
     if stage is None:
         return {"projections": 0, "projection_steps": 0, "projected_depth_over_dx": 0.0, "closest_over_dx": min_phi / dx}
     c = stage.counter
@@ -150,13 +150,15 @@ def _run(scene, sdf: SignedDistance, *, t_end: float, frames: int) -> tuple[list
     """Run ``scene`` to ``t_end`` [s] with ``frames`` frames; penetration checked after every step."""
     stats = RunStats()
     watch = PenetrationWatch(sdf, scene.state.num_particles)
-    handle = build_step(scene).register_forward_hook(watch)
+    step = build_step(scene)
+    handle = step.register_forward_hook(watch)
     try:
-        out = list(simulate(scene, t_end=t_end, frame_interval=t_end / frames, progress=False, stats=stats))
+        out = list(simulate(scene, t_end=t_end, frame_interval=t_end / frames, progress=False, stats=stats,
+                            integrator=integrator_from_name(scene.solver.integrator, step)))
     finally:
         handle.remove()
     dx = scene.particle_spacing
-    return out, stats, {**watch.report(dx), **_counter(scene, dx, watch.min_phi), "particles": stats.num_particles,
+    return out, stats, {**watch.report(dx), **_counter(step, dx, watch.min_phi), "particles": stats.num_particles,
                         "fluid": int(scene.state.is_fluid.sum()), "steps": stats.steps, "wall_s": stats.wall_time,
                         "ms_per_step": 1e3 * stats.wall_time / max(stats.steps, 1)}
 
@@ -214,22 +216,23 @@ def _sdf_scene(name: str, *, dx: float, lattice: tuple[tuple[float, float], tupl
     pressure = None if hydrostatic_top is None else rest_density * gravity * (hydrostatic_top - fluid[:, 1])
     state = _assemble(fluid, wall_list, rest_density=rest_density, spacing=dx, fluid_velocity=fluid_velocity,
                       fluid_pressure=pressure)
-    kernel = kernel_from_name(solver.kernel, solver.smoothing_length_ratio * dx, 2)
     eisph = _eisph(solver, rest_density, viscosity)
-    boundaries = []
+    map_walls = []
     for k, (body, map_bounds) in enumerate(bodies):
         if k < particle_bodies:
             continue
         model = WallModel.DENSITY_MAP if walls == MIXED else WallModel(walls)
-        boundaries.append(map_boundary(body, kernel, model, spacing=dx, bounds=map_bounds, slip=eisph.wall_slip))
-    step = EISPHStep(eisph, kernel, body_force=(0.0, -gravity), boundaries=tuple(boundaries))
-    return Scene(name, None, state, step, None, bounds, dx, reference_speed, gravity, t_end, solver)
+        map_walls.append(MapWall(body, model, map_bounds, slip=eisph.wall_slip))
+    return Scene(name, None, state, None, bounds, dx, reference_speed, gravity, t_end, solver, eisph,
+                 body_force=(0.0, -gravity), map_walls=tuple(map_walls))
 
 
 def _timed(build):
-    """``(scene, seconds)`` of ``build()``; the peak resident memory after it goes to ``BUILD_RSS``."""
+    """``(scene, seconds)`` of ``build()`` and its step (the maps are built or loaded there); the peak
+    resident memory after it goes to ``BUILD_RSS``."""
     started = time.perf_counter()
     scene = build()
+    build_step(scene)
     BUILD_RSS.append(_rss_mb())
     return scene, time.perf_counter() - started
 
@@ -440,15 +443,16 @@ def step_time_case(resolution: int, repeats: int) -> list[dict]:
         pairs = find_pairs(scene.state.position, cutoff=(1.0 + scene.solver.skin_ratio) * scene.kernel.support_radius)
         cases[walls] = (scene, pairs)
     best = {w: [math.inf, math.inf, math.inf] for w in WALLS}
-    dt = 0.1 * cases["particles"][0].step.kernel.smoothing_length / cases["particles"][0].reference_speed
+    steps = {walls: build_step(scene) for walls, (scene, _) in cases.items()}
+    dt = 0.1 * cases["particles"][0].kernel.smoothing_length / cases["particles"][0].reference_speed
     with torch.no_grad():
         for _ in range(repeats):
             for walls, (scene, pairs) in cases.items():
                 state = scene.state
                 started = time.perf_counter()
-                result = build_step(scene)(state, pairs, dt)
+                result = steps[walls](state, pairs, dt)
                 best[walls][0] = min(best[walls][0], time.perf_counter() - started)
-                stage = build_step(scene).map_boundaries
+                stage = steps[walls].map_boundaries
                 if stage is not None:
                     started = time.perf_counter()
                     contact = stage(state, scene.physics.rest_density)

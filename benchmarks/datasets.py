@@ -33,6 +33,7 @@ from pathlib import Path
 import h5py
 import torch
 
+from torchsph.cases import CASES
 from torchsph.datasets.generate import _prepare_run, generate_dataset, load_recipe, trajectory_path
 from torchsph.integrate.loop import RunStats, SimulationError, simulate
 from torchsph.io.atomic import atomic_write_text
@@ -45,7 +46,7 @@ END_TO_END = ("tgv2d", "dam2d")
 
 def end_to_end(name: str, frames: int) -> dict:
     """Generate 3 short trajectories of ``name`` (``frames`` frames each) through the real pipeline."""
-    recipe = load_recipe(ROOT / "datasets" / name / "recipe.toml")
+    recipe = load_recipe(ROOT / "datasets" / name / "recipe.toml", CASES)
     recipe = dataclasses.replace(recipe, t_end=(frames - 1) * recipe.frame_spacing, max_extra_seeds=0)
     recipe = recipe.with_trajectories(3)
     with tempfile.TemporaryDirectory() as tmp:
@@ -68,7 +69,7 @@ def end_to_end(name: str, frames: int) -> dict:
 
 def solver_rate(name: str, steps: int) -> dict:
     """Particle-steps/s of the recipe's scene from its randomised initial state, one thread."""
-    recipe = load_recipe(ROOT / "datasets" / name / "recipe.toml")
+    recipe = load_recipe(ROOT / "datasets" / name / "recipe.toml", CASES)
     torch.set_num_threads(1)
     scene, _, state = _prepare_run(recipe, recipe.seed)
     with warnings.catch_warnings():

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from torch.utils.data import DataLoader
 
+from torchsph.cases import CASES
 from torchsph.datasets.generate import generate_dataset, recipe_from_dict
 from torchsph.loader import TrajectoryDataset
 
@@ -40,7 +41,7 @@ def main() -> None:
             "splits": {"train": 3, "valid": 1, "test": 1},
             "initial": {"jitter": 0.1, "relax_iterations": 5},
         },
-    })
+    }, CASES)
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out if args.out is not None else Path(tmp) / "2D_TGV_256_example"
         report = generate_dataset(recipe, out, progress=False)

@@ -10,6 +10,7 @@ from torchsph.compile import CompiledStep, compile_step
 from torchsph.eisph import EISPHConfig, EISPHStep, StepResult, ViscosityForm, WallSlip
 from torchsph.integrate.integrators import RK4, Heun, SymplecticEuler, integrator_from_name
 from torchsph.integrate.loop import SimulationError, simulate
+from torchsph.integrate.setup import build_step
 from torchsph.learning import PhysicalParameters, rollout
 from torchsph.memory import retain_freed_memory
 from torchsph.neighbours import Domain, NeighbourPairs, VerletList, build_verlet_list, cell_order, find_pairs
@@ -50,6 +51,7 @@ __all__ = [
     "CASES",
     "Case",
     "build_scene",
+    "build_step",
     "default_config",
     "ParticleState",
     "ParticleKind",

@@ -17,7 +17,6 @@ import pytest
 import torch
 
 from torchsph.datasets import generate as gen
-from torchsph.cases import case_of as case_export
 from torchsph.datasets.export import randomised_state
 from torchsph.datasets.frames import frame_velocities
 from torchsph.datasets.generate import (
@@ -32,7 +31,7 @@ from torchsph.datasets.lagrangebench import SPLITS, read_lagrangebench
 from torchsph.integrate.loop import SimulationError
 from torchsph.io import atomic
 from torchsph.loader import TrajectoryDataset
-from torchsph.cases import build_scene
+from torchsph.cases import CASES, build_scene
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -56,7 +55,7 @@ TINY = {
 def tiny_recipe(**dataset_changes) -> DatasetRecipe:
     data = json.loads(json.dumps(TINY))
     data["dataset"].update(dataset_changes)
-    return recipe_from_dict(data)
+    return recipe_from_dict(data, CASES)
 
 
 def split_arrays(directory: Path) -> dict[str, list[np.ndarray]]:
@@ -168,7 +167,7 @@ def test_time_split_resume_equals_an_uninterrupted_run(tmp_path, monkeypatch):
                     "checkpoint_frames": 3, "time_split": {"skip_frames": 2, "train": 7, "valid": 4, "test": 4},
                     "initial": {"jitter": 0.1}},
     }
-    recipe = recipe_from_dict(data)
+    recipe = recipe_from_dict(data, CASES)
     whole = tmp_path / "whole" / "2D_RPF_128_tiny"
     generate_dataset(recipe, whole, progress=False)
 
@@ -255,7 +254,7 @@ def test_recipe_with_shifting_is_refused():
     data = json.loads(json.dumps(TINY))
     data["shifting"] = 6.0
     with pytest.raises(ValueError, match="shifting"):
-        recipe_from_dict(data)
+        recipe_from_dict(data, CASES)
     assert tiny_recipe().scene.shifting == 0.0  # the scene default (6) is forced off
 
 
@@ -273,12 +272,12 @@ def test_bad_recipe_values_name_the_field(changes, field):
 
 
 def test_trajectories_override_scales_the_splits():
-    recipe = load_recipe(REPO / "datasets" / "tgv2d" / "recipe.toml")
+    recipe = load_recipe(REPO / "datasets" / "tgv2d" / "recipe.toml", CASES)
     assert dataclasses.astuple(recipe.with_trajectories(4).splits) == (2, 1, 1)
     assert dataclasses.astuple(recipe.with_trajectories(200).splits) == (100, 50, 50)
     with pytest.raises(ValueError, match="trajectories"):
         recipe.with_trajectories(2)
-    rpf = load_recipe(REPO / "datasets" / "rpf2d" / "recipe.toml")
+    rpf = load_recipe(REPO / "datasets" / "rpf2d" / "recipe.toml", CASES)
     with pytest.raises(ValueError, match="time-splits"):
         rpf.with_trajectories(3)
 
@@ -300,9 +299,9 @@ SECTION_5 = {
 @pytest.mark.parametrize("name", sorted(SECTION_5))
 def test_recipes_match_the_lagrangebench_cases(name):
     dim, particles, dx, spacing, t_end, split = SECTION_5[name]
-    recipe = load_recipe(REPO / "datasets" / name / "recipe.toml")
+    recipe = load_recipe(REPO / "datasets" / name / "recipe.toml", CASES)
     scene = build_scene(recipe.scene)
-    export = case_export(scene)
+    export = recipe.case.export(scene)
     assert scene.state.dim == dim
     assert int(export.keep.sum()) == particles
     assert scene.particle_spacing == pytest.approx(dx, rel=1e-12)
@@ -322,7 +321,7 @@ def test_randomised_cavity_starts_at_the_pinned_mean_pressure(name):
     # The cavity pins its mean fluid pressure at rho U^2 (background_pressure): a seed's jittered start
     # begins there, as the scene's lattice does, not at 0 (its first wall pressures are extrapolated
     # from it).
-    recipe = load_recipe(REPO / "datasets" / name / "recipe.toml")
+    recipe = load_recipe(REPO / "datasets" / name / "recipe.toml", CASES)
     scene = build_scene(recipe.scene)
     state = randomised_state(scene, generator=torch.Generator().manual_seed(0), jitter=0.25, relax_iterations=2)
     level = torch.full((int(state.is_fluid.sum()),), scene.physics.background_pressure, dtype=state.pressure.dtype)

@@ -22,7 +22,7 @@ from torchsph.eisph.map_boundaries import (MapBoundaries, MapBoundary, boundary_
                                            map_boundary_forces, steepest_slope_radius)
 from torchsph.eisph.config import ViscosityForm
 from torchsph.integrate.integrators import integrator_from_name
-from torchsph.integrate.loop import RunStats, simulate
+from torchsph.integrate.loop import simulate
 from torchsph.neighbours import find_pairs
 from torchsph.particles import ParticleState
 from torchsph.particles.kinds import ParticleKind

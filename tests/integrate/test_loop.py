@@ -8,7 +8,6 @@ import math
 import pytest
 import torch
 
-from torchsph.eisph import EISPHStep
 from torchsph.integrate.integrators import integrator_from_name
 from torchsph.integrate.loop import SPEED_LIMIT_FACTOR, RunStats, SimulationError, simulate
 from torchsph.neighbours import cell_order

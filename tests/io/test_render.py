@@ -14,7 +14,7 @@ from PIL import Image  # noqa: E402  (a matplotlib dependency)
 import torchsph  # noqa: E402
 from torchsph.cli import main  # noqa: E402
 from torchsph.io import Frame, RunFileWriter, read_run_file  # noqa: E402
-from torchsph.io.plots import plot_validation  # noqa: E402
+from torchsph.api import plot_validation  # noqa: E402
 from torchsph.io.render import render_run  # noqa: E402
 
 
@@ -131,7 +131,7 @@ def test_plot_validation_png(runs, tmp_path, scene):
 
 
 def test_plot_validation_without_reference(runs, tmp_path):
-    with pytest.raises(ValueError, match="no reference curve.*dam-break, poiseuille, taylor-green, hydrostatic"):
+    with pytest.raises(ValueError, match="no reference curve.*hydrostatic, dam-break, poiseuille, taylor-green, lid-driven-cavity"):
         plot_validation(runs["reverse-poiseuille"], tmp_path / "v.png")
     assert not (tmp_path / "v.png").exists()
 

@@ -15,8 +15,6 @@ while eps moves them by ~1e-4 and ~1e-2 Pa).
 
 from __future__ import annotations
 
-import dataclasses
-
 import pytest
 import torch
 

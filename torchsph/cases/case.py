@@ -7,7 +7,6 @@ and one ``Case`` naming them; ``torchsph.cases.CASES`` lists the cases in one ta
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Protocol, Sequence
@@ -16,7 +15,7 @@ import torch
 from torch import Tensor
 
 from torchsph.datasets.export import CaseExport
-from torchsph.io.runfile import Frame, RunFile
+from torchsph.io.runfile import Frame
 from torchsph.scene.scene import Scene
 
 __all__ = ["Case", "Builder"]
@@ -66,5 +65,3 @@ class Case:
             raise ValueError(f"case {self.name!r}: its config class {self.config.__name__} must say "
                              f"SCENE = {self.name!r}, got {getattr(self.config, 'SCENE', None)!r}")
 
-
-PlotPath = str | os.PathLike[str]

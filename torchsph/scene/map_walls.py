@@ -59,13 +59,14 @@ class MapWall:
     Attributes:
         shape: the boundary (``phi > 0`` in the fluid).
         model: ``WallModel.DENSITY_MAP`` or ``WallModel.VOLUME_MAP``.
-        bounds: ``(lower, upper)`` [m] the map covers (see ``tank_map_bounds``).
+        bounds: ``(lower, upper)`` [m] the map covers (see ``tank_map_bounds``); ``None``: the shape's
+            surface bounds grown by the map's band (``torchsph.boundary.maps.build_map``).
         slip: the viscous wall condition.
     """
 
     shape: SignedDistance
     model: WallModel
-    bounds: tuple[tuple[float, ...], tuple[float, ...]]
+    bounds: tuple[tuple[float, ...], tuple[float, ...]] | None = None
     slip: WallSlip = WallSlip.NO_SLIP
 
     def __post_init__(self) -> None:

@@ -1,15 +1,30 @@
-"""The validation helpers of ``torchsph.scene.validation``."""
+"""The 3D lid-driven cavity against its reference (``torchsph.cases.lid_driven_cavity_3d``).
+
+The default run holds short versions; the full acceptance runs of ``benchmarks/validation.py`` are
+marked ``slow`` (``pytest -m slow``). Tolerances are the physical targets; where a short version
+uses a shorter horizon or a coarser resolution, the comment says what that changes.
+"""
 
 from __future__ import annotations
 
+import pytest
 import torch
 
+from torchsph.cases import build_scene
+from torchsph.cases._cavity import cavity_centreline_errors, cavity_errors
+from torchsph.cases.lid_driven_cavity_3d import LidDrivenCavity3DConfig
+from torchsph.cases.lid_driven_cavity_3d import validate as lid_driven_cavity_3d
 from torchsph.io.runfile import Frame
 from torchsph.particles.kinds import ParticleKind
-from torchsph.cases._cavity import cavity_centreline_errors
-from torchsph.cases.lid_driven_cavity_3d import LidDrivenCavity3DConfig
-from torchsph.cases import build_scene
-from torchsph.cases._cavity import cavity_errors
+
+
+@pytest.mark.slow
+def test_lid_driven_cavity_3d_full():
+    # The LDC 3D dataset cavity (24 across, periodic z, h = dx) to t = 20 s: its flow is the 2D one,
+    # so the z-averaged centrelines meet Ghia's to O(dx / L), and no fluid enters the walls.
+    r = lid_driven_cavity_3d(24)
+    assert r["error"] <= 1.0 / 24
+    assert r["fluid_inside_walls_max"] == 0
 
 
 def test_3d_cavity_centrelines_are_the_z_average_of_its_layers():
