@@ -67,8 +67,9 @@ class PhysicalParameters(nn.Module):
 
     Example::
 
-        params = PhysicalParameters.from_step(scene.step, ["viscosity"])
-        step = scene.step.replace(physical_parameters=params)
+        step = torchsph.build_step(scene)
+        params = PhysicalParameters.from_step(step, ["viscosity"])
+        step = step.replace(physical_parameters=params)
         optimiser = torch.optim.Adam(step.parameters(), lr=1e-3)
     """
 
