@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import pytest
 
+from torchsph.cases import CASES
 from torchsph.cases.dam_break import validate as dam_break
 
 
@@ -26,3 +27,9 @@ def test_dam_break_full():
     assert r["error"] <= 0.15
     assert r["T_end"] >= 8.0 - 1e-6
     assert r["fluid_inside_walls_max"] == 0
+
+
+def test_the_reference_is_martin_and_moyce_sorted_by_time():
+    ref = CASES["dam-break"].reference()
+    assert ref.shape[1] == 2 and ref.shape[0] > 10
+    assert (ref[1:, 0] >= ref[:-1, 0]).all() and ref[0, 1] >= 1.0  # Z starts at the column width

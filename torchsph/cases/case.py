@@ -49,6 +49,8 @@ class Case:
         initial_fields: ``initial_fields(scene, fluid_position [F, d]) -> (velocity [F, d], pressure [F])``
             of the initial condition at moved (jittered) fluid positions, for dataset seeds; ``None``:
             the scene starts at rest at its lattice's uniform pressure.
+        reference: ``reference()``: the measured or tabulated data the metric compares with, read from
+            the shipped CSV (``torchsph/data``); ``None``: an analytic reference or none.
     """
 
     name: str
@@ -59,6 +61,7 @@ class Case:
     pictures: Callable[[Scene, Sequence[Frame], Path], None] | None = None
     export: Callable[[Scene], CaseExport] | None = None
     initial_fields: Callable[[Scene, Tensor], tuple[Tensor, Tensor]] | None = None
+    reference: Callable[[], object] | None = None
 
     def __post_init__(self) -> None:
         if getattr(self.config, "SCENE", None) != self.name:

@@ -197,4 +197,4 @@ def front_picture(scene: Scene, frames: Sequence[Frame], path: Path) -> None:
 
 
 CASE = Case("dam-break", DamBreakConfig, build_dam_break, metrics=dam_break_metrics, plot=plot_dam_break,
-            pictures=front_picture)
+            pictures=front_picture, reference=martin_moyce_front)

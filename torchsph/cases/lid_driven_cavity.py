@@ -8,7 +8,7 @@ from typing import Any, ClassVar
 import torch
 
 from torchsph.cases._cavity import (cavity_background_pressure, cavity_export, cavity_metrics, cavity_row,
-                                    cavity_walls, plot_cavity)
+                                    cavity_walls, ghia_centrelines, plot_cavity)
 from torchsph.cases._common import build_dtype, with_solver
 from torchsph.cases.case import Case
 from torchsph.datasets.export import CaseExport
@@ -84,4 +84,4 @@ def export_lid_driven_cavity(scene: Scene) -> CaseExport:
 
 
 CASE = Case("lid-driven-cavity", LidDrivenCavityConfig, build_lid_driven_cavity, metrics=cavity_metrics,
-            plot=plot_cavity, export=export_lid_driven_cavity)
+            plot=plot_cavity, export=export_lid_driven_cavity, reference=ghia_centrelines)

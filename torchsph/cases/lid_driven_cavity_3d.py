@@ -8,7 +8,7 @@ from typing import Any, ClassVar
 import torch
 
 from torchsph.cases._cavity import (cavity_background_pressure, cavity_export, cavity_metrics, cavity_row,
-                                    cavity_walls)
+                                    cavity_walls, ghia_centrelines)
 from torchsph.cases._common import build_dtype, dataset_wall_layers, with_solver
 from torchsph.cases.case import Case
 from torchsph.datasets.export import CaseExport
@@ -96,4 +96,4 @@ def export_lid_driven_cavity_3d(scene: Scene) -> CaseExport:
 
 
 CASE = Case("lid-driven-cavity-3d", LidDrivenCavity3DConfig, build_lid_driven_cavity_3d, metrics=cavity_metrics,
-            export=export_lid_driven_cavity_3d)
+            export=export_lid_driven_cavity_3d, reference=ghia_centrelines)
