@@ -26,12 +26,12 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from torchsph.io.atomic import atomic_write_text  # noqa: E402
+from torchsph.cases import build_scene  # noqa: E402
+from torchsph.cases.taylor_green import TaylorGreenConfig  # noqa: E402
 from torchsph.integrate.batch import run_batched  # noqa: E402
 from torchsph.integrate.integrators import integrator_from_name  # noqa: E402
-from torchsph.cases.taylor_green import TaylorGreenConfig
-from torchsph.cases import build_scene
-from torchsph.integrate.setup import build_step
+from torchsph.integrate.setup import build_step  # noqa: E402
+from torchsph.io.atomic import atomic_write_text  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -46,28 +46,28 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchsph.io.atomic import atomic_write_text
 from torchsph.boundary.maps import boundary_values_by_quadrature, build_map
 from torchsph.boundary.sdf import HalfSpace, Polygon2D, SignedDistance, Union
+from torchsph.cases.dam_break import front_rms_error, martin_moyce_front
+from torchsph.cases.reference import wall_force
 from torchsph.eisph.config import EISPHConfig, ViscosityForm
 from torchsph.eisph.map_boundaries import map_boundary_forces
 from torchsph.integrate.loop import RunStats, simulate
+from torchsph.io.atomic import atomic_write_text
 from torchsph.particles.kinds import ParticleKind
 from torchsph.particles.state import ParticleState
-from torchsph.cases.dam_break import front_rms_error, martin_moyce_front
-from torchsph.cases.reference import wall_force
 from torchsph.scene.map_walls import (MAP_SPACING_RATIO, MapWall, RoundBottomTank, WallModel, open_tank,
                                       tank_map_bounds)
-from torchsph.scene.sampling import lattice_block
-from torchsph.cases.dam_break import DamBreakConfig
-from torchsph.cases.hydrostatic import HydrostaticConfig
-from torchsph.scene.scene import Scene, SolverSettings, wall_layer_count as _wall_layers
-from torchsph.scene.assemble import assemble_state as _assemble
 from torchsph.cases import build_scene
+from torchsph.cases.dam_break import DamBreakConfig
 from torchsph.cases.dam_break import dam_break_front
-from torchsph.sph.kernels import kernel_from_name
+from torchsph.cases.hydrostatic import HydrostaticConfig
 from torchsph.integrate.integrators import integrator_from_name
 from torchsph.integrate.setup import build_step
+from torchsph.scene.assemble import assemble_state as _assemble
+from torchsph.scene.sampling import lattice_block
+from torchsph.scene.scene import Scene, SolverSettings, wall_layer_count as _wall_layers
+from torchsph.sph.kernels import kernel_from_name
 
 WALLS = ("particles", "density-map", "volume-map")
 #: the obstacle's extra variant: tank as particle walls, wedge as a density map

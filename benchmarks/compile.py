@@ -43,15 +43,15 @@ if str(ROOT) not in sys.path:
 
 from torch._dynamo.utils import counters  # noqa: E402
 
-from torchsph.io.atomic import atomic_write_text
+from torchsph.cases import build_scene  # noqa: E402
+from torchsph.cases.dam_break import DamBreakConfig  # noqa: E402
 from torchsph.compile import CompiledStep  # noqa: E402
 from torchsph.integrate.integrators import integrator_from_name  # noqa: E402
+from torchsph.integrate.setup import build_step  # noqa: E402
 from torchsph.integrate.timestep import time_step_limits  # noqa: E402
+from torchsph.io.atomic import atomic_write_text  # noqa: E402
 from torchsph.neighbours.pairs import cell_order  # noqa: E402
 from torchsph.neighbours.verlet import build_verlet_list  # noqa: E402
-from torchsph.cases.dam_break import DamBreakConfig
-from torchsph.cases import build_scene
-from torchsph.integrate.setup import build_step
 
 #: (name, pair-list mode): "within" = the per-step compacted list ``simulate`` passes, "skin" = the whole
 #: Verlet list (skin pairs included)

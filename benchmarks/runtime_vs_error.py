@@ -32,13 +32,13 @@ from typing import Callable
 import torch
 from neighbours import cpu_model  # the script's own folder is on sys.path
 
-from torchsph.io.atomic import atomic_write_text
-from torchsph.integrate.loop import SimulationError
 from torchsph.cases import default_config
 from torchsph.cases.dam_break import validate as dam_break
 from torchsph.cases.hydrostatic import validate as hydrostatic
 from torchsph.cases.poiseuille import validate as poiseuille
 from torchsph.cases.taylor_green import validate as taylor_green
+from torchsph.integrate.loop import SimulationError
+from torchsph.io.atomic import atomic_write_text
 
 INTEGRATORS = ("symplectic-euler", "rk2", "rk4")
 KERNELS = ("wendland_c2", "cubic_spline")

@@ -29,14 +29,14 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from torchsph.io.atomic import atomic_write_text
-from torchsph.integrate.integrators import integrator_from_name
-from torchsph.neighbours.verlet import build_verlet_list
+from torchsph.cases import build_scene
 from torchsph.cases.dam_break import DamBreakConfig
 from torchsph.cases.hydrostatic import HydrostaticConfig
 from torchsph.cases.taylor_green import TaylorGreenConfig
-from torchsph.cases import build_scene
+from torchsph.integrate.integrators import integrator_from_name
 from torchsph.integrate.setup import build_step
+from torchsph.io.atomic import atomic_write_text
+from torchsph.neighbours.verlet import build_verlet_list
 
 STAGES = ("walls", "non_pressure", "learned_acceleration", "map_boundaries", "pressure", "pressure_gradient")
 

@@ -39,16 +39,16 @@ from typing import Callable
 import numpy as np
 import torch
 
-from torchsph.io.atomic import atomic_write_text
+from torchsph.cases import build_scene
+from torchsph.cases.dam_break import DamBreakConfig
+from torchsph.cases.taylor_green import TaylorGreenConfig, taylor_green_velocity
 from torchsph.integrate.loop import RunStats, SimulationError, simulate
 from torchsph.integrate.timestep import time_step_limits
+from torchsph.io.atomic import atomic_write_text
 from torchsph.io.runfile import Frame, RunFileWriter, read_run_file
 from torchsph.neighbours.pairs import find_pairs
 from torchsph.scene.files import config_to_dict
-from torchsph.cases.dam_break import DamBreakConfig
 from torchsph.scene.scene import Scene
-from torchsph.cases.taylor_green import TaylorGreenConfig, taylor_green_velocity
-from torchsph.cases import build_scene
 
 INTEGRATORS = ("symplectic-euler", "rk2", "rk4")
 #: Courant numbers C = dt U_ref / h of the sweep (with each case's default C added)

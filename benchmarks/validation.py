@@ -22,16 +22,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchsph.io.atomic import atomic_write_text
 from torchsph.cases.dam_break import martin_moyce_front
-from torchsph.cases.poiseuille import poiseuille_velocity
-from torchsph.cases.taylor_green import TaylorGreenConfig
 from torchsph.cases.dam_break import validate as dam_break
 from torchsph.cases.hydrostatic import validate as hydrostatic
 from torchsph.cases.lid_driven_cavity import validate as lid_driven_cavity
 from torchsph.cases.lid_driven_cavity_3d import validate as lid_driven_cavity_3d
+from torchsph.cases.poiseuille import poiseuille_velocity
 from torchsph.cases.poiseuille import validate as poiseuille
+from torchsph.cases.taylor_green import TaylorGreenConfig
 from torchsph.cases.taylor_green import validate as taylor_green
+from torchsph.io.atomic import atomic_write_text
 
 def _table(rows: list[dict]) -> str:
     lines = ["| case | resolution | integrator | kernel, h/dx | metric | error | other | steps | wall s | "

@@ -14,9 +14,9 @@ import argparse
 import torch
 
 import torchsph
-from torchsph.learning import rebuild_pairs
 from torchsph.cases.taylor_green import TaylorGreenConfig
 from torchsph.integrate.setup import build_step
+from torchsph.learning import rebuild_pairs
 
 
 def main() -> None:

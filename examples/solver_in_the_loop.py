@@ -21,12 +21,12 @@ import torch
 from torch import nn
 
 import torchsph
+from torchsph.cases.poiseuille import PoiseuilleConfig
+from torchsph.integrate.setup import build_step
 from torchsph.learning import rebuild_pairs
 from torchsph.neighbours import NeighbourPairs
 from torchsph.particles import ParticleState
-from torchsph.cases.poiseuille import PoiseuilleConfig
 from torchsph.sph.scatter import sum_over_neighbours
-from torchsph.integrate.setup import build_step
 
 
 class Correction(nn.Module):

@@ -8,8 +8,8 @@ import argparse
 import torch
 
 import torchsph
-from torchsph.neighbours import build_verlet_list
 from torchsph.integrate.setup import build_step
+from torchsph.neighbours import build_verlet_list
 
 parser = argparse.ArgumentParser()
 parser.add_argument("--max-steps", type=int, default=50)

@@ -10,12 +10,12 @@ from typing import Any, Callable
 
 import torch
 
+from torchsph.cases import CASES, build_scene, case_named, default_config, load_scene_file
+from torchsph.cases.custom import OutputSettings
 from torchsph.integrate.loop import LoopCheckpoint, RunStats, SimulationError, simulate
 from torchsph.io.atomic import remove_dead_temporaries
 from torchsph.io.runfile import Frame, RunFileWriter, partial_path
 from torchsph.io.xdmf import write_xdmf
-from torchsph.cases import CASES, build_scene, case_named, default_config, load_scene_file
-from torchsph.cases.custom import OutputSettings
 from torchsph.scene.files import config_from_dict, config_to_dict, with_overrides
 from torchsph.scene.scene import Scene
 

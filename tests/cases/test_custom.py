@@ -10,19 +10,19 @@ import pytest
 import torch
 
 import torchsph
-from torchsph.cli import main
-from torchsph.integrate.loop import simulate
-from torchsph.io.runfile import read_run_file
-from torchsph.particles.kinds import ParticleKind
-from torchsph.cases.custom import CustomSceneConfig, DomainSpec, FluidBlock, WallBlock
 from torchsph.cases import load_scene_file
-from torchsph.scene.files import config_to_toml
 from torchsph.cases import CASES as SCENES, build_scene, default_config
+from torchsph.cases.custom import CustomSceneConfig, DomainSpec, FluidBlock, WallBlock
 from torchsph.cases.hydrostatic import HydrostaticConfig
 from torchsph.cases.lid_driven_cavity import LidDrivenCavityConfig
 from torchsph.cases.poiseuille import PoiseuilleConfig
-from torchsph.scene.scene import SolverSettings
+from torchsph.cli import main
+from torchsph.integrate.loop import simulate
 from torchsph.integrate.setup import build_step
+from torchsph.io.runfile import read_run_file
+from torchsph.particles.kinds import ParticleKind
+from torchsph.scene.files import config_to_toml
+from torchsph.scene.scene import SolverSettings
 
 SCENE_DIR = Path(__file__).parents[2] / "examples" / "scenes"
 SCENE_FILES = sorted(SCENE_DIR.glob("*.toml"))

@@ -27,11 +27,11 @@ from torchsph.datasets.generate import (
     recipe_from_dict,
     trajectory_path,
 )
+from torchsph.cases import CASES, build_scene
 from torchsph.datasets.lagrangebench import SPLITS, read_lagrangebench
 from torchsph.integrate.loop import SimulationError
 from torchsph.io import atomic
 from torchsph.loader import TrajectoryDataset
-from torchsph.cases import CASES, build_scene
 
 REPO = Path(__file__).resolve().parents[2]
 

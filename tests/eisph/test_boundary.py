@@ -6,10 +6,10 @@ import pytest
 import torch
 
 import torchsph.eisph.boundary as boundary
+from torchsph.cases import build_scene
+from torchsph.cases.dam_break import DamBreakConfig
 from torchsph.eisph.boundary import wall_fluid_pairs
 from torchsph.neighbours import NeighbourPairs, find_pairs
-from torchsph.cases.dam_break import DamBreakConfig
-from torchsph.cases import build_scene
 
 
 def _masked(pairs: NeighbourPairs, is_fluid: torch.Tensor) -> torch.Tensor:

@@ -20,19 +20,19 @@ from torchsph.eisph.forces import viscous_acceleration
 from torchsph.eisph.map_boundaries import (MapBoundaries, MapBoundary, boundary_position_divergence,
                                            boundary_viscous_acceleration, full_support_laplacian_weight,
                                            map_boundary_forces, steepest_slope_radius)
+from torchsph.cases import build_scene
+from torchsph.cases.dam_break import DamBreakConfig
+from torchsph.cases.hydrostatic import HydrostaticConfig
 from torchsph.eisph.config import ViscosityForm
 from torchsph.integrate.integrators import integrator_from_name
 from torchsph.integrate.loop import simulate
+from torchsph.integrate.setup import build_step
 from torchsph.neighbours import find_pairs
 from torchsph.particles import ParticleState
 from torchsph.particles.kinds import ParticleKind
 from torchsph.scene.sampling import lattice_block
-from torchsph.cases.dam_break import DamBreakConfig
-from torchsph.cases.hydrostatic import HydrostaticConfig
-from torchsph.cases import build_scene
 from torchsph.sph.kernels import WendlandC2
 from torchsph.sph.operators import pair_geometry
-from torchsph.integrate.setup import build_step
 
 F64 = torch.float64
 DX = 0.01

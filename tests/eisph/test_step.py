@@ -11,20 +11,20 @@ import math
 import pytest
 import torch
 
+from torchsph.cases import build_scene
+from torchsph.cases.dam_break import DamBreakConfig
+from torchsph.cases.taylor_green import TaylorGreenConfig
 from torchsph.eisph import EISPHConfig, EISPHStep, StepResult, ViscosityForm
 from torchsph.eisph.forces import viscous_acceleration
 from torchsph.eisph.pressure import explicit_pressure, velocity_and_position_divergence
 from torchsph.integrate.integrators import Integrator, integrator_from_name
+from torchsph.integrate.setup import build_step
 from torchsph.neighbours import Domain, NeighbourPairs, find_pairs
 from torchsph.particles import ParticleState
 from torchsph.scene.sampling import jitter, lattice_block
-from torchsph.cases.dam_break import DamBreakConfig
 from torchsph.scene.scene import SolverSettings
-from torchsph.cases.taylor_green import TaylorGreenConfig
-from torchsph.cases import build_scene
 from torchsph.sph.kernels import kernel_from_name
 from torchsph.sph.operators import pair_geometry
-from torchsph.integrate.setup import build_step
 
 F64 = torch.float64
 F32 = torch.float32

@@ -5,13 +5,13 @@ from __future__ import annotations
 import pytest
 import torch
 
-from torchsph.integrate.batch import concatenate_states, run_batched, split_states
-from torchsph.integrate.integrators import integrator_from_name
-from torchsph.neighbours import find_pairs
+from torchsph.cases import build_scene
 from torchsph.cases.dam_break import DamBreakConfig
 from torchsph.cases.taylor_green import TaylorGreenConfig
-from torchsph.cases import build_scene
+from torchsph.integrate.batch import concatenate_states, run_batched, split_states
+from torchsph.integrate.integrators import integrator_from_name
 from torchsph.integrate.setup import build_step
+from torchsph.neighbours import find_pairs
 
 F64 = torch.float64
 

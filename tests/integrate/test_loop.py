@@ -8,13 +8,13 @@ import math
 import pytest
 import torch
 
+from torchsph.cases import build_scene
+from torchsph.cases.dam_break import DamBreakConfig
 from torchsph.integrate.integrators import integrator_from_name
 from torchsph.integrate.loop import SPEED_LIMIT_FACTOR, RunStats, SimulationError, simulate
+from torchsph.integrate.setup import build_step
 from torchsph.neighbours import cell_order
 from torchsph.neighbours.brute_force import brute_force_pairs
-from torchsph.cases.dam_break import DamBreakConfig
-from torchsph.cases import build_scene
-from torchsph.integrate.setup import build_step
 
 F64 = torch.float64
 

@@ -20,11 +20,11 @@ import torch
 
 import torchsph
 from torchsph.api import checkpoint_path
+from torchsph.cases import build_scene
+from torchsph.cases.dam_break import DamBreakConfig
 from torchsph.cli import main
 from torchsph.integrate.loop import LoopCheckpoint, RunStats, SimulationError, simulate
 from torchsph.io.runfile import RunFileWriter, partial_path, read_run_file
-from torchsph.cases.dam_break import DamBreakConfig
-from torchsph.cases import build_scene
 
 ARRAYS = ("time", "step", "position", "velocity", "pressure", "density", "particle_type")
 #: a small dam break: 419 particles, 50 steps, 11 frames

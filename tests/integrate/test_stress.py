@@ -12,11 +12,11 @@ import pytest
 import torch
 
 import torchsph
-from torchsph.integrate.loop import SimulationError
-from torchsph.io.runfile import read_run_file
+from torchsph.cases import build_scene
 from torchsph.cases.dam_break import DamBreakConfig
 from torchsph.cases.taylor_green import TaylorGreenConfig
-from torchsph.cases import build_scene
+from torchsph.integrate.loop import SimulationError
+from torchsph.io.runfile import read_run_file
 
 _SPEC = importlib.util.spec_from_file_location("stress", Path(__file__).parents[2] / "benchmarks" / "stress.py")
 stress = importlib.util.module_from_spec(_SPEC)

@@ -12,9 +12,9 @@ import torch
 from PIL import Image  # noqa: E402  (a matplotlib dependency)
 
 import torchsph  # noqa: E402
+from torchsph.api import plot_validation  # noqa: E402
 from torchsph.cli import main  # noqa: E402
 from torchsph.io import Frame, RunFileWriter, read_run_file  # noqa: E402
-from torchsph.api import plot_validation  # noqa: E402
 from torchsph.io.render import render_run  # noqa: E402
 
 

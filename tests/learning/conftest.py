@@ -8,13 +8,13 @@ from dataclasses import dataclass
 import pytest
 import torch
 
+from torchsph.cases import build_scene
+from torchsph.cases.dam_break import DamBreakConfig
 from torchsph.eisph import EISPHStep
+from torchsph.integrate.setup import build_step
 from torchsph.neighbours import find_pairs
 from torchsph.particles import ParticleState
-from torchsph.cases.dam_break import DamBreakConfig
 from torchsph.scene.scene import Scene
-from torchsph.cases import build_scene
-from torchsph.integrate.setup import build_step
 
 F64 = torch.float64
 COLUMN = 0.05715  # Martin & Moyce's column width a [m]

@@ -7,16 +7,16 @@ import pytest
 import torch
 from torch import nn
 
+from torchsph.cases import build_scene
+from torchsph.cases.taylor_green import TaylorGreenConfig
 from torchsph.eisph import EISPHStep, ExplicitPressure, PressureInputs
 from torchsph.eisph.boundary import WallState
 from torchsph.integrate.integrators import integrator_from_name
+from torchsph.integrate.setup import build_step
 from torchsph.learning import FrameStep, FrameUnits, PerFrameAcceleration, rebuild_pairs, rollout
 from torchsph.loader.kinematics import rollout_accelerations
 from torchsph.neighbours import NeighbourPairs, find_pairs
 from torchsph.particles import ParticleState
-from torchsph.cases.taylor_green import TaylorGreenConfig
-from torchsph.cases import build_scene
-from torchsph.integrate.setup import build_step
 
 F64 = torch.float64
 STAGES = ("walls", "non_pressure", "learned_acceleration", "pressure", "pressure_gradient")

@@ -9,12 +9,12 @@ from pathlib import Path
 
 import pytest
 
-from torchsph.cases.custom import CustomSceneConfig, DomainSpec, FluidBlock, OutputSettings, WallBlock
 from torchsph.cases import config_from_dict, load_scene_file
-from torchsph.scene.files import config_to_dict, config_to_toml, with_overrides
 from torchsph.cases import CASES as SCENES, build_scene, default_config
-from torchsph.scene.scene import SolverSettings
+from torchsph.cases.custom import CustomSceneConfig, DomainSpec, FluidBlock, OutputSettings, WallBlock
 from torchsph.integrate.setup import build_step
+from torchsph.scene.files import config_to_dict, config_to_toml, with_overrides
+from torchsph.scene.scene import SolverSettings
 
 SCENE_FILES = sorted((Path(__file__).parents[2] / "examples" / "scenes").glob("*.toml"))
 
