@@ -14,8 +14,13 @@ from torchsph import backend
 from torchsph.backend import reference_path, use_fast_paths
 from torchsph.integrate.loop import simulate
 from torchsph.neighbours import Domain, build_verlet_list, cell_order, find_pairs
-from torchsph.scene.scenes import (DamBreakConfig, HydrostaticConfig, LidDrivenCavityConfig, PoiseuilleConfig,
-                                   TaylorGreenConfig, build_scene)
+from torchsph.cases import build_scene
+from torchsph.cases.dam_break import DamBreakConfig
+from torchsph.cases.hydrostatic import HydrostaticConfig
+from torchsph.cases.lid_driven_cavity import LidDrivenCavityConfig
+from torchsph.cases.poiseuille import PoiseuilleConfig
+from torchsph.cases.taylor_green import TaylorGreenConfig
+from torchsph.integrate.setup import build_step
 from torchsph.sph.scatter import sum_over_neighbours, sum_weighted_senders
 
 FLOATS = [torch.float32, torch.float64]
@@ -367,7 +372,7 @@ def test_acceptance_scenes_agree_on_both_paths(name):
         a, b = getattr(fast, field), getattr(ref, field)
         scale = float(b.abs().max())
         assert float((a - b).abs().max()) <= 1e-8 * max(scale, 1e-300), field
-    cutoff = scene.step.support_radius
+    cutoff = build_step(scene).support_radius
     # The same positions give the same pairs on both paths, bitwise...
     _assert_same_pairs(*both(find_pairs, ref.position, cutoff=cutoff, domain=scene.domain))
     # ... and each path's own final positions the same pairs, as sets.

@@ -13,7 +13,8 @@ from torchsph.integrate.batch import concatenate_states
 from torchsph.integrate.timestep import time_step_limits
 from torchsph.io.resume import ResumableOutput
 from torchsph.particles.state import ParticleState
-from torchsph.scene.scenes import build_scene, default_config
+from torchsph.cases import build_scene, default_config
+from torchsph.integrate.setup import build_step
 from torchsph.scene.files import with_overrides
 from torchsph.trajectory import LoopCheckpoint, RunStats, SimulationError
 
@@ -55,7 +56,7 @@ def test_time_step_rule_lands_on_the_stop_with_whole_steps() -> None:
 
 
 def test_neighbour_rebuild_restored_from_its_reference_positions_gives_the_same_pairs(scene) -> None:
-    support = scene.step.kernel.support_radius
+    support = build_step(scene).kernel.support_radius
     rebuild = NeighbourRebuild(support=support, skin=0.3 * support, domain=scene.domain, stage_reach=1.0)
     state, pairs, rebuilt = rebuild.pairs(scene.state, 1e-4, 1.0)
     assert rebuilt and rebuild.reference_position is not None
@@ -75,7 +76,7 @@ def test_neighbour_rebuild_restored_from_its_reference_positions_gives_the_same_
 
 
 def test_pair_search_keeps_the_scenes_of_a_batch_apart(scene) -> None:
-    search = PairSearch(scene.step.kernel.support_radius, scene.domain)
+    search = PairSearch(build_step(scene).kernel.support_radius, scene.domain)
     alone = search(scene.state)
     both = search(concatenate_states([scene.state, scene.state]))
     assert both.num_pairs == 2 * alone.num_pairs
@@ -144,10 +145,10 @@ def test_simulate_takes_the_step_to_integrate(scene) -> None:
     from torchsph.integrate.loop import simulate
 
     default = list(simulate(scene, t_end=0.004, frame_interval=0.002, progress=False))
-    given = list(simulate(scene, step=scene.step, t_end=0.004, frame_interval=0.002, progress=False))
+    step = build_step(scene)
+    given = list(simulate(scene, step=step, t_end=0.004, frame_interval=0.002, progress=False))
     assert len(default) == len(given) == 3
     assert all(torch.equal(a.position, b.position) and a.step == b.step for a, b in zip(default, given))
-    heavier = scene.step.replace(config=dataclasses.replace(scene.step.config,
-                                                            viscosity=10 * scene.step.config.viscosity))
+    heavier = step.replace(config=dataclasses.replace(step.config, viscosity=10 * step.config.viscosity))
     other = list(simulate(scene, step=heavier, t_end=0.004, frame_interval=0.002, progress=False))
     assert not torch.equal(other[-1].velocity, default[-1].velocity)

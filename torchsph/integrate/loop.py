@@ -18,15 +18,16 @@ from torchsph.integrate.integrators import Integrator, integrator_from_name
 from torchsph.integrate.policies import (SPEED_LIMIT_FACTOR, CheckpointPolicy, FluidGuard, FrameSchedule,
                                          NeighbourRebuild, TimeStepRule)
 from torchsph.particles.state import ParticleState
-from torchsph.scene.scenes import Scene
+from torchsph.integrate.setup import build_step
+from torchsph.scene.scene import Scene
 from torchsph.trajectory import Frame, LoopCheckpoint, RunStats, SimulationError, frame_of
 
 __all__ = ["SimulationError", "RunStats", "LoopCheckpoint", "SPEED_LIMIT_FACTOR", "simulate"]
 
 
 def _scene_step(scene: Scene) -> torch.nn.Module:
-    """The EISPH step of ``scene`` (the one place the loop asks a scene for it)."""
-    return scene.step
+    """The step that runs ``scene`` (built once per run)."""
+    return build_step(scene)
 
 
 def simulate(
