@@ -31,7 +31,7 @@ from torchsph.cases.taylor_green import TaylorGreenConfig  # noqa: E402
 from torchsph.integrate.batch import run_batched  # noqa: E402
 from torchsph.integrate.integrators import integrator_from_name  # noqa: E402
 from torchsph.integrate.setup import build_step  # noqa: E402
-from torchsph.io.atomic import atomic_write_text  # noqa: E402
+from torchsph.trajectory.atomic import atomic_write_text  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

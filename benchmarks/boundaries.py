@@ -53,7 +53,7 @@ from torchsph.cases.reference import wall_force
 from torchsph.eisph.config import EISPHConfig, ViscosityForm
 from torchsph.eisph.map_boundaries import map_boundary_forces
 from torchsph.integrate.loop import RunStats, simulate
-from torchsph.io.atomic import atomic_write_text
+from torchsph.trajectory.atomic import atomic_write_text
 from torchsph.particles.kinds import ParticleKind
 from torchsph.particles.state import ParticleState
 from torchsph.scene.map_walls import (MAP_SPACING_RATIO, MapWall, RoundBottomTank, WallModel, open_tank,
@@ -191,7 +191,7 @@ def _sdf_scene(name: str, *, dx: float, lattice: tuple[tuple[float, float], tupl
                rest_density: float = 1000.0, viscosity: float = 1e-6, gravity: float = 9.81,
                velocity: tuple[float, float] | None = None, hydrostatic_top: float | None = None,
                reference_speed: float, bounds=None, t_end: float) -> Scene:
-    """A 2D scene from signed distances, sampled as the custom scene samples (``torchsph.scene.custom``).
+    """A 2D scene from signed distances, sampled as the custom scene samples (``torchsph.cases.custom``).
 
     Lattice: cell centres ``(i + 1/2) dx`` over ``lattice``; fluid: the points ``fluid_mask`` keeps with
     ``phi > 0`` of every body; particle walls: the points with ``-layers dx < phi <= 0`` of the union of

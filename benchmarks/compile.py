@@ -45,11 +45,11 @@ from torch._dynamo.utils import counters  # noqa: E402
 
 from torchsph.cases import build_scene  # noqa: E402
 from torchsph.cases.dam_break import DamBreakConfig  # noqa: E402
-from torchsph.compile import CompiledStep  # noqa: E402
+from torchsph.integrate.compile import CompiledStep  # noqa: E402
 from torchsph.integrate.integrators import integrator_from_name  # noqa: E402
 from torchsph.integrate.setup import build_step  # noqa: E402
 from torchsph.integrate.timestep import time_step_limits  # noqa: E402
-from torchsph.io.atomic import atomic_write_text  # noqa: E402
+from torchsph.trajectory.atomic import atomic_write_text  # noqa: E402
 from torchsph.neighbours.pairs import cell_order  # noqa: E402
 from torchsph.neighbours.verlet import build_verlet_list  # noqa: E402
 

@@ -36,7 +36,7 @@ import torch
 from torchsph.cases import CASES
 from torchsph.datasets.generate import _prepare_run, generate_dataset, load_recipe, trajectory_path
 from torchsph.integrate.loop import RunStats, SimulationError, simulate
-from torchsph.io.atomic import atomic_write_text
+from torchsph.trajectory.atomic import atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"

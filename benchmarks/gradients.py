@@ -44,7 +44,7 @@ from pathlib import Path
 import torch
 
 from torchsph.integrate.setup import build_step
-from torchsph.io.atomic import atomic_write_text
+from torchsph.trajectory.atomic import atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"

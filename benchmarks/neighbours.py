@@ -82,7 +82,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from torchsph.io.atomic import atomic_write_text  # noqa: E402
+from torchsph.trajectory.atomic import atomic_write_text  # noqa: E402
 
 DX = 1.0
 CUTOFF = 2.6 * DX

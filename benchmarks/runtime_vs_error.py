@@ -38,7 +38,7 @@ from torchsph.cases.hydrostatic import validate as hydrostatic
 from torchsph.cases.poiseuille import validate as poiseuille
 from torchsph.cases.taylor_green import validate as taylor_green
 from torchsph.integrate.loop import SimulationError
-from torchsph.io.atomic import atomic_write_text
+from torchsph.trajectory.atomic import atomic_write_text
 
 INTEGRATORS = ("symplectic-euler", "rk2", "rk4")
 KERNELS = ("wendland_c2", "cubic_spline")

@@ -60,7 +60,7 @@ import torchsph  # noqa: E402
 
 from torchsph.cases.dam_break import DamBreakConfig  # noqa: E402
 from torchsph.cases.taylor_green_3d import TaylorGreen3DConfig  # noqa: E402
-from torchsph.io.atomic import atomic_write_text  # noqa: E402
+from torchsph.trajectory.atomic import atomic_write_text  # noqa: E402
 
 #: (dimension, resolution): dam-break resolution r gives about 2.05 r² particles (walls included), TGV 3D r³.
 SIZES = {2: (70, 221, 700), 3: (22, 46)}

@@ -35,7 +35,7 @@ from torchsph.cases.hydrostatic import HydrostaticConfig
 from torchsph.cases.taylor_green import TaylorGreenConfig
 from torchsph.integrate.integrators import integrator_from_name
 from torchsph.integrate.setup import build_step
-from torchsph.io.atomic import atomic_write_text
+from torchsph.trajectory.atomic import atomic_write_text
 from torchsph.neighbours.verlet import build_verlet_list
 
 STAGES = ("walls", "non_pressure", "learned_acceleration", "map_boundaries", "pressure", "pressure_gradient")

@@ -44,7 +44,7 @@ from torchsph.cases.dam_break import DamBreakConfig
 from torchsph.cases.taylor_green import TaylorGreenConfig, taylor_green_velocity
 from torchsph.integrate.loop import RunStats, SimulationError, simulate
 from torchsph.integrate.timestep import time_step_limits
-from torchsph.io.atomic import atomic_write_text
+from torchsph.trajectory.atomic import atomic_write_text
 from torchsph.io.runfile import Frame, RunFileWriter, read_run_file
 from torchsph.neighbours.pairs import find_pairs
 from torchsph.scene.files import config_to_dict

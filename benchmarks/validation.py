@@ -31,7 +31,7 @@ from torchsph.cases.poiseuille import poiseuille_velocity
 from torchsph.cases.poiseuille import validate as poiseuille
 from torchsph.cases.taylor_green import TaylorGreenConfig
 from torchsph.cases.taylor_green import validate as taylor_green
-from torchsph.io.atomic import atomic_write_text
+from torchsph.trajectory.atomic import atomic_write_text
 
 def _table(rows: list[dict]) -> str:
     lines = ["| case | resolution | integrator | kernel, h/dx | metric | error | other | steps | wall s | "

@@ -4,10 +4,10 @@ Data flow: scene -> particles -> neighbour pairs -> EISPH step -> integrator -> 
 """
 
 from torchsph._version import __version__
-from torchsph.api import RunResult, build_scene, run
+from torchsph.api import RunResult, build_scene, generate_dataset, load_recipe, recipe_from_dict, run
 from torchsph.backend import retain_freed_memory
 from torchsph.cases import CASES, Case, default_config
-from torchsph.compile import CompiledStep, compile_step
+from torchsph.integrate.compile import CompiledStep, compile_step
 from torchsph.eisph import EISPHConfig, EISPHStep, StepResult, ViscosityForm, WallSlip
 from torchsph.integrate.integrators import RK4, Heun, SymplecticEuler, integrator_from_name
 from torchsph.integrate.loop import simulate
@@ -39,6 +39,9 @@ __all__ = [
     "__version__",
     "run",
     "RunResult",
+    "generate_dataset",
+    "load_recipe",
+    "recipe_from_dict",
     "simulate",
     "compile_step",
     "CompiledStep",

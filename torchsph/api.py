@@ -10,6 +10,8 @@ from typing import Any, Sequence
 
 from torchsph.cases import CASES, build_scene, case_named, default_config, load_scene_file
 from torchsph.cases.custom import OutputSettings
+from torchsph.datasets import generate as _generate
+from torchsph.datasets.generate import DatasetRecipe, GenerationReport
 from torchsph.integrate.loop import simulate
 from torchsph.io.resume import checkpoint_path, open_run_file
 from torchsph.io.runfile import RunFileFrames, partial_path
@@ -19,7 +21,7 @@ from torchsph.scene.scene import Scene
 from torchsph.trajectory import Frame, RunStats, SimulationError
 
 __all__ = ["RunResult", "run", "resolve_config", "checkpoint_path", "build_scene", "scene_metrics",
-           "plot_validation", "validation_scenes"]
+           "plot_validation", "validation_scenes", "recipe_from_dict", "load_recipe", "generate_dataset"]
 
 logger = logging.getLogger(__name__)
 
@@ -241,3 +243,23 @@ def plot_validation(run_file_path: str | Path, out: str | Path, *, size: tuple[f
         return case.plot(scene, run, Path(out), size=size, dpi=dpi)
     except ValueError as exc:
         raise ValueError(f"{run_file_path}: {exc}") from None
+
+
+def recipe_from_dict(data: dict) -> DatasetRecipe:
+    """A dataset recipe from a parsed TOML document, its scene looked up among the built-in cases."""
+    return _generate.recipe_from_dict(data, CASES)
+
+
+def load_recipe(path: str | Path) -> DatasetRecipe:
+    """Read a TOML dataset recipe (a scene file with a ``[dataset]`` table) of a built-in case."""
+    return _generate.load_recipe(path, CASES)
+
+
+def generate_dataset(recipe: DatasetRecipe | str | Path, out: str | Path, **options: Any) -> GenerationReport:
+    """Generate the dataset a recipe (or a recipe file) describes into ``out``.
+
+    The options are those of :func:`torchsph.datasets.generate.generate_dataset`; recipe files are
+    read against the built-in cases.
+    """
+    options.setdefault("cases", CASES)
+    return _generate.generate_dataset(recipe, out, **options)

@@ -13,7 +13,7 @@ from typing import Callable, Iterator
 import torch
 from tqdm.auto import tqdm
 
-from torchsph.compile import CompiledStep, compile_step
+from torchsph.integrate.compile import CompiledStep, compile_step
 from torchsph.integrate.integrators import Integrator, integrator_from_name
 from torchsph.integrate.policies import (SPEED_LIMIT_FACTOR, CheckpointPolicy, FluidGuard, FrameSchedule,
                                          NeighbourRebuild, TimeStepRule)
@@ -72,7 +72,7 @@ def simulate(
             ``frame_interval`` must be the checkpoint's.
         on_checkpoint: called with a ``LoopCheckpoint`` after each frame, once the consumer has taken
             it (the generator only resumes then), e.g. to save it for a resume.
-        compile: run the integrator under ``torch.compile`` (``torchsph.compile.compile_step``: one
+        compile: run the integrator under ``torch.compile`` (``torchsph.integrate.compile.compile_step``: one
             graph, no recompiles across steps or list rebuilds; equal to eager within rounding).
 
     Raises:

@@ -1,4 +1,4 @@
-"""``torchsph.compile``: the compiled step equals eager, and does not recompile across steps or rebuilds.
+"""``torchsph.integrate.compile``: the compiled step equals eager, and does not recompile across steps or rebuilds.
 
 The pair lists are rebuilt every 5 steps with a growing skin, so every rebuild brings a new pair
 count E (N stays fixed): the case the dynamic dimension and the padded buffer exist for.
@@ -29,7 +29,7 @@ import torch
 from torch._dynamo.utils import counters
 
 from torchsph.backend import fast_paths_enabled
-from torchsph.compile import CompiledStep, PairBuffer, capacity_bucket, compile_step
+from torchsph.integrate.compile import CompiledStep, PairBuffer, capacity_bucket, compile_step
 from torchsph.eisph import PhysicalParameters
 from torchsph.integrate.integrators import Heun, SymplecticEuler
 from torchsph.neighbours import build_verlet_list
