@@ -12,7 +12,7 @@ with the fast paths enabled. Each falls back to the reference where its trick do
 * Torch's CPU ``index_select`` of a 1-D tensor runs on one thread, and so does ``gather`` along its
   only axis; ``gather`` along the second axis of the values expanded to one row per thread (a view)
   splits the same copies across the threads.
-* Torch's CPU ``nonzero`` and comparisons cost several times numpy's ``flatnonzero`` and
+* Torch's CPU ``nonzero`` and comparisons cost more than numpy's ``flatnonzero`` and
   ``less_equal`` on the same memory, so selections hand the tensors to numpy (views, no copies)
   wherever no derivative is traced.
 * A fresh torch buffer is faulted in 4 KiB pages; numpy asks Linux for transparent huge pages for

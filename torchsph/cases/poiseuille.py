@@ -39,8 +39,9 @@ class PoiseuilleConfig:
         body_force: F along +x [m/s^2]. viscosity: nu [m^2/s]. rest_density: [kg/m^3].
         t_end: [s]; default 1.0 (steady state: the slowest mode decays as exp(-pi^2 nu t / L^2)).
         solver: the cubic spline at h = 1.3 dx by default: on the lattice this flow keeps, its Morris
-            Laplacian of y^2 is exact to 0.02 %, where Wendland C2 at the same h is 3.7 % weak (measured
-            here: 4.5 % steady-state error at 16 and at 24 particles across, against 0.85 % and 0.44 %).
+            Laplacian of y^2 is exact to 0.02 %, where Wendland C2 at the same h is 3.7 % weak (with it
+            the steady-state error stays at 4.5 % at 16 and 24 particles across, against 0.85 % and
+            0.44 %; ``docs/validation.md`` §2).
     """
 
     SCENE: ClassVar[str] = "poiseuille"

@@ -12,8 +12,8 @@ __all__ = ["EISPHConfig", "ViscosityForm", "WallSlip"]
 class ViscosityForm(str, Enum):
     """Discrete viscous Laplacian.
 
-    CLEARY: the form of the design notes (Lee et al. 2008; Cleary & Monaghan 1999) with the factor
-        2(d + 2), 8 in 2D and 10 in 3D; conserves angular momentum.
+    CLEARY: Cleary & Monaghan (1999), the form of Lee et al. (2008), with the factor 2(d + 2), 8 in
+        2D and 10 in 3D; conserves angular momentum (``docs/scheme.md`` §9).
     MORRIS: Morris, Fox & Zhu (1997); more accurate on coarse neighbourhoods.
     NORMALISED: the Morris form with each particle's weights scaled so that their second moment is
         exact (sum_j V_j F_ij r_ij^2 = -d), symmetrised over the pair: the scalar part of the
@@ -36,7 +36,7 @@ class WallSlip(str, Enum):
 
 @dataclass(frozen=True)
 class EISPHConfig:
-    """EISPH parameters (Nomeritae et al. 2016, as rebuilt in the design notes).
+    """EISPH parameters (Nomeritae et al. 2016, as rebuilt in ``docs/scheme.md``).
 
     Attributes:
         rest_density: rho_0 [kg/m^3]; the density every step resets to.
@@ -57,8 +57,8 @@ class EISPHConfig:
             1 is EISPH as published: one sweep from p^n. More sweeps take the same equation (the
             same rho*, the same coefficients) closer to its solution, so the fluid stays
             incompressible at a larger time step. Each extra sweep costs one sparse product over
-            the pairs, a few per cent of a step (``benchmarks/runtime_vs_error.py`` measures the
-            trade-off). Wall particles keep the pressure extrapolated from p^n.
+            the pairs (``docs/scheme.md`` §7; the trade-off against the time step is in
+            ``docs/validation.md`` §4). Wall particles keep the pressure extrapolated from p^n.
         artificial_viscosity: alpha of Monaghan's artificial viscosity, >= 0 (0: off). In EISPH the
             sound speed is implicit, c_eff ~ h / (2 dt); the term is added as the kinematic viscosity
             alpha h c_eff / (2 (d + 2)) = alpha h^2 / (4 (d + 2) dt) in the viscous pass. It damps the

@@ -35,7 +35,7 @@ branches on tensor data; the compiled step then runs in pieces (correct, less fa
     result = compiled(state, verlet.pairs, dt)           # StepResult, like integrator(state, pairs, dt)
     compiled.stats                                       # calls, pair packs, overflows, capacity
 
-Speed-ups against eager are measured by ``benchmarks/compile.py`` (table in the README).
+Speed-ups against eager are measured by ``benchmarks/compile.py`` (``docs/performance.md`` §7).
 """
 
 from __future__ import annotations

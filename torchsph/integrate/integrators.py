@@ -4,7 +4,7 @@ Every Runge–Kutta stage re-evaluates the whole EISPH chain (predictor, explici
 correction) at the stage's x and u. Each stage starts from the start-of-step pressure p^n, because
 the explicit formula reads the neighbours' previous pressures, and the pressure is combined with
 the same weights as the velocity, i.e. ``Dp/Dt = (p^EISPH - p^n) / dt`` is integrated alongside
-(as in Hirakawa's EISPH code, cited in the design notes).
+(as in Hirakawa's EISPH code; ``docs/scheme.md`` §13).
 """
 
 from __future__ import annotations

@@ -14,9 +14,9 @@ class TimeStepLimits:
     """The stability limits of an EISPH step [s], each already scaled by its safety factor.
 
     Attributes:
-        advective: ``C_cfl h / max(U_max, U_ref)`` (CFL with the reference-speed cap of the notes:
-            in EISPH the effective sound speed is about ``1 / (dt sqrt(S))``, so a slow flow must not
-            grow dt, or the fluid turns compressible).
+        advective: ``C_cfl h / max(U_max, U_ref)`` (CFL with the reference-speed cap of
+            ``docs/scheme.md`` §6 and §10: in EISPH the effective sound speed is about
+            ``1 / (dt sqrt(S))``, so a slow flow must not grow dt, or the fluid turns compressible).
         viscous: ``0.125 h^2 / nu`` (Morris et al. 1997).
         body_force: ``0.25 sqrt(h / |a|_max)`` (Monaghan 1992).
     """
@@ -59,7 +59,7 @@ def time_step_limits(
 
     References:
         Morris, Fox & Zhu (1997), J. Comput. Phys. 136:214 (viscous limit); Monaghan (1992), Annu.
-        Rev. Astron. Astrophys. 30:543 (body-force limit); design notes §1.3, §1.6 (reference speed).
+        Rev. Astron. Astrophys. 30:543 (body-force limit); ``docs/scheme.md`` §6, §10 (reference speed).
     """
     h = smoothing_length
     speed = max(max_speed, reference_speed)

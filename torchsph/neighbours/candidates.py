@@ -502,7 +502,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
             receiver = torch.repeat_interleave(per_receiver[a:b], output_size=t).add_(a)
         dist_sq = dist_sq_buf[:t]
         work = work_buf[:t]
-        # r_ij = x_i - x_j, per axis (1-D gathers: much faster than gathering [T, d] rows) or as
+        # r_ij = x_i - x_j, per axis (1-D gathers cost less than gathering [T, d] rows) or as
         # complex numbers; a dense block broadcasts each receiver's position over its row.
         for axis, (column, source, length) in enumerate(zip(columns, sources, lengths)):
             r = geometry_bufs[axis][:t]
@@ -554,7 +554,7 @@ def _caller_order(order: Tensor, recv: Tensor, send: Tensor) -> tuple[Tensor, Te
     permutation ``perm`` of the pairs: ``(receiver, sender, perm)``.
 
     Each receiver's senders are sorted in one batched row sort of a ``[N, max neighbours]`` block
-    (several times faster than sorting all ``E`` keys), unless the neighbour counts are so uneven
+    (cheaper than sorting all ``E`` keys), unless the neighbour counts are so uneven
     that the block would be much larger than ``E``.
     """
     n = order.shape[0]

@@ -39,8 +39,8 @@ class SolverSettings:
         integrator: ``symplectic-euler``, ``rk2`` or ``rk4``.
         cfl: advective Courant number C in dt <= C h / max(U, U_ref), in (0, 1].
         dt: fixed time step [s] instead of the adaptive one (warned about when beyond a limit).
-        viscosity_form: ``cleary`` (design notes, factor 2(d+2)), ``morris`` or ``normalised`` (Morris with
-            the exact second moment, ``ViscosityForm.NORMALISED``).
+        viscosity_form: ``cleary`` (factor 2(d+2)), ``morris`` or ``normalised`` (Morris with the exact
+            second moment, ``ViscosityForm.NORMALISED``); ``docs/scheme.md`` §9.
         dtype: ``float64`` or ``float32``.
         skin_ratio: Verlet skin / support radius, in [0, 1].
         artificial_viscosity: alpha of the artificial viscosity (``EISPHConfig.artificial_viscosity``), >= 0.
