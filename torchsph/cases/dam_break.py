@@ -56,7 +56,7 @@ class DamBreakConfig:
     t_end: float | None = None
     walls: str = "particles"
     # alpha = 0.1 puts the surge front on Martin & Moyce's data (RMS 0.07 at 25 particles across,
-    # 0.20 without: the front then runs ahead, see benchmarks/validation.py).
+    # 0.20 without: the front then runs ahead; docs/validation.md §2).
     solver: SolverSettings = field(default_factory=lambda: SolverSettings(artificial_viscosity=0.1))
 
     def __post_init__(self) -> None:

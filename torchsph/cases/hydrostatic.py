@@ -57,7 +57,7 @@ class HydrostaticConfig:
     t_end: float | None = None
     walls: str = "particles"
     # A tank at rest has nothing to damp its acoustic and particle-scale noise but the numerics:
-    # alpha = 0.5 settles it to max|u| < 0.005 sqrt(gH) (benchmarks/validation.py).
+    # alpha = 0.5 settles it to max|u| < 0.005 sqrt(gH) (docs/validation.md §2).
     solver: SolverSettings = field(default_factory=lambda: SolverSettings(artificial_viscosity=0.5))
 
     def __post_init__(self) -> None:

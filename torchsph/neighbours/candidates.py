@@ -319,7 +319,7 @@ def _expansion_jumps(starts: Tensor, ends: Tensor, *, across_receivers: bool = T
 
 # Dense slot rows (every receiver gets the same number of slots) are used while they hold at most
 # this many slots per candidate; beyond that (uneven counts) the flat candidate list is used: near
-# this ratio the two layouts cost the same (``benchmarks/neighbours.py``).
+# this ratio the two layouts cost the same (``docs/performance.md`` §3).
 _DENSE_SLOTS_PER_CANDIDATE = 1.4
 
 # Candidates per block: the block's temporaries (a few arrays of this length) stay in cache.

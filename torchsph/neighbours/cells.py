@@ -9,7 +9,7 @@ every row id present), and in 3D each particle also gets its level inside its ro
 (``_ROW_LEVELS`` per row axis), which narrows its search windows (``torchsph.neighbours.candidates``).
 
 Rows are ``cutoff / rows_per_cutoff`` high: by default a third of the cutoff in 2D and half the
-cutoff in 3D (``default_rows_per_cutoff``; see ``benchmarks/neighbours.py``).
+cutoff in 3D (``default_rows_per_cutoff``; ``docs/performance.md`` §3).
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ def default_rows_per_cutoff(dim: int) -> int:
     """Rows per cutoff ``find_pairs`` and ``cell_order`` use in ``dim`` dimensions: 3 in 2D, else 2.
 
     A third of the cutoff costs less than half in 2D (fewer candidates per kept pair), more in 3D,
-    where its 49 stencil rows cost more than the candidates they save (``benchmarks/neighbours.py``).
+    where its 49 stencil rows cost more than the candidates they save (``docs/performance.md`` §3).
     """
     return 3 if dim == 2 else 2
 
