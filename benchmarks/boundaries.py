@@ -1,4 +1,4 @@
-"""Particle walls against density and volume maps (issue 6 §4).
+"""Particle walls against density and volume maps (docs/performance.md §9, docs/boundaries.md §6).
 
 Cases, each with ``walls = particles`` (Adami et al. 2012), ``density-map`` (Koschier & Bender 2017)
 and ``volume-map`` (Bender et al. 2019):

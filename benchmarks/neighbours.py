@@ -21,16 +21,15 @@ Measured for each (dimension, N):
 
 Times are the median over repeats after one warm-up call, methods alternating ``A B C ... A B C``
 inside each repeat so that drifts in machine load hit all methods alike; the repeats of every size
-go on for at least 30 s (``span_for``: this VM's speed for torch's passes changes in phases of seconds).
+go on for at least 30 s (``span_for``: the speed of torch's passes can change in phases of seconds).
 Reported per particle [µs], with the share of repeats in which the search-order build beat the
 cKDTree call of the same repeat.
 The previous output is freed by reference counting before the clock starts (none of the outputs
 holds a reference cycle). No ``gc.collect()`` runs between the timed calls: a full collection walks
 every Python object of the process (hundreds of thousands after importing torch and scipy) and
-leaves the caches and TLB cold for the next call. Measured on the AMD EPYC VM at N = 10^4 (2D),
-alternated: torchsph's search-order build 0.76-0.91 µs per particle after a forced collection
-against 0.58-0.71 without, cKDTree 0.62-0.71 against 0.59-0.60; no solver or data loader forces one
-before each build. Every call still runs after the other methods' calls, not after its own.
+leaves the caches and TLB cold for the next call, which slows that call (docs/performance.md §3);
+no solver or data loader forces one before each build. Every call still runs after the other
+methods' calls, not after its own.
 
 Peak memory: every (method, N) is run once more in a fresh subprocess. The subprocess imports,
 builds the points, warms up on a small lattice, then records its current RSS (``VmRSS``) as the
@@ -108,11 +107,10 @@ LABELS = {
 def span_for(quick: bool) -> float:
     """Seconds the alternated repeats of every (dim, N) span at least.
 
-    This project's benchmark VM runs torch's passes in phases of 5-15 s that differ by up to 40 %
-    (measured at N = 10^4 in one process: 0.50 against 0.72 µs per particle for the same build,
-    with one thread or two, while cKDTree held at 0.58-0.61). A median over a fraction of a second
-    reports whichever phase the repeats fell into; every size is repeated over half a minute
-    instead, so every method's median covers the same mix of phases.
+    A machine may run torch's passes in phases of seconds that differ in speed, while cKDTree's
+    stays steady (docs/performance.md §3). A median over a fraction of a second reports whichever
+    phase the repeats fell into; every size is repeated over half a minute instead, so every
+    method's median covers the same mix of phases.
     """
     return 0.0 if quick else 30.0
 
@@ -121,10 +119,10 @@ def repeats_for(n: int, quick: bool) -> int:
     if quick:
         return 3
     if n <= 10_000:
-        return 15  # milliseconds per build: more repeats for a steadier median
+        return 15  # short builds: more repeats for a steadier median
     if n <= 100_000:
         return 5
-    return 3  # the largest lattices: each build takes seconds
+    return 3  # the largest lattices: long builds, fewer repeats
 
 
 # ----------------------------------------------------------------------------------------------

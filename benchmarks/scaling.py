@@ -20,7 +20,7 @@ apart and reported per particle too. Every (size, round) runs in a fresh process
 ``torchsph run`` would (one scene per process: a 10⁶-particle run leaves a heap behind that slows
 a small one in the same process), sizes alternating (A B C A B C ...) over ``--repeats`` rounds;
 the table quotes medians. Linearity: each size's µs per particle-step against the median over the
-sizes of that dimension, the target being within ±20 % (issue 7).
+sizes of that dimension, the target being within ±20 % (docs/performance.md §10).
 
 Allocator: by default each process first calls ``torchsph.retain_freed_memory()``, as the
 ``torchsph`` command line does (freed temporaries are reused instead of faulted in again every

@@ -1,4 +1,4 @@
-"""Stress tests of the EISPH solver (issue 7 §4): time-step limits, long runs, hard cases.
+"""Stress tests of the EISPH solver (docs/validation.md §5): time-step limits, long runs, hard cases.
 
 1. Time-step sweep: per integrator (symplectic-euler, rk2, rk4), Taylor–Green, the dam break and the
    fast dam break of examples/scenes/dam-break-fast.toml (density-map walls, 4 pressure sweeps, run
