@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
+import torch
 
 from torchsph.cases import CASES, build_scene, case_named, default_config, load_scene_file
 from torchsph.cases.custom import OutputSettings
@@ -20,7 +21,7 @@ from torchsph.scene.files import config_from_dict, config_to_dict, with_override
 from torchsph.scene.scene import Scene
 from torchsph.trajectory import Frame, RunStats, SimulationError
 
-__all__ = ["RunResult", "run", "resolve_config", "checkpoint_path", "build_scene", "scene_metrics",
+__all__ = ["RunResult", "run", "check_device", "check_dtype", "resolve_config", "checkpoint_path", "build_scene", "scene_metrics",
            "plot_validation", "validation_scenes", "recipe_from_dict", "load_recipe", "generate_dataset"]
 
 logger = logging.getLogger(__name__)
@@ -42,6 +43,45 @@ class RunResult:
     frames: Sequence[Frame]
     summary: dict
     path: Path | None = None
+
+
+def check_device(device: torch.device | str | None) -> torch.device | None:
+    """``device`` as a ``torch.device`` that can hold tensors here (``None`` stays ``None``: CPU).
+
+    Raises:
+        ValueError: an unknown device name, ``"meta"``, or one this machine or this build of torch
+            lacks (e.g. ``"cuda"`` without a GPU), the message naming it.
+    """
+    if device is None:
+        return None
+    try:
+        resolved = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"unknown device {device!r}: {str(exc).splitlines()[0]}") from None
+    if resolved.type == "meta":
+        raise ValueError(f"device {device!r} holds shapes, not values: nothing can be simulated on it")
+    try:  # the one check that covers every backend: can a tensor be put there?
+        torch.empty(0, device=resolved)
+    except (RuntimeError, AssertionError) as exc:
+        raise ValueError(f"device {device!r} is not available here: {str(exc).splitlines()[0]}") from None
+    return resolved
+
+
+_DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+def check_dtype(dtype: torch.dtype | str | None) -> torch.dtype | None:
+    """``dtype`` (``torch.float32``, ``"float64"``, ...) as a float ``torch.dtype`` (``None`` stays ``None``).
+
+    Raises:
+        ValueError: neither float32 nor float64 (the solver's tolerances assume one of them).
+    """
+    if dtype is None:
+        return None
+    resolved = _DTYPES.get(dtype) if isinstance(dtype, str) else dtype
+    if resolved not in _DTYPES.values():
+        raise ValueError(f"dtype {dtype!r} is not one of {', '.join(_DTYPES)}")
+    return resolved
 
 
 def resolve_config(scene: str | Path | object, **overrides: Any) -> object:
@@ -68,6 +108,8 @@ def run(
     max_steps: int | None = None,
     resume: bool = False,
     keep_frames: bool | None = None,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype | str | None = None,
     **overrides: Any,
 ) -> RunResult:
     """Run a built-in scene (``"dam-break"``), a scene file or a config.
@@ -99,19 +141,26 @@ def run(
             ``out``, yes; with ``out``, no: ``RunResult.frames`` then reads the run file one frame at a
             time on access, at its storage precision (float32) converted to the scene's dtype. With
             ``out`` and ``keep_frames=True``, frames before a resume point come back from the file.
+        device: where the scene is built and stepped (``"cuda:0"``; default CPU). Frames come back
+            on it; the run file, metrics and pictures are written from CPU copies.
+        dtype: float dtype of the scene (``torch.float32`` or ``"float32"``; default the config's
+            ``solver.dtype``).
         **overrides: scene keys (``resolution=30``) and solver keys (``kernel="cubic_spline"``).
 
     Without ``resume``, an earlier partial file and checkpoint at ``out`` are replaced.
 
     Raises:
-        ValueError: ``resume`` or ``keep_frames=False`` without ``out``; a resume that does not fit.
+        ValueError: ``resume`` or ``keep_frames=False`` without ``out``; a resume that does not fit; a
+            device that does not exist here or a dtype that is not a float dtype.
 
     Example:
         >>> result = torchsph.run("dam-break", resolution=10, t_end=0.01)  # doctest: +SKIP
         >>> result.frames[-1].position.shape  # [N, 2] [m]   # doctest: +SKIP
     """
+    device = check_device(device)
+    dtype = check_dtype(dtype)
     config = resolve_config(scene, t_end=t_end, **overrides)
-    built = build_scene(config)
+    built = build_scene(config, device=device, dtype=dtype)
     output = getattr(config, "output", None)
     if frame_interval is None and isinstance(output, OutputSettings):
         frame_interval = built.t_end / output.frames
@@ -258,8 +307,11 @@ def load_recipe(path: str | Path) -> DatasetRecipe:
 def generate_dataset(recipe: DatasetRecipe | str | Path, out: str | Path, **options: Any) -> GenerationReport:
     """Generate the dataset a recipe (or a recipe file) describes into ``out``.
 
-    The options are those of :func:`torchsph.datasets.generate.generate_dataset`; recipe files are
-    read against the built-in cases.
+    The options are those of :func:`torchsph.datasets.generate.generate_dataset` (``device="cuda:0"``
+    simulates every trajectory there; checked as :func:`check_device` does); recipe files are read
+    against the built-in cases.
     """
     options.setdefault("cases", CASES)
+    if "device" in options:
+        options["device"] = check_device(options["device"])
     return _generate.generate_dataset(recipe, out, **options)

@@ -19,6 +19,22 @@ def _scene_help() -> str:
     return f"a built-in scene ({', '.join(CASES)}) or a TOML scene file"
 
 
+def _device_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--device", help="torch device the scene is built and stepped on, e.g. cuda:0 (default cpu)")
+    parser.add_argument("--dtype", choices=["float32", "float64"],
+                        help="float dtype of the scene (default: the scene's solver dtype)")
+
+
+def _device(args: argparse.Namespace):
+    """``--device`` checked at the front door: an unknown or absent device is a usage error naming the flag."""
+    from torchsph.api import check_device
+
+    try:
+        return check_device(args.device)
+    except ValueError as exc:
+        raise ValueError(f"--device: {exc}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="torchsph", description="EISPH fluid solver in PyTorch")
     parser.add_argument("--version", action="version", version=f"torchsph {__version__}")
@@ -35,6 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--frames", type=int, help="number of frames to write (default: the scene file's "
                                                 "[output] frames, else 100)")
     run.add_argument("--max-steps", type=int, help="stop after this many time steps (smoke runs)")
+    _device_options(run)
     run.add_argument("--print-config", action="store_true", help="print the full config as TOML and exit")
     run.add_argument("--quiet", action="store_true", help="no progress bar, no log lines")
     run.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -55,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                          "recipe's proportions (>= 3)")
     dataset.add_argument("--seed", type=int, help="base seed (trajectory k uses seed + k)")
     dataset.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
+    dataset.add_argument("--device", help="torch device every trajectory is simulated on, e.g. cuda:0 "
+                                          "(default cpu)")
     dataset.add_argument("--quiet", action="store_true", help="no progress bars, no log lines")
     dataset.add_argument("--json", action="store_true", help="print the report as JSON")
     render = sub.add_parser("render", help="animate a run file as a GIF or MP4",
@@ -101,6 +120,7 @@ def _run(args: argparse.Namespace) -> int:
     from torchsph.api import resolve_config, run
     from torchsph.scene.files import config_to_toml, scene_name
 
+    device = _device(args)
     config = resolve_config(args.scene, resolution=args.resolution, t_end=args.t_end, integrator=args.integrator,
                             kernel=args.kernel)
     if args.print_config:
@@ -113,7 +133,7 @@ def _run(args: argparse.Namespace) -> int:
     t_end = build_scene(config).t_end if args.t_end is None else args.t_end
     try:
         result = run(config, out=out, frame_interval=t_end / max(frames, 1), progress=not args.quiet,
-                     resume=args.resume, max_steps=args.max_steps)
+                     resume=args.resume, max_steps=args.max_steps, device=device, dtype=args.dtype)
     except KeyboardInterrupt:
         print(f"torchsph: interrupted; rerun the same command with --resume to continue {out}", file=sys.stderr)
         return 130
@@ -134,8 +154,9 @@ def _dataset(args: argparse.Namespace) -> int:
     from torchsph.cases import CASES
     from torchsph.datasets.generate import generate_dataset
 
+    device = _device(args)
     report = generate_dataset(args.recipe, args.out, trajectories=args.trajectories, seed=args.seed,
-                              workers=args.workers, progress=not args.quiet, cases=CASES)
+                              workers=args.workers, progress=not args.quiet, cases=CASES, device=device)
     if report.metadata is None:  # a torchrun rank other than 0: rank 0 reports
         return 0
     summary = {

@@ -118,11 +118,11 @@ def _uniform_fields(scene: Scene, fluid_position: Tensor) -> tuple[Tensor, Tenso
 
 
 def _temporary_walls(lower: Tensor, upper: Tensor, spacing: float, layers: int, periodic: tuple[bool, ...],
-                     dtype: torch.dtype) -> Tensor:
+                     dtype: torch.dtype, device: torch.device) -> Tensor:
     """Lattice layers around the box ``[lower, upper]`` on its closed axes only ``[W, d]`` [m]."""
     lo = [float(v) - (0 if p else layers * spacing) for v, p in zip(lower, periodic)]
     hi = [float(v) + (0 if p else layers * spacing) for v, p in zip(upper, periodic)]
-    points = lattice_block(lo, hi, spacing, dtype=dtype)
+    points = lattice_block(lo, hi, spacing, dtype=dtype, device=device)
     inside = ((points > lower) & (points < upper)).all(dim=1)
     return points[~inside]
 
@@ -145,14 +145,14 @@ def relax_positions(position: Tensor, *, spacing: float, support_radius: float, 
     d = position.shape[1]
     dtype = position.dtype
     layers = int(math.ceil(support_radius / spacing - 1e-9))
-    walls = _temporary_walls(lower, upper, spacing, layers, periodic, dtype)
+    walls = _temporary_walls(lower, upper, spacing, layers, periodic, dtype, position.device)
     num_fluid = position.shape[0]
     kernel = WendlandC2(smoothing_length, d)
-    volume = torch.full((num_fluid + walls.shape[0],), spacing**d, dtype=dtype)
+    volume = torch.full((num_fluid + walls.shape[0],), spacing**d, dtype=dtype, device=position.device)
     outer_lo = [float(v) - (0 if p else (layers + 1) * spacing) for v, p in zip(lower, periodic)]
     outer_hi = [float(v) + (0 if p else (layers + 1) * spacing) for v, p in zip(upper, periodic)]
     domain = Domain(outer_lo, outer_hi, periodic)
-    periodic_mask = torch.tensor(periodic)
+    periodic_mask = torch.tensor(periodic, device=position.device)
     margin = 0.25 * spacing
     h = smoothing_length
     for _ in range(iterations):
@@ -198,19 +198,19 @@ def randomised_state(scene: Scene, *, generator: torch.Generator, jitter: float,
     lower = x.amin(dim=0) - 0.5 * dx
     upper = x.amax(dim=0) + 0.5 * dx
     if scene.domain is not None:
-        dom_lo = torch.tensor(scene.domain.lower, dtype=x.dtype)
-        dom_hi = torch.tensor(scene.domain.upper, dtype=x.dtype)
-        per = torch.tensor(periodic)
+        dom_lo = torch.tensor(scene.domain.lower, dtype=x.dtype, device=x.device)
+        dom_hi = torch.tensor(scene.domain.upper, dtype=x.dtype, device=x.device)
+        per = torch.tensor(periodic, device=x.device)
         lower = torch.where(per, dom_lo, lower)
         upper = torch.where(per, dom_hi, upper)
     if jitter > 0:
-        noise = torch.randn(x.shape, generator=generator, dtype=x.dtype)
+        noise = torch.randn(x.shape, generator=generator, dtype=x.dtype, device="cpu").to(x.device)
         x = x + jitter * dx * noise
         if scene.domain is not None:
             x = scene.domain.wrap(x)
         margin = 0.25 * dx
         clamped = torch.minimum(torch.maximum(x, lower + margin), upper - margin)
-        x = torch.where(torch.tensor(periodic), x, clamped)
+        x = torch.where(torch.tensor(periodic, device=x.device), x, clamped)
     kernel = scene.kernel
     x = relax_positions(x, spacing=dx, support_radius=kernel.support_radius, smoothing_length=kernel.smoothing_length,
                         lower=lower, upper=upper, periodic=tuple(periodic), iterations=relax_iterations,

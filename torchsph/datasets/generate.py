@@ -477,15 +477,27 @@ def _check_lagrangian(scene: Scene) -> None:
                          "dataset runs need shifting = 0")
 
 
-def _prepare_run(recipe: DatasetRecipe, seed: int) -> tuple[Scene, CaseExport, ParticleState]:
+_CPU = torch.device("cpu")
+
+
+def _prepare_run(recipe: DatasetRecipe, seed: int,
+                 device: torch.device | None = None) -> tuple[Scene, CaseExport, ParticleState]:
+    """The seed's scene, export and initial state, on ``device`` (default CPU).
+
+    The draw, the jitter and the relaxation run on the CPU whatever the device: the seed's initial
+    state is then the same on every device, and only the simulation runs there.
+    """
     generator = torch.Generator().manual_seed(seed)
-    scene = recipe.case.build(recipe.draw_scene(generator))
+    config = recipe.draw_scene(generator)
+    scene = recipe.case.build(config, device=_CPU)
     _check_lagrangian(scene)
-    export = recipe.case.export(scene)
     state = randomised_state(scene, generator=generator, jitter=recipe.jitter,
                              relax_iterations=recipe.relax_iterations, relax_coefficient=recipe.relax_coefficient,
                              initial_fields=recipe.case.initial_fields)
-    return scene, export, state
+    if device is not None and device != scene.state.position.device:
+        scene = recipe.case.build(config, device=device)
+        state = state.to(device)
+    return scene, recipe.case.export(scene), state
 
 
 def _periodic_box(export: CaseExport) -> tuple[float, ...] | None:
@@ -494,9 +506,9 @@ def _periodic_box(export: CaseExport) -> tuple[float, ...] | None:
 
 def _export_frame(position: torch.Tensor, export: CaseExport) -> np.ndarray:
     """Positions ``[N, d]`` (id order) shifted to the dataset bounds, kept rows only, float64 numpy."""
-    shifted = position.to(torch.float64) + torch.tensor(export.offset, dtype=torch.float64)
-    shifted = wrap_into_box(shifted, _periodic_box(export))
-    return shifted[export.keep].numpy()
+    offset = torch.tensor(export.offset, dtype=torch.float64, device=position.device)
+    shifted = wrap_into_box(position.detach().to(torch.float64) + offset, _periodic_box(export))
+    return shifted[export.keep].cpu().numpy()
 
 
 def _write_failure(directory: Path, seed: int, exc: SimulationError) -> RunOutcome:
@@ -513,8 +525,9 @@ def _frame_bar(total: int, seed: int, progress: bool, slot: int) -> tqdm:
                 disable=not progress, dynamic_ncols=True)
 
 
-def _generate_trajectory(recipe: DatasetRecipe, directory: Path, seed: int, *, progress: bool, slot: int) -> RunOutcome:
-    scene, export, state = _prepare_run(recipe, seed)
+def _generate_trajectory(recipe: DatasetRecipe, directory: Path, seed: int, *, progress: bool, slot: int,
+                         device: torch.device | None = None) -> RunOutcome:
+    scene, export, state = _prepare_run(recipe, seed, device)
     stats = RunStats()
     writer = _trajectory_writer(trajectory_path(directory, seed), scene, export)
     bar = _frame_bar(recipe.num_frames, seed, progress, slot)
@@ -544,19 +557,20 @@ def _trajectory_writer(path: Path, scene: Scene, export: CaseExport, *, resumabl
                        num_frames: int | None = None) -> TrajectoryFileWriter:
     """The writer of a seed's exported positions at ``path``; with ``num_frames``, its partial file
     reopened after that many frames."""
-    kinds = scene.state.in_id_order().kind[export.keep].numpy()
+    kinds = scene.state.in_id_order().kind[export.keep].cpu().numpy()
     options = dict(transform=lambda position: _export_frame(position, export), periodic_box=_periodic_box(export))
     if num_frames is None:
         return TrajectoryFileWriter(path, kinds, resumable=resumable, **options)
     return TrajectoryFileWriter.reopen(path, kinds, num_frames=num_frames, **options)
 
 
-def _generate_long_run(recipe: DatasetRecipe, directory: Path, seed: int, *, progress: bool, slot: int) -> RunOutcome:
+def _generate_long_run(recipe: DatasetRecipe, directory: Path, seed: int, *, progress: bool, slot: int,
+                       device: torch.device | None = None) -> RunOutcome:
     """The one long run of a time-split recipe, resumable (``torchsph.io.resume``): frames stream into
     its partial file and a loop checkpoint beside it every ``checkpoint_frames`` frames; rerunning
     continues from the last checkpoint, bitwise as if never interrupted."""
     assert recipe.time_split is not None
-    scene, export, initial = _prepare_run(recipe, seed)
+    scene, export, initial = _prepare_run(recipe, seed, device)
     path = _long_run_path(directory, seed)
     path.parent.mkdir(parents=True, exist_ok=True)
     total = recipe.time_split.total_frames
@@ -593,7 +607,8 @@ def _generate_long_run(recipe: DatasetRecipe, directory: Path, seed: int, *, pro
                       wall_time=wall_clock.perf_counter() - started)
 
 
-def _run_seed(recipe: DatasetRecipe, directory: Path, seed: int, progress: bool, slot: int) -> RunOutcome:
+def _run_seed(recipe: DatasetRecipe, directory: Path, seed: int, progress: bool, slot: int,
+              device: torch.device | None = None) -> RunOutcome:
     """Generate one seed unless it is already committed or recorded as failed."""
     if _is_finished(directory, recipe, seed):
         return RunOutcome(seed, "skipped")
@@ -605,8 +620,8 @@ def _run_seed(recipe: DatasetRecipe, directory: Path, seed: int, progress: bool,
     remove_dead_temporaries(checkpoint_path(_long_run_path(directory, seed)))
     with _reproducible():
         if recipe.time_split is None:
-            return _generate_trajectory(recipe, directory, seed, progress=progress, slot=slot)
-        return _generate_long_run(recipe, directory, seed, progress=progress, slot=slot)
+            return _generate_trajectory(recipe, directory, seed, progress=progress, slot=slot, device=device)
+        return _generate_long_run(recipe, directory, seed, progress=progress, slot=slot, device=device)
 
 
 # ---------------------------------------------------------------------------------------------- workers
@@ -623,12 +638,13 @@ def _init_worker(counter: Any) -> None:
         counter.value += 1
 
 
-def _worker_run(recipe: DatasetRecipe, directory: str, seed: int, progress: bool) -> RunOutcome:
-    return _run_seed(recipe, Path(directory), seed, progress, _WORKER_SLOT)
+def _worker_run(recipe: DatasetRecipe, directory: str, seed: int, progress: bool,
+                device: torch.device | None) -> RunOutcome:
+    return _run_seed(recipe, Path(directory), seed, progress, _WORKER_SLOT, device)
 
 
 def _run_many(recipe: DatasetRecipe, directory: Path, seeds: Sequence[int], *, workers: int, progress: bool,
-              overall: tqdm) -> list[RunOutcome]:
+              overall: tqdm, device: torch.device | None = None) -> list[RunOutcome]:
     outcomes: list[RunOutcome] = []
 
     def record(outcome: RunOutcome) -> None:
@@ -640,13 +656,13 @@ def _run_many(recipe: DatasetRecipe, directory: Path, seeds: Sequence[int], *, w
 
     if workers <= 1 or len(seeds) <= 1:
         for seed in seeds:
-            record(_run_seed(recipe, directory, seed, progress, 0))
+            record(_run_seed(recipe, directory, seed, progress, 0, device))
         return outcomes
     context = multiprocessing.get_context("spawn")
     counter = context.Value("i", 0)
     with ProcessPoolExecutor(max_workers=min(workers, len(seeds)), mp_context=context, initializer=_init_worker,
                              initargs=(counter,)) as pool:
-        futures = [pool.submit(_worker_run, recipe, str(directory), seed, progress) for seed in seeds]
+        futures = [pool.submit(_worker_run, recipe, str(directory), seed, progress, device) for seed in seeds]
         for future in as_completed(futures):
             record(future.result())
     return outcomes
@@ -761,7 +777,7 @@ def _merge(directory: Path, recipe: DatasetRecipe, split_seeds: dict[str, tuple[
         for split in SPLITS:
             start, stop = recipe.time_split.frame_range(split)
             write_lagrangebench_split(directory, split, [FrameSegments(paths, start, stop)])
-    scene = recipe.case.build(recipe.scene)
+    scene = recipe.case.build(recipe.scene, device=_CPU)  # read for the metadata only
     export = recipe.case.export(scene)
     used = [s for split in SPLITS for s in split_seeds[split]]
     if recipe.time_split is not None:
@@ -782,6 +798,7 @@ def generate_dataset(
     workers: int = 1,
     progress: bool = True,
     cases: Mapping[str, DatasetCase] | None = None,
+    device: torch.device | str | None = None,
 ) -> GenerationReport:
     """Generate (or resume) the dataset of ``recipe`` into ``out_dir``.
 
@@ -794,6 +811,11 @@ def generate_dataset(
         workers: local worker processes (>= 1).
         progress: tqdm bars per trajectory and overall.
         cases: the cases by scene name (``torchsph.cases.CASES``), to read a recipe path with.
+        device: where every trajectory is simulated (``"cuda:0"``; default CPU). Each seed's initial
+            state is drawn on the CPU, so a dataset's seeds start from the same state on any device;
+            the files are written from CPU copies. The trajectories follow the device's arithmetic
+            (a GPU's scatter-adds are not bitwise reproducible), so the recipe fingerprint does not
+            include it: resuming on another device continues with that device's trajectories.
 
     Returns:
         A :class:`GenerationReport`.
@@ -809,6 +831,7 @@ def generate_dataset(
     recipe = recipe.with_trajectories(trajectories).with_seed(seed)
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    device = None if device is None else torch.device(device)
     directory = Path(out_dir)
     group = _process_group()
     try:
@@ -827,7 +850,7 @@ def generate_dataset(
                 wave = list(range(next_index, min(limit, next_index + needed - len(succeeded))))
                 mine = [recipe.seed + k for k in wave if k % group.world_size == group.rank]
                 for outcome in _run_many(recipe, directory, mine, workers=workers, progress=progress,
-                                         overall=overall):
+                                         overall=overall, device=device):
                     if outcome.status == "generated":
                         generated.append(outcome.seed)
                     elif outcome.status == "skipped":

@@ -579,7 +579,7 @@ def _caller_order(order: Tensor, recv: Tensor, send: Tensor) -> tuple[Tensor, Te
     # Sorted in place (the sentinel n sorts after every sender).
     senders, columns = torch.sort(block, dim=1, out=(block, torch.empty_like(block)))
     # One nonzero finds the filled entries for all outputs (two masked_selects would each search).
-    filled = indices_at_most(senders.view(-1), torch.tensor(n - 1))
+    filled = indices_at_most(senders.view(-1), torch.tensor(n - 1, device=senders.device))
     perm = gather_values((first.index_select(0, inverse).unsqueeze(1) + columns).view(-1), filled)
     # The rows are the caller's receivers (width 0: nothing was kept, no row to divide by).
     row_length = max(width, 1)

@@ -52,9 +52,9 @@ def distance_sq_threshold(cutoff: float, dtype: torch.dtype) -> Tensor:
     one ulp off for 17 % of float32 and 1.4 % of float64 values (numpy's ``sqrt`` is exact), yet
     monotone over every float32 in ``[1, 4)``.
     """
-    c = torch.tensor(cutoff, dtype=dtype)
+    c = torch.tensor(cutoff, dtype=dtype, device="cpu")  # 0-d: it meets tensors of any device
     s = c * c
-    down, up = torch.tensor(-math.inf, dtype=dtype), torch.tensor(math.inf, dtype=dtype)
+    down, up = torch.tensor(-math.inf, dtype=dtype, device="cpu"), torch.tensor(math.inf, dtype=dtype, device="cpu")
     while bool(torch.sqrt(s) >= c):
         s = torch.nextafter(s, down)
     while bool(torch.sqrt(torch.nextafter(s, up)) < c):

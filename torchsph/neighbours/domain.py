@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -16,7 +17,7 @@ def _as_float_tuple(name: str, values: Sequence[float]) -> tuple[float, ...]:
         out = tuple(float(v) for v in values)
     except TypeError as exc:  # a scalar, say
         raise ValueError(f"Domain.{name} must be a sequence of d floats, got {values!r}") from exc
-    if not all(torch.isfinite(torch.tensor(out, dtype=torch.float64))):
+    if not all(math.isfinite(v) for v in out):
         raise ValueError(f"Domain.{name} must be finite, got {out}")
     return out
 
