@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
 PAGES = {
     "docs/performance.md": ("peers", "neighbours", "gradients", "stages", "compile", "datasets", "scaling",
-                            "batching"),
+                            "batching", "gpu"),
     "docs/validation.md": ("validation",),
 }
 

@@ -29,6 +29,10 @@ Neighbour indices are data: ``pairs_fn(state)`` is called before every step and 
 carry no gradient (their geometry is re-evaluated differentiably inside the step). Under
 checkpointing it is called again while a segment is recomputed, so it must be a deterministic
 function of the state it is given (``rebuild_pairs`` and ``fixed_pairs`` are).
+
+A rollout runs where its state is, in its dtype: build the scene there
+(``build_scene(config, device="cuda:0")``) and its step with ``build_step``; the one tensor
+``rollout`` makes itself takes the state's device and dtype, so it has no ``device=`` of its own.
 """
 
 from __future__ import annotations
