@@ -103,9 +103,9 @@ def counting(monkeypatch):
     wrapper = _CountingSimulate()
     real_run_seed = gen._run_seed
 
-    def run_seed(recipe, directory, seed, progress, slot):
+    def run_seed(recipe, directory, seed, progress, slot, *rest):
         wrapper.current_seed = seed
-        return real_run_seed(recipe, directory, seed, progress, slot)
+        return real_run_seed(recipe, directory, seed, progress, slot, *rest)
 
     monkeypatch.setattr(gen, "simulate", wrapper)
     monkeypatch.setattr(gen, "_run_seed", run_seed)
