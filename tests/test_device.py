@@ -264,3 +264,17 @@ def test_cuda_run_agrees_with_cpu(name):
     scale = float(a.position.abs().max())
     torch.testing.assert_close(b.position.cpu(), a.position, rtol=0, atol=1e-9 * scale)
     torch.testing.assert_close(b.velocity.cpu(), a.velocity, rtol=1e-6, atol=1e-9 * (1 + float(a.velocity.abs().max())))
+
+
+def test_dataset_dtype_is_part_of_the_recipe():
+    from torchsph.api import recipe_from_dict
+
+    recipe = recipe_from_dict({
+        "scene": "taylor-green", "resolution": 8,
+        "dataset": {"name": "2D_TGV_64_tiny", "dt": 0.01, "write_every": 2, "t_end": 0.06,
+                    "splits": {"train": 1, "valid": 1, "test": 1}},
+    })
+    single = recipe.with_dtype(torch.float32)
+    assert single.scene.solver.dtype == "float32" and recipe.with_dtype("float32") == single
+    assert recipe.with_dtype(None) is recipe
+    assert single.fingerprint() != recipe.with_dtype("float64").fingerprint()

@@ -74,6 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     dataset.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
     dataset.add_argument("--device", help="torch device every trajectory is simulated on, e.g. cuda:0 "
                                           "(default cpu)")
+    dataset.add_argument("--dtype", choices=["float32", "float64"],
+                         help="float dtype of the runs (default: the recipe's solver dtype; part of the recipe)")
     dataset.add_argument("--quiet", action="store_true", help="no progress bars, no log lines")
     dataset.add_argument("--json", action="store_true", help="print the report as JSON")
     render = sub.add_parser("render", help="animate a run file as a GIF or MP4",
@@ -156,7 +158,8 @@ def _dataset(args: argparse.Namespace) -> int:
 
     device = _device(args)
     report = generate_dataset(args.recipe, args.out, trajectories=args.trajectories, seed=args.seed,
-                              workers=args.workers, progress=not args.quiet, cases=CASES, device=device)
+                              workers=args.workers, progress=not args.quiet, cases=CASES, device=device,
+                              dtype=args.dtype)
     if report.metadata is None:  # a torchrun rank other than 0: rank 0 reports
         return 0
     summary = {

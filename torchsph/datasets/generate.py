@@ -312,6 +312,14 @@ class DatasetRecipe:
     def with_seed(self, seed: int | None) -> "DatasetRecipe":
         return self if seed is None else dataclasses.replace(self, seed=seed)
 
+    def with_dtype(self, dtype: torch.dtype | str | None) -> "DatasetRecipe":
+        """The recipe with its scene's ``solver.dtype`` set (``torch.float32`` or ``"float32"``): part
+        of the recipe, so of its fingerprint."""
+        if dtype is None:
+            return self
+        name = str(dtype).removeprefix("torch.")
+        return dataclasses.replace(self, scene=with_overrides(self.scene, dtype=name))
+
     def draw_scene(self, generator: torch.Generator) -> object:
         """The scene config of one seed: the ``vary`` keys drawn uniformly from ``generator``, in order."""
         changes = {}
@@ -799,6 +807,7 @@ def generate_dataset(
     progress: bool = True,
     cases: Mapping[str, DatasetCase] | None = None,
     device: torch.device | str | None = None,
+    dtype: torch.dtype | str | None = None,
 ) -> GenerationReport:
     """Generate (or resume) the dataset of ``recipe`` into ``out_dir``.
 
@@ -816,6 +825,8 @@ def generate_dataset(
             the files are written from CPU copies. The trajectories follow the device's arithmetic
             (a GPU's scatter-adds are not bitwise reproducible), so the recipe fingerprint does not
             include it: resuming on another device continues with that device's trajectories.
+        dtype: the float dtype of the runs instead of the recipe's ``solver.dtype``
+            (:meth:`DatasetRecipe.with_dtype`); the files hold float32 positions either way.
 
     Returns:
         A :class:`GenerationReport`.
@@ -828,7 +839,7 @@ def generate_dataset(
         if cases is None:
             raise ValueError("generate_dataset: a recipe path needs cases= (torchsph.cases.CASES) to read it")
         recipe = load_recipe(recipe, cases)
-    recipe = recipe.with_trajectories(trajectories).with_seed(seed)
+    recipe = recipe.with_trajectories(trajectories).with_seed(seed).with_dtype(dtype)
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
     device = None if device is None else torch.device(device)
