@@ -173,6 +173,16 @@ def test_every_case_runs_with_nothing_cpu_only_on_its_path(name, numpy_after_cpu
     assert torch.isfinite(last.position).all()
 
 
+@pytest.mark.parametrize("name", ["dam-break", "poiseuille"])
+def test_a_run_file_is_written_from_cpu_copies(name, tmp_path, numpy_after_cpu_only):
+    """With ``out=``: the run file, its XDMF index, the pictures and the metrics read back from it."""
+    out = tmp_path / f"{name}.h5"
+    with reference_path(), torch.device("meta"):
+        result = torchsph.run(small_config(name), max_steps=3, out=out, device="cpu", dtype=torch.float32)
+    assert out.is_file() and out.with_suffix(".xdmf").is_file() and out.with_suffix(".png").is_file()
+    assert result.frames[-1].position.device.type == "cpu"
+
+
 def test_dataset_generation_follows_device(tmp_path, numpy_after_cpu_only):
     """A dataset run told ``device="cpu"`` (with meta the default device) writes the same trajectories
     as the default run: the export moves what it writes to the CPU itself."""

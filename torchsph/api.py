@@ -143,8 +143,8 @@ def run(
             ``out`` and ``keep_frames=True``, frames before a resume point come back from the file.
         device: where the scene is built and stepped (``"cuda:0"``; default CPU). Frames come back
             on it; the run file, metrics and pictures are written from CPU copies.
-        dtype: float dtype of the scene (``torch.float32`` or ``"float32"``; default the config's
-            ``solver.dtype``).
+        dtype: float dtype of the scene (``torch.float32`` or ``"float32"``): sets the config's
+            ``solver.dtype`` (so the run file's config records it).
         **overrides: scene keys (``resolution=30``) and solver keys (``kernel="cubic_spline"``).
 
     Without ``resume``, an earlier partial file and checkpoint at ``out`` are replaced.
@@ -159,8 +159,10 @@ def run(
     """
     device = check_device(device)
     dtype = check_dtype(dtype)
+    if dtype is not None:  # into the config: the run file records it and a resume must match it
+        overrides["dtype"] = str(dtype).removeprefix("torch.")
     config = resolve_config(scene, t_end=t_end, **overrides)
-    built = build_scene(config, device=device, dtype=dtype)
+    built = build_scene(config, device=device)
     output = getattr(config, "output", None)
     if frame_interval is None and isinstance(output, OutputSettings):
         frame_interval = built.t_end / output.frames
