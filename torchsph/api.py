@@ -104,6 +104,7 @@ def run(
     out: str | Path | None = None,
     t_end: float | None = None,
     frame_interval: float | None = None,
+    frame_count: int | None = None,
     progress: bool = False,
     max_steps: int | None = None,
     resume: bool = False,
@@ -131,6 +132,8 @@ def run(
         frame_interval: simulated time between frames [s] (default: ``t_end / frames`` of a scene
             file's ``[output]`` table, else the loop's default). The file's ``[output] path`` is
             used by ``torchsph run`` only; here nothing is written without ``out``.
+        frame_count: instead of ``frame_interval``, the number of intervals between frames over the
+            run (``frame_interval = t_end / frame_count``; ``frame_count + 1`` frames, t = 0 included).
         progress: show a progress bar.
         max_steps: stop after this many steps in all (smoke tests).
         resume: continue the interrupted run at ``out`` (needs ``out``). The config, ``t_end`` and
@@ -164,7 +167,11 @@ def run(
     config = resolve_config(scene, t_end=t_end, **overrides)
     built = build_scene(config, device=device)
     output = getattr(config, "output", None)
-    if frame_interval is None and isinstance(output, OutputSettings):
+    if frame_interval is not None and frame_count is not None:
+        raise ValueError("run: pass frame_interval or frame_count, not both")
+    if frame_count is not None:
+        frame_interval = built.t_end / max(int(frame_count), 1)
+    elif frame_interval is None and isinstance(output, OutputSettings):
         frame_interval = built.t_end / output.frames
     if resume and out is None:
         raise ValueError("resume=True needs out=, the run file of the interrupted run")

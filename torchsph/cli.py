@@ -131,10 +131,8 @@ def _run(args: argparse.Namespace) -> int:
     name = scene_name(config)
     out, frames = _output(args, config, name)
     out.parent.mkdir(parents=True, exist_ok=True)
-    from torchsph.cases import build_scene
-    t_end = build_scene(config).t_end if args.t_end is None else args.t_end
     try:
-        result = run(config, out=out, frame_interval=t_end / max(frames, 1), progress=not args.quiet,
+        result = run(config, out=out, frame_count=frames, progress=not args.quiet,
                      resume=args.resume, max_steps=args.max_steps, device=device, dtype=args.dtype)
     except KeyboardInterrupt:
         print(f"torchsph: interrupted; rerun the same command with --resume to continue {out}", file=sys.stderr)
