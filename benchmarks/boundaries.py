@@ -7,7 +7,7 @@ and ``volume-map`` (Bender et al. 2019):
   bottom over the fluid's weight);
 * ``dam-break``: Martin & Moyce (1952) (surge front against the experiment);
 * ``obstacle``: the same column hitting a wedge on the tank floor (front, peak force on the wedge); the
-  wedge is a second ``MapBoundary`` beside the tank's, and one more variant keeps the tank as particle
+  wedge is a second ``MapBody`` beside the tank's, and one more variant keeps the tank as particle
   walls with the wedge as a density map (``particles+density-map``);
 * ``curved``: a tank with a half-circle floor (``RoundBottomTank``) at rest; particle walls are the
   lattice points of the same signed distance, a staircase (pressure error near the curved wall);
@@ -17,7 +17,7 @@ then one step's cost per wall model, and the map build time and interpolation er
 grid spacing (dx, dx / 2, dx / 4) for the flat floor (exact plane integral), the curved floor and the
 wedge (converged quadrature). Every case reports the fluid particles inside any boundary (the exact
 signed distance ``phi < 0``, checked after every step: distinct particles over the run and the most at
-one step), the deepest penetration, the anti-penetration projections of the maps (``MapBoundaries.
+one step), the deepest penetration, the anti-penetration projections of the maps (``MapBoundaryStage.
 counter``), the wall and CPU time and the peak resident memory of the case's own process (each case
 runs in a fresh interpreter: ``ru_maxrss``, with the import baseline beside it; ``tracemalloc`` would
 not see torch's CPU tensors, which torch allocates outside Python's allocator).
@@ -196,7 +196,7 @@ def _sdf_scene(name: str, *, dx: float, lattice: tuple[tuple[float, float], tupl
     Lattice: cell centres ``(i + 1/2) dx`` over ``lattice``; fluid: the points ``fluid_mask`` keeps with
     ``phi > 0`` of every body; particle walls: the points with ``-layers dx < phi <= 0`` of the union of
     the bodies. ``bodies``: ``(shape, map bounds or None)`` per boundary body; with ``walls`` a map model
-    each body becomes one ``MapBoundary`` (the step sums them), with ``MIXED`` the first body (the tank)
+    each body becomes one ``MapBody`` (the step sums them), with ``MIXED`` the first body (the tank)
     stays particle walls and the others are density maps.
     """
     dtype = solver.torch_dtype

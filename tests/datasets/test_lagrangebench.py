@@ -17,10 +17,8 @@ import torch
 
 from torchsph.datasets import (
     LAGRANGEBENCH_READ_KEYS,
-    ConstantBodyForce,
     DatasetMetadata,
     LagrangeBenchWriter,
-    ReversePoiseuilleBodyForce,
     frame_statistics,
     innermost_wall_layer,
     kind_from_lagrangebench_type,
@@ -29,6 +27,8 @@ from torchsph.datasets import (
     read_lagrangebench,
     read_metadata,
 )
+from torchsph.datasets.lagrangebench import force_py_source, write_force_py
+from torchsph.eisph.forces import ConstantAcceleration, ReversePoiseuilleAcceleration
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 TINY = DATA / "tiny_lagrangebench"
@@ -227,7 +227,7 @@ def test_keep_mask_trims_walls_and_protects_fluid(tmp_path):
 def test_append_validates_input(tmp_path):
     writer = LagrangeBenchWriter(tmp_path, _metadata())
     position, kinds = make_tiny.rotating_trajectory(0.0)
-    with pytest.raises(ValueError, match=r"split must be one of \['train', 'valid', 'test'\]"):
+    with pytest.raises(ValueError, match=r"split must be one of 'train', 'valid', 'test'"):
         writer.append("training", position, kinds)
     with pytest.raises(ValueError, match=r"d = metadata.dim = 2"):
         writer.append("train", position[..., :1], kinds)
@@ -335,7 +335,7 @@ def test_rpf_dataset_requires_and_gets_a_force_py(tmp_path, monkeypatch):
         _write_rotating(directory)
     assert not (directory / "metadata.json").exists()
 
-    writer = LagrangeBenchWriter(directory, _metadata(), body_force=ReversePoiseuilleBodyForce(dim=2))
+    writer = LagrangeBenchWriter(directory, _metadata(), body_force=ReversePoiseuilleAcceleration(dim=2))
     writer.finalize()
     force = _load_force_module(directory / "force.py", monkeypatch)
     np.testing.assert_array_equal(force.force_fn(np.array([0.3, 1.5])), [-1.0, 0.0])
@@ -346,7 +346,7 @@ def test_rpf_dataset_requires_and_gets_a_force_py(tmp_path, monkeypatch):
 def test_constant_force_py(tmp_path, monkeypatch):
     directory = tmp_path / "2D_DAM_6_1kevery40"
     phases = {"train": (0.0,), "valid": (0.6,), "test": (0.9,)}
-    writer = LagrangeBenchWriter(directory, _metadata(), body_force=ConstantBodyForce((0.0, -1.0)))
+    writer = LagrangeBenchWriter(directory, _metadata(), body_force=ConstantAcceleration((0.0, -1.0)))
     for split, values in phases.items():
         for phase in values:
             writer.append(split, *make_tiny.rotating_trajectory(phase))
@@ -354,9 +354,22 @@ def test_constant_force_py(tmp_path, monkeypatch):
     force = _load_force_module(directory / "force.py", monkeypatch)
     np.testing.assert_array_equal(force.force_fn(np.array([0.2, 0.7], dtype=np.float32)), [0.0, -1.0])
     with pytest.raises(ValueError, match="body_force has dim 3"):
-        LagrangeBenchWriter(tmp_path / "x", _metadata(), body_force=ConstantBodyForce((0.0, 0.0, -1.0)))
-    with pytest.raises(ValueError, match="ConstantBodyForce.vector"):
-        ConstantBodyForce((0.0,))
+        LagrangeBenchWriter(tmp_path / "x", _metadata(), body_force=ConstantAcceleration((0.0, 0.0, -1.0)))
+    with pytest.raises(ValueError, match="ConstantAcceleration.acceleration must be 2 or 3 finite"):
+        force_py_source(ConstantAcceleration((0.0,)))
+
+
+@pytest.mark.parametrize("force", [ConstantAcceleration((0.0, -9.81)), ConstantAcceleration((0.5, 0.0, -1.0)),
+                                   ReversePoiseuilleAcceleration(2, 0.25, 0.5),
+                                   ReversePoiseuilleAcceleration(3, 1.0, 1.0)], ids=repr)
+def test_force_py_is_the_force_the_step_evaluates(force, tmp_path, monkeypatch):
+    """One description: the step's ``force(position)`` and the exported ``force_fn`` agree at every particle."""
+    write_force_py(tmp_path, force)
+    force_fn = _load_force_module(tmp_path / "force.py", monkeypatch).force_fn
+    position = torch.rand(64, force.dim, dtype=torch.float64, generator=torch.Generator().manual_seed(3)) * 2.0
+    position[:3, 1] = torch.tensor([0.5, 1.0, 0.25], dtype=torch.float64)  # on the RPF interfaces (strict >)
+    exported = np.stack([np.asarray(force_fn(r), dtype=np.float64) for r in position.numpy()])
+    np.testing.assert_array_equal(exported, force(position).numpy())
 
 
 def test_trajectory_writer_streams_the_same_group_as_append(tmp_path):

@@ -17,7 +17,7 @@ from torchsph.boundary.maps import boundary_values_by_quadrature, build_map
 from torchsph.boundary.sdf import Box, HalfSpace
 from torchsph.eisph import EISPHConfig, EISPHStep, WallSlip
 from torchsph.eisph.forces import viscous_acceleration
-from torchsph.eisph.map_boundaries import (MapBoundaries, MapBoundary, boundary_position_divergence,
+from torchsph.eisph.map_boundaries import (MapBoundaryStage, MapBody, boundary_position_divergence,
                                            boundary_viscous_acceleration, full_support_laplacian_weight,
                                            map_boundary_forces, steepest_slope_radius)
 from torchsph.cases import build_scene
@@ -81,8 +81,8 @@ def test_particles_far_from_the_wall_get_exactly_no_boundary_term(kernel, floor_
     state = state.replace(pressure=RHO0 * G * (0.15 - x[:, 1]))
     pairs = find_pairs(state.position, cutoff=kernel.support_radius)
     for kind, bmap in floor_maps.items():
-        boundary = MapBoundary(bmap)
-        contact = MapBoundaries([boundary], kernel, 0.01 * kernel.smoothing_length ** 2)(state, RHO0)
+        boundary = MapBody(bmap)
+        contact = MapBoundaryStage([boundary], kernel, 0.01 * kernel.smoothing_length ** 2)(state, RHO0)
         for name in ("gradient", "wall_flux", "moment", "laplacian_weight", "friction_weight", "friction_velocity",
                      "density"):
             value = getattr(contact, name)
@@ -122,7 +122,7 @@ def test_density_map_makes_the_near_wall_density_that_of_the_bulk(kernel, floor_
     lattice, probes = _floor_lattice()
     rho_fluid = RHO0 * DX * DX * kernel.w(torch.cdist(probes, lattice)).sum(1)
     bulk = rho_fluid[-1]
-    stage = MapBoundaries([MapBoundary(floor_maps["density"])], kernel, 0.01 * kernel.smoothing_length ** 2)
+    stage = MapBoundaryStage([MapBody(floor_maps["density"])], kernel, 0.01 * kernel.smoothing_length ** 2)
     contact = stage(_fluid_state(probes), RHO0)
     exact = RHO0 * boundary_values_by_quadrature(HalfSpace((0.0, 0.0), (0.0, 1.0)), kernel, probes, kind="density")
     interpolation_error = float(((contact.density - exact).abs() / bulk).max())
@@ -144,7 +144,7 @@ def test_boundary_completes_the_free_surface_marker(kernel, floor_maps, kind, lo
     safe = torch.where(dist > 0, dist, torch.ones_like(dist))
     dw = torch.where(dist > 0, kernel.dw_dr(dist) / safe, torch.zeros_like(dist))
     fluid_part = -(DX * DX * dw * (r * r).sum(-1)).sum(1)
-    stage = MapBoundaries([MapBoundary(floor_maps[kind])], kernel, 0.01 * kernel.smoothing_length ** 2)
+    stage = MapBoundaryStage([MapBody(floor_maps[kind])], kernel, 0.01 * kernel.smoothing_length ** 2)
     total = fluid_part + boundary_position_divergence(stage(_fluid_state(probes), RHO0))
     assert float(fluid_part[0]) < 1.3
     ratio = total / fluid_part[-1]
@@ -167,7 +167,7 @@ def test_no_slip_wall_term_closes_a_linear_shear_and_free_slip_adds_none(kernel,
     fluid = viscous_acceleration(u, u, volume, geometry, viscosity=nu, form=ViscosityForm.MORRIS)[rows, 0]
     eta_sq = 0.01 * kernel.smoothing_length ** 2
     state = _fluid_state(x, u)
-    wall = MapBoundaries([MapBoundary(floor_maps["density"])], kernel, eta_sq)(state, RHO0)
+    wall = MapBoundaryStage([MapBody(floor_maps["density"])], kernel, eta_sq)(state, RHO0)
     boundary = boundary_viscous_acceleration(u, wall, nu)[rows, 0]
     scale = nu * shear / DX
     assert float(fluid[0].abs()) > 0.5 * scale
@@ -175,10 +175,10 @@ def test_no_slip_wall_term_closes_a_linear_shear_and_free_slip_adds_none(kernel,
     # where the lattice's own one-sided density gradient is half the exact one (the wall term is exact
     # for a plane; the volume map's over-weighted virtual particle overshoots 3.5x).
     assert float((fluid + boundary).abs().max()) < 0.12 * float(fluid[0].abs())
-    free = MapBoundaries([MapBoundary(floor_maps["density"], slip=WallSlip.FREE_SLIP)], kernel, eta_sq)(state, RHO0)
+    free = MapBoundaryStage([MapBody(floor_maps["density"], slip=WallSlip.FREE_SLIP)], kernel, eta_sq)(state, RHO0)
     assert torch.equal(boundary_viscous_acceleration(u, free, nu), torch.zeros_like(u))
     at_rest = _fluid_state(x[rows[:1]])
-    moving = MapBoundaries([MapBoundary(floor_maps["density"], velocity=(0.5, 0.0))], kernel, eta_sq)(at_rest, RHO0)
+    moving = MapBoundaryStage([MapBody(floor_maps["density"], velocity=(0.5, 0.0))], kernel, eta_sq)(at_rest, RHO0)
     assert float(boundary_viscous_acceleration(at_rest.velocity, moving, nu)[0, 0]) > 0
 
 
@@ -254,7 +254,7 @@ def test_a_particle_shot_at_the_floor_does_not_penetrate(kernel, floor_maps, kin
     # free surface (p = 0): no pressure holds it, and the anti-penetration projection stops it at the
     # clearance (the counter says so). The volume map's virtual particle lifts ∇·r above the surface
     # threshold, so its pressure builds and the wall force alone stops it.
-    boundary = MapBoundary(floor_maps[kind], clearance=0.05 * DX)
+    boundary = MapBody(floor_maps[kind], clearance=0.05 * DX)
     step = _step(kernel, (boundary,))
     state = _fluid_state(torch.tensor([[0.0, 3.0 * DX]], dtype=F64), torch.tensor([[0.3, -5.0]], dtype=F64))
     integrator = integrator_from_name("symplectic-euler", step)
@@ -277,7 +277,7 @@ def test_a_jet_hits_the_floor_without_entering_it(kernel, floor_maps, integrator
     # A 6 x 6 block falling at 2 m/s (Froude ~ 6 on its size). Every integrator evaluates the chain
     # through EISPHStep.acceleration (the contact is in its fields) and projects after its update.
     x = lattice_block([-0.03, 0.5 * DX], [0.03, 6.5 * DX], DX, dtype=F64)
-    boundary = MapBoundary(floor_maps["density"], clearance=0.05 * DX)
+    boundary = MapBody(floor_maps["density"], clearance=0.05 * DX)
     step = _step(kernel, (boundary,), viscosity=1e-6, artificial_viscosity=0.1)
     integrator = integrator_from_name(integrator_name, step)
     state = _fluid_state(x, torch.tensor([0.0, -2.0], dtype=F64).expand_as(x).clone())
@@ -313,7 +313,7 @@ def test_particle_walls_and_a_map_obstacle_together():
     dx = scene.particle_spacing
     a = cfg.column_width
     block = Box((1.6 * a, -0.5 * a), (2.1 * a, 0.4 * a))
-    obstacle = MapBoundary(build_map(block, kernel, kind="density", spacing=0.5 * dx), clearance=0.05 * dx)
+    obstacle = MapBody(build_map(block, kernel, kind="density", spacing=0.5 * dx), clearance=0.05 * dx)
     step = build_step(scene).replace(boundaries=(obstacle,))
     frames = list(simulate(scene, t_end=1.6 * cfg.time_scale, progress=False,
                            integrator=integrator_from_name(scene.solver.integrator, step)))
@@ -339,15 +339,15 @@ def test_validation(kernel, floor_maps):
     with pytest.raises(ValueError, match="walls"):
         DamBreakConfig(walls="density")
     with pytest.raises(ValueError, match="rebuild the map"):
-        _step(WendlandC2(1.2 * DX, 2), (MapBoundary(floor_maps["density"]),))
+        _step(WendlandC2(1.2 * DX, 2), (MapBody(floor_maps["density"]),))
     with pytest.raises(ValueError, match="clearance"):
-        MapBoundary(floor_maps["density"], clearance=-1.0)
+        MapBody(floor_maps["density"], clearance=-1.0)
     with pytest.raises(ValueError, match="velocity"):
-        MapBoundary(floor_maps["density"], velocity=(1.0, 0.0, 0.0))
+        MapBody(floor_maps["density"], velocity=(1.0, 0.0, 0.0))
     with pytest.raises(ValueError, match="shifting"):
         EISPHStep(EISPHConfig(free_surface=False, shifting=1.0), kernel,
-                  boundaries=(MapBoundary(floor_maps["volume"]),))
-    step = _step(kernel, (MapBoundary(floor_maps["density"]),))
+                  boundaries=(MapBody(floor_maps["volume"]),))
+    step = _step(kernel, (MapBody(floor_maps["density"]),))
     assert step.replace(config=dataclasses.replace(step.config, viscosity=1e-3)).boundaries == step.boundaries
 
 

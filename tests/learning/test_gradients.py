@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from torchsph.eisph import EISPHStep, PhysicalParameters
-from torchsph.eisph.boundary import adami_wall_state
+from torchsph.eisph.particle_walls import adami_wall_state
 from torchsph.integrate.integrators import RK4, Heun, integrator_from_name
 from torchsph.integrate.loop import simulate
 from torchsph.learning import rebuild_pairs, rollout

@@ -10,7 +10,7 @@ from torch import nn
 from torchsph.cases import build_scene
 from torchsph.cases.taylor_green import TaylorGreenConfig
 from torchsph.eisph import EISPHStep, ExplicitPressure, PressureInputs
-from torchsph.eisph.boundary import WallState
+from torchsph.eisph.particle_walls import WallState
 from torchsph.integrate.integrators import integrator_from_name
 from torchsph.integrate.setup import build_step
 from torchsph.learning import FrameStep, FrameUnits, PerFrameAcceleration, rebuild_pairs, rollout

@@ -5,7 +5,7 @@ narrow-band grid, interpolated at particle positions (Koschier & Bender 2017; Be
 """
 
 from torchsph.boundary.maps import (
-    BoundaryMap,
+    SampledMap,
     Interpolation,
     MapGrid,
     MapKind,
@@ -42,7 +42,7 @@ __all__ = [
     "SignedDistance", "HalfSpace", "Box", "Circle", "Sphere", "Capsule", "Polygon2D", "TriangleMesh3D",
     "Union", "Posed", "RigidMotion", "rotation_matrix_2d", "rotation_matrix_3d", "point_segment_distance",
     "point_triangle_distance",
-    "MapKind", "Interpolation", "MapGrid", "BoundaryMap", "MapSample", "build_map", "map_key",
+    "MapKind", "Interpolation", "MapGrid", "SampledMap", "MapSample", "build_map", "map_key",
     "support_quadrature", "solid_indicator", "boundary_values_by_quadrature",
     "boundary_values_by_trilinear_cells", "trilinear_cell_integral", "boundary_density",
     "closest_surface_point",

@@ -1,11 +1,11 @@
 """Density and volume maps: boundary integrals precomputed on a grid, interpolated at particles.
 
-The design notes (§3) propose voxelising the boundary so that the SPH integral
-``f(x) ≈ ∫ f(a) W(|x - a|) da`` can be evaluated by quadrature instead of by a sum over
-boundary particles. ``algorithms.md`` §3.3 keeps the idea but swaps the order, as the density
-maps of Koschier & Bender (2017) and the volume maps of Bender et al. (2019) do: for a static or
-rigid boundary the needed integrals depend on geometry only, so they are computed **once, at grid
-nodes, by quadrature**, and the *result* is interpolated at run time.
+Voxelising the boundary lets the SPH integral ``f(x) ≈ ∫ f(a) W(|x - a|) da`` be evaluated by
+quadrature instead of by a sum over boundary particles. This module keeps the idea but swaps the
+order (``docs/boundaries.md`` §5), as the density maps of Koschier & Bender (2017) and the volume
+maps of Bender et al. (2019) do: for a static or rigid boundary the needed integrals depend on
+geometry only, so they are computed **once, at grid nodes, by quadrature**, and the *result* is
+interpolated at run time.
 
 With the signed distance ``phi`` (positive in the fluid, :mod:`torchsph.boundary.sdf`), the
 support radius ``r`` and the solid indicator ``gamma`` (:func:`solid_indicator`), a map stores
@@ -24,13 +24,13 @@ at each node ``x``
     .. math:: V_b(\\mathbf x) = \\int_{|\\xi| < r} \\gamma(\\phi(\\mathbf x + \\xi))\\,d\\xi .
 
 ``rho_0`` is applied at lookup (:func:`boundary_density`), so one density map serves every rest
-density, as SPlisHSPlasH's dimensionless ``ρ̃_b`` does (``algorithms.md`` §3.1).
+density, as SPlisHSPlasH's dimensionless ``ρ̃_b`` does (``docs/boundaries.md`` §3).
 
 **Indicator.** ``gamma`` is the sharp indicator of the solid, ``phi < 0``
 (:func:`solid_indicator`). A fluid lattice whose cells tile ``phi > 0`` and a map of
 ``phi < 0`` then cover the support without gap or overlap. SPlisHSPlasH's smoothed ramps
-(``1 - 5 phi / r``, factors 0.8 and 1.2, a shifted distance) are tuning choices that
-``algorithms.md`` §3.1–3.2 marks as such; they are not copied. (What the lattice does near a
+(``1 - 5 phi / r``, factors 0.8 and 1.2, a shifted distance) are implementation tuning
+(``docs/boundaries.md`` §3); they are not copied. (What the lattice does near a
 wall is measured in ``tests/boundary/test_maps.py``: the particle sum over the fluid half is a
 midpoint rule cut at a cell face and over-counts the fluid part by about 2 % of rho_0 at the first
 layer for h = 1.3 dx, so the exact map over-corrects by the same amount. That is a plausible reason
@@ -44,10 +44,10 @@ of direction: second order in the angular spacing. ``method="gauss"`` is the ten
 rule that SPlisHSPlasH uses (Gauss–Legendre nodes, indicator sampled at points): first order in
 the node spacing, because the indicator jumps at the surface.
 
-**The notes' trilinear-cell integral** (:func:`trilinear_cell_integral`): over a cell the
-trilinear interpolant integrates *exactly* to the cell volume times the mean of its corner values
-(``algorithms.md`` §3.3: true). With the kernel weight inside the integral that is no longer
-exact, but summing the notes' corner products ``c_k = f(x_k) W(|x - x_k|)`` over the cells of a
+**The trilinear-cell integral** (:func:`trilinear_cell_integral`, ``docs/boundaries.md`` §5): over
+a cell the trilinear interpolant integrates *exactly* to the cell volume times the mean of its
+corner values. With the kernel weight inside the integral that is no longer exact, but summing the
+corner products ``c_k = f(x_k) W(|x - x_k|)`` over the cells of a
 fine sub-grid is the composite trapezoid rule for ``∫ f W``, second order when the integrand is
 smooth and first order across the jump of the indicator. It applies to the density map (``W``
 vanishes continuously at ``r``) and not to the volume map (its integrand jumps at the support
@@ -66,7 +66,7 @@ and only the exact distance can push them out. Memory grows with the boundary's 
 domain's volume (a dense grid over the bounding box would grow with the volume); building skips
 blocks of ``8^d`` nodes that the Lipschitz bound puts outside the band.
 
-**Interpolation** (:meth:`BoundaryMap.sample`): trilinear (the notes; ``C^0``, its gradient
+**Interpolation** (:meth:`SampledMap.sample`): trilinear (``C^0``, its gradient
 jumps at cell faces) or Catmull–Rom cubic per axis, a ``C^1`` tensor-product cubic whose gradient
 is continuous across cell faces (``4^d`` nodes, third-order accurate). Koschier & Bender use
 32-node cubic serendipity Lagrange elements, which are only ``C^0`` between cells; Catmull–Rom is
@@ -85,7 +85,7 @@ References:
     doi:10.1145/3359566.3360077.
     Catmull & Rom (1974), A class of local interpolating splines, in Computer Aided Geometric
     Design, Academic Press, 317–326.
-    Design notes §3–§4 (voxelisation, trilinear-cell integral); ``algorithms.md`` §3.
+    ``docs/boundaries.md`` §3 (the maps) and §5 (voxelisation, trilinear-cell integral).
 """
 
 from __future__ import annotations
@@ -106,6 +106,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchsph.checks import integer, one_of
 from torchsph.boundary.sdf import Posed, SignedDistance
 from torchsph.sph.kernels import Kernel
 
@@ -113,7 +114,7 @@ __all__ = [
     "MapKind",
     "Interpolation",
     "MapGrid",
-    "BoundaryMap",
+    "SampledMap",
     "MapSample",
     "support_quadrature",
     "solid_indicator",
@@ -144,24 +145,10 @@ class MapKind(str, enum.Enum):
 
 
 class Interpolation(str, enum.Enum):
-    """Interpolant used by :meth:`BoundaryMap.sample`."""
+    """Interpolant used by :meth:`SampledMap.sample`."""
 
-    TRILINEAR = "trilinear"  #: ``2^d`` nodes, ``C^0`` (the design notes)
+    TRILINEAR = "trilinear"  #: ``2^d`` nodes, ``C^0``
     CUBIC = "cubic"  #: Catmull–Rom, ``4^d`` nodes, ``C^1``
-
-
-def _enum(cls, value, name: str):
-    try:
-        return cls(value)
-    except ValueError:
-        valid = ", ".join(repr(m.value) for m in cls)
-        raise ValueError(f"{name} must be one of {valid}, got {value!r}") from None
-
-
-def _positive_int(value, name: str, minimum: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -219,8 +206,8 @@ def support_quadrature(
         ``∫_{|ξ|<r} g(ξ) dξ ≈ Σ_q weights_q g(offsets_q)`` and ``dist = |offsets|``.
     """
     d = _kernel_dim(kernel)
-    n_r = _positive_int(radial_points, "radial_points")
-    n_a = _positive_int(_angular(kernel, angular_points), "angular_points", 4)
+    n_r = integer("radial_points", radial_points, 1)
+    n_a = integer("angular_points", _angular(kernel, angular_points), 4)
     edges = _radial_breaks(kernel, 1)
     x, w = np.polynomial.legendre.leggauss(n_r)
     rho = np.concatenate([0.5 * (b - a) * x + 0.5 * (b + a) for a, b in zip(edges[:-1], edges[1:])])
@@ -294,9 +281,9 @@ def boundary_values_by_quadrature(
 
     References:
         Koschier & Bender (2017) (Gauss–Legendre over the support, as SPlisHSPlasH does);
-        ``algorithms.md`` §3.1–§3.2.
+        ``docs/boundaries.md`` §3.
     """
-    kind = _enum(MapKind, kind, "kind")
+    kind = one_of("kind", kind, MapKind)
     d = _kernel_dim(kernel)
     if position.dim() != 2 or position.shape[1] != d:
         raise ValueError(f"position must be a [N, {d}] tensor, got {tuple(position.shape)}")
@@ -308,10 +295,10 @@ def boundary_values_by_quadrature(
         return _sum_over_offsets(sdf, position, offsets, wq)
     if method != "ray":
         raise ValueError(f"method must be 'ray' or 'gauss', got {method!r}")
-    n_g = _positive_int(radial_points, "radial_points")
-    n_a = _positive_int(_angular(kernel, angular_points), "angular_points", 4)
-    m = _positive_int(intervals_per_h, "intervals_per_h")
-    n_ref = _positive_int(refinements, "refinements", 0)
+    n_g = integer("radial_points", radial_points, 1)
+    n_a = integer("angular_points", _angular(kernel, angular_points), 4)
+    m = integer("intervals_per_h", intervals_per_h, 1)
+    n_ref = integer("refinements", refinements, 0)
     like = dict(dtype=position.dtype, device=position.device)
     breaks = torch.as_tensor(_radial_breaks(kernel, m), **like)  # [M + 1]
     dirs_np, w_dir_np = _directions(d, n_a)
@@ -387,10 +374,10 @@ def _sum_over_offsets(sdf: SignedDistance, position: Tensor, offsets: Tensor, wq
 
 
 def trilinear_cell_integral(corner_values: Tensor, cell_volume: float) -> Tensor:
-    """The design notes' integral of a trilinear (bilinear in 2D) interpolant over one cell.
+    """The integral of a trilinear (bilinear in 2D) interpolant over one cell (``docs/boundaries.md`` §5).
 
     ``∫_cell f̃ = V_c · (1 / 2^d) Σ_k f_k`` -- exact for the interpolant, since each of the
-    ``2^d`` basis functions integrates to ``V_c / 2^d`` (``algorithms.md`` §3.3).
+    ``2^d`` basis functions integrates to ``V_c / 2^d``.
 
     Args:
         corner_values: ``[..., 2^d]`` values at the cell corners.
@@ -409,11 +396,11 @@ def boundary_values_by_trilinear_cells(
     *,
     cells_per_radius: int = 8,
 ) -> Tensor:
-    """Density-map integral by the notes' cell formula on a sub-grid of the support cube.
+    """Density-map integral by the trilinear-cell formula on a sub-grid of the support cube.
 
     The cube ``[-r, r]^d`` around each point is cut into cells of side ``δ_s = r / cells_per_radius``;
     each cell contributes :func:`trilinear_cell_integral` of the corner products
-    ``c_k = gamma(phi(x_k)) W(|x - x_k|)`` (design notes §3). Summed over the cells this is the
+    ``c_k = gamma(phi(x_k)) W(|x - x_k|)`` (``docs/boundaries.md`` §5). Summed over the cells this is the
     composite trapezoid rule with node weights ``δ_s^d Π_axes (1/2 on the cube's faces)``, which
     is how it is evaluated. Second order for a smooth integrand; the jump of the sharp indicator
     at the surface makes it first order in ``δ_s``. Density only (module docstring).
@@ -421,7 +408,7 @@ def boundary_values_by_trilinear_cells(
     Returns:
         ``[N]`` [-], dtype and device of ``position``.
     """
-    n = _positive_int(cells_per_radius, "cells_per_radius")
+    n = integer("cells_per_radius", cells_per_radius, 1)
     d = _kernel_dim(kernel)
     r = kernel.support_radius
     ticks = torch.linspace(-r, r, 2 * n + 1, dtype=position.dtype, device=position.device)
@@ -518,12 +505,12 @@ def _outer(factors: Sequence[Tensor]) -> Tensor:
     return out
 
 
-#: Largest grid for which ``MapBoundaries`` keeps a dense node-slot table (4 bytes per node).
+#: Largest grid for which ``MapBoundaryStage`` keeps a dense node-slot table (4 bytes per node).
 _DENSE_SLOT_NODES = 2**24
 
 
 @dataclass(frozen=True)
-class BoundaryMap:
+class SampledMap:
     """A narrow-band map of one boundary shape in its body frame (see the module docstring).
 
     Attributes:
@@ -558,7 +545,7 @@ class BoundaryMap:
         """Stored nodes ``K``."""
         return int(self.node_index.shape[0])
 
-    def to(self, device=None, dtype: Optional[torch.dtype] = None) -> "BoundaryMap":
+    def to(self, device=None, dtype: Optional[torch.dtype] = None) -> "SampledMap":
         """Copy with ``values`` in ``dtype`` and both tensors on ``device``."""
         return dataclasses.replace(self, node_index=self.node_index.to(device=device),
                                    values=self.values.to(device=device, dtype=dtype))
@@ -569,7 +556,7 @@ class BoundaryMap:
 
         Passed to :meth:`sample` as ``node_slot``, one gather per stencil node replaces a binary
         search in ``node_index`` (the slots found are the same). It costs 4 bytes per grid node, so
-        it is built once per map (``MapBoundaries`` keeps it as a buffer), for grids up to
+        it is built once per map (``MapBoundaryStage`` keeps it as a buffer), for grids up to
         ``max_nodes`` nodes (default 2^24, 64 MiB).
         """
         total = int(np.prod(self.grid.shape))
@@ -601,7 +588,7 @@ class BoundaryMap:
         Returns:
             :class:`MapSample`.
         """
-        method = _enum(Interpolation, interpolation, "interpolation")
+        method = one_of("interpolation", interpolation, Interpolation)
         d = self.dim
         if not isinstance(position, Tensor) or position.dim() != 2 or position.shape[1] != d:
             raise ValueError(f"position must be a [N, {d}] tensor, got "
@@ -667,7 +654,7 @@ def boundary_density(sample: MapSample, rest_density: float) -> Tuple[Tensor, Te
     """``rho_b = rho_0 ρ̃_b`` [kg/m^3] and ``∇rho_b`` [kg/m^4] from a density-map sample.
 
     The boundary term of the summation density ``rho_i = Σ_j m_j W_ij + rho_0 ρ̃_b(x_i)``
-    (Koschier & Bender 2017; ``algorithms.md`` §3.1).
+    (Koschier & Bender 2017; ``docs/boundaries.md`` §3).
     """
     return rest_density * sample.value, rest_density * sample.value_gradient
 
@@ -675,7 +662,7 @@ def boundary_density(sample: MapSample, rest_density: float) -> Tuple[Tensor, Te
 def closest_surface_point(position: Tensor, sample: MapSample) -> Tensor:
     """``x_b = x - phi(x) n`` [m], ``n = ∇phi / |∇phi|``: the volume map's virtual boundary particle.
 
-    Bender et al. (2019) as read from SPlisHSPlasH (``algorithms.md`` §3.2): each fluid particle
+    Bender et al. (2019) as read from SPlisHSPlasH (``docs/boundaries.md`` §3): each fluid particle
     sees one boundary particle at ``x_b`` with volume ``V_b(x)``.
     """
     g = sample.sdf_gradient
@@ -723,7 +710,7 @@ def map_key(
     the spacing and resolved bounds, the kind, the quadrature method and its settings, the dtype
     and a format version.
     """
-    kind = _enum(MapKind, kind, "kind")
+    kind = one_of("kind", kind, MapKind)
     angular_points = _angular(kernel, angular_points)
     lo, hi = _resolved_bounds(sdf, kernel, float(spacing), bounds)
     settings = {"ray": [radial_points, angular_points, intervals_per_h],
@@ -767,7 +754,7 @@ def build_map(
     cells_per_radius: int = 8,
     dtype: torch.dtype = torch.float64,
     cache_dir: TypingUnion[str, os.PathLike, None] = None,
-) -> BoundaryMap:
+) -> SampledMap:
     """Build (or load from ``cache_dir``) the density or volume map of ``sdf`` for ``kernel``.
 
     Args:
@@ -778,7 +765,7 @@ def build_map(
         bounds: ``(lower [d], upper [d])`` [m] of the region to cover; default: the shape's
             surface bounds inflated by the band plus one cell. Required for a half-space.
         method: ``"ray"`` (default) or ``"gauss"`` (:func:`boundary_values_by_quadrature`), or
-            ``"trilinear"`` (the notes' cell formula, :func:`boundary_values_by_trilinear_cells`,
+            ``"trilinear"`` (the trilinear-cell formula, :func:`boundary_values_by_trilinear_cells`,
             density maps only).
         radial_points, angular_points, intervals_per_h: quadrature settings (``"ray"``, ``"gauss"``).
         cells_per_radius: sub-grid of the ``"trilinear"`` method.
@@ -786,7 +773,7 @@ def build_map(
         cache_dir: folder of cached maps, created if missing; ``None``: no cache.
 
     Returns:
-        :class:`BoundaryMap`.
+        :class:`SampledMap`.
 
     Raises:
         ValueError: bad arguments (the message names the field and its allowed range).
@@ -796,7 +783,7 @@ def build_map(
     _kernel_dim(kernel)
     if kernel.dim != sdf.dim:
         raise ValueError(f"kernel.dim ({kernel.dim}) must equal sdf.dim ({sdf.dim})")
-    kind = _enum(MapKind, kind, "kind")
+    kind = one_of("kind", kind, MapKind)
     if method not in ("ray", "gauss", "trilinear"):
         raise ValueError(f"method must be 'ray', 'gauss' or 'trilinear', got {method!r}")
     if method == "trilinear" and kind is MapKind.VOLUME:
@@ -808,10 +795,10 @@ def build_map(
         raise ValueError(f"spacing must be a finite number > 0, got {spacing!r}") from None
     if not (math.isfinite(spacing) and spacing > 0):
         raise ValueError(f"spacing must be a finite number > 0, got {spacing!r}")
-    _positive_int(radial_points, "radial_points")
-    angular_points = _positive_int(_angular(kernel, angular_points), "angular_points", 4)
-    _positive_int(intervals_per_h, "intervals_per_h")
-    _positive_int(cells_per_radius, "cells_per_radius")
+    integer("radial_points", radial_points, 1)
+    angular_points = integer("angular_points", _angular(kernel, angular_points), 4)
+    integer("intervals_per_h", intervals_per_h, 1)
+    integer("cells_per_radius", cells_per_radius, 1)
     if dtype not in (torch.float32, torch.float64):
         raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
 
@@ -844,7 +831,7 @@ def build_map(
             value[cut] = boundary_values_by_quadrature(sdf, kernel, node_pos[cut], kind=kind, method=method,
                                                        radial_points=radial_points, angular_points=angular_points,
                                                        intervals_per_h=intervals_per_h)
-    result = BoundaryMap(grid=grid, node_index=index, values=torch.stack([phi, value], dim=1), kind=kind,
+    result = SampledMap(grid=grid, node_index=index, values=torch.stack([phi, value], dim=1), kind=kind,
                          kernel_name=kernel.name, smoothing_length=float(kernel.smoothing_length),
                          support_radius=float(kernel.support_radius), full_value=full, band=band, key=key)
     logger.info("built %s map: %d band nodes of a %s grid", kind.value, result.num_nodes, grid.shape)
@@ -909,7 +896,7 @@ def _band_nodes(sdf: SignedDistance, grid: MapGrid, band: float, dtype: torch.dt
     return index[order], torch.cat(phis)[order]
 
 
-def _save(path: Path, result: BoundaryMap) -> None:
+def _save(path: Path, result: SampledMap) -> None:
     """``torch.save`` to a temporary file in the same folder, then ``os.replace`` (atomic)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
@@ -937,7 +924,7 @@ def _save(path: Path, result: BoundaryMap) -> None:
         raise
 
 
-def _load(path: Path, key: str) -> Optional[BoundaryMap]:
+def _load(path: Path, key: str) -> Optional[SampledMap]:
     """The cached map at ``path`` if it exists and carries ``key``; ``None`` otherwise."""
     if not path.is_file():
         return None
@@ -947,7 +934,7 @@ def _load(path: Path, key: str) -> Optional[BoundaryMap]:
             logger.info("cache file %s has another key; rebuilding", path)
             return None
         g = payload["grid"]
-        return BoundaryMap(grid=MapGrid(origin=tuple(g["origin"]), spacing=float(g["spacing"]),
+        return SampledMap(grid=MapGrid(origin=tuple(g["origin"]), spacing=float(g["spacing"]),
                                         shape=tuple(int(n) for n in g["shape"])),
                            node_index=payload["node_index"], values=payload["values"],
                            kind=MapKind(payload["kind"]), kernel_name=payload["kernel_name"],

@@ -5,7 +5,7 @@
 boundary surface. Its gradient ``∇phi`` is the unit normal of the surface pointing *into the
 fluid* (``|∇phi| = 1`` wherever ``phi`` is differentiable). This is the convention of the
 density maps of Koschier & Bender (2017), where the distance field ``Φ`` is positive on the fluid
-side (design notes §3–§4 and ``algorithms.md`` §3.1 of the project's research notes).
+side (``docs/boundaries.md`` §1).
 
 Every shape is a small frozen dataclass holding plain Python floats (no tensors, no device),
 with
@@ -49,6 +49,8 @@ from typing import Callable, Optional, Sequence, Tuple
 import torch
 from torch import Tensor
 
+from torchsph.checks import require
+
 __all__ = [
     "SignedDistance",
     "HalfSpace",
@@ -79,14 +81,12 @@ _PAIR_CHUNK = 1 << 21
 # ----------------------------------------------------------------------------------------------
 
 def _vector(value: Sequence[float], name: str, dims: Tuple[int, ...] = (2, 3)) -> Vector:
+    allowed = f"a sequence of {' or '.join(map(str, dims))} finite floats"
     try:
         out = tuple(float(v) for v in value)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a sequence of {' or '.join(map(str, dims))} finite floats, "
-                         f"got {value!r}") from None
-    if len(out) not in dims or not all(math.isfinite(v) for v in out):
-        raise ValueError(f"{name} must be a sequence of {' or '.join(map(str, dims))} finite floats, "
-                         f"got {value!r}")
+        out = (math.nan,)
+    require(len(out) in dims and all(math.isfinite(v) for v in out), name, allowed, value)
     return out
 
 
@@ -94,9 +94,8 @@ def _positive(value: float, name: str) -> float:
     try:
         out = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}") from None
-    if not (math.isfinite(out) and out > 0.0):
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        out = math.nan
+    require(math.isfinite(out) and out > 0.0, name, "a finite number > 0", value)
     return out
 
 

@@ -28,6 +28,7 @@ from typing import ClassVar, Sequence
 import torch
 from torch import Tensor
 
+from torchsph.checks import require
 from torchsph.boundary.sdf import Box, Circle, Polygon2D, SignedDistance, Sphere
 from torchsph.cases._common import build_dtype
 from torchsph.cases.case import Case
@@ -60,12 +61,6 @@ MAX_LATTICE_POINTS = 50_000_000
 _TOL = 1e-9
 
 
-def _need(ok: bool, key: str, allowed: str, value: object) -> None:
-    """``torchsph.scene.scene.require`` for a key path (``fluid[1].radius``) instead of owner + name."""
-    if not ok:
-        raise ValueError(f"{key} must be {allowed}, got {value!r}")
-
-
 def _tuples(obj: object, *names: str) -> None:
     """Lists given from Python become tuples: the configs are frozen, hashable and compare equal to loaded ones."""
     for name in names:
@@ -80,13 +75,13 @@ def _finite(values: Sequence[float]) -> bool:
 
 
 def _vector(value: object, key: str) -> None:
-    _need(isinstance(value, tuple) and len(value) > 0 and _finite(value), key, "a list of finite numbers", value)
+    require(isinstance(value, tuple) and len(value) > 0 and _finite(value), key, "a list of finite numbers", value)
 
 
 def _check_geometry(block: object, key: str, shapes: dict[str, tuple[str, ...]]) -> None:
     """The shape name, its keys present, other shapes' keys absent, and their values valid."""
     shape = block.shape
-    _need(shape in shapes, f"{key}.shape", f"one of {', '.join(shapes)}", shape)
+    require(shape in shapes, f"{key}.shape", f"one of {', '.join(shapes)}", shape)
     needed = shapes[shape]
     for name in _GEOMETRY_KEYS:
         value = getattr(block, name)
@@ -97,22 +92,22 @@ def _check_geometry(block: object, key: str, shapes: dict[str, tuple[str, ...]])
     if "lower" in needed:
         _vector(block.lower, f"{key}.lower")
         _vector(block.upper, f"{key}.upper")
-        _need(len(block.upper) == len(block.lower), f"{key}.upper", f"{len(block.lower)} numbers, as lower",
-              block.upper)
-        _need(all(b > a for a, b in zip(block.lower, block.upper)), f"{key}.upper",
-              f"> lower = {list(block.lower)} on every axis", block.upper)
+        require(len(block.upper) == len(block.lower), f"{key}.upper", f"{len(block.lower)} numbers, as lower",
+                block.upper)
+        require(all(b > a for a, b in zip(block.lower, block.upper)), f"{key}.upper",
+                f"> lower = {list(block.lower)} on every axis", block.upper)
     if shape == "polygon":
         verts = block.vertices
-        _need(isinstance(verts, tuple) and len(verts) >= 3, f"{key}.vertices", "a list of >= 3 points [x, y]",
-              verts)
+        require(isinstance(verts, tuple) and len(verts) >= 3, f"{key}.vertices", "a list of >= 3 points [x, y]",
+                verts)
         for i, v in enumerate(verts):
-            _need(isinstance(v, tuple) and len(v) == 2 and _finite(v), f"{key}.vertices[{i}]",
-                  "a point [x, y] of finite numbers", v)
-        _need(abs(_polygon_area(verts)) > 0, f"{key}.vertices", "a polygon of non-zero area", verts)
+            require(isinstance(v, tuple) and len(v) == 2 and _finite(v), f"{key}.vertices[{i}]",
+                    "a point [x, y] of finite numbers", v)
+        require(abs(_polygon_area(verts)) > 0, f"{key}.vertices", "a polygon of non-zero area", verts)
     if "center" in needed:
         _vector(block.center, f"{key}.center")
-        _need(isinstance(block.radius, (int, float)) and math.isfinite(block.radius) and block.radius > 0,
-              f"{key}.radius", "a finite value > 0 [m]", block.radius)
+        require(isinstance(block.radius, (int, float)) and math.isfinite(block.radius) and block.radius > 0,
+                f"{key}.radius", "a finite value > 0 [m]", block.radius)
 
 
 def _polygon_area(vertices: Sequence[Sequence[float]]) -> float:
@@ -149,15 +144,15 @@ class DomainSpec:
         _tuples(self, "lower", "upper", "periodic")
         _vector(self.lower, "domain.lower")
         _vector(self.upper, "domain.upper")
-        _need(len(self.upper) == len(self.lower), "domain.upper", f"{len(self.lower)} numbers, as domain.lower",
-              self.upper)
-        _need(all(b > a for a, b in zip(self.lower, self.upper)), "domain.upper",
-              f"> domain.lower = {list(self.lower)} on every axis", self.upper)
+        require(len(self.upper) == len(self.lower), "domain.upper", f"{len(self.lower)} numbers, as domain.lower",
+                self.upper)
+        require(all(b > a for a, b in zip(self.lower, self.upper)), "domain.upper",
+                f"> domain.lower = {list(self.lower)} on every axis", self.upper)
         if self.periodic is None:  # filled in so that a written file says what was used
             object.__setattr__(self, "periodic", (False,) * len(self.lower))
-        _need(isinstance(self.periodic, tuple) and all(isinstance(p, bool) for p in self.periodic)
-              and len(self.periodic) == len(self.lower), "domain.periodic",
-              f"a list of {len(self.lower)} booleans (one per axis)", self.periodic)
+        require(isinstance(self.periodic, tuple) and all(isinstance(p, bool) for p in self.periodic)
+                and len(self.periodic) == len(self.lower), "domain.periodic",
+                f"a list of {len(self.lower)} booleans (one per axis)", self.periodic)
 
     @property
     def size(self) -> tuple[float, ...]:
@@ -204,8 +199,8 @@ class FluidBlock:
         _check_geometry(self, self.KEY, FLUID_SHAPES)
         if self.velocity is not None:
             _vector(self.velocity, "fluid.velocity")
-        _need(0.0 <= self.jitter < 0.5, "fluid.jitter", "in [0, 0.5) (a fraction of the spacing)", self.jitter)
-        _need(isinstance(self.seed, int) and self.seed >= 0, "fluid.seed", "an integer >= 0", self.seed)
+        require(0.0 <= self.jitter < 0.5, "fluid.jitter", "in [0, 0.5) (a fraction of the spacing)", self.jitter)
+        require(isinstance(self.seed, int) and self.seed >= 0, "fluid.seed", "an integer >= 0", self.seed)
 
     def signed_distance(self) -> SignedDistance:
         """The block's shape, ``phi > 0`` inside it [m]."""
@@ -257,8 +252,8 @@ class WallBlock:
                 object.__setattr__(self, "open_top", True)
         elif self.open_top is not None:
             raise ValueError(f"wall.open_top is a key of shape 'tank' only, not of {self.shape!r}")
-        _need(self.layers is None or (isinstance(self.layers, int) and self.layers >= 1), "wall.layers",
-              "an integer >= 1 or unset (enough for the kernel support)", self.layers)
+        require(self.layers is None or (isinstance(self.layers, int) and self.layers >= 1), "wall.layers",
+                "an integer >= 1 or unset (enough for the kernel support)", self.layers)
         if self.velocity is not None:
             _vector(self.velocity, "wall.velocity")
 
@@ -332,9 +327,9 @@ class OutputSettings:
     path: str | None = field(default=None, metadata={"unset": "runs/<file name>.h5"})
 
     def __post_init__(self) -> None:
-        _need(isinstance(self.frames, int) and self.frames >= 1, "output.frames", "an integer >= 1", self.frames)
-        _need(self.path is None or (isinstance(self.path, str) and self.path.strip() != ""), "output.path",
-              "a non-empty file path or unset", self.path)
+        require(isinstance(self.frames, int) and self.frames >= 1, "output.frames", "an integer >= 1", self.frames)
+        require(self.path is None or (isinstance(self.path, str) and self.path.strip() != ""), "output.path",
+                "a non-empty file path or unset", self.path)
 
 
 # --------------------------------------------------------------------------------------------- config
@@ -405,36 +400,36 @@ class CustomSceneConfig:
     def __post_init__(self) -> None:
         _tuples(self, "fluid", "wall", "gravity", "body_force")
         d = self.dimension
-        _need(d in (2, 3), "dimension", "2 or 3", d)
-        _need(isinstance(self.spacing, (int, float)) and math.isfinite(self.spacing) and self.spacing > 0,
-              "spacing", "a finite value > 0 [m]", self.spacing)
-        _need(isinstance(self.domain, DomainSpec), "domain", "a DomainSpec", self.domain)
-        _need(len(self.domain.lower) == d, "domain.lower", f"{d} numbers (dimension = {d})", self.domain.lower)
+        require(d in (2, 3), "dimension", "2 or 3", d)
+        require(isinstance(self.spacing, (int, float)) and math.isfinite(self.spacing) and self.spacing > 0,
+                "spacing", "a finite value > 0 [m]", self.spacing)
+        require(isinstance(self.domain, DomainSpec), "domain", "a DomainSpec", self.domain)
+        require(len(self.domain.lower) == d, "domain.lower", f"{d} numbers (dimension = {d})", self.domain.lower)
         if self.gravity is None:  # filled in so that a written file says what was used
             object.__setattr__(self, "gravity", (0.0,) * (d - 1) + (-9.81,))
         _vector(self.gravity, "gravity")
-        _need(len(self.gravity) == d, "gravity", f"{d} numbers (dimension = {d})", self.gravity)
+        require(len(self.gravity) == d, "gravity", f"{d} numbers (dimension = {d})", self.gravity)
         if self.body_force is not None:
             _vector(self.body_force, "body_force")
-            _need(len(self.body_force) == d, "body_force", f"{d} numbers (dimension = {d})", self.body_force)
-        _need(self.rest_density > 0 and math.isfinite(self.rest_density), "rest_density",
-              "a finite value > 0 [kg/m^3]", self.rest_density)
-        _need(self.viscosity >= 0 and math.isfinite(self.viscosity), "viscosity", "a finite value >= 0 [m^2/s]",
-              self.viscosity)
-        _need(self.t_end > 0 and math.isfinite(self.t_end), "t_end", "a finite value > 0 [s]", self.t_end)
-        _need(self.shifting >= 0, "shifting", ">= 0", self.shifting)
-        _need(self.shifting == 0 or not self.free_surface, "shifting", "0 with free_surface = true (shifting "
-              "without a surface correction spreads the surface)", self.shifting)
+            require(len(self.body_force) == d, "body_force", f"{d} numbers (dimension = {d})", self.body_force)
+        require(self.rest_density > 0 and math.isfinite(self.rest_density), "rest_density",
+                "a finite value > 0 [kg/m^3]", self.rest_density)
+        require(self.viscosity >= 0 and math.isfinite(self.viscosity), "viscosity", "a finite value >= 0 [m^2/s]",
+                self.viscosity)
+        require(self.t_end > 0 and math.isfinite(self.t_end), "t_end", "a finite value > 0 [s]", self.t_end)
+        require(self.shifting >= 0, "shifting", ">= 0", self.shifting)
+        require(self.shifting == 0 or not self.free_surface, "shifting", "0 with free_surface = true (shifting "
+                "without a surface correction spreads the surface)", self.shifting)
         self._check_domain()
-        _need(isinstance(self.fluid, tuple) and len(self.fluid) >= 1, "fluid", "at least one [[fluid]] block",
-              self.fluid)
+        require(isinstance(self.fluid, tuple) and len(self.fluid) >= 1, "fluid", "at least one [[fluid]] block",
+                self.fluid)
         for i, block in enumerate(self.fluid):
             self._check_block(block, f"fluid[{i}]", inside_domain=True)
         for i, wall in enumerate(self.wall):
             self._check_block(wall, f"wall[{i}]", inside_domain=False)
         if self.reference_speed is not None:
-            _need(self.reference_speed > 0 and math.isfinite(self.reference_speed), "reference_speed",
-                  "a finite value > 0 [m/s] or unset", self.reference_speed)
+            require(self.reference_speed > 0 and math.isfinite(self.reference_speed), "reference_speed",
+                    "a finite value > 0 [m/s] or unset", self.reference_speed)
         elif not self.derived_reference_speed > 0:
             raise ValueError("reference_speed must be set (a finite value > 0 [m/s]): there is no gravity, body "
                              "force or initial velocity to derive it from")
@@ -447,23 +442,23 @@ class CustomSceneConfig:
             if not periodic:
                 continue
             cells = length / dx
-            _need(abs(cells - round(cells)) <= _TOL * max(1.0, cells), "domain.upper",
-                  f"a whole number of spacings (dx = {dx!r} m) from domain.lower on periodic axis {axis}",
-                  self.domain.upper)
-            _need(length >= 2.0 * search, "domain.upper", f"at least 2 (1 + skin_ratio) support = {2 * search:.6g} m "
-                  f"from domain.lower on periodic axis {axis} (a unique minimum image)", self.domain.upper)
+            require(abs(cells - round(cells)) <= _TOL * max(1.0, cells), "domain.upper",
+                    f"a whole number of spacings (dx = {dx!r} m) from domain.lower on periodic axis {axis}",
+                    self.domain.upper)
+            require(length >= 2.0 * search, "domain.upper", f"at least 2 (1 + skin_ratio) support = {2 * search:.6g} m "
+                    f"from domain.lower on periodic axis {axis} (a unique minimum image)", self.domain.upper)
 
     def _check_block(self, block: object, key: str, *, inside_domain: bool) -> None:
         d = self.dimension
         kind = FluidBlock if inside_domain else WallBlock
-        _need(isinstance(block, kind), key, f"a {kind.__name__}", block)
+        require(isinstance(block, kind), key, f"a {kind.__name__}", block)
         need_dim = _SHAPE_DIMENSION.get(block.shape)
         if need_dim is not None and need_dim != d:
             other = {"circle": "sphere", "sphere": "circle"}.get(block.shape, "a box")
             raise ValueError(f"{key}.shape {block.shape!r} is {need_dim}D but dimension = {d}; use {other}")
         for name in ("lower", "upper", "center", "velocity"):
             value = getattr(block, name)
-            _need(value is None or len(value) == d, f"{key}.{name}", f"{d} numbers (dimension = {d})", value)
+            require(value is None or len(value) == d, f"{key}.{name}", f"{d} numbers (dimension = {d})", value)
         if not inside_domain:
             return
         lo, hi = self.domain.lower, self.domain.upper

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchsph.checks import require
 from torchsph.cases._common import (build_dtype, fluid_in_id_order, frames_of, run_frames, validation_row,
                                     with_solver)
 from torchsph.cases.case import Case
@@ -23,7 +24,7 @@ from torchsph.particles.kinds import ParticleKind
 from torchsph.scene.assemble import assemble_state
 from torchsph.scene.map_walls import WallModel
 from torchsph.scene.sampling import lattice_block, wall_layers_around
-from torchsph.scene.scene import Scene, SolverSettings, require, wall_layer_count
+from torchsph.scene.scene import Scene, SolverSettings, wall_layer_count
 
 __all__ = ["DamBreakConfig", "build_dam_break", "martin_moyce_front", "surge_front", "front_rms_error",
            "dam_break_front", "dam_break_metrics", "validate", "plot_dam_break", "CASE"]
@@ -60,10 +61,10 @@ class DamBreakConfig:
     solver: SolverSettings = field(default_factory=lambda: SolverSettings(artificial_viscosity=0.1))
 
     def __post_init__(self) -> None:
-        require(self.resolution >= 4, "dam-break", "resolution", "an integer >= 4", self.resolution)
-        require(self.column_width > 0, "dam-break", "column_width", "> 0", self.column_width)
+        require(self.resolution >= 4, "dam-break.resolution", "an integer >= 4", self.resolution)
+        require(self.column_width > 0, "dam-break.column_width", "> 0", self.column_width)
         if self.tank_length is not None:
-            require(self.tank_length >= self.column_width, "dam-break", "tank_length", ">= column_width",
+            require(self.tank_length >= self.column_width, "dam-break.tank_length", ">= column_width",
                     self.tank_length)
         check_walls("dam-break", self.walls)
 

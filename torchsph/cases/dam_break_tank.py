@@ -10,15 +10,16 @@ from typing import ClassVar
 import torch
 from torch import Tensor
 
+from torchsph.checks import require
 from torchsph.cases._common import build_dtype, dataset_wall_layers
 from torchsph.cases.case import Case
 from torchsph.datasets.export import CaseExport, innermost_layer_mask, wall_thickness
-from torchsph.datasets.lagrangebench import ConstantBodyForce
 from torchsph.eisph.config import EISPHConfig
+from torchsph.eisph.forces import ConstantAcceleration
 from torchsph.particles.kinds import ParticleKind
 from torchsph.scene.assemble import assemble_state
 from torchsph.scene.sampling import lattice_block, wall_layers_around
-from torchsph.scene.scene import Scene, SolverSettings, require
+from torchsph.scene.scene import Scene, SolverSettings
 
 __all__ = ["DamBreakTankConfig", "build_dam_break_tank", "CASE"]
 
@@ -53,15 +54,15 @@ class DamBreakTankConfig:
         owner = "dam-break-tank"
         for name in ("particle_spacing", "column_length", "column_height", "tank_length", "tank_height",
                      "gravity", "rest_density", "t_end"):
-            require(getattr(self, name) > 0, owner, name, "> 0", getattr(self, name))
-        require(self.viscosity >= 0, owner, "viscosity", ">= 0", self.viscosity)
-        require(self.column_length / self.particle_spacing >= 4, owner, "column_length",
+            require(getattr(self, name) > 0, f"{owner}.{name}", "> 0", getattr(self, name))
+        require(self.viscosity >= 0, f"{owner}.viscosity", ">= 0", self.viscosity)
+        require(self.column_length / self.particle_spacing >= 4, f"{owner}.column_length",
                 ">= 4 particle spacings", self.column_length)
-        require(self.column_height / self.particle_spacing >= 4, owner, "column_height",
+        require(self.column_height / self.particle_spacing >= 4, f"{owner}.column_height",
                 ">= 4 particle spacings", self.column_height)
-        require(self.tank_length >= self.column_length, owner, "tank_length", ">= column_length",
+        require(self.tank_length >= self.column_length, f"{owner}.tank_length", ">= column_length",
                 self.tank_length)
-        require(self.tank_height >= self.column_height, owner, "tank_height", ">= column_height",
+        require(self.tank_height >= self.column_height, f"{owner}.tank_height", ">= column_height",
                 self.tank_height)
 
     @property
@@ -102,7 +103,7 @@ def export_dam_break_tank(scene: Scene) -> CaseExport:
     keep = innermost_layer_mask(state.position, state.kind, (0.0, 0.0), upper, scene.particle_spacing,
                                 (False, False))
     return CaseExport("DAM", (thick, thick), tuple((0.0, u + 2 * thick) for u in upper), (False, False, False),
-                      keep, ConstantBodyForce((0.0, -cfg.gravity)), cfg.gravity, cfg.viscosity,
+                      keep, ConstantAcceleration((0.0, -cfg.gravity)), cfg.gravity, cfg.viscosity,
                       cfg.reference_speed, True)
 
 

@@ -10,6 +10,7 @@ from typing import Any, ClassVar, Sequence
 import numpy as np
 import torch
 
+from torchsph.checks import require
 from torchsph.cases._common import build_dtype, fluid_in_id_order, run_frames, validation_row, with_solver
 from torchsph.cases.case import Case
 from torchsph.cases.reference import wall_force
@@ -22,7 +23,7 @@ from torchsph.particles.state import ParticleState
 from torchsph.scene.assemble import assemble_state
 from torchsph.scene.map_walls import MapWall, WallModel, open_tank, tank_map_bounds
 from torchsph.scene.sampling import lattice_block, wall_layers_around
-from torchsph.scene.scene import Scene, SolverSettings, require, scene_kernel, wall_layer_count
+from torchsph.scene.scene import Scene, SolverSettings, scene_kernel, wall_layer_count
 
 __all__ = ["HydrostaticConfig", "build_hydrostatic", "hydrostatic_metrics", "hydrostatic_errors", "validate",
            "plot_hydrostatic", "CASE", "check_walls"]
@@ -30,7 +31,7 @@ __all__ = ["HydrostaticConfig", "build_hydrostatic", "hydrostatic_metrics", "hyd
 
 def check_walls(owner: str, walls: str) -> None:
     """``walls`` must name a ``WallModel``."""
-    require(walls in {m.value for m in WallModel}, owner, "walls", "particles, density-map or volume-map", walls)
+    require(walls in {m.value for m in WallModel}, f"{owner}.walls", "particles, density-map or volume-map", walls)
 
 
 @dataclass(frozen=True)
@@ -61,9 +62,9 @@ class HydrostaticConfig:
     solver: SolverSettings = field(default_factory=lambda: SolverSettings(artificial_viscosity=0.5))
 
     def __post_init__(self) -> None:
-        require(self.resolution >= 4, "hydrostatic", "resolution", "an integer >= 4", self.resolution)
+        require(self.resolution >= 4, "hydrostatic.resolution", "an integer >= 4", self.resolution)
         for name in ("depth", "width", "gravity", "rest_density"):
-            require(getattr(self, name) > 0, "hydrostatic", name, "> 0", getattr(self, name))
+            require(getattr(self, name) > 0, f"hydrostatic.{name}", "> 0", getattr(self, name))
         check_walls("hydrostatic", self.walls)
 
 

@@ -7,6 +7,7 @@ from typing import Any, ClassVar
 
 import torch
 
+from torchsph.checks import require
 from torchsph.cases._cavity import (cavity_background_pressure, cavity_export, cavity_metrics, cavity_row,
                                     cavity_walls, ghia_centrelines, plot_cavity)
 from torchsph.cases._common import build_dtype, with_solver
@@ -15,7 +16,7 @@ from torchsph.datasets.export import CaseExport
 from torchsph.eisph.config import EISPHConfig
 from torchsph.scene.assemble import assemble_state
 from torchsph.scene.sampling import lattice_block, wall_layers_around
-from torchsph.scene.scene import Scene, SolverSettings, require, wall_layer_count
+from torchsph.scene.scene import Scene, SolverSettings, wall_layer_count
 
 __all__ = ["LidDrivenCavityConfig", "build_lid_driven_cavity", "validate", "CASE"]
 
@@ -44,10 +45,10 @@ class LidDrivenCavityConfig:
     solver: SolverSettings = field(default_factory=lambda: SolverSettings(viscosity_form="morris"))
 
     def __post_init__(self) -> None:
-        require(self.resolution >= 8, "lid-driven-cavity", "resolution", "an integer >= 8", self.resolution)
-        require(self.reynolds > 0, "lid-driven-cavity", "reynolds", "> 0", self.reynolds)
-        require(self.background_pressure is None or self.background_pressure >= 0, "lid-driven-cavity",
-                "background_pressure", ">= 0 (or unset)", self.background_pressure)
+        require(self.resolution >= 8, "lid-driven-cavity.resolution", "an integer >= 8", self.resolution)
+        require(self.reynolds > 0, "lid-driven-cavity.reynolds", "> 0", self.reynolds)
+        require(self.background_pressure is None or self.background_pressure >= 0,
+                "lid-driven-cavity.background_pressure", ">= 0 (or unset)", self.background_pressure)
 
 
 def build_lid_driven_cavity(cfg: LidDrivenCavityConfig, *, device: torch.device | str | None = None,

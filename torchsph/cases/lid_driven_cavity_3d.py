@@ -7,6 +7,7 @@ from typing import Any, ClassVar
 
 import torch
 
+from torchsph.checks import require
 from torchsph.cases._cavity import (cavity_background_pressure, cavity_export, cavity_metrics, cavity_row,
                                     cavity_walls, ghia_centrelines)
 from torchsph.cases._common import build_dtype, dataset_wall_layers, with_solver
@@ -16,7 +17,7 @@ from torchsph.eisph.config import EISPHConfig
 from torchsph.neighbours.domain import Domain
 from torchsph.scene.assemble import assemble_state
 from torchsph.scene.sampling import lattice_block, wall_layers_around
-from torchsph.scene.scene import Scene, SolverSettings, require
+from torchsph.scene.scene import Scene, SolverSettings
 
 __all__ = ["LidDrivenCavity3DConfig", "build_lid_driven_cavity_3d", "validate", "CASE"]
 
@@ -49,12 +50,12 @@ class LidDrivenCavity3DConfig:
 
     def __post_init__(self) -> None:
         owner = "lid-driven-cavity-3d"
-        require(self.resolution >= 8, owner, "resolution", "an integer >= 8", self.resolution)
-        require(self.reynolds > 0, owner, "reynolds", "> 0", self.reynolds)
-        require(self.background_pressure is None or self.background_pressure >= 0, owner, "background_pressure",
+        require(self.resolution >= 8, f"{owner}.resolution", "an integer >= 8", self.resolution)
+        require(self.reynolds > 0, f"{owner}.reynolds", "> 0", self.reynolds)
+        require(self.background_pressure is None or self.background_pressure >= 0, f"{owner}.background_pressure",
                 ">= 0 (or unset)", self.background_pressure)
         cells = self.depth * self.resolution
-        require(self.depth > 0 and abs(cells - round(cells)) < 1e-6, owner, "depth",
+        require(self.depth > 0 and abs(cells - round(cells)) < 1e-6, f"{owner}.depth",
                 "a whole number of particle spacings (1 / resolution)", self.depth)
 
 

@@ -10,6 +10,7 @@ from typing import Any, ClassVar, Sequence
 import numpy as np
 import torch
 
+from torchsph.checks import require
 from torchsph.cases._common import build_dtype, fluid_in_id_order, run_frames, validation_row, with_solver
 from torchsph.cases.case import Case
 from torchsph.eisph.config import EISPHConfig
@@ -19,7 +20,7 @@ from torchsph.neighbours.domain import Domain
 from torchsph.particles.kinds import ParticleKind
 from torchsph.scene.assemble import assemble_state
 from torchsph.scene.sampling import lattice_block
-from torchsph.scene.scene import Scene, SolverSettings, require, wall_layer_count
+from torchsph.scene.scene import Scene, SolverSettings, wall_layer_count
 
 __all__ = ["PoiseuilleConfig", "build_poiseuille", "poiseuille_velocity", "poiseuille_metrics", "validate",
            "plot_poiseuille", "POISEUILLE_TIMES", "CASE"]
@@ -56,8 +57,8 @@ class PoiseuilleConfig:
         default_factory=lambda: SolverSettings(kernel="cubic_spline", viscosity_form="morris"))
 
     def __post_init__(self) -> None:
-        require(self.resolution >= 8, "poiseuille", "resolution", "an integer >= 8", self.resolution)
-        require(self.viscosity > 0, "poiseuille", "viscosity", "> 0", self.viscosity)
+        require(self.resolution >= 8, "poiseuille.resolution", "an integer >= 8", self.resolution)
+        require(self.viscosity > 0, "poiseuille.viscosity", "> 0", self.viscosity)
 
     @property
     def max_velocity(self) -> float:

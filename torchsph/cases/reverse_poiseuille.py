@@ -7,38 +7,19 @@ from dataclasses import dataclass, field
 from typing import ClassVar
 
 import torch
-from torch import Tensor
 
+from torchsph.checks import require
 from torchsph.cases._common import build_dtype
 from torchsph.cases.case import Case
 from torchsph.datasets.export import CaseExport
-from torchsph.datasets.lagrangebench import ReversePoiseuilleBodyForce
 from torchsph.eisph.config import EISPHConfig
+from torchsph.eisph.forces import ReversePoiseuilleAcceleration
 from torchsph.neighbours.domain import Domain
 from torchsph.scene.assemble import assemble_state
 from torchsph.scene.sampling import lattice_block
-from torchsph.scene.scene import Scene, SolverSettings, require
+from torchsph.scene.scene import Scene, SolverSettings
 
-__all__ = ["ReversePoiseuilleConfig", "ReversePoiseuilleAcceleration", "build_reverse_poiseuille", "CASE"]
-
-
-class ReversePoiseuilleAcceleration:
-    """``+F`` along x where ``y <= interface_y``, ``-F`` above it [m/s^2]: ``position [N, d] -> [N, d]``.
-
-    The same rule as LagrangeBench's RPF ``force.py`` (``jnp.where(r[1] > 1, -1, 1)`` on x).
-    """
-
-    def __init__(self, magnitude: float, interface_y: float) -> None:
-        self.magnitude = float(magnitude)
-        self.interface_y = float(interface_y)
-
-    def __call__(self, position: Tensor) -> Tensor:
-        out = torch.zeros_like(position)
-        out[:, 0] = torch.where(position[:, 1] > self.interface_y, -self.magnitude, self.magnitude)
-        return out
-
-    def __repr__(self) -> str:
-        return f"ReversePoiseuilleAcceleration(magnitude={self.magnitude}, interface_y={self.interface_y})"
+__all__ = ["ReversePoiseuilleConfig", "build_reverse_poiseuille", "CASE"]
 
 
 @dataclass(frozen=True)
@@ -73,14 +54,14 @@ class ReversePoiseuilleConfig:
 
     def __post_init__(self) -> None:
         owner = "reverse-poiseuille"
-        require(self.dim in (2, 3), owner, "dim", "2 or 3", self.dim)
+        require(self.dim in (2, 3), f"{owner}.dim", "2 or 3", self.dim)
         for name in ("particle_spacing", "length", "height", "depth", "rest_density"):
-            require(getattr(self, name) > 0, owner, name, "> 0", getattr(self, name))
-        require(self.viscosity > 0, owner, "viscosity", "> 0", self.viscosity)
-        require(self.t_end > 0, owner, "t_end", "> 0", self.t_end)
+            require(getattr(self, name) > 0, f"{owner}.{name}", "> 0", getattr(self, name))
+        require(self.viscosity > 0, f"{owner}.viscosity", "> 0", self.viscosity)
+        require(self.t_end > 0, f"{owner}.t_end", "> 0", self.t_end)
         for name in ("length", "height", "depth")[: self.dim]:
             cells = getattr(self, name) / self.particle_spacing
-            require(cells >= 8 and abs(cells - round(cells)) < 1e-6, owner, name,
+            require(cells >= 8 and abs(cells - round(cells)) < 1e-6, f"{owner}.{name}",
                     "a whole number (>= 8) of particle spacings", getattr(self, name))
 
     @property
@@ -102,7 +83,7 @@ def build_reverse_poiseuille(cfg: ReversePoiseuilleConfig, *, device: torch.devi
     state = assemble_state(fluid, [], rest_density=cfg.rest_density, spacing=dx)
     eisph = EISPHConfig(rest_density=cfg.rest_density, viscosity=cfg.viscosity, free_surface=False,
                         background_pressure=cfg.background_pressure)
-    force = ReversePoiseuilleAcceleration(cfg.body_force, 0.5 * cfg.height)
+    force = ReversePoiseuilleAcceleration(cfg.dim, cfg.body_force, 0.5 * cfg.height)
     domain = Domain((0.0,) * cfg.dim, cfg.box, True)
     return Scene("reverse-poiseuille", cfg, state, domain, None, dx, max(cfg.max_velocity, 1.0),
                  cfg.body_force, cfg.t_end, cfg.solver, eisph, body_force=force)
@@ -113,7 +94,7 @@ def export_reverse_poiseuille(scene: Scene) -> CaseExport:
     cfg: ReversePoiseuilleConfig = scene.config
     all_fluid = torch.ones(scene.state.num_particles, dtype=torch.bool, device=scene.state.position.device)
     return CaseExport("RPF", (0.0,) * cfg.dim, tuple((0.0, b) for b in cfg.box), (True, True, True), all_fluid,
-                      ReversePoiseuilleBodyForce(cfg.dim, cfg.body_force, 0.5 * cfg.height), cfg.body_force,
+                      ReversePoiseuilleAcceleration(cfg.dim, cfg.body_force, 0.5 * cfg.height), cfg.body_force,
                       cfg.viscosity, 1.0, False)
 
 

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchsph.checks import require
 from torchsph.cases._common import build_dtype, fluid_in_id_order, frames_of, run_frames, validation_row, with_solver
 from torchsph.cases.case import Case
 from torchsph.datasets.export import CaseExport
@@ -20,7 +21,7 @@ from torchsph.io.runfile import Frame, RunFile
 from torchsph.neighbours.domain import Domain
 from torchsph.scene.assemble import assemble_state
 from torchsph.scene.sampling import lattice_block
-from torchsph.scene.scene import Scene, SolverSettings, require
+from torchsph.scene.scene import Scene, SolverSettings
 
 __all__ = ["TaylorGreenConfig", "build_taylor_green", "taylor_green_velocity", "taylor_green_fields",
            "taylor_green_metrics", "validate", "plot_taylor_green", "CASE"]
@@ -55,9 +56,9 @@ class TaylorGreenConfig:
         default_factory=lambda: SolverSettings(viscosity_form="normalised", integrator="rk4"))
 
     def __post_init__(self) -> None:
-        require(self.shifting >= 0, "taylor-green", "shifting", ">= 0", self.shifting)
-        require(self.resolution >= 8, "taylor-green", "resolution", "an integer >= 8", self.resolution)
-        require(self.reynolds > 0, "taylor-green", "reynolds", "> 0", self.reynolds)
+        require(self.shifting >= 0, "taylor-green.shifting", ">= 0", self.shifting)
+        require(self.resolution >= 8, "taylor-green.resolution", "an integer >= 8", self.resolution)
+        require(self.reynolds > 0, "taylor-green.reynolds", "> 0", self.reynolds)
 
     @property
     def viscosity(self) -> float:

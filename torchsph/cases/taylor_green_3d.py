@@ -9,6 +9,7 @@ from typing import ClassVar
 import torch
 from torch import Tensor
 
+from torchsph.checks import require
 from torchsph.cases._common import build_dtype
 from torchsph.cases.case import Case
 from torchsph.datasets.export import CaseExport
@@ -16,7 +17,7 @@ from torchsph.eisph.config import EISPHConfig
 from torchsph.neighbours.domain import Domain
 from torchsph.scene.assemble import assemble_state
 from torchsph.scene.sampling import lattice_block
-from torchsph.scene.scene import Scene, SolverSettings, require
+from torchsph.scene.scene import Scene, SolverSettings
 
 __all__ = ["TaylorGreen3DConfig", "build_taylor_green_3d", "taylor_green_3d_fields", "CASE"]
 
@@ -43,9 +44,9 @@ class TaylorGreen3DConfig:
 
     def __post_init__(self) -> None:
         owner = "taylor-green-3d"
-        require(self.resolution >= 8, owner, "resolution", "an integer >= 8", self.resolution)
-        require(self.reynolds > 0, owner, "reynolds", "> 0", self.reynolds)
-        require(self.velocity > 0, owner, "velocity", "> 0", self.velocity)
+        require(self.resolution >= 8, f"{owner}.resolution", "an integer >= 8", self.resolution)
+        require(self.reynolds > 0, f"{owner}.reynolds", "> 0", self.reynolds)
+        require(self.velocity > 0, f"{owner}.velocity", "> 0", self.velocity)
 
     @property
     def viscosity(self) -> float:

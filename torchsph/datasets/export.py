@@ -22,7 +22,7 @@ from typing import Callable, Protocol
 import torch
 from torch import Tensor
 
-from torchsph.datasets.lagrangebench import BodyForce
+from torchsph.eisph.forces import ConstantAcceleration, ReversePoiseuilleAcceleration
 from torchsph.neighbours.domain import Domain
 from torchsph.neighbours.pairs import find_pairs
 from torchsph.particles.kinds import ParticleKind
@@ -49,7 +49,7 @@ class CaseExport:
         bounds: ``[[0, L]] * d`` [m] after the offset.
         periodic: three flags (``periodic_boundary_conditions``).
         keep: ``[N]`` bool in particle_id order: every fluid particle, the innermost wall layer.
-        body_force: ``force.py`` contents, or ``None``.
+        body_force: the force written as ``force.py`` (``torchsph.eisph.forces``), or ``None``.
         g_ext_magnitude: magnitude of the body force [m/s^2] (0 without one).
         viscosity: nu [m^2/s].
         reference_speed: u_ref [m/s].
@@ -61,7 +61,7 @@ class CaseExport:
     bounds: tuple[tuple[float, float], ...]
     periodic: tuple[bool, bool, bool]
     keep: Tensor
-    body_force: BodyForce | None
+    body_force: ConstantAcceleration | ReversePoiseuilleAcceleration | None
     g_ext_magnitude: float
     viscosity: float
     reference_speed: float

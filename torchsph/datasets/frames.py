@@ -42,7 +42,10 @@ def frame_displacement(x_a: Tensor, x_b: Tensor, periodic_box: Sequence[float] |
     """Displacement ``x_a - x_b`` [m], minimum image on every axis if ``periodic_box`` is given.
 
     Uses jax-md's ``space.periodic`` formula ``mod(dx + L/2, L) - L/2``, which maps into
-    ``[-L/2, L/2)``; LagrangeBench computes its statistics and inputs with it.
+    ``[-L/2, L/2)``; LagrangeBench computes its statistics and inputs with it. This is the
+    dataset's convention, kept so that the statistics match LagrangeBench's to the bit; the
+    simulation's pairs use ``torchsph.neighbours.domain.Domain.minimum_image`` (half-to-even
+    rounding into ``(-L/2, L/2]``, odd-symmetric), which differs at ``|dx| = L/2`` and in rounding.
 
     Args:
         x_a: Positions [..., d] [m].

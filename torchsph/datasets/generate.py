@@ -84,6 +84,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from torchsph.checks import fail, finite_float, integer, one_of, table
 from torchsph.trajectory.atomic import atomic_write_text, remove_dead_temporaries, remove_dead_temporaries_in
 from torchsph.datasets.bulk import FrameSegments, TrajectoryFileWriter, write_lagrangebench_split
 from torchsph.datasets.export import CaseExport, DatasetCase, randomised_state
@@ -113,36 +114,6 @@ GENERATION_FILENAME = "generation.json"
 TRAJECTORY_DIR = "trajectories"
 
 
-def _fail(name: str, allowed: str, value: object) -> None:
-    raise ValueError(f"dataset.{name} must be {allowed}, got {value!r}")
-
-
-def _int(name: str, value: Any, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        _fail(name, f"an integer >= {minimum}", value)
-    return int(value)
-
-
-def _float(name: str, value: Any, *, positive: bool = True, minimum: float | None = None) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(float(value)):
-        _fail(name, "a finite number", value)
-    value = float(value)
-    if positive and not value > 0:
-        _fail(name, "> 0", value)
-    if minimum is not None and value < minimum:
-        _fail(name, f">= {minimum}", value)
-    return value
-
-
-def _table(name: str, value: Any, keys: Sequence[str]) -> dict:
-    if not isinstance(value, dict):
-        _fail(name, "a table", value)
-    unknown = sorted(set(value) - set(keys))
-    if unknown:
-        raise ValueError(f"unknown key(s) {', '.join(unknown)} in [dataset.{name}]; valid keys: {', '.join(keys)}")
-    return value
-
-
 # ---------------------------------------------------------------------------------------------- recipe
 
 
@@ -156,7 +127,7 @@ class SplitCounts:
 
     def __post_init__(self) -> None:
         for split in SPLITS:
-            _int(f"splits.{split}", getattr(self, split), 1)
+            integer(f"dataset.splits.{split}", getattr(self, split), 1)
 
     @property
     def total(self) -> int:
@@ -164,7 +135,7 @@ class SplitCounts:
 
     def scaled(self, total: int) -> "SplitCounts":
         """Counts summing to ``total`` (>= 3) in about this one's proportions, each >= 1."""
-        _int("trajectories", total, 3)
+        integer("dataset.trajectories", total, 3)
         valid = max(1, round(total * self.valid / self.total))
         test = max(1, round(total * self.test / self.total))
         train = total - valid - test
@@ -183,9 +154,9 @@ class TimeSplit:
     test: int
 
     def __post_init__(self) -> None:
-        _int("time_split.skip_frames", self.skip_frames, 0)
+        integer("dataset.time_split.skip_frames", self.skip_frames, 0)
         for split in SPLITS:
-            _int(f"time_split.{split}", getattr(self, split), 3)
+            integer(f"dataset.time_split.{split}", getattr(self, split), 3)
 
     @property
     def total_frames(self) -> int:
@@ -199,7 +170,7 @@ class TimeSplit:
             if name == split:
                 return start, stop
             start = stop
-        raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
+        one_of("split", split, SPLITS)
 
 
 @dataclass(frozen=True)
@@ -243,25 +214,26 @@ class DatasetRecipe:
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
-            _fail("name", "a non-empty string", self.name)
-        _float("dt", self.dt)
-        _int("write_every", self.write_every, 1)
-        _float("t_end", self.t_end)
+            fail("dataset.name", "a non-empty string", self.name)
+        finite_float("dataset.dt", self.dt, positive=True)
+        integer("dataset.write_every", self.write_every, 1)
+        finite_float("dataset.t_end", self.t_end, positive=True)
         if (self.splits is None) == (self.time_split is None):
             raise ValueError("a recipe needs exactly one of [dataset.splits] and [dataset.time_split]")
-        _int("seed", self.seed, 0)
-        _float("initial.jitter", self.jitter, positive=False, minimum=0.0)
-        _int("initial.relax_iterations", self.relax_iterations, 0)
-        coefficient = _float("initial.relax_coefficient", self.relax_coefficient)
+        integer("dataset.seed", self.seed, 0)
+        finite_float("dataset.initial.jitter", self.jitter, minimum=0.0)
+        integer("dataset.initial.relax_iterations", self.relax_iterations, 0)
+        coefficient = finite_float("dataset.initial.relax_coefficient", self.relax_coefficient, positive=True)
         if coefficient > 0.5:
-            _fail("initial.relax_coefficient", "in (0, 0.5]", coefficient)
-        _int("max_extra_seeds", self.max_extra_seeds, 0)
-        _int("checkpoint_frames", self.checkpoint_frames, 1)
+            fail("dataset.initial.relax_coefficient", "in (0, 0.5]", coefficient)
+        integer("dataset.max_extra_seeds", self.max_extra_seeds, 0)
+        integer("dataset.checkpoint_frames", self.checkpoint_frames, 1)
         if self.num_frames < 3:
-            _fail("t_end", f">= 2 frame spacings dt * write_every = {self.frame_spacing!r} (3 frames)", self.t_end)
+            fail("dataset.t_end", f">= 2 frame spacings dt * write_every = {self.frame_spacing!r} (3 frames)",
+                 self.t_end)
         if self.time_split is not None and self.time_split.total_frames > self.num_frames:
-            _fail("time_split", f"at most t_end / frame_spacing + 1 = {self.num_frames} frames in all",
-                  self.time_split.total_frames)
+            fail("dataset.time_split", f"at most t_end / frame_spacing + 1 = {self.num_frames} frames in all",
+                 self.time_split.total_frames)
         fields = {f.name: f for f in dataclasses.fields(self.scene)}
         for key, low, high in self.vary:
             if key not in fields or key == "solver" or not isinstance(getattr(self.scene, key), (int, float)) \
@@ -348,16 +320,16 @@ def recipe_from_dict(data: dict, cases: Mapping[str, DatasetCase]) -> DatasetRec
     data = dict(data)
     if "dataset" not in data:
         raise ValueError("a recipe needs a [dataset] table (name, dt, write_every, t_end, splits or time_split)")
-    table = _table("", data.pop("dataset"), _DATASET_KEYS)
+    section = table("dataset", data.pop("dataset"), _DATASET_KEYS)
     for key in ("name", "dt", "write_every", "t_end"):
-        if key not in table:
+        if key not in section:
             raise ValueError(f"[dataset] needs the key {key!r}")
-    dt = _float("dt", table["dt"])
-    write_every = _int("write_every", table["write_every"], 1)
-    if "frame_spacing" in table:
-        spacing = _float("frame_spacing", table["frame_spacing"])
+    dt = finite_float("dataset.dt", section["dt"], positive=True)
+    write_every = integer("dataset.write_every", section["write_every"], 1)
+    if "frame_spacing" in section:
+        spacing = finite_float("dataset.frame_spacing", section["frame_spacing"], positive=True)
         if abs(spacing - dt * write_every) > 1e-9 * spacing:
-            _fail("frame_spacing", f"dt * write_every = {dt * write_every!r}", spacing)
+            fail("dataset.frame_spacing", f"dt * write_every = {dt * write_every!r}", spacing)
 
     solver = dict(data.get("solver", {})) if isinstance(data.get("solver"), dict) else data.get("solver")
     if isinstance(solver, dict):
@@ -380,28 +352,29 @@ def recipe_from_dict(data: dict, cases: Mapping[str, DatasetCase]) -> DatasetRec
         scene = dataclasses.replace(scene, shifting=0.0)
 
     splits = time_split = None
-    if "splits" in table:
-        s = _table("splits", table["splits"], SPLITS)
+    if "splits" in section:
+        s = table("dataset.splits", section["splits"], SPLITS)
         splits = SplitCounts(**{k: s.get(k) for k in SPLITS})
-    if "time_split" in table:
-        s = _table("time_split", table["time_split"], ("skip_frames",) + SPLITS)
+    if "time_split" in section:
+        s = table("dataset.time_split", section["time_split"], ("skip_frames",) + SPLITS)
         time_split = TimeSplit(**{k: s.get(k, 0 if k == "skip_frames" else None) for k in ("skip_frames",) + SPLITS})
-    initial = _table("initial", table.get("initial", {}), ("jitter", "relax_iterations", "relax_coefficient"))
-    vary_table = table.get("vary", {})
+    initial = table("dataset.initial", section.get("initial", {}), ("jitter", "relax_iterations", "relax_coefficient"))
+    vary_table = section.get("vary", {})
     if not isinstance(vary_table, dict):
-        _fail("vary", "a table of key = [low, high]", vary_table)
+        fail("dataset.vary", "a table of key = [low, high]", vary_table)
     vary = []
     for key, bounds in vary_table.items():
         if not (isinstance(bounds, list) and len(bounds) == 2):
-            _fail(f"vary.{key}", "[low, high]", bounds)
-        vary.append((key, _float(f"vary.{key}[0]", bounds[0], positive=False),
-                     _float(f"vary.{key}[1]", bounds[1], positive=False)))
+            fail(f"dataset.vary.{key}", "[low, high]", bounds)
+        vary.append((key, finite_float(f"dataset.vary.{key}[0]", bounds[0]),
+                     finite_float(f"dataset.vary.{key}[1]", bounds[1])))
     return DatasetRecipe(
-        name=table["name"], scene=scene, dt=dt, write_every=write_every, t_end=_float("t_end", table["t_end"]),
-        splits=splits, time_split=time_split, seed=table.get("seed", 0),
+        name=section["name"], scene=scene, dt=dt, write_every=write_every,
+        t_end=finite_float("dataset.t_end", section["t_end"], positive=True),
+        splits=splits, time_split=time_split, seed=section.get("seed", 0),
         jitter=initial.get("jitter", 0.0), relax_iterations=initial.get("relax_iterations", 0),
         relax_coefficient=initial.get("relax_coefficient", 0.1), vary=tuple(vary),
-        max_extra_seeds=table.get("max_extra_seeds", 0), checkpoint_frames=table.get("checkpoint_frames", 500),
+        max_extra_seeds=section.get("max_extra_seeds", 0), checkpoint_frames=section.get("checkpoint_frames", 500),
         case=cases[data["scene"]],
     )
 

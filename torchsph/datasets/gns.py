@@ -36,6 +36,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 from torch import Tensor
 
+from torchsph.checks import one_of
 from torchsph.trajectory import Frame
 from torchsph.trajectory.atomic import atomic_write_text, building
 from torchsph.datasets._fields import (
@@ -103,7 +104,7 @@ def kind_from_gns_type(code: Tensor | np.ndarray) -> np.ndarray:
 def gns_split_path(directory: str | os.PathLike[str], split: str) -> Path:
     """``<directory>/<split>.npz``."""
     if split not in _SPLITS:
-        raise ValueError(f"split must be one of {list(_SPLITS)}, got {split!r}")
+        one_of("split", split, _SPLITS)
     return Path(directory) / f"{split}.npz"
 
 

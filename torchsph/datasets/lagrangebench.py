@@ -27,9 +27,9 @@ the split file as a whole — copy the current ``<split>.h5`` byte for byte to
 ``<split>.h5.partial``, stream the new group there (:mod:`torchsph.io.h5frames`, the
 writing path of run files too), fsync, and :func:`os.replace` it onto ``<split>.h5``.
 An interrupted append therefore leaves the previous file, with every earlier
-trajectory, intact (at worst a ``<split>.h5.partial`` leftover that may be deleted).  To resume, construct a new writer on the same directory, ask
-:meth:`LagrangeBenchWriter.num_trajectories` how many trajectories each split
-already holds, and skip those; new ones are appended with the next index.  The cost
+trajectory, intact (at worst a ``<split>.h5.partial`` leftover that may be deleted).  To
+resume, construct a new writer on the same directory, ask
+:meth:`LagrangeBenchWriter.num_trajectories` how many trajectories each split already holds, and skip those; new ones are appended with the next index.  The cost
 is one raw file copy (and fsync) per append, O(n²) bytes over a split -- about
 12 GB of sequential copying for a 100-trajectory, 250 MB TGV-2D train split, small
 next to the simulations themselves -- paid for never leaving a half-written HDF5
@@ -45,13 +45,14 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence, Union
+from typing import Sequence
 
 import h5py
 import numpy as np
 import torch
 from torch import Tensor
 
+from torchsph.checks import one_of
 from torchsph.io.h5frames import FrameStore
 from torchsph.trajectory import Frame
 from torchsph.trajectory.atomic import atomic_write_text
@@ -64,6 +65,7 @@ from torchsph.datasets.metadata import (
     read_metadata,
     write_metadata,
 )
+from torchsph.eisph.forces import ConstantAcceleration, ReversePoiseuilleAcceleration
 from torchsph.particles.kinds import ParticleKind
 
 __all__ = [
@@ -76,9 +78,6 @@ __all__ = [
     "LagrangeBenchData",
     "LagrangeBenchWriter",
     "LagrangeBenchTrajectoryWriter",
-    "ConstantBodyForce",
-    "ReversePoiseuilleBodyForce",
-    "BodyForce",
     "lagrangebench_particle_type",
     "kind_from_lagrangebench_type",
     "innermost_wall_layer",
@@ -121,8 +120,7 @@ _NAMES_NEEDING_FORCE = ("dam2d", "rpf2d", "rpf3d")
 
 
 def _check_split(split: str) -> None:
-    if split not in SPLITS:
-        raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
+    one_of("split", split, SPLITS)
 
 
 def split_path(directory: str | os.PathLike[str], split: str) -> Path:
@@ -240,78 +238,23 @@ def innermost_wall_layer(
 # ---------------------------------------------------------------- force.py
 
 
-@dataclass(frozen=True)
-class ConstantBodyForce:
-    """A uniform body force per unit mass [m/s^2], e.g. gravity ``(0, -1)`` for the dam break.
-
-    LagrangeBench uses ``force_fn`` only as a node feature, so the units are those of
-    the generating run (``g_ext_magnitude`` in the metadata).
-    """
-
-    vector: tuple[float, ...]
-
-    def __post_init__(self) -> None:
-        vector = tuple(float(v) for v in self.vector)
-        if len(vector) not in (2, 3) or not all(math.isfinite(v) for v in vector):
-            raise ValueError(f"ConstantBodyForce.vector must be 2 or 3 finite numbers, got {self.vector!r}")
-        object.__setattr__(self, "vector", vector)
-
-    @property
-    def dim(self) -> int:
-        return len(self.vector)
-
-
-@dataclass(frozen=True)
-class ReversePoiseuilleBodyForce:
-    """The reverse-Poiseuille force: ``+magnitude`` along x for ``y <= interface_y``, ``-magnitude`` above.
-
-    This is LagrangeBench's RPF ``force.py`` (``[-1, 0(, 0)]`` if ``y > 1`` else
-    ``[1, 0(, 0)]``) for ``magnitude = 1``, ``interface_y = 1`` [m].
-    """
-
-    dim: int
-    magnitude: float = 1.0
-    interface_y: float = 1.0
-
-    def __post_init__(self) -> None:
-        if self.dim not in (2, 3):
-            raise ValueError(f"ReversePoiseuilleBodyForce.dim must be 2 or 3, got {self.dim!r}")
-        for name in ("magnitude", "interface_y"):
-            if not math.isfinite(float(getattr(self, name))):
-                raise ValueError(f"ReversePoiseuilleBodyForce.{name} must be finite, got {getattr(self, name)!r}")
-
-
-BodyForce = Union[ConstantBodyForce, ReversePoiseuilleBodyForce]
-
-
-def _jnp_array(values: Sequence[float]) -> str:
-    return "jnp.array([" + ", ".join(repr(float(v)) for v in values) + "])"
-
-
-def force_py_source(force: BodyForce) -> str:
+def force_py_source(force: ConstantAcceleration | ReversePoiseuilleAcceleration) -> str:
     """Source text of a LagrangeBench ``force.py`` defining ``force_fn(r: (d,)) -> (d,)``.
 
-    LagrangeBench imports the file with ``importlib`` and vmaps ``force_fn`` over
-    particles, so it must be JAX-traceable: ``jnp.where`` instead of ``if``.  The
-    constant case adds ``zeros_like(r)`` so the output follows ``r``'s dtype.
+    LagrangeBench imports the file with ``importlib`` and vmaps ``force_fn`` over particles, so it
+    must be JAX-traceable; the function itself is the force's ``force_fn_source``, the same
+    description the step evaluates (``torchsph.eisph.forces``). LagrangeBench uses ``force_fn``
+    only as a node feature, so the units are those of the generating run (``g_ext_magnitude`` in
+    the metadata).
     """
     header = '"""External body force for LagrangeBench, written by torchsph."""\n\nimport jax.numpy as jnp\n\n\n'
-    if isinstance(force, ConstantBodyForce):
-        body = f"def force_fn(r):\n    return jnp.zeros_like(r) + {_jnp_array(force.vector)}\n"
-    elif isinstance(force, ReversePoiseuilleBodyForce):
-        m = float(force.magnitude)
-        above = [-m] + [0.0] * (force.dim - 1)
-        below = [m] + [0.0] * (force.dim - 1)
-        body = (
-            "def force_fn(r):\n"
-            f"    return jnp.where(r[1] > {float(force.interface_y)!r}, {_jnp_array(above)}, {_jnp_array(below)})\n"
-        )
-    else:
-        raise ValueError(f"force must be a ConstantBodyForce or ReversePoiseuilleBodyForce, got {force!r}")
-    return header + body
+    if not isinstance(force, (ConstantAcceleration, ReversePoiseuilleAcceleration)):
+        raise ValueError(f"force must be a ConstantAcceleration or ReversePoiseuilleAcceleration, got {force!r}")
+    return header + force.force_fn_source()
 
 
-def write_force_py(directory: str | os.PathLike[str], force: BodyForce) -> Path:
+def write_force_py(directory: str | os.PathLike[str],
+                   force: ConstantAcceleration | ReversePoiseuilleAcceleration) -> Path:
     """Write ``<directory>/force.py`` atomically and return its path."""
     path = Path(directory) / "force.py"
     atomic_write_text(path, force_py_source(force))
@@ -459,7 +402,7 @@ class LagrangeBenchWriter:
         directory: str | os.PathLike[str],
         metadata: DatasetMetadata,
         *,
-        body_force: BodyForce | None = None,
+        body_force: ConstantAcceleration | ReversePoiseuilleAcceleration | None = None,
     ) -> None:
         if not isinstance(metadata, DatasetMetadata):
             raise ValueError(f"metadata must be a DatasetMetadata, got {type(metadata).__name__}")

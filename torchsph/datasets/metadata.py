@@ -53,6 +53,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchsph.checks import require
 from torchsph.trajectory.atomic import atomic_write_text
 from torchsph.datasets._fields import (
     json_object,
@@ -193,11 +194,6 @@ _CONVERTERS: dict[str, Callable[[str, Any], Any]] = {
 }
 
 
-def _require(condition: bool, name: str, allowed: str, value: Any) -> None:
-    if not condition:
-        raise ValueError(f"DatasetMetadata.{name} must be {allowed}, got {value!r}")
-
-
 # ---------------------------------------------------------------- the dataclass
 
 
@@ -305,27 +301,28 @@ class DatasetMetadata:
 
     def _validate(self) -> None:
         dim = self.dim
-        _require(dim in (2, 3), "dim", "2 or 3", dim)
-        _require(self.dx > 0, "dx", "> 0 [m]", self.dx)
-        _require(self.dt > 0, "dt", "> 0 [s]", self.dt)
-        _require(self.write_every >= 1, "write_every", ">= 1", self.write_every)
-        _require(len(self.bounds) == dim, "bounds", f"a list of dim = {dim} [lo, hi] pairs", self.bounds)
+        require(dim in (2, 3), "DatasetMetadata.dim", "2 or 3", dim)
+        require(self.dx > 0, "DatasetMetadata.dx", "> 0 [m]", self.dx)
+        require(self.dt > 0, "DatasetMetadata.dt", "> 0 [s]", self.dt)
+        require(self.write_every >= 1, "DatasetMetadata.write_every", ">= 1", self.write_every)
+        require(len(self.bounds) == dim, "DatasetMetadata.bounds", f"a list of dim = {dim} [lo, hi] pairs", self.bounds)
         for axis, (lo, hi) in enumerate(self.bounds):
-            _require(lo < hi, f"bounds[{axis}]", "[lo, hi] with lo < hi", [lo, hi])
-        _require(
+            require(lo < hi, f"DatasetMetadata.bounds[{axis}]", "[lo, hi] with lo < hi", [lo, hi])
+        require(
             self.default_connectivity_radius > 0,
-            "default_connectivity_radius",
+            "DatasetMetadata.default_connectivity_radius",
             "> 0 [m]",
             self.default_connectivity_radius,
         )
         pbc = self.periodic_boundary_conditions
         allowed_len = (3,) if dim == 3 else (2, 3)
-        _require(len(pbc) in allowed_len, "periodic_boundary_conditions", f"a list of {allowed_len} bools", pbc)
+        require(len(pbc) in allowed_len, "DatasetMetadata.periodic_boundary_conditions",
+                f"a list of {allowed_len} bools", pbc)
         if any(pbc):
             lows = [lo for lo, _ in self.bounds]
-            _require(
+            require(
                 all(lo == 0.0 for lo in lows),
-                "bounds",
+                "DatasetMetadata.bounds",
                 "[[0, L], ...] (every lower bound 0) for a periodic dataset, because LagrangeBench "
                 "wraps positions into [0, L)",
                 self.bounds,
@@ -337,31 +334,31 @@ class DatasetMetadata:
                     stacklevel=3,
                 )
         if self.num_particles_max is not None:
-            _require(self.num_particles_max >= 1, "num_particles_max", ">= 1", self.num_particles_max)
+            require(self.num_particles_max >= 1, "DatasetMetadata.num_particles_max", ">= 1", self.num_particles_max)
         for name in ("vel_mean", "vel_std", "acc_mean", "acc_std"):
             value = getattr(self, name)
             if value is not None:
-                _require(len(value) == dim, name, f"a list of dim = {dim} numbers", value)
+                require(len(value) == dim, f"DatasetMetadata.{name}", f"a list of dim = {dim} numbers", value)
         for name in ("vel_std", "acc_std"):
             value = getattr(self, name)
             if value is not None:
-                _require(all(v > 0 for v in value), name, "> 0 in every component", value)
+                require(all(v > 0 for v in value), f"DatasetMetadata.{name}", "> 0 in every component", value)
         for name in ("sequence_length_train", "sequence_length_test", "sequence_length"):
             value = getattr(self, name)
             if value is not None:
-                _require(value >= 1, name, ">= 1", value)
+                require(value >= 1, f"DatasetMetadata.{name}", ">= 1", value)
         for name in ("num_trajs_train", "num_trajs_test"):
             value = getattr(self, name)
             if value is not None:
-                _require(value >= 0, name, ">= 0", value)
+                require(value >= 0, f"DatasetMetadata.{name}", ">= 0", value)
         for name in ("t_end", "viscosity", "p_bg_factor", "artificial_alpha"):
             value = getattr(self, name)
             if value is not None:
-                _require(value >= 0, name, ">= 0", value)
+                require(value >= 0, f"DatasetMetadata.{name}", ">= 0", value)
         for name in ("rho0", "c0", "u_ref", "h_factor"):
             value = getattr(self, name)
             if value is not None:
-                _require(value > 0, name, "> 0", value)
+                require(value > 0, f"DatasetMetadata.{name}", "> 0", value)
 
     # ------------------------------------------------------------ derived values
 

@@ -6,6 +6,8 @@ import math
 from dataclasses import dataclass
 from enum import Enum
 
+from torchsph.checks import require
+
 __all__ = ["EISPHConfig", "ViscosityForm", "WallSlip"]
 
 
@@ -87,23 +89,25 @@ class EISPHConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "viscosity_form", ViscosityForm(self.viscosity_form))
         object.__setattr__(self, "wall_slip", WallSlip(self.wall_slip))
-        _check(self.rest_density > 0 and math.isfinite(self.rest_density), "rest_density", "a finite value > 0",
-               self.rest_density)
-        _check(self.viscosity >= 0 and math.isfinite(self.viscosity), "viscosity", "a finite value >= 0",
-               self.viscosity)
-        _check(0 < self.eta_sq_ratio < 1, "eta_sq_ratio", "0 < value < 1", self.eta_sq_ratio)
-        _check(math.isfinite(self.background_pressure), "background_pressure", "finite", self.background_pressure)
-        _check(0 < self.pressure_relaxation <= 1, "pressure_relaxation", "0 < value <= 1", self.pressure_relaxation)
-        _check(isinstance(self.pressure_sweeps, int) and not isinstance(self.pressure_sweeps, bool)
-               and self.pressure_sweeps >= 1, "pressure_sweeps", "an integer >= 1", self.pressure_sweeps)
-        _check(self.artificial_viscosity >= 0, "artificial_viscosity", ">= 0", self.artificial_viscosity)
-        _check(self.shifting >= 0, "shifting", ">= 0", self.shifting)
+        require(self.rest_density > 0 and math.isfinite(self.rest_density), "EISPHConfig.rest_density",
+                "a finite value > 0", self.rest_density)
+        require(self.viscosity >= 0 and math.isfinite(self.viscosity), "EISPHConfig.viscosity",
+                "a finite value >= 0", self.viscosity)
+        require(0 < self.eta_sq_ratio < 1, "EISPHConfig.eta_sq_ratio", "0 < value < 1", self.eta_sq_ratio)
+        require(math.isfinite(self.background_pressure), "EISPHConfig.background_pressure", "finite",
+                self.background_pressure)
+        require(0 < self.pressure_relaxation <= 1, "EISPHConfig.pressure_relaxation", "0 < value <= 1",
+                self.pressure_relaxation)
+        require(isinstance(self.pressure_sweeps, int) and not isinstance(self.pressure_sweeps, bool)
+                and self.pressure_sweeps >= 1, "EISPHConfig.pressure_sweeps", "an integer >= 1", self.pressure_sweeps)
+        require(self.artificial_viscosity >= 0, "EISPHConfig.artificial_viscosity", ">= 0", self.artificial_viscosity)
+        require(self.shifting >= 0, "EISPHConfig.shifting", ">= 0", self.shifting)
         if self.shifting > 0 and self.free_surface:
             raise ValueError("EISPHConfig.shifting needs free_surface=False: shifting without the normal "
                              "correction at a free surface spreads the surface")
         if self.free_surface_threshold is not None:
-            _check(0 < self.free_surface_threshold < 3, "free_surface_threshold", "0 < value < d",
-                   self.free_surface_threshold)
+            require(0 < self.free_surface_threshold < 3, "EISPHConfig.free_surface_threshold", "0 < value < d",
+                    self.free_surface_threshold)
 
     def surface_threshold(self, dim: int) -> float:
         """The ``∇·r`` threshold for dimension ``dim``."""
@@ -112,8 +116,3 @@ class EISPHConfig:
                 raise ValueError(f"free_surface_threshold must be < d = {dim}, got {self.free_surface_threshold}")
             return self.free_surface_threshold
         return {1: 0.75, 2: 1.5, 3: 2.4}[dim]
-
-
-def _check(ok: bool, name: str, allowed: str, value: object) -> None:
-    if not ok:
-        raise ValueError(f"EISPHConfig.{name} must be {allowed}, got {value!r}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Callable, Sequence, Union
 
 import torch
@@ -12,10 +13,21 @@ from torchsph.eisph.config import ViscosityForm
 from torchsph.sph.operators import PairGeometry, rowwise_dot
 from torchsph.sph.scatter import sum_over_neighbours
 
-__all__ = ["BodyForce", "ConstantAcceleration", "as_body_force", "viscous_acceleration"]
+__all__ = ["BodyForce", "ConstantAcceleration", "ReversePoiseuilleAcceleration", "as_body_force",
+           "viscous_acceleration"]
 
 BodyForce = Callable[[Tensor], Tensor]
-"""A body force per unit mass: ``position [N, d] -> acceleration [N, d]`` [m/s^2]."""
+"""A body force per unit mass: ``position [N, d] -> acceleration [N, d]`` [m/s^2].
+
+``ConstantAcceleration`` and ``ReversePoiseuilleAcceleration`` are the described ones: the step
+evaluates them, and a LagrangeBench dataset exports them as its ``force.py`` through
+``force_fn_source`` (``torchsph.datasets.lagrangebench.force_py_source``). Any other callable (an
+``nn.Module``, say) drives the step but has no ``force.py``.
+"""
+
+
+def _jnp_array(values: Sequence[float]) -> str:
+    return "jnp.array([" + ", ".join(repr(float(v)) for v in values) + "])"
 
 
 class ConstantAcceleration:
@@ -31,11 +43,64 @@ class ConstantAcceleration:
         return a.expand_as(position)
 
     @property
+    def dim(self) -> int:
+        return len(self.acceleration)
+
+    @property
     def magnitude(self) -> float:
         return sum(a * a for a in self.acceleration) ** 0.5
 
+    def force_fn_source(self) -> str:
+        """LagrangeBench's ``force_fn(r: (d,)) -> (d,)`` as JAX source; ``zeros_like(r)`` makes the
+        output follow ``r``'s dtype."""
+        if self.dim not in (2, 3) or not all(math.isfinite(a) for a in self.acceleration):
+            raise ValueError(f"ConstantAcceleration.acceleration must be 2 or 3 finite numbers for a force.py, "
+                             f"got {self.acceleration!r}")
+        return f"def force_fn(r):\n    return jnp.zeros_like(r) + {_jnp_array(self.acceleration)}\n"
+
     def __repr__(self) -> str:
         return f"ConstantAcceleration({self.acceleration})"
+
+
+class ReversePoiseuilleAcceleration:
+    """``+magnitude`` along x where ``y <= interface_y``, ``-magnitude`` above it [m/s^2]:
+    ``position [N, d] -> [N, d]``.
+
+    LagrangeBench's RPF ``force.py`` is this rule with ``magnitude = 1``, ``interface_y = 1`` [m]
+    (``jnp.where(r[1] > 1, -1, 1)`` on x).
+
+    Args:
+        dim: 2 or 3.
+        magnitude: [m/s^2].
+        interface_y: [m]; the comparison ``y > interface_y`` is strict.
+    """
+
+    def __init__(self, dim: int, magnitude: float = 1.0, interface_y: float = 1.0) -> None:
+        if dim not in (2, 3):
+            raise ValueError(f"ReversePoiseuilleAcceleration.dim must be 2 or 3, got {dim!r}")
+        self.dim = int(dim)
+        self.magnitude = float(magnitude)
+        self.interface_y = float(interface_y)
+        for name in ("magnitude", "interface_y"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"ReversePoiseuilleAcceleration.{name} must be finite, got {getattr(self, name)!r}")
+
+    def __call__(self, position: Tensor) -> Tensor:
+        out = torch.zeros_like(position)
+        out[:, 0] = torch.where(position[:, 1] > self.interface_y, -self.magnitude, self.magnitude)
+        return out
+
+    def force_fn_source(self) -> str:
+        """LagrangeBench's ``force_fn(r: (d,)) -> (d,)`` as JAX source: ``jnp.where``, not ``if``, so
+        that it traces under ``vmap``."""
+        above = [-self.magnitude] + [0.0] * (self.dim - 1)
+        below = [self.magnitude] + [0.0] * (self.dim - 1)
+        return ("def force_fn(r):\n"
+                f"    return jnp.where(r[1] > {self.interface_y!r}, {_jnp_array(above)}, {_jnp_array(below)})\n")
+
+    def __repr__(self) -> str:
+        return (f"ReversePoiseuilleAcceleration(dim={self.dim}, magnitude={self.magnitude}, "
+                f"interface_y={self.interface_y})")
 
 
 def as_body_force(value: Union[BodyForce, Sequence[float], None]) -> BodyForce | None:
@@ -65,7 +130,7 @@ def viscous_acceleration(
         geometry: pair geometry at the current positions.
         viscosity: kinematic viscosity nu [m^2/s]: a float, a scalar tensor to differentiate, or an
             ``[N]`` tensor per receiver (a batch whose scenes differ in it).
-        form: ``ViscosityForm.CLEARY`` (design notes; factor 2(d+2)), ``MORRIS`` or ``NORMALISED``.
+        form: ``ViscosityForm.CLEARY`` (factor 2(d+2), ``docs/scheme.md`` §9), ``MORRIS`` or ``NORMALISED``.
         sender_weight: optional ``[N]`` 0/1 weights of senders (free-slip walls drop out).
 
     References:

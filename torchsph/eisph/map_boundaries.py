@@ -1,6 +1,6 @@
 """Map boundaries in the EISPH step: density maps and volume maps instead of wall particles.
 
-A ``MapBoundary`` is one boundary body represented by a precomputed map
+A ``MapBody`` is one boundary body represented by a precomputed map
 (:mod:`torchsph.boundary.maps`): a **density map** (Koschier & Bender 2017) stores
 ``ρ̃_b(x) = ∫_B W(x - ξ) dξ``, the boundary's share of the kernel integral, so that the SPH sums
 over boundary particles ``Σ_b V_b f_b ∇_i W_ib`` become integrals over the solid ``B``; a
@@ -8,7 +8,7 @@ over boundary particles ``Σ_b V_b f_b ∇_i W_ib`` become integrals over the so
 inside the support, which each fluid particle sees as *one* virtual boundary particle of volume
 ``V_b`` at its closest surface point ``x_b = x - phi n``.
 
-``MapBoundaries`` (the step's ``map_boundaries`` stage) samples every map once per evaluation at
+``MapBoundaryStage`` (the step's ``map_boundaries`` stage) samples every map once per evaluation at
 the particle positions and reduces them to geometric sums (``MapContact``):
 ``G_i = Σ_b V_b ∇_i W_ib`` [1/m] (points into the wall), the moment
 ``M_i = Σ_b V_b ∇_i W_ib ⊗ r_ib`` [-] (``-tr M`` is the boundary part of ``∇·r``), the Laplacian
@@ -31,8 +31,7 @@ the continuum; ``p_b = p_i`` when ``g = 0``); the ``-ρ_0 g·G`` and ``M g`` ter
 integrals. Why: EISPH solves a pressure Poisson equation, whose wall condition is the Neumann
 condition ``∂p/∂n = ρ_0 g·n``. With the plain mirror (a homogeneous Neumann wall) the explicit
 pressure at the first layer relaxes below hydrostatic and the fluid creeps into a density-map floor
-(measured, hydrostatic tank at 20 particles over H: bottom pressure 7 % low and falling, first layer
-at 0.29 dx and sinking, after 1.6 s). With free surfaces the mean boundary pressure is clamped at 0
+(``docs/boundaries.md`` §4). With free surfaces the mean boundary pressure is clamped at 0
 from below, as the particle walls' is. Wall accelerations are not modelled (``a_w = 0``, as for
 particle walls).
 
@@ -54,22 +53,21 @@ How the two maps give the sums (all exact for a plane for the density map):
   particle's repulsion ``W'(d)`` would *weaken* as the particle approaches the wall (``W'(0) = 0``).
   The virtual particle is Bender et al.'s approximation; with the sharp indicator of our maps it
   over-weights the near wall (``V_b W'(phi)`` is 4.6x ``∇ρ̃_b`` at the first layer of a flat wall,
-  Wendland C2, h = 1.3 dx), and it has no tangential moment (a side wall gives no buoyancy).
-  Measured (benchmarks/boundaries.py, hydrostatic tank at 16 particles over H): the fluid settles
-  about 1.3 dx above a volume-map floor, which carries the lowest rows directly, so the bottom
-  pressure is 26 % below ρ_0 g H (density map: +1.1 %, particle walls: +1.9 %).
+  Wendland C2, h = 1.3 dx), and it has no tangential moment (a side wall gives no buoyancy), so
+  the fluid settles above a volume-map floor and the bottom pressure is low (``docs/boundaries.md``
+  §6 compares the three wall models).
 
 Everything is linear in the per-map terms, so the maps are summed into one ``MapContact``; a step
 without map boundaries has no ``map_boundaries`` stage and runs the exact code it ran before.
 
-**Anti-penetration (last resort).** After the position update ``MapBoundaries.project`` moves a
+**Anti-penetration (last resort).** After the position update ``MapBoundaryStage.project`` moves a
 fluid particle with ``phi < clearance`` back to ``phi = clearance`` along the map's normal and
 removes its velocity into the wall (relative to the wall). It is there because the boundary terms
 are forces: an explicit step can overshoot them (a fast particle, a free-surface particle whose
 pressure is held at 0 and so feels no wall pressure, a volume map whose single virtual particle
 loses its grip inside the wall), and a particle more than a map band deep reads as fluid and is
 lost for good. Koschier & Bender keep the same safeguard in SPlisHSPlasH (project back when
-``phi <= 0.1 r_p``). ``MapBoundaries.counter`` counts how often it fires: a run in which it fires
+``phi <= 0.1 r_p``). ``MapBoundaryStage.counter`` counts how often it fires: a run in which it fires
 is one where the boundary forces alone did not hold the fluid.
 
 References:
@@ -94,14 +92,14 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from torchsph.boundary.maps import BoundaryMap, Interpolation, MapKind, MapSample
+from torchsph.boundary.maps import SampledMap, Interpolation, MapKind, MapSample
 from torchsph.boundary.sdf import RigidMotion
 from torchsph.eisph.config import WallSlip
 from torchsph.particles.state import ParticleState
 from torchsph.sph.kernels import Kernel
 
 __all__ = [
-    "MapBoundary", "MapContact", "MapBoundaries", "PenetrationCounter",
+    "MapBody", "MapContact", "MapBoundaryStage", "PenetrationCounter",
     "full_support_laplacian_weight", "steepest_slope_radius",
     "density_map_moment", "density_map_friction_weight", "virtual_particle_distance",
     "boundary_velocity_divergence", "boundary_position_divergence", "boundary_pressure_sums",
@@ -115,11 +113,11 @@ __all__ = [
 # ----------------------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
-class MapBoundary:
+class MapBody:
     """One boundary body represented by a density or a volume map.
 
     Attributes:
-        map: the ``BoundaryMap`` (built for the step's kernel and ``h``); its ``kind`` decides how
+        map: the ``SampledMap`` (built for the step's kernel and ``h``); its ``kind`` decides how
             the boundary enters the sums (``MapKind.DENSITY``: Koschier & Bender 2017;
             ``MapKind.VOLUME``: Bender et al. 2019).
         slip: ``WallSlip.NO_SLIP`` or ``WallSlip.FREE_SLIP`` (the viscous wall term).
@@ -134,7 +132,7 @@ class MapBoundary:
             ``phi = clearance`` [m], ``>= 0`` (a small fraction of dx; 0 projects only what is inside).
     """
 
-    map: BoundaryMap
+    map: SampledMap
     slip: WallSlip = WallSlip.NO_SLIP
     velocity: tuple[float, ...] | None = None
     motion: RigidMotion | None = None
@@ -142,25 +140,25 @@ class MapBoundary:
     clearance: float = 0.0
 
     def __post_init__(self) -> None:
-        if not isinstance(self.map, BoundaryMap):
-            raise ValueError(f"MapBoundary.map must be a BoundaryMap, got {type(self.map).__name__}")
+        if not isinstance(self.map, SampledMap):
+            raise ValueError(f"MapBody.map must be a SampledMap, got {type(self.map).__name__}")
         object.__setattr__(self, "slip", WallSlip(self.slip))
         object.__setattr__(self, "interpolation", Interpolation(self.interpolation))
         d = self.map.dim
         if self.velocity is not None:
             v = tuple(float(c) for c in self.velocity)
             if len(v) != d or not all(math.isfinite(c) for c in v):
-                raise ValueError(f"MapBoundary.velocity must be {d} finite numbers or None, got {self.velocity!r}")
+                raise ValueError(f"MapBody.velocity must be {d} finite numbers or None, got {self.velocity!r}")
             object.__setattr__(self, "velocity", v)
         if self.motion is not None:
             if not isinstance(self.motion, RigidMotion):
-                raise ValueError(f"MapBoundary.motion must be a RigidMotion or None, got {self.motion!r}")
+                raise ValueError(f"MapBody.motion must be a RigidMotion or None, got {self.motion!r}")
             if self.motion.dim != d:
-                raise ValueError(f"MapBoundary.motion has dim {self.motion.dim}, the map has dim {d}")
+                raise ValueError(f"MapBody.motion has dim {self.motion.dim}, the map has dim {d}")
             if self.velocity is not None:
-                raise ValueError("MapBoundary takes velocity (a body in place) or motion (a moving body), not both")
+                raise ValueError("MapBody takes velocity (a body in place) or motion (a moving body), not both")
         if not (math.isfinite(self.clearance) and self.clearance >= 0):
-            raise ValueError(f"MapBoundary.clearance must be a finite value >= 0 [m], got {self.clearance!r}")
+            raise ValueError(f"MapBody.clearance must be a finite value >= 0 [m], got {self.clearance!r}")
 
     @property
     def kind(self) -> MapKind:
@@ -391,7 +389,7 @@ def boundary_viscous_acceleration(velocity: Tensor, contact: MapContact, viscosi
 _BLOCK_CELLS = 4
 
 
-def _near_blocks(boundary_map: BoundaryMap) -> Tensor:
+def _near_blocks(boundary_map: SampledMap) -> Tensor:
     """Dense bool mask ``[B_1 + 2, ..., B_d + 2]`` of the blocks of ``_BLOCK_CELLS^d`` cells that hold a
     stored node or touch one that does (plus a ring of blocks around the grid).
 
@@ -414,7 +412,7 @@ def _near_blocks(boundary_map: BoundaryMap) -> Tensor:
     pool = torch.nn.functional.max_pool2d if d == 2 else torch.nn.functional.max_pool3d
     return pool(mask, kernel_size=3, stride=1, padding=1).view(*shape) > 0
 
-class MapBoundaries(nn.Module):
+class MapBoundaryStage(nn.Module):
     """Density- and volume-map boundaries of an ``EISPHStep`` (see the module docstring).
 
     ``forward(state, rest_density) -> MapContact`` samples each map once at ``state.position``;
@@ -422,7 +420,7 @@ class MapBoundaries(nn.Module):
     The map tensors are non-persistent buffers, so ``step.to(device)`` moves them with the step.
 
     Args:
-        boundaries: one or more ``MapBoundary``.
+        boundaries: one or more ``MapBody``.
         kernel: the step's kernel; every map must have been built for it (name and ``h``).
         eta_sq: ``η^2`` [m^2] of the Laplacian weights (``EISPHConfig.eta_sq_ratio h^2``).
 
@@ -433,14 +431,14 @@ class MapBoundaries(nn.Module):
         Koschier & Bender (2017); Bender et al. (2019); Morris, Fox & Zhu (1997).
     """
 
-    def __init__(self, boundaries: Sequence[MapBoundary], kernel: Kernel, eta_sq: float) -> None:
+    def __init__(self, boundaries: Sequence[MapBody], kernel: Kernel, eta_sq: float) -> None:
         super().__init__()
         boundaries = tuple(boundaries)
         if not boundaries:
-            raise ValueError("MapBoundaries needs at least one MapBoundary")
+            raise ValueError("MapBoundaryStage needs at least one MapBody")
         for k, b in enumerate(boundaries):
-            if not isinstance(b, MapBoundary):
-                raise ValueError(f"boundaries[{k}] must be a MapBoundary, got {type(b).__name__}")
+            if not isinstance(b, MapBody):
+                raise ValueError(f"boundaries[{k}] must be a MapBody, got {type(b).__name__}")
             m = b.map
             if m.dim != kernel.dim:
                 raise ValueError(f"boundaries[{k}].map has dim {m.dim}, the kernel has dim {kernel.dim}")
@@ -469,7 +467,7 @@ class MapBoundaries(nn.Module):
         """``(boundary, rows, sample)`` of every map: ``rows`` ``[M]`` the candidate particles near it and the
         map sampled at their positions (the buffers are on the step's device)."""
         for k, b in enumerate(self.boundaries):
-            bmap = BoundaryMap(grid=b.map.grid, node_index=getattr(self, f"_node_index_{k}"),
+            bmap = SampledMap(grid=b.map.grid, node_index=getattr(self, f"_node_index_{k}"),
                                values=getattr(self, f"_values_{k}"), kind=b.map.kind, kernel_name=b.map.kernel_name,
                                smoothing_length=b.map.smoothing_length, support_radius=b.map.support_radius,
                                full_value=b.map.full_value, band=b.map.band, key=b.map.key)
@@ -491,7 +489,7 @@ class MapBoundaries(nn.Module):
                                            node_slot=getattr(self, f"_slot_{k}"))
 
     @staticmethod
-    def _wall_velocity(boundary: MapBoundary, contact_point: Tensor, time: float) -> Tensor | None:
+    def _wall_velocity(boundary: MapBody, contact_point: Tensor, time: float) -> Tensor | None:
         """``[N, d]`` surface velocity at the contact points, or ``None`` for a body at rest."""
         if boundary.motion is not None:
             return boundary.motion.velocity(contact_point, time)
@@ -615,7 +613,7 @@ def map_boundary_forces(step, state: ParticleState, body_acceleration: Tensor | 
                              else torch.zeros_like(state.position))
     forces = []
     for b in stage.boundaries:
-        single = MapBoundaries([b], stage.kernel, stage.eta_sq).to(device=state.position.device)
+        single = MapBoundaryStage([b], stage.kernel, stage.eta_sq).to(device=state.position.device)
         contact = single(state, rho0)
         a = boundary_pressure_acceleration(state.pressure, rho, body_acceleration, rho0, contact,
                                            clamp=step.config.free_surface)

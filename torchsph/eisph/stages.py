@@ -11,7 +11,7 @@
 5. ``pressure_gradient``: ``PressureGradientAcceleration``, ``-∇p / rho`` [m/s^2] (Monaghan 1992).
 
 With map boundaries (``EISPHStep(..., boundaries=...)``) a sixth stage, ``map_boundaries``
-(``torchsph.eisph.map_boundaries.MapBoundaries``), samples the density / volume maps once before
+(``torchsph.eisph.map_boundaries.MapBoundaryStage``), samples the density / volume maps once before
 step 2 and its ``MapContact`` joins the sums of steps 2–5; without them the stage is ``None``.
 
 Every stage is a module attribute of the step, so ``register_forward_hook`` works on each, and
@@ -30,7 +30,7 @@ import torch
 from torch import Tensor, nn
 
 from torchsph.backend import where_rows
-from torchsph.eisph.boundary import WallState, adami_wall_state
+from torchsph.eisph.particle_walls import WallState, adami_wall_state
 from torchsph.eisph.config import EISPHConfig, WallSlip
 from torchsph.eisph.forces import viscous_acceleration
 from torchsph.eisph.map_boundaries import MapContact, boundary_pressure_sums

@@ -11,7 +11,7 @@ from torch import Tensor, nn
 from torchsph.backend import where_rows
 from torchsph.eisph.config import EISPHConfig
 from torchsph.eisph.forces import BodyForce, as_body_force
-from torchsph.eisph.map_boundaries import (MapBoundaries, MapBoundary, MapContact, boundary_position_divergence,
+from torchsph.eisph.map_boundaries import (MapBoundaryStage, MapBody, MapContact, boundary_position_divergence,
                                            boundary_pressure_acceleration, boundary_velocity_divergence,
                                            boundary_viscous_acceleration)
 from torchsph.eisph.parameters import PhysicalParameters, ScaledKernel
@@ -122,7 +122,7 @@ class EISPHStep(nn.Module):
             ``None`` (default) costs nothing.
         pressure_stage: a ``PressureStage`` ``(PressureInputs) -> [N]`` [Pa]; default
             ``ExplicitPressure(config)``.
-        boundaries: ``MapBoundary`` s (density or volume maps, Koschier & Bender 2017; Bender et al.
+        boundaries: ``MapBody`` s (density or volume maps, Koschier & Bender 2017; Bender et al.
             2019), alongside or instead of wall particles; their terms join the continuity, pressure,
             pressure-gradient and viscous sums, and ``forward`` (and every integrator) projects
             particles that still got into a wall back out (``constrain``). Empty (default): no
@@ -143,7 +143,7 @@ class EISPHStep(nn.Module):
         physical_parameters: PhysicalParameters | None = None,
         learned_acceleration: nn.Module | None = None,
         pressure_stage: PressureStage | None = None,
-        boundaries: Sequence[MapBoundary] = (),
+        boundaries: Sequence[MapBody] = (),
     ) -> None:
         super().__init__()
         boundaries = tuple(boundaries)
@@ -164,7 +164,7 @@ class EISPHStep(nn.Module):
         self.pressure = pressure_stage if pressure_stage is not None else ExplicitPressure(config)
         self.pressure_gradient = PressureGradientAcceleration()
         h = kernel.smoothing_length
-        self.map_boundaries = (MapBoundaries(boundaries, kernel, config.eta_sq_ratio * h * h)
+        self.map_boundaries = (MapBoundaryStage(boundaries, kernel, config.eta_sq_ratio * h * h)
                                if boundaries else None)
 
     def extra_repr(self) -> str:
@@ -195,14 +195,14 @@ class EISPHStep(nn.Module):
     # ------------------------------------------------------------------------------------------
 
     @property
-    def boundaries(self) -> tuple[MapBoundary, ...]:
+    def boundaries(self) -> tuple[MapBody, ...]:
         """The map boundaries (empty without them)."""
         return self.map_boundaries.boundaries if self.map_boundaries is not None else ()
 
     def constrain(self, state: ParticleState, *, previous: ParticleState | None = None,
                   contact: MapContact | None = None) -> ParticleState:
         """The state after the position update with map-boundary penetrations undone (anti-penetration,
-        ``MapBoundaries.project``); ``state`` itself without map boundaries. ``previous`` and its
+        ``MapBoundaryStage.project``); ``state`` itself without map boundaries. ``previous`` and its
         ``contact`` (the start of the step) let it skip particles that cannot have reached a wall."""
         if self.map_boundaries is None:
             return state

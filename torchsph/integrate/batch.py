@@ -24,6 +24,7 @@ from typing import Callable, Sequence
 
 import torch
 
+from torchsph.checks import require
 from torchsph.integrate.policies import PairSearch
 from torchsph.neighbours import Domain
 from torchsph.particles.state import ParticleState
@@ -109,8 +110,7 @@ def run_batched(
         if len(values) != len(states):
             raise ValueError(f"dt must be a float or one time step per scene ({len(states)}), got {len(values)}")
     bad = [v for v in values if not (v > 0 and math.isfinite(v))]
-    if bad:
-        raise ValueError(f"dt must be positive and finite, got {bad[0]!r}")
+    require(not bad, "dt", "positive and finite", bad[0] if bad else None)
     state = concatenate_states(states)
     if not isinstance(dt, (int, float)):
         dt = torch.tensor(values, dtype=state.position.dtype, device=state.position.device)

@@ -48,6 +48,7 @@ from typing import Any, Callable, Literal
 import torch
 from torch import Tensor, nn
 
+from torchsph.checks import one_of, require
 from torchsph.backend import mark_dynamic
 from torchsph.eisph.step import StepResult
 from torchsph.neighbours.pairs import NeighbourPairs
@@ -93,10 +94,8 @@ class PairBuffer:
     """
 
     def __init__(self, capacity: int | None = None, *, factor: float = 1.1) -> None:
-        if capacity is not None and capacity < 0:
-            raise ValueError(f"capacity must be >= 0, got {capacity!r}")
-        if not factor >= 1.0:
-            raise ValueError(f"factor must be >= 1, got {factor!r}")
+        require(capacity is None or capacity >= 0, "capacity", ">= 0", capacity)
+        require(factor >= 1.0, "factor", ">= 1", factor)
         self.capacity = capacity
         self.factor = float(factor)
         #: True when the last ``pack`` needed more than the capacity it found
@@ -206,8 +205,7 @@ class CompiledStep(nn.Module):
         options: dict[str, Any] | None = None,
     ) -> None:
         super().__init__()
-        if pairs not in ("dynamic", "padded"):
-            raise ValueError(f"pairs must be 'dynamic' or 'padded', got {pairs!r}")
+        one_of("pairs", pairs, ("dynamic", "padded"))
         self.module = module
         self.pair_mode: PairMode = pairs
         self.buffer = PairBuffer(capacity, factor=capacity_factor) if pairs == "padded" else None

@@ -13,6 +13,7 @@ from typing import Callable, Iterator
 import torch
 from tqdm.auto import tqdm
 
+from torchsph.checks import require
 from torchsph.integrate.compile import CompiledStep, compile_step
 from torchsph.integrate.integrators import Integrator, integrator_from_name
 from torchsph.integrate.policies import (SPEED_LIMIT_FACTOR, CheckpointPolicy, FluidGuard, FrameSchedule,
@@ -87,8 +88,7 @@ def simulate(
         _check_resumable(resume_from, scene, t_end, frame_interval)
     elif state is not None and not t_end > state.time:
         raise ValueError(f"t_end = {t_end!r} must be after the start time {state.time!r}")
-    if not frame_interval > 0:
-        raise ValueError(f"frame_interval must be > 0, got {frame_interval!r}")
+    require(frame_interval > 0, "frame_interval", "> 0", frame_interval)
     step = _scene_step(scene) if step is None else step
     if integrator is None:
         integrator = scene.solver.integrator

@@ -13,13 +13,13 @@ from pathlib import Path
 
 from torchsph.boundary.maps import build_map
 from torchsph.eisph.config import EISPHConfig, ViscosityForm
-from torchsph.eisph.map_boundaries import MapBoundary
+from torchsph.eisph.map_boundaries import MapBody
 from torchsph.eisph.step import EISPHStep
 from torchsph.scene.map_walls import MAP_CLEARANCE_RATIO, MAP_SPACING_RATIO, MapWall
 from torchsph.scene.scene import Scene, SolverSettings
 from torchsph.sph.kernels import Kernel
 
-__all__ = ["build_step", "step_config", "map_boundary", "map_cache_dir"]
+__all__ = ["build_step", "step_config", "map_body", "map_cache_dir"]
 
 _CACHE_ENV = "TORCHSPH_MAP_CACHE"
 
@@ -39,17 +39,17 @@ def step_config(physics: EISPHConfig, solver: SolverSettings) -> EISPHConfig:
                                pressure_sweeps=solver.pressure_sweeps)
 
 
-def map_boundary(wall: MapWall, kernel: Kernel, spacing: float) -> MapBoundary:
-    """The ``MapBoundary`` of a map wall for ``kernel`` at particle spacing dx [m]; the map grid is
+def map_body(wall: MapWall, kernel: Kernel, spacing: float) -> MapBody:
+    """The ``MapBody`` of a map wall for ``kernel`` at particle spacing dx [m]; the map grid is
     ``MAP_SPACING_RATIO dx`` and built or loaded from the cache (``map_cache_dir``)."""
     wall_map = build_map(wall.shape, kernel, kind=wall.model.map_kind, spacing=MAP_SPACING_RATIO * spacing,
                          bounds=wall.bounds, cache_dir=map_cache_dir())
-    return MapBoundary(wall_map, slip=wall.slip, clearance=MAP_CLEARANCE_RATIO * spacing)
+    return MapBody(wall_map, slip=wall.slip, clearance=MAP_CLEARANCE_RATIO * spacing)
 
 
 def build_step(scene: Scene) -> EISPHStep:
     """The ``EISPHStep`` that runs ``scene``: its kernel, physics, body force and map walls."""
     kernel = scene.kernel
-    boundaries = tuple(map_boundary(wall, kernel, scene.particle_spacing) for wall in scene.map_walls)
+    boundaries = tuple(map_body(wall, kernel, scene.particle_spacing) for wall in scene.map_walls)
     return EISPHStep(step_config(scene.physics, scene.solver), kernel, body_force=scene.body_force,
                      boundaries=boundaries)

@@ -40,6 +40,7 @@ from typing import Callable, Protocol, Sequence
 import torch
 from torch import Tensor, nn
 
+from torchsph.checks import require
 from torchsph.integrate.policies import PairSearch
 from torchsph.neighbours.domain import Domain
 from torchsph.neighbours.pairs import NeighbourPairs
@@ -229,8 +230,8 @@ def _checkpointed(segment: _Segment, state: ParticleState,
 
 
 def _check_every(name: str, value: int | None) -> None:
-    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-        raise ValueError(f"{name} must be an integer >= 1 or None, got {value!r}")
+    require(value is None or (isinstance(value, int) and not isinstance(value, bool) and value >= 1), name,
+            "an integer >= 1 or None", value)
 
 
 def rollout(

@@ -45,6 +45,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
+from torchsph.checks import fail, one_of, require
 from torchsph.datasets.gns import GNSMetadata, GNSTrajectory, gns_split_path, read_gns_metadata, read_gns_split
 from torchsph.datasets.lagrangebench import SPLITS, split_path
 from torchsph.datasets.metadata import METADATA_FILENAME, DatasetMetadata, read_metadata
@@ -119,10 +120,10 @@ class GNSWindow(NamedTuple):
 
 
 def _check_lengths(input_seq_length: int, extra_seq_length: int) -> None:
-    if not isinstance(input_seq_length, int) or input_seq_length < 2:
-        raise ValueError(f"input_seq_length must be an int >= 2 (one past velocity), got {input_seq_length!r}")
-    if not isinstance(extra_seq_length, int) or extra_seq_length < 0:
-        raise ValueError(f"extra_seq_length must be an int >= 0, got {extra_seq_length!r}")
+    require(isinstance(input_seq_length, int) and input_seq_length >= 2, "input_seq_length",
+            "an int >= 2 (one past velocity)", input_seq_length)
+    require(isinstance(extra_seq_length, int) and extra_seq_length >= 0, "extra_seq_length", "an int >= 0",
+            extra_seq_length)
 
 
 def lagrangebench_window_spans(
@@ -144,8 +145,7 @@ def lagrangebench_window_spans(
         ValueError: On a bad split or length, or a trajectory shorter than one sample
             (LagrangeBench asserts the same).
     """
-    if split not in SPLITS:
-        raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
+    one_of("split", split, SPLITS)
     _check_lengths(input_seq_length, extra_seq_length)
     spans: list[WindowSpan] = []
     if split == "train":
@@ -159,7 +159,7 @@ def lagrangebench_window_spans(
             spans.extend(WindowSpan(trajectory, s, s + length) for s in range(num_frames - length + 1))
         return tuple(spans)
     if extra_seq_length < 1:
-        raise ValueError(f"extra_seq_length (rollout steps) must be >= 1 for split {split!r}, got {extra_seq_length}")
+        fail(f"extra_seq_length (rollout steps) for split {split!r}", ">= 1", extra_seq_length)
     length = input_seq_length + extra_seq_length
     for trajectory, num_frames in enumerate(sequence_lengths):
         chunks = num_frames // length
@@ -237,12 +237,8 @@ class TrajectoryDataset(Dataset):
         *,
         mode: WindowMode | str = WindowMode.LAGRANGEBENCH,
     ) -> None:
-        if split not in SPLITS:
-            raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
-        try:
-            self.mode = WindowMode(mode)
-        except ValueError as exc:
-            raise ValueError(f"mode must be one of {[m.value for m in WindowMode]}, got {mode!r}") from exc
+        one_of("split", split, SPLITS)
+        self.mode = one_of("mode", mode, WindowMode)
         self.directory = Path(path)
         self.split = split
         self.input_seq_length = input_seq_length

@@ -30,13 +30,12 @@ from torchsph.sph.kernels import Kernel
 __all__ = ["WallModel", "MapWall", "MAP_SPACING_RATIO", "MAP_CLEARANCE_RATIO", "open_tank", "RoundBottomTank",
            "tank_map_bounds"]
 
-#: Map grid spacing / dx. Measured on the tank floor (benchmarks/boundaries.py, map against the exact
-#: plane integral, / full value): 2.8e-2 at dx (interpolation-bound), 2.3e-3 at dx / 2, where it is down
-#: to the ray quadrature's own 2.6e-3, and 2.1e-3 at dx / 4 for 3.4x the nodes and build time. Both are
-#: far below the lattice's own 2 % near-wall density error.
+#: Map grid spacing / dx: at dx / 2 the map error is down to the quadrature's own, far below the
+#: lattice's near-wall density error; a finer grid costs nodes and build time for no gain
+#: (``docs/boundaries.md`` §3, grid spacing; the map-build table in ``docs/performance.md`` §9).
 MAP_SPACING_RATIO = 0.5
 #: Anti-penetration clearance / dx: SPlisHSPlasH projects at phi <= 0.1 r_p = 0.05 dx; the first lattice
-#: layer sits at 0.5 dx, so this never touches a particle that a wall force holds.
+#: layer sits at 0.5 dx, so this never touches a particle that a wall force holds (``docs/boundaries.md`` §3).
 MAP_CLEARANCE_RATIO = 0.05
 
 

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import torch
 
+from torchsph.checks import require
 from torchsph.eisph.config import EISPHConfig
 from torchsph.eisph.forces import BodyForce
 from torchsph.neighbours.domain import Domain
@@ -18,15 +19,9 @@ from torchsph.particles.state import ParticleState
 from torchsph.scene.map_walls import MapWall
 from torchsph.sph.kernels import KERNELS, Kernel, kernel_from_name
 
-__all__ = ["SolverSettings", "Scene", "require", "smoothing_length", "scene_kernel", "wall_layer_count"]
+__all__ = ["SolverSettings", "Scene", "smoothing_length", "scene_kernel", "wall_layer_count"]
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
-
-
-def require(ok: bool, owner: str, name: str, allowed: str, value: object) -> None:
-    """Raise ``ValueError("owner.name must be allowed, got value")`` unless ``ok``."""
-    if not ok:
-        raise ValueError(f"{owner}.{name} must be {allowed}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -62,20 +57,20 @@ class SolverSettings:
     def __post_init__(self) -> None:
         owner = "solver"
         require(isinstance(self.pressure_sweeps, int) and not isinstance(self.pressure_sweeps, bool)
-                and self.pressure_sweeps >= 1, owner, "pressure_sweeps", "an integer >= 1", self.pressure_sweeps)
-        require(self.artificial_viscosity >= 0, owner, "artificial_viscosity", ">= 0", self.artificial_viscosity)
-        require(self.kernel in KERNELS, owner, "kernel", f"one of {sorted(KERNELS)}", self.kernel)
-        require(0.8 < self.smoothing_length_ratio <= 3.0, owner, "smoothing_length_ratio", "in (0.8, 3]",
+                and self.pressure_sweeps >= 1, f"{owner}.pressure_sweeps", "an integer >= 1", self.pressure_sweeps)
+        require(self.artificial_viscosity >= 0, f"{owner}.artificial_viscosity", ">= 0", self.artificial_viscosity)
+        require(self.kernel in KERNELS, f"{owner}.kernel", f"one of {sorted(KERNELS)}", self.kernel)
+        require(0.8 < self.smoothing_length_ratio <= 3.0, f"{owner}.smoothing_length_ratio", "in (0.8, 3]",
                 self.smoothing_length_ratio)
-        require(self.integrator in ("symplectic-euler", "rk2", "rk4"), owner, "integrator",
+        require(self.integrator in ("symplectic-euler", "rk2", "rk4"), f"{owner}.integrator",
                 "one of symplectic-euler, rk2, rk4", self.integrator)
-        require(0 < self.cfl <= 1, owner, "cfl", "in (0, 1]", self.cfl)
-        require(self.dt is None or (self.dt > 0 and math.isfinite(self.dt)), owner, "dt", "a finite value > 0",
+        require(0 < self.cfl <= 1, f"{owner}.cfl", "in (0, 1]", self.cfl)
+        require(self.dt is None or (self.dt > 0 and math.isfinite(self.dt)), f"{owner}.dt", "a finite value > 0",
                 self.dt)
-        require(self.viscosity_form in ("cleary", "morris", "normalised"), owner, "viscosity_form",
+        require(self.viscosity_form in ("cleary", "morris", "normalised"), f"{owner}.viscosity_form",
                 "cleary, morris or normalised", self.viscosity_form)
-        require(self.dtype in _DTYPES, owner, "dtype", "float32 or float64", self.dtype)
-        require(0 <= self.skin_ratio <= 1, owner, "skin_ratio", "in [0, 1]", self.skin_ratio)
+        require(self.dtype in _DTYPES, f"{owner}.dtype", "float32 or float64", self.dtype)
+        require(0 <= self.skin_ratio <= 1, f"{owner}.skin_ratio", "in [0, 1]", self.skin_ratio)
 
     @property
     def torch_dtype(self) -> torch.dtype:

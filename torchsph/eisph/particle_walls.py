@@ -92,6 +92,7 @@ def adami_wall_state(
     return WallState(pressure=p_wall, ghost_velocity=ghost)
 
 
+#: Pairs from which ``wall_fluid_pairs`` walks the walls' CSR rows (``docs/performance.md`` §6).
 _ROWS_FROM_PAIRS = 100_000
 
 
@@ -107,7 +108,8 @@ def wall_fluid_pairs(pairs: NeighbourPairs, is_fluid: Tensor) -> Tensor:
     pairs, only the walls' rows are read, O(wall pairs) instead of two gathers and a mask over all E
     pairs; the same indices either way.
     """
-    # About 18 small ops against 3 over all pairs: the rows pay from about 1e5 pairs on.
+    # The row walk is about 18 small ops against 3 over all pairs: it pays only on large systems
+    # (docs/performance.md §6, wall rows).
     rows = receiver_row_pointer(pairs) if pairs.num_pairs >= _ROWS_FROM_PAIRS else None
     if rows is None:
         return true_indices(_wall_fluid_mask(pairs, is_fluid))

@@ -5,10 +5,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-import torchsph.eisph.boundary as boundary
+import torchsph.eisph.particle_walls as boundary
 from torchsph.cases import build_scene
 from torchsph.cases.dam_break import DamBreakConfig
-from torchsph.eisph.boundary import wall_fluid_pairs
+from torchsph.eisph.particle_walls import wall_fluid_pairs
 from torchsph.neighbours import NeighbourPairs, find_pairs
 
 
