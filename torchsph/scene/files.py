@@ -57,7 +57,7 @@ import typing
 from pathlib import Path
 from typing import Any, Mapping
 
-from torchsph.checks import fail, require
+from torchsph.checks import require
 from torchsph.scene.scene import SolverSettings
 
 if sys.version_info >= (3, 11):
@@ -115,7 +115,7 @@ def _coerce(key: str, hint: Any, value: Any) -> Any:
         if isinstance(value, base):
             return value
         if not isinstance(value, dict):
-            fail(key, "a table", value)
+            raise ValueError(f"{key} must be a table, got {value!r} ({type(value).__name__})")
         return _build(base, key, value)
     origin, args = typing.get_origin(base), typing.get_args(base)
     if origin is tuple:
@@ -123,14 +123,14 @@ def _coerce(key: str, hint: Any, value: Any) -> Any:
             raise ValueError(f"{key}: unsupported field type {hint}")
         if not isinstance(value, (list, tuple)):
             kind = f"{_type_name(base)} or unset" if optional else _type_name(base)
-            fail(key, kind, value)
+            raise ValueError(f"{key} must be {kind}, got {value!r} ({type(value).__name__})")
         return tuple(_coerce(f"{key}[{i}]", args[0], v) for i, v in enumerate(value))
     if base not in _SCALARS:
         raise ValueError(f"{key}: unsupported field type {hint}")
     allowed = (int, float) if base is float else (base,)
     if isinstance(value, bool) and base is not bool or not isinstance(value, allowed):
         kind = f"{_SCALARS[base]} or unset" if optional else _SCALARS[base]
-        fail(key, kind, value)
+        raise ValueError(f"{key} must be {kind}, got {value!r} ({type(value).__name__})")
     if base is float:
         value = float(value)
         require(math.isfinite(value), key, "finite", value)
