@@ -106,8 +106,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torchsph.checks import integer, one_of
 from torchsph.boundary.sdf import Posed, SignedDistance
+from torchsph.checks import integer, one_of
 from torchsph.sph.kernels import Kernel
 
 __all__ = [
@@ -293,8 +293,7 @@ def boundary_values_by_quadrature(
                                                     dtype=position.dtype, device=position.device)
         wq = weights * kernel.w(dist) if kind is MapKind.DENSITY else weights
         return _sum_over_offsets(sdf, position, offsets, wq)
-    if method != "ray":
-        raise ValueError(f"method must be 'ray' or 'gauss', got {method!r}")
+    one_of("method", method, ("ray", "gauss"))
     n_g = integer("radial_points", radial_points, 1)
     n_a = integer("angular_points", _angular(kernel, angular_points), 4)
     m = integer("intervals_per_h", intervals_per_h, 1)
@@ -784,8 +783,7 @@ def build_map(
     if kernel.dim != sdf.dim:
         raise ValueError(f"kernel.dim ({kernel.dim}) must equal sdf.dim ({sdf.dim})")
     kind = one_of("kind", kind, MapKind)
-    if method not in ("ray", "gauss", "trilinear"):
-        raise ValueError(f"method must be 'ray', 'gauss' or 'trilinear', got {method!r}")
+    one_of("method", method, ("ray", "gauss", "trilinear"))
     if method == "trilinear" and kind is MapKind.VOLUME:
         raise ValueError("method='trilinear' applies to kind='density' only (the volume integrand jumps at "
                          "the support radius); use method='ray' or 'gauss'")

@@ -28,10 +28,10 @@ from typing import ClassVar, Sequence
 import torch
 from torch import Tensor
 
-from torchsph.checks import require
 from torchsph.boundary.sdf import Box, Circle, Polygon2D, SignedDistance, Sphere
 from torchsph.cases._common import build_dtype
 from torchsph.cases.case import Case
+from torchsph.checks import require
 from torchsph.eisph.config import EISPHConfig
 from torchsph.neighbours.domain import Domain
 from torchsph.particles.kinds import ParticleKind

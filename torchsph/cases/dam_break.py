@@ -11,12 +11,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torchsph.checks import require
 from torchsph.cases._common import (build_dtype, fluid_in_id_order, frames_of, run_frames, validation_row,
                                     with_solver)
 from torchsph.cases.case import Case
 from torchsph.cases.hydrostatic import check_walls, tank_walls
 from torchsph.cases.reference import reference_table
+from torchsph.checks import require
 from torchsph.eisph.config import EISPHConfig
 from torchsph.io.plots import plot_front
 from torchsph.io.runfile import Frame, RunFile

@@ -10,9 +10,9 @@ from typing import ClassVar
 import torch
 from torch import Tensor
 
-from torchsph.checks import require
 from torchsph.cases._common import build_dtype, dataset_wall_layers
 from torchsph.cases.case import Case
+from torchsph.checks import require
 from torchsph.datasets.export import CaseExport, innermost_layer_mask, wall_thickness
 from torchsph.eisph.config import EISPHConfig
 from torchsph.eisph.forces import ConstantAcceleration

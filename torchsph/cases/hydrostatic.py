@@ -10,10 +10,10 @@ from typing import Any, ClassVar, Sequence
 import numpy as np
 import torch
 
-from torchsph.checks import require
 from torchsph.cases._common import build_dtype, fluid_in_id_order, run_frames, validation_row, with_solver
 from torchsph.cases.case import Case
 from torchsph.cases.reference import wall_force
+from torchsph.checks import require
 from torchsph.eisph.config import EISPHConfig
 from torchsph.integrate.setup import build_step
 from torchsph.io.plots import plot_curves

@@ -7,11 +7,11 @@ from typing import Any, ClassVar
 
 import torch
 
-from torchsph.checks import require
 from torchsph.cases._cavity import (cavity_background_pressure, cavity_export, cavity_metrics, cavity_row,
                                     cavity_walls, ghia_centrelines, plot_cavity)
 from torchsph.cases._common import build_dtype, with_solver
 from torchsph.cases.case import Case
+from torchsph.checks import require
 from torchsph.datasets.export import CaseExport
 from torchsph.eisph.config import EISPHConfig
 from torchsph.scene.assemble import assemble_state

@@ -7,11 +7,11 @@ from typing import Any, ClassVar
 
 import torch
 
-from torchsph.checks import require
 from torchsph.cases._cavity import (cavity_background_pressure, cavity_export, cavity_metrics, cavity_row,
                                     cavity_walls, ghia_centrelines)
 from torchsph.cases._common import build_dtype, dataset_wall_layers, with_solver
 from torchsph.cases.case import Case
+from torchsph.checks import require
 from torchsph.datasets.export import CaseExport
 from torchsph.eisph.config import EISPHConfig
 from torchsph.neighbours.domain import Domain

@@ -8,9 +8,9 @@ from typing import ClassVar
 
 import torch
 
-from torchsph.checks import require
 from torchsph.cases._common import build_dtype
 from torchsph.cases.case import Case
+from torchsph.checks import require
 from torchsph.datasets.export import CaseExport
 from torchsph.eisph.config import EISPHConfig
 from torchsph.eisph.forces import ReversePoiseuilleAcceleration

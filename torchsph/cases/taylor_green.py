@@ -11,9 +11,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torchsph.checks import require
 from torchsph.cases._common import build_dtype, fluid_in_id_order, frames_of, run_frames, validation_row, with_solver
 from torchsph.cases.case import Case
+from torchsph.checks import require
 from torchsph.datasets.export import CaseExport
 from torchsph.eisph.config import EISPHConfig
 from torchsph.io.plots import plot_curves

@@ -9,9 +9,9 @@ from typing import ClassVar
 import torch
 from torch import Tensor
 
-from torchsph.checks import require
 from torchsph.cases._common import build_dtype
 from torchsph.cases.case import Case
+from torchsph.checks import require
 from torchsph.datasets.export import CaseExport
 from torchsph.eisph.config import EISPHConfig
 from torchsph.neighbours.domain import Domain

@@ -9,6 +9,7 @@ import torch
 from torch import Tensor
 
 from torchsph.backend import gather_rows, scaled_rows
+from torchsph.checks import require
 from torchsph.eisph.config import ViscosityForm
 from torchsph.sph.operators import PairGeometry, rowwise_dot
 from torchsph.sph.scatter import sum_over_neighbours
@@ -53,9 +54,8 @@ class ConstantAcceleration:
     def force_fn_source(self) -> str:
         """LagrangeBench's ``force_fn(r: (d,)) -> (d,)`` as JAX source; ``zeros_like(r)`` makes the
         output follow ``r``'s dtype."""
-        if self.dim not in (2, 3) or not all(math.isfinite(a) for a in self.acceleration):
-            raise ValueError(f"ConstantAcceleration.acceleration must be 2 or 3 finite numbers for a force.py, "
-                             f"got {self.acceleration!r}")
+        require(self.dim in (2, 3) and all(math.isfinite(a) for a in self.acceleration),
+                "ConstantAcceleration.acceleration", "2 or 3 finite numbers for a force.py", self.acceleration)
         return f"def force_fn(r):\n    return jnp.zeros_like(r) + {_jnp_array(self.acceleration)}\n"
 
     def __repr__(self) -> str:
@@ -76,14 +76,13 @@ class ReversePoiseuilleAcceleration:
     """
 
     def __init__(self, dim: int, magnitude: float = 1.0, interface_y: float = 1.0) -> None:
-        if dim not in (2, 3):
-            raise ValueError(f"ReversePoiseuilleAcceleration.dim must be 2 or 3, got {dim!r}")
+        require(dim in (2, 3), "ReversePoiseuilleAcceleration.dim", "2 or 3", dim)
         self.dim = int(dim)
         self.magnitude = float(magnitude)
         self.interface_y = float(interface_y)
         for name in ("magnitude", "interface_y"):
-            if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"ReversePoiseuilleAcceleration.{name} must be finite, got {getattr(self, name)!r}")
+            require(math.isfinite(getattr(self, name)), f"ReversePoiseuilleAcceleration.{name}", "finite",
+                    getattr(self, name))
 
     def __call__(self, position: Tensor) -> Tensor:
         out = torch.zeros_like(position)

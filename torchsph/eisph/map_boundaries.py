@@ -92,8 +92,9 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from torchsph.boundary.maps import SampledMap, Interpolation, MapKind, MapSample
+from torchsph.boundary.maps import Interpolation, MapKind, MapSample, SampledMap
 from torchsph.boundary.sdf import RigidMotion
+from torchsph.checks import require
 from torchsph.eisph.config import WallSlip
 from torchsph.particles.state import ParticleState
 from torchsph.sph.kernels import Kernel
@@ -147,18 +148,17 @@ class MapBody:
         d = self.map.dim
         if self.velocity is not None:
             v = tuple(float(c) for c in self.velocity)
-            if len(v) != d or not all(math.isfinite(c) for c in v):
-                raise ValueError(f"MapBody.velocity must be {d} finite numbers or None, got {self.velocity!r}")
+            require(len(v) == d and all(math.isfinite(c) for c in v), "MapBody.velocity",
+                    f"{d} finite numbers or None", self.velocity)
             object.__setattr__(self, "velocity", v)
         if self.motion is not None:
-            if not isinstance(self.motion, RigidMotion):
-                raise ValueError(f"MapBody.motion must be a RigidMotion or None, got {self.motion!r}")
+            require(isinstance(self.motion, RigidMotion), "MapBody.motion", "a RigidMotion or None", self.motion)
             if self.motion.dim != d:
                 raise ValueError(f"MapBody.motion has dim {self.motion.dim}, the map has dim {d}")
             if self.velocity is not None:
                 raise ValueError("MapBody takes velocity (a body in place) or motion (a moving body), not both")
-        if not (math.isfinite(self.clearance) and self.clearance >= 0):
-            raise ValueError(f"MapBody.clearance must be a finite value >= 0 [m], got {self.clearance!r}")
+        require(math.isfinite(self.clearance) and self.clearance >= 0, "MapBody.clearance", "a finite value >= 0 [m]",
+                self.clearance)
 
     @property
     def kind(self) -> MapKind:

@@ -48,8 +48,8 @@ from typing import Any, Callable, Literal
 import torch
 from torch import Tensor, nn
 
-from torchsph.checks import one_of, require
 from torchsph.backend import mark_dynamic
+from torchsph.checks import one_of, require
 from torchsph.eisph.step import StepResult
 from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.particles.state import ParticleState
