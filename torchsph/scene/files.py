@@ -57,6 +57,7 @@ import typing
 from pathlib import Path
 from typing import Any, Mapping
 
+from torchsph.checks import require
 from torchsph.scene.scene import SolverSettings
 
 if sys.version_info >= (3, 11):
@@ -132,8 +133,7 @@ def _coerce(key: str, hint: Any, value: Any) -> Any:
         raise ValueError(f"{key} must be {kind}, got {value!r} ({type(value).__name__})")
     if base is float:
         value = float(value)
-        if not math.isfinite(value):
-            raise ValueError(f"{key} must be finite, got {value!r}")
+        require(math.isfinite(value), key, "finite", value)
     return value
 
 
