@@ -72,7 +72,6 @@ def test_link_check_sees_links():
 FORBIDDEN = re.compile(r"algorithms\.md|design notes|\bthe notes\b|\.\./shared|/work/shared", re.IGNORECASE)
 
 
-@pytest.mark.xfail(strict=False, reason="applied at merge")
 def test_no_docstring_cites_notes_outside_the_project():
     hits = [f"{path.relative_to(ROOT)}:{number}: {line.strip()}"
             for path in sorted((ROOT / "torchsph").rglob("*.py"))

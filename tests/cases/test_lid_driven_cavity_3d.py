@@ -14,7 +14,7 @@ from torchsph.cases import build_scene
 from torchsph.cases._cavity import cavity_centreline_errors, cavity_errors
 from torchsph.cases.lid_driven_cavity_3d import LidDrivenCavity3DConfig
 from torchsph.cases.lid_driven_cavity_3d import validate as lid_driven_cavity_3d
-from torchsph.io.runfile import Frame
+from torchsph.trajectory import Frame
 from torchsph.particles.kinds import ParticleKind
 
 

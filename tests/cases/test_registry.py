@@ -18,7 +18,7 @@ import torchsph
 import torchsph.cases
 from torchsph.cases import CASES, Case, build_scene, case_of, default_config, register, unregister
 from torchsph.eisph.config import EISPHConfig
-from torchsph.io.runfile import Frame
+from torchsph.trajectory import Frame
 from torchsph.scene.assemble import assemble_state
 from torchsph.scene.sampling import lattice_block
 from torchsph.scene.scene import Scene, SolverSettings

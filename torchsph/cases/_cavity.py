@@ -14,7 +14,8 @@ from torchsph.cases._common import fluid_in_id_order, run_frames, validation_row
 from torchsph.cases.reference import reference_table, shepard_velocity
 from torchsph.datasets.export import CaseExport, innermost_layer_mask, wall_thickness
 from torchsph.io.plots import plot_curves
-from torchsph.io.runfile import Frame, RunFile
+from torchsph.io.runfile import RunFile
+from torchsph.trajectory import Frame
 from torchsph.particles.kinds import ParticleKind
 from torchsph.scene.assemble import WallParticles
 from torchsph.scene.scene import Scene

@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from torchsph.integrate.loop import RunStats, simulate
-from torchsph.io.runfile import Frame
+from torchsph.trajectory import Frame
 from torchsph.particles.kinds import ParticleKind
 from torchsph.scene.scene import Scene, SolverSettings, wall_layer_count
 

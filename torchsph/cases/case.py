@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from torchsph.datasets.export import CaseExport
-from torchsph.io.runfile import Frame
+from torchsph.trajectory import Frame
 from torchsph.scene.scene import Scene
 
 __all__ = ["Case", "Builder"]

@@ -19,7 +19,8 @@ from torchsph.cases.reference import reference_table
 from torchsph.checks import require
 from torchsph.eisph.config import EISPHConfig
 from torchsph.io.plots import plot_front
-from torchsph.io.runfile import Frame, RunFile
+from torchsph.io.runfile import RunFile
+from torchsph.trajectory import Frame
 from torchsph.particles.kinds import ParticleKind
 from torchsph.scene.assemble import assemble_state
 from torchsph.scene.map_walls import WallModel

@@ -17,7 +17,8 @@ from torchsph.checks import require
 from torchsph.eisph.config import EISPHConfig
 from torchsph.integrate.setup import build_step
 from torchsph.io.plots import plot_curves
-from torchsph.io.runfile import Frame, RunFile
+from torchsph.io.runfile import RunFile
+from torchsph.trajectory import Frame
 from torchsph.particles.kinds import ParticleKind
 from torchsph.particles.state import ParticleState
 from torchsph.scene.assemble import assemble_state

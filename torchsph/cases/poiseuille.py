@@ -15,7 +15,8 @@ from torchsph.cases.case import Case
 from torchsph.checks import require
 from torchsph.eisph.config import EISPHConfig
 from torchsph.io.plots import plot_curves
-from torchsph.io.runfile import Frame, RunFile
+from torchsph.io.runfile import RunFile
+from torchsph.trajectory import Frame
 from torchsph.neighbours.domain import Domain
 from torchsph.particles.kinds import ParticleKind
 from torchsph.scene.assemble import assemble_state

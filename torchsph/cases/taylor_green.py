@@ -17,7 +17,8 @@ from torchsph.checks import require
 from torchsph.datasets.export import CaseExport
 from torchsph.eisph.config import EISPHConfig
 from torchsph.io.plots import plot_curves
-from torchsph.io.runfile import Frame, RunFile
+from torchsph.io.runfile import RunFile
+from torchsph.trajectory import Frame
 from torchsph.neighbours.domain import Domain
 from torchsph.scene.assemble import assemble_state
 from torchsph.scene.sampling import lattice_block
