@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import difflib
+import errno
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -11,6 +13,7 @@ import torch
 
 from torchsph.cases import CASES, build_scene, case_named, default_config, load_scene_file
 from torchsph.cases.custom import OutputSettings
+from torchsph.checks import finite_float, integer, require
 from torchsph.datasets import generate as _generate
 from torchsph.datasets.generate import DatasetRecipe, GenerationReport
 from torchsph.integrate.loop import simulate
@@ -21,8 +24,9 @@ from torchsph.scene.files import config_from_dict, config_to_dict, with_override
 from torchsph.scene.scene import Scene
 from torchsph.trajectory import Frame, RunStats, SimulationError
 
-__all__ = ["RunResult", "run", "check_device", "check_dtype", "resolve_config", "checkpoint_path", "build_scene", "scene_metrics",
-           "plot_validation", "validation_scenes", "recipe_from_dict", "load_recipe", "generate_dataset"]
+__all__ = ["RunResult", "run", "check_device", "check_dtype", "resolve_config", "scene_file", "recipe_file",
+           "checkpoint_path", "build_scene", "scene_metrics", "plot_validation", "validation_scenes",
+           "recipe_from_dict", "load_recipe", "generate_dataset"]
 
 logger = logging.getLogger(__name__)
 
@@ -84,15 +88,74 @@ def check_dtype(dtype: torch.dtype | str | None) -> torch.dtype | None:
     return resolved
 
 
+RECIPE_FILE_NAME = "recipe.toml"  # a dataset directory's recipe (datasets/<name>/recipe.toml)
+
+
+def _toml_files(directory: Path) -> list[Path]:
+    return sorted(p for p in directory.glob("*.toml") if p.is_file())
+
+
+def scene_file(path: str | Path) -> Path:
+    """The scene file ``path`` names: the file itself, or the one ``*.toml`` scene file in a directory.
+
+    Raises:
+        ValueError: a directory with no scene file, several, or only a dataset recipe (``recipe.toml``),
+            the message saying what was expected.
+    """
+    path = Path(path)
+    if not path.is_dir():
+        return path
+    found = [p for p in _toml_files(path) if p.name != RECIPE_FILE_NAME]
+    if len(found) == 1:
+        return found[0]
+    if not found and (path / RECIPE_FILE_NAME).is_file():
+        raise ValueError(f"{path} holds a dataset recipe ({RECIPE_FILE_NAME}), not a scene file; "
+                         f"generate it with: torchsph dataset {path} --out DIR")
+    held = ", ".join(p.name for p in found) if found else "none"
+    raise ValueError(f"{path} is a directory: expected a scene file (.toml) or a directory holding exactly one; "
+                     f"it holds {held}")
+
+
+def recipe_file(path: str | Path) -> Path:
+    """The dataset recipe ``path`` names: the file itself, else ``recipe.toml`` or the one ``*.toml`` file in
+    a directory.
+
+    Raises:
+        FileNotFoundError: no such file or directory.
+        ValueError: a directory with neither ``recipe.toml`` nor exactly one ``*.toml`` file.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(errno.ENOENT, "no such recipe file", str(path))
+    if not path.is_dir():
+        return path
+    if (path / RECIPE_FILE_NAME).is_file():
+        return path / RECIPE_FILE_NAME
+    found = _toml_files(path)
+    if len(found) == 1:
+        return found[0]
+    held = ", ".join(p.name for p in found) if found else "none"
+    raise ValueError(f"{path} is a directory: expected a recipe file (.toml) or a directory holding "
+                     f"{RECIPE_FILE_NAME} or exactly one .toml file; it holds {held}")
+
+
+def _unknown_scene(scene: str) -> ValueError:
+    close = difflib.get_close_matches(scene, list(CASES), n=1)
+    hint = f"did you mean {close[0]!r}? " if close else ""
+    return ValueError(f"{scene!r} is neither a built-in scene nor a scene file; {hint}"
+                      f"built-in scenes: {', '.join(CASES)}")
+
+
 def resolve_config(scene: str | Path | object, **overrides: Any) -> object:
-    """A typed config from a built-in name, a TOML file or a config object, with overrides applied."""
+    """A typed config from a built-in name, a TOML file (or a directory holding one, :func:`scene_file`) or a
+    config object, with overrides applied."""
     if isinstance(scene, (str, Path)) and str(scene) in CASES:
         config = default_config(str(scene))
     elif isinstance(scene, (str, Path)):
         path = Path(scene)
         if not path.exists():
-            raise ValueError(f"{scene!r} is neither a built-in scene ({', '.join(CASES)}) nor a scene file")
-        config = load_scene_file(path)
+            raise _unknown_scene(str(scene))
+        config = load_scene_file(scene_file(path))
     else:
         config = scene
     return with_overrides(config, **overrides)
@@ -153,13 +216,25 @@ def run(
     Without ``resume``, an earlier partial file and checkpoint at ``out`` are replaced.
 
     Raises:
-        ValueError: ``resume`` or ``keep_frames=False`` without ``out``; a resume that does not fit; a
-            device that does not exist here or a dtype that is not a float dtype.
+        ValueError: ``t_end``, ``frame_interval`` or ``frame_count`` not finite and > 0, ``max_steps`` < 0,
+            ``out`` an existing directory (all checked before the scene is built); ``resume`` or
+            ``keep_frames=False`` without ``out``; a resume that does not fit; a device that does not
+            exist here or a dtype that is not a float dtype.
 
     Example:
         >>> result = torchsph.run("dam-break", resolution=10, t_end=0.01)  # doctest: +SKIP
         >>> result.frames[-1].position.shape  # [N, 2] [m]   # doctest: +SKIP
     """
+    if t_end is not None:
+        t_end = finite_float("t_end", t_end, positive=True)
+    if frame_interval is not None:
+        frame_interval = finite_float("frame_interval", frame_interval, positive=True)
+    if frame_count is not None:
+        frame_count = integer("frame_count", frame_count, 1)
+    if max_steps is not None:
+        max_steps = integer("max_steps", max_steps, 0)
+    if out is not None:
+        require(not Path(out).is_dir(), "out", "a run file path, not a directory", str(out))
     device = check_device(device)
     dtype = check_dtype(dtype)
     if dtype is not None:  # into the config: the run file records it and a resume must match it
@@ -170,7 +245,7 @@ def run(
     if frame_interval is not None and frame_count is not None:
         raise ValueError("run: pass frame_interval or frame_count, not both")
     if frame_count is not None:
-        frame_interval = built.t_end / max(int(frame_count), 1)
+        frame_interval = built.t_end / frame_count
     elif frame_interval is None and isinstance(output, OutputSettings):
         frame_interval = built.t_end / output.frames
     if resume and out is None:
@@ -309,8 +384,9 @@ def recipe_from_dict(data: dict) -> DatasetRecipe:
 
 
 def load_recipe(path: str | Path) -> DatasetRecipe:
-    """Read a TOML dataset recipe (a scene file with a ``[dataset]`` table) of a built-in case."""
-    return _generate.load_recipe(path, CASES)
+    """Read a TOML dataset recipe (a scene file with a ``[dataset]`` table, or a directory holding one,
+    :func:`recipe_file`) of a built-in case."""
+    return _generate.load_recipe(recipe_file(path), CASES)
 
 
 def generate_dataset(recipe: DatasetRecipe | str | Path, out: str | Path, **options: Any) -> GenerationReport:
@@ -321,6 +397,8 @@ def generate_dataset(recipe: DatasetRecipe | str | Path, out: str | Path, **opti
     against the built-in cases.
     """
     options.setdefault("cases", CASES)
+    if isinstance(recipe, (str, Path)):
+        recipe = recipe_file(recipe)
     if "device" in options:
         options["device"] = check_device(options["device"])
     return _generate.generate_dataset(recipe, out, **options)

@@ -5,12 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 
 from torchsph._version import __version__
 from torchsph.backend import retain_freed_memory
-
+from torchsph.checks import finite_float, integer, require
 
 
 def _scene_help() -> str:
@@ -38,19 +39,25 @@ def _device(args: argparse.Namespace):
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="torchsph", description="EISPH fluid solver in PyTorch")
     parser.add_argument("--version", action="version", version=f"torchsph {__version__}")
+    parser.add_argument("--debug", action="store_true",
+                        help="on an error, show the traceback (also with the environment variable TORCHSPH_DEBUG=1)")
     sub = parser.add_subparsers(dest="command")
     run = sub.add_parser("run", help="run a scene and write a run file",
-                         description="Run a scene; writes an HDF5 run file and a PNG beside it.")
+                         description="Run a scene; writes an HDF5 run file and a PNG beside it. The run file is "
+                                     "--out, else the scene file's [output] path, else runs/<scene file stem>.h5 "
+                                     "(runs/<scene name>.h5 for a built-in scene). --frames N writes N + 1 frames, "
+                                     "t = 0 included, evenly spaced over the run.")
     run.add_argument("scene", help=_scene_help())
-    run.add_argument("--resolution", type=int, help="particles across the scene's reference length")
-    run.add_argument("--t-end", type=float, help="end time [s]")
+    run.add_argument("--resolution", type=int, help="particles across the scene's reference length (>= 1; each "
+                                                    "scene has its own minimum)")
+    run.add_argument("--t-end", type=float, help="end time [s], finite and > 0")
     run.add_argument("--integrator", choices=["symplectic-euler", "rk2", "rk4"])
     run.add_argument("--kernel", choices=["wendland_c2", "wendland_c4", "cubic_spline", "quintic_spline"])
     run.add_argument("--out", type=Path, help="run file (default: the scene file's [output] path, else "
-                                              "runs/SCENE.h5)")
-    run.add_argument("--frames", type=int, help="number of frames to write (default: the scene file's "
-                                                "[output] frames, else 100)")
-    run.add_argument("--max-steps", type=int, help="stop after this many time steps (smoke runs)")
+                                              "runs/<scene file stem or scene name>.h5)")
+    run.add_argument("--frames", type=int, help="intervals between frames, >= 1: writes N + 1 frames, t = 0 "
+                                                "included (default: the scene file's [output] frames, else 100)")
+    run.add_argument("--max-steps", type=int, help="stop after this many time steps, >= 0 (smoke runs)")
     _device_options(run)
     run.add_argument("--print-config", action="store_true", help="print the full config as TOML and exit")
     run.add_argument("--quiet", action="store_true", help="no progress bar, no log lines")
@@ -65,7 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "then {train,valid,test}.h5, metadata.json and force.py. Rerun the same command to resume. "
                     "Under torchrun the trajectories are sharded over the ranks.")
     dataset.add_argument("recipe", type=Path, help="a TOML recipe (scene keys plus a [dataset] table), "
-                                                   "e.g. datasets/tgv2d/recipe.toml")
+                                                   "e.g. datasets/tgv2d/recipe.toml, or a directory holding "
+                                                   "recipe.toml")
     dataset.add_argument("--out", type=Path, required=True,
                          help="dataset directory (name it like 2D_TGV_2500_1kevery10 for LagrangeBench)")
     dataset.add_argument("--trajectories", type=int, help="total trajectories, spread over the splits in the "
@@ -102,26 +110,53 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _output(args: argparse.Namespace, config: object, name: str) -> tuple[Path, int]:
-    """The run file and frame count: the command line's, else the scene's ``[output]`` table's, else defaults."""
+def _output(args: argparse.Namespace, config: object, name: str) -> tuple[Path, str, int]:
+    """The run file, what named it (for messages) and the frame count: the command line's, else the
+    scene's ``[output]`` table's, else defaults."""
+    from torchsph.api import scene_file
     from torchsph.cases.custom import OutputSettings
 
     output = getattr(config, "output", None)
     output = output if isinstance(output, OutputSettings) else None
     frames = args.frames if args.frames is not None else (output.frames if output is not None else 100)
     if args.out is not None:
-        return args.out, frames
+        return args.out, "--out", frames
     if output is not None and output.path is not None:
-        return Path(output.path), frames
+        return Path(output.path), "output.path", frames
     # A scene file's own name tells its runs apart (several files may describe "custom" scenes).
-    stem = Path(args.scene).stem if output is not None and Path(args.scene).suffix == ".toml" else name
-    return Path("runs") / f"{stem}.h5", frames
+    source = scene_file(args.scene) if output is not None else Path(args.scene)
+    stem = source.stem if output is not None and source.suffix == ".toml" else name
+    return Path("runs") / f"{stem}.h5", "the default run file", frames
+
+
+def _output_file(field: str, path: Path) -> Path:
+    """``path`` checked before any compute: not a directory, its folder made and writable; ``field`` names
+    where it came from (``--out``)."""
+    require(not path.is_dir(), field, "a file path, not a directory", str(path))
+    folder = next(parent for parent in path.absolute().parents if parent.exists())
+    require(folder.is_dir(), field, f"a path through directories ({folder} is a file)", str(path))
+    require(os.access(folder, os.W_OK), field, f"a path this user can write ({folder} is not writable)", str(path))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _check_run_options(args: argparse.Namespace) -> None:
+    """The numbers of ``torchsph run`` checked at the front door, each message naming its flag."""
+    if args.t_end is not None:
+        finite_float("--t-end", args.t_end, positive=True)
+    if args.frames is not None:
+        integer("--frames", args.frames, 1)  # the rule of a scene file's [output] frames
+    if args.max_steps is not None:
+        integer("--max-steps", args.max_steps, 0)
+    if args.resolution is not None:
+        integer("--resolution", args.resolution, 1)  # each scene's config holds its own, higher minimum
 
 
 def _run(args: argparse.Namespace) -> int:
     from torchsph.api import resolve_config, run
     from torchsph.scene.files import config_to_toml, scene_name
 
+    _check_run_options(args)
     device = _device(args)
     config = resolve_config(args.scene, resolution=args.resolution, t_end=args.t_end, integrator=args.integrator,
                             kernel=args.kernel)
@@ -129,8 +164,8 @@ def _run(args: argparse.Namespace) -> int:
         sys.stdout.write(config_to_toml(config))
         return 0
     name = scene_name(config)
-    out, frames = _output(args, config, name)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out, field, frames = _output(args, config, name)
+    _output_file(field, out)
     try:
         result = run(config, out=out, frame_count=frames, progress=not args.quiet,
                      resume=args.resume, max_steps=args.max_steps, device=device, dtype=args.dtype)
@@ -151,11 +186,17 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _dataset(args: argparse.Namespace) -> int:
+    from torchsph.api import recipe_file
     from torchsph.cases import CASES
     from torchsph.datasets.generate import generate_dataset
 
+    recipe = recipe_file(args.recipe)
+    if args.trajectories is not None:
+        integer("--trajectories", args.trajectories, 3)
+    integer("--workers", args.workers, 1)
+    require(not args.out.exists() or args.out.is_dir(), "--out", "a dataset directory, not a file", str(args.out))
     device = _device(args)
-    report = generate_dataset(args.recipe, args.out, trajectories=args.trajectories, seed=args.seed,
+    report = generate_dataset(recipe, args.out, trajectories=args.trajectories, seed=args.seed,
                               workers=args.workers, progress=not args.quiet, cases=CASES, device=device,
                               dtype=args.dtype)
     if report.metadata is None:  # a torchrun rank other than 0: rank 0 reports
@@ -188,8 +229,17 @@ def _report_path(args: argparse.Namespace, path: Path) -> None:
 
 
 def _check_run_file(path: Path) -> None:
+    """``path`` an HDF5 file that opens (checked before any plotting)."""
+    import h5py
+
     if not path.is_file():
-        raise ValueError(f"run file not found: {path}")
+        raise ValueError(f"run file not found: {path}" if not path.exists() else
+                         f"run file {path} is a directory, not a run file (RUN.h5)")
+    try:
+        with h5py.File(path, "r"):
+            pass
+    except OSError as exc:
+        raise ValueError(f"{path} is not a readable run file (HDF5): {_one_line(str(exc))}") from None
 
 
 def _render(args: argparse.Namespace) -> int:
@@ -197,7 +247,7 @@ def _render(args: argparse.Namespace) -> int:
 
     _check_run_file(args.run_file)
     out = args.out if args.out is not None else args.run_file.with_suffix(".gif")
-    out.parent.mkdir(parents=True, exist_ok=True)
+    _output_file("--out" if args.out is not None else "the default movie", out)
     try:
         path = render_run(args.run_file, out, color_by=args.color_by, fps=args.fps, progress=not args.quiet)
     except ImportError as exc:  # matplotlib missing
@@ -211,7 +261,7 @@ def _plot(args: argparse.Namespace) -> int:
 
     _check_run_file(args.run_file)
     out = args.out if args.out is not None else args.run_file.with_name(f"{args.run_file.stem}_validation.png")
-    out.parent.mkdir(parents=True, exist_ok=True)
+    _output_file("--out" if args.out is not None else "the default picture", out)
     try:
         path = plot_validation(args.run_file, out)
     except ImportError as exc:  # matplotlib missing
@@ -220,7 +270,22 @@ def _plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _one_line(message: str) -> str:
+    """A message on one line (h5py's and some libraries' span several)."""
+    return " ".join(message.split())
+
+
+def _os_error_line(exc: OSError) -> str:
+    """``<what went wrong>: <file>`` for an ``OSError`` naming a file, else its text on one line."""
+    if exc.filename is not None and exc.strerror:
+        target = exc.filename if exc.filename2 is None else f"{exc.filename} -> {exc.filename2}"
+        return _one_line(f"{exc.strerror}: {target}")
+    return _one_line(str(exc))
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line; an error is one line on stderr (exit 2; 1 for a blow-up), with its traceback
+    under ``--debug`` or ``TORCHSPH_DEBUG=1``."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
@@ -239,10 +304,14 @@ def main(argv: list[str] | None = None) -> int:
             return _render(args)
         if args.command == "plot":
             return _plot(args)
-    except ValueError as exc:
-        parser.exit(2, f"torchsph: error: {exc}\n")
-    except RuntimeError as exc:  # SimulationError: a blow-up, reported, nothing written
-        parser.exit(1, f"torchsph: {exc}\n")
+    except (ValueError, OSError, RuntimeError) as exc:  # h5py's errors are OSErrors
+        if args.debug or os.environ.get("TORCHSPH_DEBUG", "") not in ("", "0"):
+            raise
+        if isinstance(exc, ValueError):
+            parser.exit(2, f"torchsph: error: {_one_line(str(exc))}\n")
+        if isinstance(exc, OSError):
+            parser.exit(2, f"torchsph: error: {_os_error_line(exc)}\n")
+        parser.exit(1, f"torchsph: {exc}\n")  # SimulationError: a blow-up, reported, nothing written
     return 0
 
 

@@ -8,6 +8,7 @@ The loop does no I/O: it hands out frames (``torchsph.trajectory.Frame``) and, t
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Callable, Iterator
 
 import torch
@@ -77,7 +78,7 @@ def simulate(
             graph, no recompiles across steps or list rebuilds; equal to eager within rounding).
 
     Raises:
-        ValueError: ``t_end`` not after the start time, ``frame_interval <= 0``, ``state`` together with
+        ValueError: ``t_end`` not finite or not after the start time, ``frame_interval`` not finite and > 0, ``state`` together with
             ``resume_from``, or a checkpoint that does not fit the scene or the requested times.
     """
     t_end = scene.t_end if t_end is None else float(t_end)
@@ -88,7 +89,10 @@ def simulate(
         _check_resumable(resume_from, scene, t_end, frame_interval)
     elif state is not None and not t_end > state.time:
         raise ValueError(f"t_end = {t_end!r} must be after the start time {state.time!r}")
-    require(frame_interval > 0, "frame_interval", "> 0", frame_interval)
+    # An infinite end or interval would never close the frame schedule: rejected with the others.
+    require(math.isfinite(t_end), "t_end", "a finite number [s]", t_end)
+    require(math.isfinite(frame_interval) and frame_interval > 0, "frame_interval", "a finite number > 0 [s]",
+            frame_interval)
     step = _scene_step(scene) if step is None else step
     if integrator is None:
         integrator = scene.solver.integrator
