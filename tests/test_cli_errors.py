@@ -153,3 +153,8 @@ def test_the_loop_rejects_an_end_or_interval_that_never_closes_the_schedule():
         next(torchsph.simulate(scene, t_end=math.inf, frame_interval=0.01, progress=False))
     with pytest.raises(ValueError, match="frame_interval must be a finite number > 0"):
         next(torchsph.simulate(scene, frame_interval=math.inf, progress=False))
+
+
+def test_debug_after_the_subcommand(place):
+    with pytest.raises(ValueError, match="--max-steps"):
+        main(["run", "dam-break", "--max-steps", "-2", "--debug"])

@@ -17,7 +17,7 @@ from torchsph.checks import finite_float, integer, require
 def _scene_help() -> str:
     from torchsph.cases import CASES
 
-    return f"a built-in scene ({', '.join(CASES)}) or a TOML scene file"
+    return f"a built-in scene ({', '.join(CASES)}), a TOML scene file or a directory holding one"
 
 
 def _device_options(parser: argparse.ArgumentParser) -> None:
@@ -55,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--kernel", choices=["wendland_c2", "wendland_c4", "cubic_spline", "quintic_spline"])
     run.add_argument("--out", type=Path, help="run file (default: the scene file's [output] path, else "
                                               "runs/<scene file stem or scene name>.h5)")
-    run.add_argument("--frames", type=int, help="intervals between frames, >= 1: writes N + 1 frames, t = 0 "
+    run.add_argument("--frames", type=int, metavar="N", help="intervals between frames, >= 1: writes N + 1 frames, t = 0 "
                                                 "included (default: the scene file's [output] frames, else 100)")
     run.add_argument("--max-steps", type=int, help="stop after this many time steps, >= 0 (smoke runs)")
     _device_options(run)
@@ -107,6 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--out", type=Path, help="PNG (default: RUN_validation.png beside the run file)")
     plot.add_argument("--quiet", action="store_true", help="no log lines, no output")
     plot.add_argument("--json", action="store_true", help="print the written path as JSON")
+    for command in (run, dataset, render, plot):  # also after the subcommand; SUPPRESS keeps the top-level value
+        command.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                             help="on an error, show the traceback")
     return parser
 
 
@@ -190,12 +193,12 @@ def _dataset(args: argparse.Namespace) -> int:
     from torchsph.cases import CASES
     from torchsph.datasets.generate import generate_dataset
 
+    device = _device(args)
     recipe = recipe_file(args.recipe)
     if args.trajectories is not None:
         integer("--trajectories", args.trajectories, 3)
     integer("--workers", args.workers, 1)
     require(not args.out.exists() or args.out.is_dir(), "--out", "a dataset directory, not a file", str(args.out))
-    device = _device(args)
     report = generate_dataset(recipe, args.out, trajectories=args.trajectories, seed=args.seed,
                               workers=args.workers, progress=not args.quiet, cases=CASES, device=device,
                               dtype=args.dtype)
