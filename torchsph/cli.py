@@ -55,8 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--kernel", choices=["wendland_c2", "wendland_c4", "cubic_spline", "quintic_spline"])
     run.add_argument("--out", type=Path, help="run file (default: the scene file's [output] path, else "
                                               "runs/<scene file stem or scene name>.h5)")
-    run.add_argument("--frames", type=int, metavar="N", help="intervals between frames, >= 1: writes N + 1 frames, t = 0 "
-                                                "included (default: the scene file's [output] frames, else 100)")
+    run.add_argument("--frames", type=int, metavar="N",
+                     help="intervals between frames, >= 1: writes N + 1 frames, t = 0 included (default: the "
+                          "scene file's [output] frames, else 100)")
     run.add_argument("--max-steps", type=int, help="stop after this many time steps, >= 0 (smoke runs)")
     _device_options(run)
     run.add_argument("--print-config", action="store_true", help="print the full config as TOML and exit")

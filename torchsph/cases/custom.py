@@ -317,7 +317,7 @@ class OutputSettings:
     """What ``torchsph run FILE`` writes when its command line does not say.
 
     Attributes:
-        frames: number of frames to write, >= 1 (evenly spaced over ``t_end``).
+        frames: intervals between frames, >= 1: ``frames + 1`` frames, t = 0 included, evenly spaced over ``t_end``.
         path: the run file (HDF5), relative to the working directory; default ``runs/<file name>.h5``.
     """
 

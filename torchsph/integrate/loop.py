@@ -78,8 +78,9 @@ def simulate(
             graph, no recompiles across steps or list rebuilds; equal to eager within rounding).
 
     Raises:
-        ValueError: ``t_end`` not finite or not after the start time, ``frame_interval`` not finite and > 0, ``state`` together with
-            ``resume_from``, or a checkpoint that does not fit the scene or the requested times.
+        ValueError: ``t_end`` not finite or not after the start time, ``frame_interval`` not finite and
+            > 0, ``state`` together with ``resume_from``, or a checkpoint that does not fit the scene or
+            the requested times.
     """
     t_end = scene.t_end if t_end is None else float(t_end)
     frame_interval = t_end / 100.0 if frame_interval is None else float(frame_interval)
