@@ -60,6 +60,11 @@ BAD_INPUTS = [
     (["plot", "empty"], "empty"),
     (["render", "missing.h5"], "missing.h5"),
     (["plot", "whole.h5", "--out", "empty"], "--out"),
+    (["render", "whole.h5", "--fps", "0"], "--fps"),
+    (["render", "whole.h5", "--fps", "inf"], "--fps"),
+    (["render", "whole.h5", "--out", "movie.txt"], "--out"),
+    (["dataset", str(REPO / "datasets" / "tgv2d"), "--out", "data", "--workers", "0"], "--workers"),
+    (["dataset", str(REPO / "datasets" / "tgv2d"), "--out", "data", "--seed", "-1"], "--seed"),
 ]
 
 
@@ -74,7 +79,8 @@ def test_a_bad_input_is_one_line_and_exit_status_2(place, capsys, argv, named):
     assert lines[0].startswith("torchsph: error:"), err
     assert named in lines[0], err
     assert "Traceback" not in err
-    assert not (place / "runs").exists()  # answered before anything was written
+    # answered before anything was written
+    assert sorted(p.name for p in place.iterdir()) == ["empty", "junk.h5", "truncated.h5", "whole.h5"]
 
 
 def test_a_recipe_directory_is_not_a_scene_file(place, capsys):

@@ -198,6 +198,8 @@ def _dataset(args: argparse.Namespace) -> int:
     recipe = recipe_file(args.recipe)
     if args.trajectories is not None:
         integer("--trajectories", args.trajectories, 3)
+    if args.seed is not None:
+        integer("--seed", args.seed, 0)
     integer("--workers", args.workers, 1)
     require(not args.out.exists() or args.out.is_dir(), "--out", "a dataset directory, not a file", str(args.out))
     report = generate_dataset(recipe, args.out, trajectories=args.trajectories, seed=args.seed,
@@ -249,6 +251,9 @@ def _check_run_file(path: Path) -> None:
 def _render(args: argparse.Namespace) -> int:
     from torchsph.io.render import render_run
 
+    finite_float("--fps", args.fps, positive=True)
+    if args.out is not None:
+        require(args.out.suffix.lower() in (".gif", ".mp4"), "--out", "a .gif or .mp4 file", str(args.out))
     _check_run_file(args.run_file)
     out = args.out if args.out is not None else args.run_file.with_suffix(".gif")
     _output_file("--out" if args.out is not None else "the default movie", out)
