@@ -47,7 +47,7 @@ def fast_paths_enabled() -> bool:
 
 def fast_paths(tensor: Tensor) -> bool:
     """Whether an operation on ``tensor`` takes its fast path: enabled, and ``tensor`` on the CPU."""
-    return tensor.device.type == "cpu" and _CHOICE.fast
+    return _CHOICE.fast and tensor.is_cpu
 
 
 @contextlib.contextmanager
