@@ -27,11 +27,6 @@ from torchsph.trajectory import Frame, LoopCheckpoint, RunStats, SimulationError
 __all__ = ["SimulationError", "RunStats", "LoopCheckpoint", "SPEED_LIMIT_FACTOR", "simulate"]
 
 
-def _scene_step(scene: Scene) -> torch.nn.Module:
-    """The step that runs ``scene`` (built once per run)."""
-    return build_step(scene)
-
-
 def simulate(
     scene: Scene,
     *,
@@ -94,7 +89,7 @@ def simulate(
     require(math.isfinite(t_end), "t_end", "a finite number [s]", t_end)
     require(math.isfinite(frame_interval) and frame_interval > 0, "frame_interval", "a finite number > 0 [s]",
             frame_interval)
-    step = _scene_step(scene) if step is None else step
+    step = build_step(scene) if step is None else step  # built once per run
     if integrator is None:
         integrator = scene.solver.integrator
     if isinstance(integrator, str):
