@@ -7,6 +7,7 @@ periodic z (LDC 3D, its z-averaged centrelines). Writes ``benchmarks/results/val
 
     .venv/bin/python benchmarks/validation.py            # full resolution (tens of minutes)
     .venv/bin/python benchmarks/validation.py --quick    # small versions (about a minute)
+    .venv/bin/python benchmarks/validation.py --replot   # redraw the PNGs from validation.json
 """
 
 from __future__ import annotations
@@ -26,8 +27,9 @@ from torchsph.cases.dam_break import martin_moyce_front
 from torchsph.cases.dam_break import validate as dam_break
 from torchsph.cases.hydrostatic import validate as hydrostatic
 from torchsph.cases.lid_driven_cavity import validate as lid_driven_cavity
+from torchsph.cases._cavity import plot_cavity_profiles
 from torchsph.cases.lid_driven_cavity_3d import validate as lid_driven_cavity_3d
-from torchsph.cases.poiseuille import poiseuille_velocity
+from torchsph.cases.poiseuille import plot_poiseuille_profiles
 from torchsph.cases.poiseuille import validate as poiseuille
 from torchsph.cases.taylor_green import TaylorGreenConfig
 from torchsph.cases.taylor_green import validate as taylor_green
@@ -63,37 +65,31 @@ def _plots(rows: list[dict], out: Path) -> None:
                         out / f"validation_taylor_green_{r['resolution']}.png", xlabel="t [s]",
                         ylabel="E / E0", title="Taylor–Green, Re = 100", logy=True)
         if r["case"] in ("lid-driven-cavity", "lid-driven-cavity-3d"):
-            curves = []
-            for i, (name, (c, sph, ghia)) in enumerate(sorted(r["profiles"].items())):
-                label = "u(x = 0.5, y)" if name.startswith("u") else "v(x, y = 0.5)"
-                curves.append((f"{label}, SPH", c, sph, {"marker": "o", "ls": "-", "ms": 3, "color": f"C{i}"}))
-                curves.append((f"{label}, Ghia et al.", c, ghia, {"marker": "s", "ls": "", "color": "k"}))
             three_d = r["case"].endswith("3d")
-            plot_curves(curves, out / f"validation_{r['case'].replace('-', '_')}_{r['resolution']}.png",
-                        xlabel="y (u) or x (v) / L", ylabel="velocity / U",
-                        title=f"Cavity{' 3D (z-averaged)' if three_d else ''}, Re = 100: centrelines vs Ghia et al. (1982)")
+            plot_cavity_profiles(r["profiles"], out / f"validation_{r['case'].replace('-', '_')}_{r['resolution']}.png",
+                                 title=f"Cavity{' 3D, z-averaged' if three_d else ''}, Re = 100, "
+                                       f"{r['resolution']} across: centrelines")
         if r["case"] == "poiseuille":
-            curves = []
-            for i, (label, (y, u)) in enumerate(sorted(r["profiles"].items(), key=lambda kv: float(kv[0]))):
-                y = np.asarray(y)
-                fine = np.linspace(0.0, r["channel_width"], 101)
-                exact = poiseuille_velocity(fine, float(label), width=r["channel_width"],
-                                                    body_force=r["body_force"], viscosity=r["viscosity"])
-                colour = f"C{i % 10}"
-                curves.append((f"t = {label} s", y / r["channel_width"], np.asarray(u) / r["max_velocity"],
-                               {"marker": "o", "ls": "", "ms": 3, "color": colour}))
-                curves.append((None, fine / r["channel_width"], exact / r["max_velocity"], {"color": colour}))
-            plot_curves(curves, out / f"validation_poiseuille_{r['resolution']}.png", xlabel="y / L",
-                        ylabel="u / u_max", title="Poiseuille (Morris et al. 1997): dots SPH, lines series")
+            profiles = sorted(((float(t), y, u) for t, (y, u) in r["profiles"].items()), key=lambda p: p[0])
+            plot_poiseuille_profiles(profiles, out / f"validation_poiseuille_{r['resolution']}.png",
+                                     width=r["channel_width"], body_force=r["body_force"], viscosity=r["viscosity"],
+                                     max_velocity=r["max_velocity"],
+                                     title=f"Poiseuille (Morris et al. 1997), {r['resolution']} across")
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="small resolutions")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
+    parser.add_argument("--replot", action="store_true",
+                        help="only redraw the PNGs from the rows already in OUT/validation.json (no runs)")
     parser.add_argument("--cases", nargs="*", default=["hydrostatic", "taylor-green", "poiseuille", "dam-break",
                                                       "lid-driven-cavity", "lid-driven-cavity-3d"])
     args = parser.parse_args(argv)
+    if args.replot:
+        name = "validation_quick" if args.quick else "validation"
+        _plots(json.loads((args.out / f"{name}.json").read_text())["rows"], args.out)
+        return 0
     torch.set_num_threads(2)
     args.out.mkdir(parents=True, exist_ok=True)
     if os.getloadavg()[0] > 0.5:

@@ -1,6 +1,6 @@
 """Solver in the loop: train a small network so that a coarse solver follows a fine one.
 
-    .venv/bin/python examples/solver_in_the_loop.py            # 30 epochs, about 80 s on one core
+    .venv/bin/python examples/solver_in_the_loop.py            # 30 epochs; writes solver_in_the_loop.png
     .venv/bin/python examples/solver_in_the_loop.py --plot loss.png
 
 The flow is the start-up of plane Poiseuille flow (Morris et al. 1997), 10 particles across the
@@ -53,7 +53,7 @@ class Correction(nn.Module):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--max-steps", type=int, default=None, help="training epochs (default 30)")
-    parser.add_argument("--plot", default=None, help="save the rollout error per epoch as this PNG")
+    parser.add_argument("--plot", default="solver_in_the_loop.png", help="PNG of the rollout error per epoch")
     args = parser.parse_args()
     epochs = 30 if args.max_steps is None else args.max_steps
     torch.manual_seed(0)
@@ -105,13 +105,12 @@ def main() -> None:
         if epoch % 5 == 0 or epoch == epochs:
             print(f"epoch {epoch:3d}: rollout RMS error {history[-1]:.4e} dx")
     print(f"rollout error {history[0]:.3e} -> {history[-1]:.3e} dx ({history[-1] / history[0]:.1%} of the start)")
-    if args.plot:
-        from torchsph.io.plots import plot_curves
+    from torchsph.io.plots import plot_curves
 
-        plot_curves([("corrected coarse solver", range(len(history)), history, "o-")], args.plot,
-                    xlabel="epoch", ylabel="rollout RMS position error [dx]",
-                    title="Solver in the loop: coarse symplectic Euler against fine RK4", logy=True)
-        print(f"plot: {args.plot}")
+    plot_curves([("corrected coarse solver", range(len(history)), history, "o-")], args.plot,
+                xlabel="epoch", ylabel="rollout RMS position error [dx]",
+                title="Solver in the loop: coarse symplectic Euler against fine RK4", logy=True)
+    print(f"plot: {args.plot}")
 
 
 if __name__ == "__main__":

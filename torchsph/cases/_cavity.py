@@ -22,7 +22,8 @@ from torchsph.scene.scene import Scene
 from torchsph.sph.kernels import Kernel
 
 __all__ = ["cavity_background_pressure", "cavity_walls", "ghia_centrelines", "cavity_centreline_errors",
-           "cavity_errors", "cavity_metrics", "cavity_row", "plot_cavity", "cavity_export"]
+           "cavity_errors", "cavity_metrics", "cavity_row", "plot_cavity", "plot_cavity_profiles",
+           "cavity_export"]
 
 
 def cavity_background_pressure(cfg: Any) -> float:
@@ -151,6 +152,39 @@ def cavity_row(case: str, scene: Scene, metric: str, average: float) -> dict:
                            "T_end": float(frames[-1].time)})
 
 
+#: How each centreline is drawn: (profile key, legend name, colour, Ghia's marker).  The two
+#: references get their own marker and colour: both share the axes, and a legend entry alone
+#: would not tell two identical markers apart.
+_CAVITY_LINES = (("u_at_x_0.5", "u(x = 0.5, y)", "C0", "s"), ("v_at_y_0.5", "v(x, y = 0.5)", "C1", "^"))
+
+
+def plot_cavity_profiles(profiles: dict, out: Path, *, title: str, size: tuple[float, float] = (6, 4),
+                         dpi: float = 120) -> Path:
+    """Both centrelines over the lid speed against Ghia, Ghia & Shin (1982), as a PNG.
+
+    Args:
+        profiles: ``{"u_at_x_0.5" | "v_at_y_0.5": (coordinate / L, sph / U, ghia / U)}``, as
+            :func:`cavity_centreline_errors` returns them (and ``benchmarks/validation.py`` stores them).
+        out: Output PNG path.
+        title: Figure title.
+        size: Figure size (width, height) in inches.
+        dpi: Resolution.
+
+    Returns:
+        The path written.
+    """
+    curves = []
+    for key, name, colour, marker in _CAVITY_LINES:
+        coordinate, sph, ghia = profiles[key]
+        curves.append((f"{name}, torchsph", coordinate, sph,
+                       {"marker": "o", "markersize": 3, "color": colour}))
+        curves.append((f"{name}, Ghia et al. (1982)", coordinate, ghia,
+                       {"marker": marker, "linestyle": "none", "markersize": 7, "markerfacecolor": "none",
+                        "markeredgecolor": colour, "markeredgewidth": 1.5}))
+    return plot_curves(curves, out, xlabel="y / L (for u), x / L (for v)", ylabel="velocity / U", title=title,
+                       legend="below", legend_columns=2, size=size, dpi=dpi)
+
+
 def plot_cavity(scene: Scene, run: RunFile, out: Path, *, size: tuple[float, float] = (6, 4),
                 dpi: float = 120) -> Path:
     """The centreline velocities u(0.5, y) and v(x, 0.5) over the lid speed, averaged over the last
@@ -158,15 +192,9 @@ def plot_cavity(scene: Scene, run: RunFile, out: Path, *, size: tuple[float, flo
     errors = cavity_errors(scene, [run.frame(i) for i in range(run.num_frames)])
     if errors is None:
         raise ValueError(f"Ghia et al.'s centrelines are for Re = 100, the run has Re = {scene.config.reynolds:g}")
-    curves = []
-    for k, (key, label) in enumerate((("u_at_x_0.5", "u(x = 0.5, y) / U"), ("v_at_y_0.5", "v(x, y = 0.5) / U"))):
-        coordinate, sph, ghia = errors["profiles"][key]
-        curves.append((f"{label}, torchsph", coordinate, sph, {"marker": "o", "markersize": 3, "color": f"C{k}"}))
-        curves.append((f"{label}, Ghia et al. (1982)", coordinate, ghia,
-                       {"marker": "s", "linestyle": "none", "color": "k", "markersize": 3}))
-    return plot_curves(curves, out, xlabel="y (u) or x (v) / L", ylabel="velocity / U",
-                       title=f"cavity, Re = 100: RMS {errors['rms']:.3g} U, t = {errors['averaged_from']:.3g}"
-                             f"–{run.time[-1]:.3g} s", size=size, dpi=dpi)
+    return plot_cavity_profiles(errors["profiles"], out,
+                                title=f"cavity, Re = 100: RMS {errors['rms']:.3g} U, t = "
+                                      f"{errors['averaged_from']:.3g}–{run.time[-1]:.3g} s", size=size, dpi=dpi)
 
 
 def cavity_export(scene: Scene, depth: float | None) -> CaseExport:

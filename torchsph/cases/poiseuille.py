@@ -24,7 +24,7 @@ from torchsph.scene.sampling import lattice_block
 from torchsph.scene.scene import Scene, SolverSettings, wall_layer_count
 
 __all__ = ["PoiseuilleConfig", "build_poiseuille", "poiseuille_velocity", "poiseuille_metrics", "validate",
-           "plot_poiseuille", "POISEUILLE_TIMES", "CASE"]
+           "plot_poiseuille", "plot_poiseuille_profiles", "POISEUILLE_TIMES", "CASE"]
 
 #: the reference times [s] of the transient profiles (Morris et al. 1997, Fig. 2)
 POISEUILLE_TIMES = (0.0225, 0.045, 0.1125, 0.225, 0.45)
@@ -151,9 +151,42 @@ def validate(resolution: int, integrator: str | None = None, t_end: float = 1.0,
                                   "viscosity": cfg.viscosity, "max_velocity": cfg.max_velocity})
 
 
+def plot_poiseuille_profiles(profiles: Sequence[tuple[float, Any, Any]], out: Path, *, width: float,
+                             body_force: float, viscosity: float, max_velocity: float, title: str,
+                             size: tuple[float, float] = (6, 4), dpi: float = 120) -> Path:
+    """Velocity profiles as dots against the series solution (Morris et al. 1997) as lines, one colour per
+    time, in ``y / L`` and ``u / u_max``; the legend sits below the axes, clear of the profiles.
+
+    Args:
+        profiles: ``(t [s], y [m], u_x [m/s])`` of each time drawn.
+        out: Output PNG path.
+        width: Channel width L [m]. body_force: [m/s^2]. viscosity: [m^2/s].
+        max_velocity: ``u_max`` [m/s] of the steady profile.
+        title: Figure title.
+        size: Figure size (width, height) in inches.
+        dpi: Resolution.
+
+    Returns:
+        The path written.
+    """
+    y_exact = np.linspace(0.0, width, 101)
+    dots, lines = [], []
+    for k, (t, y, u) in enumerate(profiles):
+        color = f"C{k % 10}"
+        dots.append((f"t = {t:.4g} s", np.asarray(y) / width, np.asarray(u) / max_velocity,
+                     {"marker": "o", "linestyle": "none", "markersize": 3, "alpha": 0.7, "color": color}))
+        exact = poiseuille_velocity(y_exact, t, width=width, body_force=body_force, viscosity=viscosity)
+        # One legend entry, the last, for all the series curves (labels starting with "_" are left out).
+        lines.append(("series solution" if k == len(profiles) - 1 else "_series", y_exact / width,
+                      exact / max_velocity, {"linestyle": "-", "linewidth": 1, "color": color}))
+    curves = dots + lines
+    return plot_curves(curves, out, xlabel="y / L", ylabel="u / u_max", title=title, legend="below",
+                       legend_columns=4, size=size, dpi=dpi)
+
+
 def plot_poiseuille(scene: Scene, run: RunFile, out: Path, *, size: tuple[float, float] = (6, 4),
                     dpi: float = 120) -> Path:
-    """Velocity profiles u_x(y) [m/s] at up to five frames (nearest the reference times, and the last)
+    """Velocity profiles u_x(y) at up to five frames (nearest the reference times, and the last)
     against the transient series solution (Morris et al. 1997)."""
     cfg: PoiseuilleConfig = scene.config
     fluid = np.asarray(run.particle_type) == 0
@@ -162,22 +195,12 @@ def plot_poiseuille(scene: Scene, run: RunFile, out: Path, *, size: tuple[float,
     picks = sorted({int(np.argmin(np.abs(run.time - t))) for t in targets} - {0})
     if len(picks) < 3:  # a short run: spread the profiles over it instead
         picks = sorted({int(i) for i in np.linspace(0, run.num_frames - 1, 5)[1:].round()} - {0}) or [0]
-    y_exact = np.linspace(0.0, cfg.channel_width, 101)
-    curves = []
-    for k, i in enumerate(picks):
-        t = float(run.time[i])
-        color = f"C{k % 10}"
-        curves.append((f"t = {t:.4g} s", run.position[i, fluid, 1], run.velocity[i, fluid, 0],
-                       {"marker": "o", "linestyle": "none", "markersize": 3, "alpha": 0.6, "color": color}))
-        exact = poiseuille_velocity(y_exact, t, width=cfg.channel_width, body_force=cfg.body_force,
-                                    viscosity=cfg.viscosity)
-        # One legend entry for all the series curves (labels starting with "_" are left out).
-        curves.append(("series solution (Morris et al. 1997)" if k == 0 else "_series", y_exact, exact,
-                       {"linestyle": "-", "color": color}))
+    profiles = [(float(run.time[i]), run.position[i, fluid, 1], run.velocity[i, fluid, 0]) for i in picks]
     error = poiseuille_metrics(scene, [run.frame(0), run.frame(run.num_frames - 1)])["profile_max_error_over_umax"]
-    return plot_curves(curves, out, xlabel=r"$y$ [m]", ylabel=r"$u_x$ [m/s]",
-                       title=f"Poiseuille: max$|u - u_{{exact}}|/u_{{max}}$ = {error:.3g} at t = {t_last:.4g} s",
-                       size=size, dpi=dpi)
+    return plot_poiseuille_profiles(profiles, out, width=cfg.channel_width, body_force=cfg.body_force,
+                                    viscosity=cfg.viscosity, max_velocity=cfg.max_velocity,
+                                    title=f"Poiseuille: max$|u - u_{{exact}}|/u_{{max}}$ = {error:.3g} at "
+                                          f"t = {t_last:.4g} s", size=size, dpi=dpi)
 
 
 CASE = Case("poiseuille", PoiseuilleConfig, build_poiseuille, metrics=poiseuille_metrics, plot=plot_poiseuille)

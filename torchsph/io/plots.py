@@ -20,7 +20,7 @@ import numpy as np
 
 from torchsph.io.runfile import RunFile
 
-__all__ = ["plot_frame", "plot_front", "plot_curves"]
+__all__ = ["plot_frame", "plot_front", "plot_curves", "frame_slice"]
 
 logger = logging.getLogger(__name__)
 
@@ -69,7 +69,10 @@ def plot_frame(
     Fluid particles (``particle_type == 0``) are coloured by ``color_by``
     with a colour bar; walls (``particle_type != 0``) are grey.  The view is
     the plane of the first and the last axis (x–y in 2D, x–z in 3D; in 1D
-    the particles lie on a line), with equal aspect.
+    the particles lie on a line), with equal aspect.  In 3D the picture is a
+    slice one particle spacing thick across y, through the fluid's middle
+    (:func:`frame_slice`): a projection of every layer onto x–z would draw
+    the layers' different values over one another.
 
     Args:
         run: The run file, positions [T, N, d] in [m].
@@ -97,8 +100,6 @@ def plot_frame(
     pos = np.asarray(run.position[frame], dtype=np.float64)  # [N, d]
     dim = pos.shape[1]
     ax0, ax1 = 0, dim - 1
-    x = pos[:, ax0]
-    y = pos[:, ax1] if dim > 1 else np.zeros_like(x)
     if color_by == "pressure":
         value = np.asarray(run.pressure[frame], dtype=np.float64)
     elif color_by == "density":
@@ -107,7 +108,14 @@ def plot_frame(
         value = np.linalg.norm(np.asarray(run.velocity[frame], dtype=np.float64), axis=1)
 
     fluid = np.asarray(run.particle_type) == 0
+    title = f"t = {float(run.time[frame]):.4g} s"
+    if dim == 3:
+        keep, centre, half_width = frame_slice(pos, fluid)
+        pos, value, fluid = pos[keep], value[keep], fluid[keep]
+        title += f", slice |y - {centre:.3g}| < {half_width:.3g} m"
     wall = ~fluid
+    x = pos[:, ax0]
+    y = pos[:, ax1] if dim > 1 else np.zeros_like(x)
 
     fig = _new_figure(size, dpi)
     ax = fig.add_subplot()
@@ -120,8 +128,40 @@ def plot_frame(
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel(f"{_AXIS_NAMES[ax0]} [m]")
     ax.set_ylabel(f"{_AXIS_NAMES[ax1]} [m]" if dim > 1 else "")
-    ax.set_title(f"t = {float(run.time[frame]):.4g} s")
+    ax.set_title(title)
     return _save(fig, path, dpi)
+
+
+def frame_slice(position: np.ndarray, fluid: np.ndarray, axis: int = 1) -> tuple[np.ndarray, float, float]:
+    """The particles of a slice one particle spacing thick across ``axis``, through the fluid's middle.
+
+    The spacing is estimated as ``(V / F) ** (1/3)``, ``V`` the volume of the fluid's bounding box and
+    ``F`` its particle count (exact for a block of fluid; larger once the fluid has spread, which only
+    thickens the slice).  The slice is centred on the fluid particle nearest the middle of the fluid's
+    extent along ``axis``, so on a lattice it holds that particle's whole layer and no other.
+
+    Args:
+        position: Positions [N, 3] [m].
+        fluid: Fluid mask [N].
+        axis: The axis the slice is across (1: y, the axis the x–z view hides).
+
+    Returns:
+        ``(mask [N], centre [m], half width [m])``: ``mask`` is ``|position[:, axis] - centre| <
+        half width``.
+    """
+    points = position[fluid] if fluid.any() else position
+    if points.shape[0] == 0:
+        return np.zeros(0, dtype=bool), 0.0, 0.0
+    extent = np.ptp(points, axis=0)
+    volume = float(np.prod(extent[extent > 0])) if (extent > 0).any() else 0.0
+    dims = int((extent > 0).sum())
+    spacing = (volume / points.shape[0]) ** (1.0 / dims) if dims else 0.0
+    coordinate = points[:, axis]
+    middle = 0.5 * (coordinate.min() + coordinate.max())
+    centre = float(coordinate[np.argmin(np.abs(coordinate - middle))])
+    # A degenerate extent (one layer): keep the layer, whatever the spacing says.
+    half_width = 0.5 * spacing if spacing > 0 else np.inf
+    return np.abs(position[:, axis] - centre) < half_width, centre, float(half_width)
 
 
 def _marker_area(x: np.ndarray, y: np.ndarray, size: tuple[float, float], dim: int) -> float:
@@ -197,6 +237,8 @@ def plot_curves(
     ylabel: str,
     title: str,
     logy: bool = False,
+    legend: str = "best",
+    legend_columns: int = 1,
     size: tuple[float, float] = (6, 4),
     dpi: float = 120,
 ) -> Path:
@@ -212,6 +254,10 @@ def plot_curves(
         ylabel: y-axis label (include the unit).
         title: Figure title.
         logy: Logarithmic y axis.
+        legend: ``"best"``: inside the axes where matplotlib finds the least
+            overlap; ``"below"``: under the axes, clear of the data (for
+            curves that fill the axes).
+        legend_columns: Columns of the legend.
         size: Figure size (width, height) in inches.
         dpi: Resolution.
 
@@ -219,9 +265,12 @@ def plot_curves(
         The path written.
 
     Raises:
-        ValueError: If a curve's x and y lengths differ or a style is invalid.
+        ValueError: If a curve's x and y lengths differ, a style is invalid
+            or ``legend`` is not one of the above.
         ImportError: If matplotlib is not installed.
     """
+    if legend not in ("best", "below"):
+        raise ValueError(f"legend must be 'best' or 'below', got {legend!r}")
     fig = _new_figure(size, dpi)
     ax = fig.add_subplot()
     for label, x, y, style in curves:
@@ -243,6 +292,10 @@ def plot_curves(
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(True, alpha=0.3, which="both" if logy else "major")
-    if curves:
-        ax.legend()
+    if curves and legend == "below":
+        # A figure legend placed "outside": constrained layout shrinks the axes to make room.
+        fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncols=legend_columns,
+                   fontsize="small")
+    elif curves:
+        ax.legend(ncols=legend_columns)
     return _save(fig, path, dpi)
