@@ -157,3 +157,24 @@ def test_2d_frame_shows_every_particle(figures, tmp_path):
     plot_frame(read_run_file(run_path), tmp_path / "f.png")
     (points,) = figures[0].axes[0].collections
     assert len(points.get_offsets()) == 64
+
+
+def test_validation_pictures_redraw_from_the_committed_rows(tmp_path):
+    """``benchmarks/validation.py --replot`` redraws every validation PNG from validation.json alone."""
+    import importlib.util
+    import json
+    import shutil
+    from pathlib import Path
+
+    root = Path(__file__).parents[2]
+    spec = importlib.util.spec_from_file_location("validation_benchmark", root / "benchmarks/validation.py")
+    benchmark = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(benchmark)
+    shutil.copy(root / "benchmarks/results/validation.json", tmp_path)
+    rows = json.loads((tmp_path / "validation.json").read_text())["rows"]
+    assert benchmark.main(["--replot", "--out", str(tmp_path)]) == 0
+    drawn = {p.name for p in tmp_path.glob("*.png")}
+    expected = {f"validation_{r['case'].replace('-', '_')}_{r['resolution']}.png" for r in rows
+                if r["case"] != "hydrostatic"}  # the tank's row is a table line, no curve
+    assert drawn == expected
+    assert all((tmp_path / name).read_bytes().startswith(b"\x89PNG\r\n\x1a\n") for name in drawn)
