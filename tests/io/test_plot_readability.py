@@ -138,16 +138,35 @@ def test_3d_taylor_green_picture_is_a_slice_with_a_colour_bar(figures, tmp_path)
         (fig,) = figures
         colour_bars = [ax for ax in fig.axes if ax.get_ylabel().startswith("speed")]
         assert len(colour_bars) == 1
+        assert fig.axes[0].get_xlabel() == "x [m]" and fig.axes[0].get_ylabel() == "y [m]"  # the vortices' plane
         (points,) = fig.axes[0].collections
         shown = points.get_offsets()
-        # One lattice layer across y, the one nearest the middle: resolution**2 particles.
-        y = run.position[frame][:, 1]
-        layer = np.abs(y - y[np.argmin(np.abs(y - 0.5 * (y.min() + y.max())))]) < 0.25 * 2 * np.pi / resolution
+        # One lattice layer across z, the one nearest the middle: resolution**2 particles.
+        z = run.position[frame][:, 2]
+        layer = np.abs(z - z[np.argmin(np.abs(z - 0.5 * (z.min() + z.max())))]) < 0.25 * 2 * np.pi / resolution
         assert len(shown) == layer.sum() == resolution**2
         np.testing.assert_allclose(np.sort(shown[:, 0]), np.sort(run.position[frame][layer, 0]))
         # Coloured by the speed of those particles.
         speed = np.linalg.norm(run.velocity[frame][layer], axis=1)
         np.testing.assert_allclose(np.sort(points.get_array()), np.sort(speed), rtol=1e-6)
+
+
+def test_3d_frame_with_gravity_along_z_is_a_side_slice(figures, tmp_path):
+    """A 3D free-surface scene (gravity along -z) is drawn from the side: x–z, sliced across y."""
+    n = 6
+    grid = np.stack(np.meshgrid(*[(np.arange(n) + 0.5) * 0.1] * 3, indexing="ij"), -1).reshape(-1, 3)
+    rng = np.random.default_rng(0)
+    run = RunFile(time=np.array([0.0]), position=grid[None], velocity=rng.random((1, n**3, 3)),
+                  pressure=rng.random((1, n**3)), density=np.ones((1, n**3)),
+                  particle_type=np.zeros(n**3, dtype=np.int64), config={"gravity": [0.0, 0.0, -9.81]}, summary=None)
+    plot_frame(run, tmp_path / "f.png")
+    (fig,) = figures
+    assert fig.axes[0].get_xlabel() == "x [m]" and fig.axes[0].get_ylabel() == "z [m]"
+    (points,) = fig.axes[0].collections
+    y = grid[:, 1]
+    layer = y == y[np.argmin(np.abs(y - 0.5 * (y.min() + y.max())))]
+    assert len(points.get_offsets()) == layer.sum() == n**2
+    np.testing.assert_allclose(np.sort(points.get_array()), np.sort(run.pressure[0][layer]))
 
 
 def test_2d_frame_shows_every_particle(figures, tmp_path):

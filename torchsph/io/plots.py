@@ -20,7 +20,7 @@ import numpy as np
 
 from torchsph.io.runfile import RunFile
 
-__all__ = ["plot_frame", "plot_front", "plot_curves", "frame_slice"]
+__all__ = ["plot_frame", "plot_front", "plot_curves", "frame_view", "frame_slice"]
 
 logger = logging.getLogger(__name__)
 
@@ -68,11 +68,12 @@ def plot_frame(
 
     Fluid particles (``particle_type == 0``) are coloured by ``color_by``
     with a colour bar; walls (``particle_type != 0``) are grey.  The view is
-    the plane of the first and the last axis (x–y in 2D, x–z in 3D; in 1D
-    the particles lie on a line), with equal aspect.  In 3D the picture is a
-    slice one particle spacing thick across y, through the fluid's middle
-    (:func:`frame_slice`): a projection of every layer onto x–z would draw
-    the layers' different values over one another.
+    x–y (in 1D the particles lie on a line), with equal aspect.  In 3D it
+    is a slice one particle spacing thick through the fluid's middle
+    (:func:`frame_slice`), across the axis :func:`frame_view` picks: z (an
+    x–y picture) unless gravity points along z, then y (the side view x–z).
+    A projection of every layer would draw the layers' different values
+    over one another.
 
     Args:
         run: The run file, positions [T, N, d] in [m].
@@ -99,7 +100,7 @@ def plot_frame(
 
     pos = np.asarray(run.position[frame], dtype=np.float64)  # [N, d]
     dim = pos.shape[1]
-    ax0, ax1 = 0, dim - 1
+    ax0, ax1, across = frame_view(run)
     if color_by == "pressure":
         value = np.asarray(run.pressure[frame], dtype=np.float64)
     elif color_by == "density":
@@ -109,10 +110,10 @@ def plot_frame(
 
     fluid = np.asarray(run.particle_type) == 0
     title = f"t = {float(run.time[frame]):.4g} s"
-    if dim == 3:
-        keep, centre, half_width = frame_slice(pos, fluid)
+    if across is not None:
+        keep, centre, half_width = frame_slice(pos, fluid, across)
         pos, value, fluid = pos[keep], value[keep], fluid[keep]
-        title += f", slice |y - {centre:.3g}| < {half_width:.3g} m"
+        title += f", slice |{_AXIS_NAMES[across]} - {centre:.3g}| < {half_width:.3g} m"
     wall = ~fluid
     x = pos[:, ax0]
     y = pos[:, ax1] if dim > 1 else np.zeros_like(x)
@@ -132,7 +133,25 @@ def plot_frame(
     return _save(fig, path, dpi)
 
 
-def frame_slice(position: np.ndarray, fluid: np.ndarray, axis: int = 1) -> tuple[np.ndarray, float, float]:
+def frame_view(run: RunFile) -> tuple[int, int, int | None]:
+    """``(horizontal axis, vertical axis, axis sliced across or None)`` of :func:`plot_frame`.
+
+    1D: ``(0, 0, None)``; 2D: ``(0, 1, None)``; 3D: ``(0, 2, 1)``, the side view x–z, when the run's
+    config has a ``gravity`` vector along z (z is up in the 3D free-surface scenes), else ``(0, 1, 2)``:
+    the periodic 3D scenes (Taylor–Green, the extruded cavity, reverse Poiseuille) flow in x–y.
+    """
+    dim = run.dim
+    if dim < 3:
+        return 0, dim - 1, None
+    gravity = run.config.get("gravity") if isinstance(run.config, dict) else None
+    if isinstance(gravity, (list, tuple)) and len(gravity) == 3:
+        g = np.abs(np.asarray(gravity, dtype=np.float64))
+        if g[2] > 0 and g[2] >= g.max():
+            return 0, 2, 1
+    return 0, 1, 2
+
+
+def frame_slice(position: np.ndarray, fluid: np.ndarray, axis: int) -> tuple[np.ndarray, float, float]:
     """The particles of a slice one particle spacing thick across ``axis``, through the fluid's middle.
 
     The spacing is estimated as ``(V / F) ** (1/3)``, ``V`` the volume of the fluid's bounding box and
@@ -143,7 +162,7 @@ def frame_slice(position: np.ndarray, fluid: np.ndarray, axis: int = 1) -> tuple
     Args:
         position: Positions [N, 3] [m].
         fluid: Fluid mask [N].
-        axis: The axis the slice is across (1: y, the axis the x–z view hides).
+        axis: The axis the slice is across (:func:`frame_view`).
 
     Returns:
         ``(mask [N], centre [m], half width [m])``: ``mask`` is ``|position[:, axis] - centre| <
