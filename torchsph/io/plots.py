@@ -154,9 +154,9 @@ def frame_view(run: RunFile) -> tuple[int, int, int | None]:
 def frame_slice(position: np.ndarray, fluid: np.ndarray, axis: int) -> tuple[np.ndarray, float, float]:
     """The particles of a slice one particle spacing thick across ``axis``, through the fluid's middle.
 
-    The spacing is estimated as ``(V / F) ** (1/3)``, ``V`` the volume of the fluid's bounding box and
-    ``F`` its particle count (exact for a block of fluid; larger once the fluid has spread, which only
-    thickens the slice).  The slice is centred on the fluid particle nearest the middle of the fluid's
+    The spacing is estimated as ``(V / F) ** (1/k)``, ``V`` the volume of the fluid's bounding box
+    over the ``k`` axes it extends along and ``F`` its particle count (a lattice block's spacing to
+    within a factor ``(n - 1) / n``; larger once the fluid has spread, which only thickens the slice).  The slice is centred on the fluid particle nearest the middle of the fluid's
     extent along ``axis``, so on a lattice it holds that particle's whole layer and no other.
 
     Args:
