@@ -20,7 +20,7 @@ import numpy as np
 
 from torchsph.io.runfile import RunFile
 
-__all__ = ["plot_frame", "plot_front", "plot_curves"]
+__all__ = ["plot_frame", "plot_front", "plot_curves", "frame_view", "frame_slice"]
 
 logger = logging.getLogger(__name__)
 
@@ -68,8 +68,12 @@ def plot_frame(
 
     Fluid particles (``particle_type == 0``) are coloured by ``color_by``
     with a colour bar; walls (``particle_type != 0``) are grey.  The view is
-    the plane of the first and the last axis (x–y in 2D, x–z in 3D; in 1D
-    the particles lie on a line), with equal aspect.
+    x–y (in 1D the particles lie on a line), with equal aspect.  In 3D it
+    is a slice one particle spacing thick through the fluid's middle
+    (:func:`frame_slice`), across the axis :func:`frame_view` picks: z (an
+    x–y picture) unless gravity points along z, then y (the side view x–z).
+    A projection of every layer would draw the layers' different values
+    over one another.
 
     Args:
         run: The run file, positions [T, N, d] in [m].
@@ -96,9 +100,7 @@ def plot_frame(
 
     pos = np.asarray(run.position[frame], dtype=np.float64)  # [N, d]
     dim = pos.shape[1]
-    ax0, ax1 = 0, dim - 1
-    x = pos[:, ax0]
-    y = pos[:, ax1] if dim > 1 else np.zeros_like(x)
+    ax0, ax1, across = frame_view(run)
     if color_by == "pressure":
         value = np.asarray(run.pressure[frame], dtype=np.float64)
     elif color_by == "density":
@@ -107,7 +109,14 @@ def plot_frame(
         value = np.linalg.norm(np.asarray(run.velocity[frame], dtype=np.float64), axis=1)
 
     fluid = np.asarray(run.particle_type) == 0
+    title = f"t = {float(run.time[frame]):.4g} s"
+    if across is not None:
+        keep, centre, half_width = frame_slice(pos, fluid, across)
+        pos, value, fluid = pos[keep], value[keep], fluid[keep]
+        title += f", slice |{_AXIS_NAMES[across]} - {centre:.3g}| < {half_width:.3g} m"
     wall = ~fluid
+    x = pos[:, ax0]
+    y = pos[:, ax1] if dim > 1 else np.zeros_like(x)
 
     fig = _new_figure(size, dpi)
     ax = fig.add_subplot()
@@ -120,8 +129,58 @@ def plot_frame(
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel(f"{_AXIS_NAMES[ax0]} [m]")
     ax.set_ylabel(f"{_AXIS_NAMES[ax1]} [m]" if dim > 1 else "")
-    ax.set_title(f"t = {float(run.time[frame]):.4g} s")
+    ax.set_title(title)
     return _save(fig, path, dpi)
+
+
+def frame_view(run: RunFile) -> tuple[int, int, int | None]:
+    """``(horizontal axis, vertical axis, axis sliced across or None)`` of :func:`plot_frame`.
+
+    1D: ``(0, 0, None)``; 2D: ``(0, 1, None)``; 3D: ``(0, 2, 1)``, the side view x–z, when the run's
+    config has a ``gravity`` vector along z (z is up in the 3D free-surface scenes), else ``(0, 1, 2)``:
+    the periodic 3D scenes (Taylor–Green, the extruded cavity, reverse Poiseuille) flow in x–y.
+    """
+    dim = run.dim
+    if dim < 3:
+        return 0, dim - 1, None
+    gravity = run.config.get("gravity") if isinstance(run.config, dict) else None
+    if isinstance(gravity, (list, tuple)) and len(gravity) == 3:
+        g = np.abs(np.asarray(gravity, dtype=np.float64))
+        if g[2] > 0 and g[2] >= g.max():
+            return 0, 2, 1
+    return 0, 1, 2
+
+
+def frame_slice(position: np.ndarray, fluid: np.ndarray, axis: int) -> tuple[np.ndarray, float, float]:
+    """The particles of a slice one particle spacing thick across ``axis``, through the fluid's middle.
+
+    The spacing is estimated as ``(V / F) ** (1/k)``, ``V`` the volume of the fluid's bounding box
+    over the ``k`` axes it extends along and ``F`` its particle count (a lattice block's spacing to
+    within a factor ``(n - 1) / n``; larger once the fluid has spread, which only thickens the slice).  The slice is centred on the fluid particle nearest the middle of the fluid's
+    extent along ``axis``, so on a lattice it holds that particle's whole layer and no other.
+
+    Args:
+        position: Positions [N, 3] [m].
+        fluid: Fluid mask [N].
+        axis: The axis the slice is across (:func:`frame_view`).
+
+    Returns:
+        ``(mask [N], centre [m], half width [m])``: ``mask`` is ``|position[:, axis] - centre| <
+        half width``.
+    """
+    points = position[fluid] if fluid.any() else position
+    if points.shape[0] == 0:
+        return np.zeros(0, dtype=bool), 0.0, 0.0
+    extent = np.ptp(points, axis=0)
+    volume = float(np.prod(extent[extent > 0])) if (extent > 0).any() else 0.0
+    dims = int((extent > 0).sum())
+    spacing = (volume / points.shape[0]) ** (1.0 / dims) if dims else 0.0
+    coordinate = points[:, axis]
+    middle = 0.5 * (coordinate.min() + coordinate.max())
+    centre = float(coordinate[np.argmin(np.abs(coordinate - middle))])
+    # A degenerate extent (one layer): keep the layer, whatever the spacing says.
+    half_width = 0.5 * spacing if spacing > 0 else np.inf
+    return np.abs(position[:, axis] - centre) < half_width, centre, float(half_width)
 
 
 def _marker_area(x: np.ndarray, y: np.ndarray, size: tuple[float, float], dim: int) -> float:
@@ -197,6 +256,8 @@ def plot_curves(
     ylabel: str,
     title: str,
     logy: bool = False,
+    legend: str = "best",
+    legend_columns: int = 1,
     size: tuple[float, float] = (6, 4),
     dpi: float = 120,
 ) -> Path:
@@ -212,6 +273,10 @@ def plot_curves(
         ylabel: y-axis label (include the unit).
         title: Figure title.
         logy: Logarithmic y axis.
+        legend: ``"best"``: inside the axes where matplotlib finds the least
+            overlap; ``"below"``: under the axes, clear of the data (for
+            curves that fill the axes).
+        legend_columns: Columns of the legend.
         size: Figure size (width, height) in inches.
         dpi: Resolution.
 
@@ -219,9 +284,12 @@ def plot_curves(
         The path written.
 
     Raises:
-        ValueError: If a curve's x and y lengths differ or a style is invalid.
+        ValueError: If a curve's x and y lengths differ, a style is invalid
+            or ``legend`` is not one of the above.
         ImportError: If matplotlib is not installed.
     """
+    if legend not in ("best", "below"):
+        raise ValueError(f"legend must be 'best' or 'below', got {legend!r}")
     fig = _new_figure(size, dpi)
     ax = fig.add_subplot()
     for label, x, y, style in curves:
@@ -243,6 +311,10 @@ def plot_curves(
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(True, alpha=0.3, which="both" if logy else "major")
-    if curves:
-        ax.legend()
+    if curves and legend == "below":
+        # A figure legend placed "outside": constrained layout shrinks the axes to make room.
+        fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncols=legend_columns,
+                   fontsize="small")
+    elif curves:
+        ax.legend(ncols=legend_columns)
     return _save(fig, path, dpi)
