@@ -64,7 +64,7 @@ def test_gif_other_colours(runs, tmp_path, color_by):
     assert _frames(out) == read_run_file(runs["hydrostatic"]).num_frames and _size(out) == (80, 80)
 
 
-def test_3d_run_renders_a_projection(tmp_path):
+def test_3d_run_renders_a_slice(tmp_path):
     gen = torch.Generator().manual_seed(0)
     writer = RunFileWriter(tmp_path / "cube.h5", particle_type=torch.tensor([0] * 27 + [1] * 9), config={})
     grid = torch.stack(torch.meshgrid(*[torch.arange(3.0)] * 3, indexing="ij"), -1).reshape(-1, 3) * 0.1
@@ -76,6 +76,35 @@ def test_3d_run_renders_a_projection(tmp_path):
     writer.close()
     out = render_run(tmp_path / "cube.h5", tmp_path / "cube.gif", size=(2, 2), dpi=40, progress=False)
     assert _frames(out) == 3 and _size(out) == (80, 80)
+
+
+def test_3d_movie_frames_are_the_slice_plot_frame_shows(tmp_path, monkeypatch):
+    """Each drawn frame of a 3D run holds the one lattice layer across z that plot_frame shows."""
+    import numpy as np
+
+    import torchsph.io.render as render
+
+    resolution = 8
+    run_path = tmp_path / "tgv3d.h5"
+    torchsph.run("taylor-green-3d", resolution=resolution, max_steps=2, out=run_path)
+    run = read_run_file(run_path)
+    shown = []
+
+    def write_movie(fig, draw, num_frames, path, **kwargs):
+        for t in range(num_frames):
+            draw(t)
+            points = fig.axes[0].collections[1]  # [0] the walls, [1] the fluid
+            shown.append((points.get_offsets().copy(), fig.axes[0].get_title()))
+        path.write_bytes(b"drawn")
+
+    monkeypatch.setattr(render, "_write_movie", write_movie)
+    render_run(run_path, tmp_path / "tgv3d.gif", progress=False)
+    assert len(shown) == run.time.shape[0]
+    for t, (offsets, title) in enumerate(shown):
+        z = run.position[t][:, 2]
+        layer = np.abs(z - z[np.argmin(np.abs(z - 0.5 * (z.min() + z.max())))]) < 0.25 * 2 * np.pi / resolution
+        assert len(offsets) == layer.sum() == resolution**2 and "slice |z - " in title
+        np.testing.assert_allclose(np.sort(offsets[:, 1]), np.sort(run.position[t][layer, 1]))
 
 
 def test_mp4(runs, tmp_path):

@@ -20,7 +20,7 @@ import numpy as np
 
 from torchsph.io.runfile import RunFile
 
-__all__ = ["plot_frame", "plot_front", "plot_curves", "frame_view", "frame_slice"]
+__all__ = ["plot_frame", "plot_front", "plot_curves", "frame_view", "frame_slice", "view_axes"]
 
 logger = logging.getLogger(__name__)
 
@@ -134,16 +134,21 @@ def plot_frame(
 
 
 def frame_view(run: RunFile) -> tuple[int, int, int | None]:
-    """``(horizontal axis, vertical axis, axis sliced across or None)`` of :func:`plot_frame`.
+    """``(horizontal axis, vertical axis, axis sliced across or None)`` of :func:`plot_frame`: :func:`view_axes`
+    of the run's dimension and config."""
+    return view_axes(run.dim, run.config)
+
+
+def view_axes(dim: int, config: object) -> tuple[int, int, int | None]:
+    """``(horizontal axis, vertical axis, axis sliced across or None)`` of a ``dim``-D run with ``config``.
 
     1D: ``(0, 0, None)``; 2D: ``(0, 1, None)``; 3D: ``(0, 2, 1)``, the side view x–z, when the run's
     config has a ``gravity`` vector along z (z is up in the 3D free-surface scenes), else ``(0, 1, 2)``:
     the periodic 3D scenes (Taylor–Green, the extruded cavity, reverse Poiseuille) flow in x–y.
     """
-    dim = run.dim
     if dim < 3:
         return 0, dim - 1, None
-    gravity = run.config.get("gravity") if isinstance(run.config, dict) else None
+    gravity = config.get("gravity") if isinstance(config, dict) else None
     if isinstance(gravity, (list, tuple)) and len(gravity) == 3:
         g = np.abs(np.asarray(gravity, dtype=np.float64))
         if g[2] > 0 and g[2] >= g.max():

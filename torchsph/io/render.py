@@ -9,6 +9,7 @@ dependency); MP4s with ffmpeg, taken from the ``imageio-ffmpeg`` package
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import shutil
@@ -19,7 +20,8 @@ import h5py
 import numpy as np
 from tqdm.auto import tqdm
 
-from torchsph.io.plots import _AXIS_NAMES, _COLOR_FIELDS, _marker_area, _new_figure
+from torchsph.io.plots import _AXIS_NAMES, _COLOR_FIELDS, _marker_area, _new_figure, frame_slice, view_axes
+from torchsph.io.runfile import _attr_str
 
 __all__ = ["render_run"]
 
@@ -55,15 +57,6 @@ def _field_values(f: h5py.File, color_by: str, t: int) -> np.ndarray:
     return np.asarray(f[color_by][t], dtype=np.float64)
 
 
-def _projection(dim: int) -> tuple[int, int, int | None]:
-    """(horizontal axis, vertical axis, hidden axis or None): the first and the last axis, as plot_frame."""
-    if dim == 1:
-        return 0, 0, None
-    if dim == 2:
-        return 0, 1, None
-    return 0, dim - 1, 1
-
-
 def render_run(
     run_file_path: str | os.PathLike[str],
     out: str | os.PathLike[str],
@@ -82,11 +75,12 @@ def render_run(
     The title gives the frame time [s].  The axes are fixed to the extent
     of all particles over all frames, with equal aspect.
 
-    The view is the plane of the first and the last axis, as in
-    :func:`~torchsph.io.plots.plot_frame`: x–y in 2D; in 3D a projection of
-    all particles onto x–z (z is up in the 3D scenes), the particles with
-    the smallest y drawn last (in front), so one sees the fluid through the
-    side wall at y = y_min.
+    The view is that of :func:`~torchsph.io.plots.plot_frame`: x–y in 2D; in
+    3D the plane :func:`~torchsph.io.plots.view_axes` picks (x–z when gravity
+    is along z, else x–y), showing at each frame the slice one particle
+    spacing thick through the fluid's middle
+    (:func:`~torchsph.io.plots.frame_slice`): a projection of every layer
+    shows nothing readable.
 
     Args:
         run_file_path: A run file (positions [T, N, d] in [m]).
@@ -141,7 +135,8 @@ def render_run(
         fluid = np.asarray(f["particle_type"][()]) == 0
         wall = ~fluid
         dim = int(f["position"].shape[2])
-        ax0, ax1, hidden = _projection(dim)
+        config = json.loads(_attr_str(f.attrs["config"])) if "config" in f.attrs else {}
+        ax0, ax1, across = view_axes(dim, config)  # as plot_frame: 3D frames are a slice
 
         # First pass: fixed axis limits and colour scale over the whole run.
         lo = np.full(dim, np.inf)
@@ -156,15 +151,12 @@ def render_run(
         if not vmax > vmin:  # a uniform field (a fluid at rest): any non-empty range
             vmin, vmax = vmin - 0.5, vmax + 0.5
 
-        # Marker size from the first frame's projected spacing; in 3D count one layer of the hidden axis.
+        # Marker size from the first frame's spacing (in 3D, of its slice).
         pos0 = np.asarray(f["position"][0], dtype=np.float64)
+        if across is not None:
+            pos0 = pos0[frame_slice(pos0, fluid, across)[0]]
         x0 = pos0[:, ax0]
         y0 = pos0[:, ax1] if dim > 1 else np.zeros_like(x0)
-        if hidden is not None:
-            extent = np.ptp(pos0, axis=0)
-            spacing = float(np.prod(np.maximum(extent, 1e-300)) / max(1, pos0.shape[0])) ** (1.0 / 3.0)
-            layers = max(1, int(round(extent[hidden] / max(spacing, 1e-300))))
-            x0, y0 = x0[::layers], y0[::layers]
         marker_area = _marker_area(x0, y0, size, min(dim, 2))
 
         fig = _new_figure(size, dpi)
@@ -187,14 +179,18 @@ def render_run(
         def draw(t: int) -> None:
             pos = np.asarray(f["position"][t], dtype=np.float64)
             xy = np.stack([pos[:, ax0], pos[:, ax1] if dim > 1 else np.zeros(pos.shape[0])], axis=1)
-            walls.set_offsets(xy[wall] if wall.any() else empty)
+            keep = np.ones(pos.shape[0], dtype=bool)
+            label = f"t = {times[t]:.4g} s"
+            if across is not None:  # the slice through the fluid's middle at this frame
+                keep, centre, half_width = frame_slice(pos, fluid, across)
+                label += f", slice |{_AXIS_NAMES[across]} - {centre:.3g}| < {half_width:.3g} m"
+            shown_wall = wall & keep
+            walls.set_offsets(xy[shown_wall] if shown_wall.any() else empty)
             value = _field_values(f, color_by, t)
-            idx = np.flatnonzero(fluid)
-            if hidden is not None:  # nearest the viewer (smallest hidden coordinate) drawn last
-                idx = idx[np.argsort(-pos[idx, hidden], kind="stable")]
+            idx = np.flatnonzero(fluid & keep)
             particles.set_offsets(xy[idx] if idx.size else empty)
             particles.set_array(value[idx])
-            title.set_text(f"t = {times[t]:.4g} s")
+            title.set_text(label)
 
         tmp = out.with_name(f"{out.stem}.tmp-{os.getpid()}{suffix}")  # the writers pick the format by suffix
         try:
