@@ -16,6 +16,7 @@ from torchsph.cases.custom import OutputSettings
 from torchsph.checks import finite_float, integer, require
 from torchsph.datasets import generate as _generate
 from torchsph.datasets.generate import DatasetRecipe, GenerationReport
+from torchsph.datasets.lagrangebench import restate_metadata
 from torchsph.integrate.loop import simulate
 from torchsph.io.resume import checkpoint_path, open_run_file
 from torchsph.io.runfile import RunFileFrames, partial_path
@@ -26,7 +27,7 @@ from torchsph.trajectory import Frame, RunStats, SimulationError
 
 __all__ = ["RunResult", "run", "check_device", "check_dtype", "resolve_config", "scene_file", "recipe_file",
            "checkpoint_path", "build_scene", "scene_metrics", "plot_validation", "validation_scenes",
-           "recipe_from_dict", "load_recipe", "generate_dataset"]
+           "recipe_from_dict", "load_recipe", "generate_dataset", "restate_metadata"]
 
 logger = logging.getLogger(__name__)
 

@@ -13,6 +13,8 @@ from torchsph._version import __version__
 from torchsph.backend import retain_freed_memory
 from torchsph.checks import finite_float, integer, require
 
+_MIN_WINDOW_FRAMES = 8  # torchsph.datasets.generate.MIN_WINDOW_FRAMES, without importing torch for --help
+
 
 def _scene_help() -> str:
     from torchsph.cases import CASES
@@ -70,15 +72,31 @@ def build_parser() -> argparse.ArgumentParser:
     dataset = sub.add_parser(
         "dataset", help="generate a LagrangeBench dataset from a recipe",
         description="Generate (or resume) a dataset from a TOML recipe: one committed file per trajectory, "
-                    "then {train,valid,test}.h5, metadata.json and force.py. Rerun the same command to resume. "
-                    "Under torchrun the trajectories are sharded over the ranks.")
+                    "then {train,valid,test}.h5, metadata.json and force.py. The whole recipe is checked "
+                    "before anything is written. Rerun the same command to resume (after Ctrl-C too); on a "
+                    "finished dataset it writes nothing, or only metadata.json when --statistics (or the "
+                    "recipe's statistics key) changed. --trajectories/--resolution/--t-end/--dtype make a "
+                    "quick dataset, recorded as recipe_overrides in generation.json and metadata.json (not "
+                    "the recipe's dataset). Under torchrun the trajectories are sharded over the ranks.")
     dataset.add_argument("recipe", type=Path, help="a TOML recipe (scene keys plus a [dataset] table), "
                                                    "e.g. datasets/tgv2d/recipe.toml, or a directory holding "
                                                    "recipe.toml")
     dataset.add_argument("--out", type=Path, required=True,
                          help="dataset directory (name it like 2D_TGV_2500_1kevery10 for LagrangeBench)")
-    dataset.add_argument("--trajectories", type=int, help="total trajectories, spread over the splits in the "
-                                                         "recipe's proportions (>= 3)")
+    dataset.add_argument("--trajectories", type=int, metavar="K",
+                         help="total trajectories, spread over the splits in the recipe's proportions (>= 3: "
+                              "at least one per split; split recipes only)")
+    dataset.add_argument("--resolution", type=int, metavar="R",
+                         help="replaces the scene's resolution (particles across its reference length; "
+                              "particle_spacing = 1 m / R for dam-break-tank and reverse-poiseuille); >= 1, "
+                              "each scene has its own minimum")
+    dataset.add_argument("--t-end", type=float, metavar="T",
+                         help=f"end time [s] instead of the recipe's, finite and > 0; frames follow from the "
+                              f"recipe's frame spacing and every trajectory (every split of a time split, "
+                              f"scaled to fit) needs >= {_MIN_WINDOW_FRAMES} frames")
+    dataset.add_argument("--statistics", choices=["train", "all"],
+                         help="splits the vel/acc statistics of metadata.json pool: train (the recipe default) "
+                              "or all three, as the published LagrangeBench datasets")
     dataset.add_argument("--seed", type=int, help="base seed (trajectory k uses seed + k)")
     dataset.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
     dataset.add_argument("--device", help="torch device every trajectory is simulated on, e.g. cuda:0 "
@@ -189,22 +207,34 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+_DATASET_FLAGS = {"trajectories": "--trajectories", "resolution": "--resolution", "t_end": "--t-end",
+                  "dtype": "--dtype"}
+
+
 def _dataset(args: argparse.Namespace) -> int:
-    from torchsph.api import recipe_file
-    from torchsph.cases import CASES
+    from torchsph.api import load_recipe, recipe_file
     from torchsph.datasets.generate import generate_dataset
 
     device = _device(args)
-    recipe = recipe_file(args.recipe)
+    recipe_path = recipe_file(args.recipe)
     if args.trajectories is not None:
         integer("--trajectories", args.trajectories, 3)
+    if args.resolution is not None:
+        integer("--resolution", args.resolution, 1)  # each scene's config holds its own, higher minimum
+    if args.t_end is not None:
+        finite_float("--t-end", args.t_end, positive=True)
     if args.seed is not None:
         integer("--seed", args.seed, 0)
     integer("--workers", args.workers, 1)
     require(not args.out.exists() or args.out.is_dir(), "--out", "a dataset directory, not a file", str(args.out))
-    report = generate_dataset(recipe, args.out, trajectories=args.trajectories, seed=args.seed,
-                              workers=args.workers, progress=not args.quiet, cases=CASES, device=device,
-                              dtype=args.dtype)
+    recipe = load_recipe(recipe_path).with_overrides(trajectories=args.trajectories, resolution=args.resolution,
+                                                     t_end=args.t_end, dtype=args.dtype, names=_DATASET_FLAGS)
+    try:
+        report = generate_dataset(recipe, args.out, seed=args.seed, workers=args.workers, progress=not args.quiet,
+                                  device=device, statistics=args.statistics)
+    except KeyboardInterrupt:
+        print(f"torchsph: interrupted; rerun the same command to resume {args.out}", file=sys.stderr)
+        return 130
     if report.metadata is None:  # a torchrun rank other than 0: rank 0 reports
         return 0
     summary = {
@@ -213,6 +243,9 @@ def _dataset(args: argparse.Namespace) -> int:
         "failed_seeds": list(report.failed_seeds),
         "generated": len(report.generated),
         "skipped": len(report.skipped),
+        "merge": report.merge,
+        "statistics_splits": list(report.metadata.statistics_splits or ()),
+        "recipe_overrides": dict(recipe.overrides),
         "num_particles_max": report.metadata.num_particles_max,
     }
     if args.json:
@@ -221,6 +254,13 @@ def _dataset(args: argparse.Namespace) -> int:
         counts = ", ".join(f"{split} {len(seeds)}" for split, seeds in report.split_seeds.items())
         print(f"dataset {report.directory}: {counts} trajectories; generated {len(report.generated)}, "
               f"resumed past {len(report.skipped)}")
+        statistics = "+".join(report.metadata.statistics_splits or ())
+        print({"merged": f"metadata.json written; statistics of {statistics}",
+               "restated": f"metadata.json restated with the statistics of {statistics}; split files untouched",
+               "unchanged": "already finished: nothing written"}[report.merge])
+        if recipe.overrides:
+            print("not the recipe's dataset: recipe_overrides "
+                  + ", ".join(f"{key} = {value}" for key, value in recipe.overrides))
         if report.failed_seeds:
             print(f"left out (blew up): seeds {list(report.failed_seeds)}")
     return 0

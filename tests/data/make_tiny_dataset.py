@@ -11,7 +11,10 @@ Splits: train 2 trajectories (phase 0 and 0.3 rad), valid 1 (0.6), test 1 (0.9),
 each T = 126 frames, frame interval 0.04 s (dt = 1e-3 s, write_every = 40) -- the
 2D TGV frame count, so the LagrangeBench window counts of datasets.md apply.
 
-Usage: ``python tests/data/make_tiny_dataset.py [OUTPUT_DIR]``.  The tests import
+Statistics: the training split's (the writer's default rule, ``statistics_splits``).
+
+Usage: ``python tests/data/make_tiny_dataset.py [OUTPUT_DIR]``; to rewrite only ``metadata.json`` (the
+split files untouched), ``torchsph.datasets.restate_metadata(OUTPUT_DIR, "train")``.  The tests import
 this file and compare a fresh regeneration against the committed files.
 """
 

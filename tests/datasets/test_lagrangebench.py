@@ -125,11 +125,14 @@ def test_written_positions_are_the_float32_input(tmp_path):
         np.testing.assert_array_equal(kind_from_lagrangebench_type(trajectory.particle_type), kinds)
 
 
-def test_metadata_statistics_are_those_of_the_stored_fluid_positions(tmp_path):
-    meta = _write_rotating(tmp_path)
+@pytest.mark.parametrize(("rule", "splits"), [(None, ("train",)), (("train",), ("train",)),
+                                             (("train", "valid", "test"), ("train", "valid", "test"))])
+def test_metadata_statistics_are_those_of_the_stored_fluid_positions(tmp_path, rule, splits):
+    meta = _write_rotating(tmp_path, statistics_splits=rule)
+    assert meta.statistics_splits == splits  # the training split unless the metadata says otherwise
     data = read_lagrangebench(tmp_path)
-    every = [(t.position, t.particle_type) for t in data.train + data.valid + data.test]
-    again = frame_statistics(every, periodic_box=(1.0, 1.0))
+    pooled = [(t.position, t.particle_type) for split in splits for t in getattr(data, split)]
+    again = frame_statistics(pooled, periodic_box=(1.0, 1.0))
     assert (meta.vel_mean, meta.vel_std, meta.acc_mean, meta.acc_std) == (
         again.vel_mean, again.vel_std, again.acc_mean, again.acc_std,
     )

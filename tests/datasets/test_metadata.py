@@ -133,10 +133,15 @@ def test_round_trip_with_every_optional_key():
         g_ext_magnitude=1.0, artificial_alpha=0.1, free_slip=False, is_bc_trick=True,
         sequence_length_train=401, num_trajs_train=50, sequence_length_test=401, num_trajs_test=25,
         sequence_length=400, description="d", scheme="EISPH", kernel="wendland_c2", rho0=1.0, c0=14.1,
-        u_ref=1.41, h_factor=1.3, seeds=[1, 2, 3], failed_seeds=[4],
+        u_ref=1.41, h_factor=1.3, seeds=[1, 2, 3], failed_seeds=[4], statistics_splits=["test", "train"],
+        recipe_overrides={"trajectories": 3, "resolution": 16, "t_end": 0.2, "dtype": "float64"},
         periodic_boundary_conditions=(False, False, False), bounds=((-0.1, 5.4), (-0.1, 2.1)),
     )
     assert meta.seeds == (1, 2, 3)  # lists normalised to tuples
+    assert meta.statistics_splits == ("train", "test")  # in split order
+    assert json.loads(meta.to_json())["recipe_overrides"] == {"trajectories": 3, "resolution": 16, "t_end": 0.2,
+                                                              "dtype": "float64"}
+    hash(meta)
     text = meta.to_json()
     assert set(json.loads(text)) == {f.name for f in dataclasses.fields(DatasetMetadata)}
     assert DatasetMetadata.from_json(text) == meta

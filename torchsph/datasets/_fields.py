@@ -15,7 +15,8 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 from torch import Tensor
 
-__all__ = ["to_int", "to_float", "to_bool", "to_str", "to_float_tuple", "to_int_tuple", "to_bool_tuple", "to_bounds"]
+__all__ = ["to_int", "to_float", "to_bool", "to_str", "to_float_tuple", "to_int_tuple", "to_bool_tuple", "to_bounds",
+           "to_pairs", "as_list"]
 
 
 def _reject_bool(label: str, value: Any, what: str) -> None:
@@ -61,6 +62,28 @@ def _as_list(label: str, value: Any) -> list:
     if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):
         raise ValueError(f"{label} must be a list, got {value!r}")
     return list(value)
+
+
+as_list = _as_list
+
+
+def to_pairs(label: str, value: Any) -> tuple[tuple[str, Any], ...]:
+    """A JSON object of named numbers or strings (``{"trajectories": 3, "t_end": 0.2}``) as ``(key, value)``
+    pairs in their order, so the frozen owner stays hashable; written back as an object."""
+    if isinstance(value, Mapping):
+        items = list(value.items())
+    else:
+        items = [tuple(item) if isinstance(item, (list, tuple)) else item for item in _as_list(label, value)]
+        if not all(isinstance(item, tuple) and len(item) == 2 for item in items):
+            raise ValueError(f"{label} must be an object of key: value, got {value!r}")
+    out = []
+    for key, item in items:
+        if not isinstance(key, str):
+            raise ValueError(f"{label} keys must be strings, got {key!r}")
+        if isinstance(item, (bool, np.bool_)) or not isinstance(item, (str, int, float, np.integer, np.floating)):
+            raise ValueError(f"{label}.{key} must be a number or a string, got {item!r}")
+        out.append((key, item.item() if isinstance(item, np.generic) else item))
+    return tuple(out)
 
 
 def to_float_tuple(label: str, value: Any) -> tuple[float, ...]:
@@ -131,6 +154,8 @@ def json_object(obj: Any, keys: Sequence[str]) -> dict[str, Any]:
             continue
         if key == "bounds":
             value = [list(pair) for pair in value]
+        elif key == "recipe_overrides":
+            value = dict(value)
         elif isinstance(value, tuple):
             value = list(value)
         out[key] = value

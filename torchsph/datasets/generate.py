@@ -11,6 +11,7 @@ A **recipe** is a TOML scene file (``scene = "taylor-green"``, scene keys, ``[so
     t_end = 5.0                        # [s]: frames at multiples of frame_spacing up to t_end (126 here)
     seed = 0                           # trajectory k uses seed + k
     max_extra_seeds = 20               # seeds tried beyond the needed ones to replace blow-ups
+    statistics = "train"               # vel/acc statistics of the train split ("all": the three pooled)
 
     [dataset.splits]                   # independent trajectories per split ...
     train = 100
@@ -32,6 +33,22 @@ A **recipe** is a TOML scene file (``scene = "taylor-green"``, scene keys, ``[so
 
 Dataset runs never shift particles (``shifting`` is forced to 0; a recipe asking for it is an
 error), so finite differences of the stored positions are the particle velocities.
+
+**Validation first**: :func:`generate_dataset` checks the whole recipe before it writes anything
+(:func:`check_recipe`): its values, the scene built and exported on the CPU and on the device, the
+``vary`` ranges at their ends, the frames each split gets. A recipe that fails leaves no
+``generation.json`` and no ``trajectories/``.
+
+**Quick datasets**: :meth:`DatasetRecipe.with_overrides` (``torchsph dataset --trajectories K
+--resolution R --t-end T``) shrinks a recipe; what it changed is recorded as ``recipe_overrides``
+in ``generation.json`` and ``metadata.json`` (the dataset is not the recipe's), and is part of the
+fingerprint, so a resume with other overrides is refused.
+
+**Statistics**: ``statistics`` (``"train"`` or ``"all"``) decides which splits the ``vel_*`` /
+``acc_*`` statistics pool (:mod:`torchsph.datasets.metadata`); it changes no array, so it is not
+part of the fingerprint: rerunning a finished dataset with another rule rewrites ``metadata.json``
+alone (:func:`torchsph.datasets.lagrangebench.restate_metadata`), and rerunning it with the same
+rule writes nothing.
 
 **Layout of the output directory** ``DIR``::
 
@@ -72,6 +89,7 @@ import logging
 import math
 import multiprocessing
 import os
+import signal
 import sys
 import time as wall_clock
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -89,8 +107,22 @@ from torchsph.trajectory.atomic import atomic_write_text, remove_dead_temporarie
 from torchsph.datasets.bulk import FrameSegments, TrajectoryFileWriter, write_lagrangebench_split
 from torchsph.datasets.export import CaseExport, DatasetCase, randomised_state
 from torchsph.datasets.frames import wrap_into_box
-from torchsph.datasets.lagrangebench import SPLITS, LagrangeBenchWriter, lagrangebench_name
-from torchsph.datasets.metadata import METADATA_FILENAME, DatasetMetadata, default_connectivity_radius
+from torchsph.datasets.lagrangebench import (
+    _NAMES_NEEDING_FORCE,
+    SPLITS,
+    LagrangeBenchWriter,
+    lagrangebench_name,
+    restate_metadata,
+    split_path,
+)
+from torchsph.datasets.metadata import (
+    METADATA_FILENAME,
+    STATISTICS_RULES,
+    DatasetMetadata,
+    default_connectivity_radius,
+    read_metadata,
+    statistics_rule,
+)
 from torchsph.backend import retain_freed_memory
 from torchsph.integrate.loop import simulate
 from torchsph.io.h5frames import partial_path
@@ -106,12 +138,17 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 __all__ = ["SplitCounts", "TimeSplit", "DatasetRecipe", "GenerationReport", "load_recipe", "recipe_from_dict",
-           "generate_dataset", "trajectory_path", "failure_path"]
+           "generate_dataset", "check_recipe", "trajectory_path", "failure_path", "MIN_WINDOW_FRAMES"]
 
 logger = logging.getLogger(__name__)
 
 GENERATION_FILENAME = "generation.json"
 TRAJECTORY_DIR = "trajectories"
+
+#: Frames a quick dataset's ``t_end`` must leave each trajectory (each split of a time split):
+#: LagrangeBench's default window is 6 input frames + 1 target, and its ``H5Dataset`` counts
+#: T - 7 training windows per trajectory, so T >= 8 gives at least one.
+MIN_WINDOW_FRAMES = 8
 
 
 # ---------------------------------------------------------------------------------------------- recipe
@@ -162,6 +199,19 @@ class TimeSplit:
     def total_frames(self) -> int:
         return self.skip_frames + self.train + self.valid + self.test
 
+    def scaled(self, num_frames: int, minimum: int = MIN_WINDOW_FRAMES) -> "TimeSplit | None":
+        """Ranges filling ``num_frames`` frames in about this split's proportions (valid and test rounded
+        down, train takes the rest), each split >= ``minimum`` frames; ``None`` if they do not fit."""
+        factor = num_frames / self.total_frames
+        skip = int(self.skip_frames * factor)
+        valid = max(minimum, int(self.valid * factor))
+        test = max(minimum, int(self.test * factor))
+        train = num_frames - skip - valid - test
+        if train < minimum:  # spin-up frames go first
+            skip = max(0, skip - (minimum - train))
+            train = num_frames - skip - valid - test
+        return TimeSplit(skip, train, valid, test) if train >= minimum else None
+
     def frame_range(self, split: str) -> tuple[int, int]:
         """Global frames ``[start, stop)`` of ``split``."""
         start = self.skip_frames
@@ -192,6 +242,10 @@ class DatasetRecipe:
         vary: ``(key, low, high)`` scene keys drawn uniformly per seed, in order.
         max_extra_seeds: seeds tried beyond the needed ones to replace blow-ups (>= 0).
         checkpoint_frames: frames between the loop checkpoints of a time-split run (>= 1).
+        statistics: which splits the statistics pool, ``"train"`` (default) or ``"all"``
+            (:mod:`torchsph.datasets.metadata`); no part of the fingerprint.
+        overrides: what :meth:`with_overrides` changed of the recipe, ``(key, value)`` pairs
+            (``trajectories``, ``resolution``, ``t_end``, ``dtype``); empty for the recipe's own dataset.
         case: the scene's case (``torchsph.cases``): how it is built, exported and randomised; not
             part of the recipe's description (``to_dict``).
     """
@@ -210,6 +264,8 @@ class DatasetRecipe:
     vary: tuple[tuple[str, float, float], ...] = ()
     max_extra_seeds: int = 0
     checkpoint_frames: int = 500
+    statistics: str = "train"
+    overrides: tuple[tuple[str, Any], ...] = ()
     case: DatasetCase | None = dataclasses.field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -228,6 +284,7 @@ class DatasetRecipe:
             fail("dataset.initial.relax_coefficient", "in (0, 0.5]", coefficient)
         integer("dataset.max_extra_seeds", self.max_extra_seeds, 0)
         integer("dataset.checkpoint_frames", self.checkpoint_frames, 1)
+        one_of("dataset.statistics", self.statistics, tuple(STATISTICS_RULES))
         if self.num_frames < 3:
             fail("dataset.t_end", f">= 2 frame spacings dt * write_every = {self.frame_spacing!r} (3 frames)",
                  self.t_end)
@@ -272,25 +329,79 @@ class DatasetRecipe:
         """Successful runs the dataset needs."""
         return self.splits.total if self.splits is not None else 1
 
-    def with_trajectories(self, total: int | None) -> "DatasetRecipe":
-        """The recipe with ``total`` trajectories spread over the splits in the recipe's proportions."""
-        if total is None:
-            return self
-        if self.splits is None:
-            raise ValueError("--trajectories applies to recipes with [dataset.splits]; this recipe time-splits "
-                             "one long run")
-        return dataclasses.replace(self, splits=self.splits.scaled(total))
+    def with_trajectories(self, total: int | None, *, field: str = "trajectories") -> "DatasetRecipe":
+        """The recipe with ``total`` trajectories spread over the splits in the recipe's proportions,
+        recorded as an override when it differs from the recipe's count."""
+        return self.with_overrides(trajectories=total, names={"trajectories": field})
 
     def with_seed(self, seed: int | None) -> "DatasetRecipe":
         return self if seed is None else dataclasses.replace(self, seed=seed)
 
     def with_dtype(self, dtype: torch.dtype | str | None) -> "DatasetRecipe":
         """The recipe with its scene's ``solver.dtype`` set (``torch.float32`` or ``"float32"``): part
-        of the recipe, so of its fingerprint."""
-        if dtype is None:
+        of the recipe, so of its fingerprint, and recorded as an override when it differs."""
+        return self.with_overrides(dtype=dtype)
+
+    def with_statistics(self, statistics: str | None) -> "DatasetRecipe":
+        """The recipe with its statistics rule (``"train"`` or ``"all"``) replaced; no override (no
+        array depends on it), recorded as ``statistics_splits`` in the metadata."""
+        if statistics is None:
             return self
-        name = str(dtype).removeprefix("torch.")
-        return dataclasses.replace(self, scene=with_overrides(self.scene, dtype=name))
+        one_of("statistics", statistics, tuple(STATISTICS_RULES))
+        return dataclasses.replace(self, statistics=statistics)
+
+    def with_overrides(self, *, trajectories: int | None = None, resolution: int | None = None,
+                       t_end: float | None = None, dtype: torch.dtype | str | None = None,
+                       names: Mapping[str, str] | None = None) -> "DatasetRecipe":
+        """A quick dataset of this recipe: ``None`` keeps a value.
+
+        Args:
+            trajectories: total trajectories (>= 3, at least one per split), spread over the splits in
+                the recipe's proportions; split recipes only.
+            resolution: replaces the scene's ``resolution`` (particles across its reference length);
+                for a scene set by ``particle_spacing`` (``dam-break-tank``, ``reverse-poiseuille``),
+                ``particle_spacing = 1 m / resolution``. Checked against the scene's own minimum.
+            t_end: end time [s]; the frames follow from the recipe's frame spacing and must give every
+                trajectory (every split of a time split, whose ranges are scaled to fill the run)
+                at least :data:`MIN_WINDOW_FRAMES` frames.
+            dtype: the runs' ``solver.dtype``.
+            names: how messages name each argument (``{"t_end": "--t-end"}`` for the command line).
+
+        Returns:
+            The recipe, with what differs from it recorded in :attr:`overrides`.
+
+        Raises:
+            ValueError: a value out of range, naming the argument as ``names`` spells it.
+        """
+        label = {"trajectories": "trajectories", "resolution": "resolution", "t_end": "t_end", "dtype": "dtype",
+                 **(names or {})}
+        recipe, changed = self, dict(self.overrides)
+        if trajectories is not None:
+            if self.splits is None:
+                raise ValueError(f"{label['trajectories']} applies to recipes with [dataset.splits]; this recipe "
+                                 "time-splits one long run")
+            integer(label["trajectories"], trajectories, 3)
+            if trajectories != self.splits.total:
+                recipe = dataclasses.replace(recipe, splits=self.splits.scaled(trajectories))
+                changed["trajectories"] = int(trajectories)
+        if resolution is not None:
+            scene = _with_resolution(recipe.scene, integer(label["resolution"], resolution, 1), label["resolution"])
+            if scene != recipe.scene:
+                recipe = dataclasses.replace(recipe, scene=scene)
+                changed["resolution"] = int(resolution)
+        if t_end is not None:
+            t_end = finite_float(label["t_end"], t_end, positive=True)
+            if t_end != self.t_end:
+                recipe = _with_t_end(recipe, t_end, label["t_end"])
+                changed["t_end"] = t_end
+        if dtype is not None:
+            name = str(dtype).removeprefix("torch.")
+            if name != recipe.scene.solver.dtype:
+                recipe = dataclasses.replace(recipe, scene=with_overrides(recipe.scene, dtype=name))
+                changed["dtype"] = name
+        order = ("trajectories", "resolution", "t_end", "dtype")
+        ordered = tuple((key, changed[key]) for key in order if key in changed)
+        return dataclasses.replace(recipe, overrides=ordered) if ordered != self.overrides else recipe
 
     def draw_scene(self, generator: torch.Generator) -> object:
         """The scene config of one seed: the ``vary`` keys drawn uniformly from ``generator``, in order."""
@@ -307,19 +418,61 @@ class DatasetRecipe:
         out["splits"] = dataclasses.asdict(self.splits) if self.splits is not None else None
         out["time_split"] = dataclasses.asdict(self.time_split) if self.time_split is not None else None
         out["vary"] = [list(v) for v in self.vary]
+        out["recipe_overrides"] = dict(out.pop("overrides"))
         return out
 
     def fingerprint(self) -> str:
-        """Hash of everything that decides a trajectory's arrays (not the name, counts or base seed)."""
+        """Hash of everything that decides a trajectory's arrays (not the name, counts, base seed or
+        statistics rule), and of the overrides of a quick dataset."""
         data = self.to_dict()
-        for key in ("name", "seed", "max_extra_seeds") + (("splits",) if self.splits is not None else ()):
+        for key in ("name", "seed", "max_extra_seeds", "statistics") + (("splits",) if self.splits is not None else ()):
             data.pop(key)
+        if not data["recipe_overrides"]:  # the recipe's own dataset: the fingerprint it always had
+            data.pop("recipe_overrides")
         text = json.dumps(data, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def _with_resolution(scene: object, resolution: int, field: str) -> object:
+    """``scene`` at ``resolution`` (its ``resolution`` key, else ``particle_spacing = 1 / resolution``),
+    its own checks' message prefixed with ``field``."""
+    keys = {f.name for f in dataclasses.fields(scene)}
+    if "resolution" in keys:
+        change = {"resolution": resolution}
+    elif "particle_spacing" in keys:
+        change = {"particle_spacing": 1.0 / resolution}
+    else:
+        raise ValueError(f"{field}: scene {type(scene).__name__} has neither a resolution nor a particle_spacing key")
+    try:
+        return with_overrides(scene, **change)
+    except ValueError as exc:
+        raise ValueError(f"{field} {resolution}: {exc}") from None
+
+
+def _with_t_end(recipe: "DatasetRecipe", t_end: float, field: str) -> "DatasetRecipe":
+    """``recipe`` ending at ``t_end``: each trajectory (each split of a time split, the ranges scaled to
+    fill the run) keeps at least ``MIN_WINDOW_FRAMES`` frames."""
+    spacing = recipe.frame_spacing
+
+    def frames(end: float) -> int:
+        return int(math.floor(end / spacing + 1e-6)) + 1
+
+    if recipe.time_split is None:
+        if frames(t_end) < MIN_WINDOW_FRAMES:
+            fail(field, f">= {(MIN_WINDOW_FRAMES - 1) * spacing:.6g} s ({MIN_WINDOW_FRAMES} frames at the recipe's "
+                        f"frame spacing {spacing:.6g} s: one LagrangeBench window of 6 inputs + 1 target)", t_end)
+        return dataclasses.replace(recipe, t_end=t_end)
+    split = recipe.time_split.scaled(frames(t_end))
+    if split is None:
+        least = next(n for n in range(3 * MIN_WINDOW_FRAMES, 3 * MIN_WINDOW_FRAMES + 10_000)
+                     if recipe.time_split.scaled(n) is not None)
+        fail(field, f">= {(least - 1) * spacing:.6g} s ({least} frames at the recipe's frame spacing {spacing:.6g} s: "
+                    f"{MIN_WINDOW_FRAMES} per split of the time split)", t_end)
+    return dataclasses.replace(recipe, t_end=t_end, time_split=split)
+
+
 _DATASET_KEYS = ("name", "dt", "write_every", "frame_spacing", "t_end", "seed", "max_extra_seeds",
-                 "checkpoint_frames", "splits", "time_split", "initial", "vary")
+                 "checkpoint_frames", "statistics", "splits", "time_split", "initial", "vary")
 
 
 def recipe_from_dict(data: dict, cases: Mapping[str, DatasetCase]) -> DatasetRecipe:
@@ -383,7 +536,7 @@ def recipe_from_dict(data: dict, cases: Mapping[str, DatasetCase]) -> DatasetRec
         jitter=initial.get("jitter", 0.0), relax_iterations=initial.get("relax_iterations", 0),
         relax_coefficient=initial.get("relax_coefficient", 0.1), vary=tuple(vary),
         max_extra_seeds=section.get("max_extra_seeds", 0), checkpoint_frames=section.get("checkpoint_frames", 500),
-        case=cases[data["scene"]],
+        statistics=section.get("statistics", "train"), case=cases[data["scene"]],
     )
 
 
@@ -510,9 +663,10 @@ def _generate_trajectory(recipe: DatasetRecipe, directory: Path, seed: int, *, p
                          device: torch.device | None = None) -> RunOutcome:
     scene, export, state = _prepare_run(recipe, seed, device)
     stats = RunStats()
-    writer = _trajectory_writer(trajectory_path(directory, seed), scene, export)
     bar = _frame_bar(recipe.num_frames, seed, progress, slot)
-    try:
+    writer = None
+    try:  # the writer made inside: an interrupt right after it made its partial file still aborts it
+        writer = _trajectory_writer(trajectory_path(directory, seed), scene, export)
         for frame in simulate(scene, state=state, t_end=recipe.run_end, frame_interval=recipe.frame_spacing,
                               dt=recipe.dt, progress=False, stats=stats):
             writer.append(frame)
@@ -526,7 +680,8 @@ def _generate_trajectory(recipe: DatasetRecipe, directory: Path, seed: int, *, p
         writer.abort()
         return _write_failure(directory, seed, exc)
     except BaseException:
-        writer.abort()
+        if writer is not None:
+            writer.abort()
         raise
     finally:
         bar.close()
@@ -608,12 +763,25 @@ def _run_seed(recipe: DatasetRecipe, directory: Path, seed: int, progress: bool,
 # ---------------------------------------------------------------------------------------------- workers
 
 _WORKER_SLOT = 0
+_WORKER_BUSY = False  # a worker is running a seed: SIGINT interrupts it (the writer then cleans up)
+_WORKER_STOP: Any = None  # the pool's stop event: set, a queued seed is not started
 
 
-def _init_worker(counter: Any) -> None:
-    global _WORKER_SLOT
+def _worker_interrupt(signum: int, frame: object) -> None:
+    """A worker's SIGINT: interrupt the seed it runs, once; an idle worker ignores it (the pool's shutdown
+    ends it without a traceback)."""
+    global _WORKER_BUSY
+    if _WORKER_BUSY:
+        _WORKER_BUSY = False
+        raise KeyboardInterrupt
+
+
+def _init_worker(counter: Any, stop: Any) -> None:
+    global _WORKER_SLOT, _WORKER_STOP
+    _WORKER_STOP = stop
     torch.set_num_threads(1)
     retain_freed_memory()  # torchsph's own process: freed step temporaries are reused (torchsph.backend.memory)
+    signal.signal(signal.SIGINT, _worker_interrupt)
     with counter.get_lock():
         _WORKER_SLOT = counter.value
         counter.value += 1
@@ -621,7 +789,27 @@ def _init_worker(counter: Any) -> None:
 
 def _worker_run(recipe: DatasetRecipe, directory: str, seed: int, progress: bool,
                 device: torch.device | None) -> RunOutcome:
-    return _run_seed(recipe, Path(directory), seed, progress, _WORKER_SLOT, device)
+    global _WORKER_BUSY
+    _WORKER_BUSY = True  # before the stop check: a SIGINT sent after the parent set stop then interrupts
+    try:
+        if _WORKER_STOP is not None and _WORKER_STOP.is_set():
+            raise KeyboardInterrupt
+        return _run_seed(recipe, Path(directory), seed, progress, _WORKER_SLOT, device)
+    finally:
+        _WORKER_BUSY = False
+
+
+def _interrupt_pool(pool: ProcessPoolExecutor, stop: Any) -> None:
+    """After the parent's KeyboardInterrupt: cancel the seeds not started (those already queued to a worker
+    see ``stop``), interrupt the running ones (their writers remove their temporaries) and wait for the
+    workers to exit. Committed files stay as they are."""
+    stop.set()
+    processes = list(getattr(pool, "_processes", None) or {})  # pid -> Process; private, hence the guard
+    pool.shutdown(wait=False, cancel_futures=True)
+    for pid in processes:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGINT)
+    pool.shutdown(wait=True)
 
 
 def _run_many(recipe: DatasetRecipe, directory: Path, seeds: Sequence[int], *, workers: int, progress: bool,
@@ -641,11 +829,17 @@ def _run_many(recipe: DatasetRecipe, directory: Path, seeds: Sequence[int], *, w
         return outcomes
     context = multiprocessing.get_context("spawn")
     counter = context.Value("i", 0)
-    with ProcessPoolExecutor(max_workers=min(workers, len(seeds)), mp_context=context, initializer=_init_worker,
-                             initargs=(counter,)) as pool:
+    stop = context.Event()
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(seeds)), mp_context=context, initializer=_init_worker,
+                               initargs=(counter, stop))
+    try:
         futures = [pool.submit(_worker_run, recipe, str(directory), seed, progress, device) for seed in seeds]
         for future in as_completed(futures):
             record(future.result())
+    except BaseException:  # KeyboardInterrupt here, or a worker's (the terminal sent SIGINT to all)
+        _interrupt_pool(pool, stop)
+        raise
+    pool.shutdown(wait=True)
     return outcomes
 
 
@@ -696,6 +890,10 @@ class GenerationReport:
         generated: seeds simulated by this call (this rank).
         skipped: seeds found committed and not recomputed (this rank).
         metadata: the metadata written (rank 0), else ``None``.
+        merge: what became of the split files and ``metadata.json`` (rank 0): ``"merged"`` (written),
+            ``"restated"`` (a finished dataset whose statistics rule changed: ``metadata.json``
+            rewritten, the split files untouched), ``"unchanged"`` (finished, nothing written), or
+            ``""`` on other ranks.
     """
 
     directory: Path
@@ -704,6 +902,11 @@ class GenerationReport:
     generated: tuple[int, ...]
     skipped: tuple[int, ...]
     metadata: DatasetMetadata | None
+    merge: str = ""
+
+
+def _overrides_text(overrides: Mapping[str, Any]) -> str:
+    return ", ".join(f"{key} = {value!r}" for key, value in overrides.items()) or "none (the recipe's dataset)"
 
 
 def _prepare_directory(directory: Path, recipe: DatasetRecipe, group: _Group) -> None:
@@ -712,13 +915,22 @@ def _prepare_directory(directory: Path, recipe: DatasetRecipe, group: _Group) ->
         if record_path.exists():
             previous = json.loads(record_path.read_text())
             if previous.get("fingerprint") != recipe.fingerprint():
+                theirs = previous.get("recipe_overrides", (previous.get("recipe") or {}).get("recipe_overrides", {}))
+                ours = dict(recipe.overrides)
+                if theirs != ours:
+                    raise ValueError(f"{directory} holds a dataset made with overrides {_overrides_text(theirs)}; this "
+                                     f"run has {_overrides_text(ours)}: rerun with the same --trajectories/"
+                                     "--resolution/--t-end/--dtype to resume, or use another --out")
                 raise ValueError(f"{directory} holds trajectories of a different recipe (fingerprint "
                                  f"{previous.get('fingerprint')} != {recipe.fingerprint()}); use another --out")
         elif directory.exists() and any(directory.iterdir()):
             raise ValueError(f"{directory} is not empty and holds no {GENERATION_FILENAME}; use an empty or new --out")
         (directory / TRAJECTORY_DIR).mkdir(parents=True, exist_ok=True)
-        atomic_write_text(record_path, json.dumps({"fingerprint": recipe.fingerprint(), "recipe": recipe.to_dict()},
-                                                  indent=2, default=str) + "\n")
+        record = {"fingerprint": recipe.fingerprint(), "recipe_overrides": dict(recipe.overrides),
+                  "recipe": recipe.to_dict()}
+        text = json.dumps(record, indent=2, default=str) + "\n"
+        if not record_path.exists() or record_path.read_text() != text:
+            atomic_write_text(record_path, text)
     _barrier(group)
     if group.rank != 0:
         previous = json.loads(record_path.read_text())
@@ -740,13 +952,43 @@ def _base_metadata(recipe: DatasetRecipe, scene: Scene, export: CaseExport, seed
         artificial_alpha=solver.artificial_viscosity, free_slip=scene.physics.wall_slip.value == "free-slip",
         is_bc_trick=export.walls, scheme="EISPH", kernel=solver.kernel, rho0=scene.physics.rest_density,
         u_ref=export.reference_speed, h_factor=solver.smoothing_length_ratio, seeds=tuple(seeds),
-        failed_seeds=tuple(failed),
+        failed_seeds=tuple(failed), statistics_splits=STATISTICS_RULES[recipe.statistics],
+        recipe_overrides=recipe.overrides or None,
     )
 
 
+def _finished_metadata(directory: Path, base: DatasetMetadata) -> DatasetMetadata | None:
+    """The metadata of a finished merge of these very trajectories (same seeds, failures and overrides,
+    every split file present), else ``None``."""
+    if not (directory / METADATA_FILENAME).is_file() or not all(split_path(directory, s).is_file() for s in SPLITS):
+        return None
+    try:
+        existing = read_metadata(directory)
+    except ValueError:
+        return None  # unreadable: merge again
+    same = (existing.seeds == base.seeds and existing.failed_seeds == base.failed_seeds
+            and existing.recipe_overrides == base.recipe_overrides)
+    return existing if same else None
+
+
 def _merge(directory: Path, recipe: DatasetRecipe, split_seeds: dict[str, tuple[int, ...]],
-           failed: Sequence[int]) -> DatasetMetadata:
-    """Rank 0: the split files in one go each, then ``force.py`` and ``metadata.json``."""
+           failed: Sequence[int]) -> tuple[DatasetMetadata, str]:
+    """Rank 0: the split files in one go each, then ``force.py`` and ``metadata.json``; for a finished
+    dataset only ``metadata.json``, and only if its statistics rule changed. Returns the metadata and
+    what was done (``GenerationReport.merge``)."""
+    scene = recipe.case.build(recipe.scene, device=_CPU)  # read for the metadata only
+    export = recipe.case.export(scene)
+    used = [s for split in SPLITS for s in split_seeds[split]]
+    if recipe.time_split is not None:
+        used = used[:1]
+    base = _base_metadata(recipe, scene, export, used, failed)
+    finished = _finished_metadata(directory, base)
+    if finished is not None:
+        if finished.statistics_splits == base.statistics_splits:
+            return finished, "unchanged"
+        logger.info("%s: restating metadata.json with the statistics of %s (was %s); the split files are kept",
+                    directory, statistics_rule(base.statistics_splits), statistics_rule(finished.statistics_splits))
+        return restate_metadata(directory, base.statistics_splits), "restated"
     (directory / METADATA_FILENAME).unlink(missing_ok=True)  # a half-merged directory never looks finished
     remove_dead_temporaries_in(directory)  # of a merge killed before its renames
     if recipe.time_split is None:
@@ -758,16 +1000,51 @@ def _merge(directory: Path, recipe: DatasetRecipe, split_seeds: dict[str, tuple[
         for split in SPLITS:
             start, stop = recipe.time_split.frame_range(split)
             write_lagrangebench_split(directory, split, [FrameSegments(paths, start, stop)])
-    scene = recipe.case.build(recipe.scene, device=_CPU)  # read for the metadata only
-    export = recipe.case.export(scene)
-    used = [s for split in SPLITS for s in split_seeds[split]]
-    if recipe.time_split is not None:
-        used = used[:1]
-    base = _base_metadata(recipe, scene, export, used, failed)
     if lagrangebench_name(directory) is None:
         logger.warning("LagrangeBench infers the case from the directory name; %s does not start with "
                        "%dD_%s_ (suggested: %s)", directory.name, base.dim, export.case, recipe.name)
-    return LagrangeBenchWriter(directory, base, body_force=export.body_force).finalize()
+    return LagrangeBenchWriter(directory, base, body_force=export.body_force).finalize(), "merged"
+
+
+def _corners(vary: Sequence[tuple[str, float, float]]) -> list[dict[str, float]]:
+    """The ``vary`` ranges' ends: every corner for up to 4 keys, else each key's ends alone."""
+    if len(vary) <= 4:
+        corners: list[dict[str, float]] = [{}]
+        for key, low, high in vary:
+            corners = [{**c, key: v} for c in corners for v in (low, high)]
+        return corners if vary else []
+    return [{key: v} for key, low, high in vary for v in (low, high)]
+
+
+def check_recipe(recipe: DatasetRecipe, directory: str | os.PathLike[str] | None = None,
+                 device: torch.device | str | None = None) -> None:
+    """Everything about ``recipe`` that can fail before a trajectory runs, checked without writing:
+    the scene built and exported (on the CPU, and on ``device`` with the recipe's dtype), the scene at
+    the ends of every ``vary`` range, and ``force.py`` for a ``directory`` name LagrangeBench expects
+    one of. (Values and frame counts are checked when the recipe is made.)
+
+    Raises:
+        ValueError: the first failure, naming what failed.
+    """
+    scene = recipe.case.build(recipe.scene, device=_CPU)
+    export = recipe.case.export(scene)
+    _check_lagrangian(scene)
+    for corner in _corners(recipe.vary):
+        where = ", ".join(f"dataset.vary.{key} = {value!r}" for key, value in corner.items())
+        try:
+            drawn = with_overrides(recipe.scene, **corner)
+            recipe.case.export(recipe.case.build(drawn, device=_CPU))
+        except ValueError as exc:
+            raise ValueError(f"{where}: {exc}") from None
+    if device is not None and torch.device(device) != _CPU:
+        try:
+            recipe.case.build(recipe.scene, device=torch.device(device))
+        except (RuntimeError, AssertionError) as exc:  # torch's errors for a device it cannot use
+            message = " ".join(str(exc).split())
+            raise ValueError(f"device {str(device)!r} with dtype {recipe.scene.solver.dtype}: {message}") from None
+    if directory is not None and export.body_force is None and lagrangebench_name(directory) in _NAMES_NEEDING_FORCE:
+        raise ValueError(f"LagrangeBench requires force.py for a dataset named like {Path(directory).name}, but scene "
+                         f"{recipe.case.name!r} has no body force; name --out after its own case")
 
 
 def generate_dataset(
@@ -781,6 +1058,9 @@ def generate_dataset(
     cases: Mapping[str, DatasetCase] | None = None,
     device: torch.device | str | None = None,
     dtype: torch.dtype | str | None = None,
+    resolution: int | None = None,
+    t_end: float | None = None,
+    statistics: str | None = None,
 ) -> GenerationReport:
     """Generate (or resume) the dataset of ``recipe`` into ``out_dir``.
 
@@ -800,6 +1080,12 @@ def generate_dataset(
             include it: resuming on another device continues with that device's trajectories.
         dtype: the float dtype of the runs instead of the recipe's ``solver.dtype``
             (:meth:`DatasetRecipe.with_dtype`); the files hold float32 positions either way.
+        resolution, t_end: a quick dataset (:meth:`DatasetRecipe.with_overrides`, as ``trajectories``
+            and ``dtype``): recorded as ``recipe_overrides``, part of the fingerprint.
+        statistics: the statistics rule instead of the recipe's (``"train"`` or ``"all"``); on a
+            finished dataset only ``metadata.json`` is rewritten.
+
+    Nothing is written until the whole recipe has passed :func:`check_recipe`.
 
     Returns:
         A :class:`GenerationReport`.
@@ -812,11 +1098,13 @@ def generate_dataset(
         if cases is None:
             raise ValueError("generate_dataset: a recipe path needs cases= (torchsph.cases.CASES) to read it")
         recipe = load_recipe(recipe, cases)
-    recipe = recipe.with_trajectories(trajectories).with_seed(seed).with_dtype(dtype)
+    recipe = recipe.with_overrides(trajectories=trajectories, resolution=resolution, t_end=t_end, dtype=dtype)
+    recipe = recipe.with_seed(seed).with_statistics(statistics)
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
     device = None if device is None else torch.device(device)
     directory = Path(out_dir)
+    check_recipe(recipe, directory, device)
     group = _process_group()
     try:
         _prepare_directory(directory, recipe, group)
@@ -864,9 +1152,10 @@ def generate_dataset(
                 start += count
         else:
             split_seeds = {split: (succeeded[0],) for split in SPLITS}
-        metadata = _merge(directory, recipe, split_seeds, failed) if group.rank == 0 else None
+        metadata, merge = _merge(directory, recipe, split_seeds, failed) if group.rank == 0 else (None, "")
         _barrier(group)
-        return GenerationReport(directory, split_seeds, tuple(failed), tuple(generated), tuple(skipped), metadata)
+        return GenerationReport(directory, split_seeds, tuple(failed), tuple(generated), tuple(skipped), metadata,
+                                merge)
     finally:
         if group.owned:
             import torch.distributed as dist

@@ -34,7 +34,11 @@ is one raw file copy (and fsync) per append, O(n²) bytes over a split -- about
 12 GB of sequential copying for a 100-trajectory, 250 MB TGV-2D train split, small
 next to the simulations themselves -- paid for never leaving a half-written HDF5
 file, which h5py cannot repair.  ``metadata.json`` (and ``force.py``) are written last, by
-:meth:`LagrangeBenchWriter.finalize`, because the statistics need all three splits.
+:meth:`LagrangeBenchWriter.finalize`, because the derived keys need every split.
+
+:func:`restate_metadata` recomputes the statistics of a finished directory under another rule
+(``statistics_splits``: the training split, or all three) and rewrites ``metadata.json`` alone; the
+split files are only read.
 """
 
 from __future__ import annotations
@@ -59,10 +63,14 @@ from torchsph.trajectory.atomic import atomic_write_text
 from torchsph.datasets._fields import as_numpy, map_codes
 from torchsph.datasets.frames import frame_displacement
 from torchsph.datasets.metadata import (
-    STATISTICS_DESCRIPTION,
+    SPLITS,
     DatasetMetadata,
+    FrameStatistics,
     frame_statistics,
+    is_default_description,
     read_metadata,
+    statistics_description,
+    statistics_splits,
     write_metadata,
 )
 from torchsph.eisph.forces import ConstantAcceleration, ReversePoiseuilleAcceleration
@@ -87,10 +95,9 @@ __all__ = [
     "write_force_py",
     "read_lagrangebench_split",
     "read_lagrangebench",
+    "restate_metadata",
+    "split_statistics",
 ]
-
-#: The fixed split names; LagrangeBench opens ``<dataset>/<split>.h5``.
-SPLITS: tuple[str, ...] = ("train", "valid", "test")
 
 #: LagrangeBench ``NodeType`` codes (``lagrangebench/utils.py``).
 LAGRANGEBENCH_PAD = -1
@@ -381,7 +388,8 @@ class LagrangeBenchWriter:
     ``default_connectivity_radius`` and any informational ones).  The derived keys
     ``num_particles_max``, ``vel_*``/``acc_*``, ``sequence_length_train``/``_test``,
     ``num_trajs_train``/``_test`` and ``sequence_length`` are always recomputed from
-    the written files by :meth:`finalize`, whatever ``metadata`` says.
+    the written files by :meth:`finalize`, whatever ``metadata`` says; the statistics over
+    ``metadata.statistics_splits`` (default: the training split only).
 
     See the module docstring for how an interrupted run resumes.
 
@@ -516,17 +524,8 @@ class LagrangeBenchWriter:
         if self.body_force is None and name in _NAMES_NEEDING_FORCE:
             raise ValueError(f"LagrangeBench requires force.py for dataset '{name}'; pass body_force")
 
-        files = [h5py.File(split_path(self.directory, split), "r") for split in SPLITS]
-        try:
-            statistics = frame_statistics(
-                _SplitTrajectories(files),
-                periodic_box=self.metadata.periodic_box,
-                fluid_type=LAGRANGEBENCH_FLUID,
-            )
-        finally:
-            for f in files:
-                f.close()
-
+        rule = self.metadata.statistics_splits or ("train",)
+        statistics = split_statistics(self.directory, rule, self.metadata.periodic_box)
         train, test = summaries["train"], summaries["test"]
         assert train.num_frames is not None and test.num_frames is not None
         metadata = dataclasses.replace(
@@ -538,13 +537,66 @@ class LagrangeBenchWriter:
             num_trajs_test=test.num_trajectories,
             # DeepMind/gns roll out sequence_length - 6 steps; the shortest split bounds it.
             sequence_length=min(s.num_frames for s in summaries.values() if s.num_frames is not None) - 1,
-            description=self.metadata.description or STATISTICS_DESCRIPTION,
+            statistics_splits=rule,
+            description=(statistics_description(rule) if is_default_description(self.metadata.description)
+                         else self.metadata.description),
         ).with_statistics(statistics)
         if self.body_force is not None:
             write_force_py(self.directory, self.body_force)
         write_metadata(self.directory, metadata)
         self.metadata = metadata
         return metadata
+
+
+def split_statistics(directory: str | os.PathLike[str], splits: str | Sequence[str] = "train",
+                     periodic_box: Sequence[float] | None = None) -> FrameStatistics:
+    """:func:`frame_statistics <torchsph.datasets.metadata.frame_statistics>` over the trajectories of
+    ``splits`` (``"train"``, ``"all"`` or split names) in ``directory``'s split files, read in chunks.
+
+    Raises:
+        ValueError: an unknown rule, or a named split file missing or without trajectories.
+    """
+    directory = Path(directory)
+    names = statistics_splits(splits)
+    missing = [split for split in names if _split_summary(split_path(directory, split)).num_trajectories == 0]
+    if missing:
+        raise ValueError(f"{directory}: the statistics need trajectories in {list(names)}; missing or empty: "
+                         f"{missing}")
+    files = [h5py.File(split_path(directory, split), "r") for split in names]
+    try:
+        return frame_statistics(_SplitTrajectories(files), periodic_box=periodic_box,
+                                fluid_type=LAGRANGEBENCH_FLUID)
+    finally:
+        for f in files:
+            f.close()
+
+
+def restate_metadata(directory: str | os.PathLike[str], statistics: str | Sequence[str] = "train") -> DatasetMetadata:
+    """Recompute the statistics of a finished dataset under the rule ``statistics`` and rewrite its
+    ``metadata.json`` (atomically); the split files are only read, so their arrays stay as they are.
+
+    ``statistics``: ``"train"`` (the training split only, the default), ``"all"`` (the three splits
+    pooled, as the published LagrangeBench datasets) or split names.  Every other key is kept; a
+    ``description`` this package wrote is replaced by the one of the new rule.
+
+    Returns:
+        The metadata written.
+
+    Raises:
+        ValueError: an unknown rule, no readable ``metadata.json``, or a split the rule needs missing.
+    """
+    directory = Path(directory)
+    rule = statistics_splits(statistics)
+    if not (directory / "metadata.json").is_file():
+        raise ValueError(f"{directory} holds no metadata.json: restate_metadata needs a finished dataset")
+    metadata = read_metadata(directory)
+    restated = dataclasses.replace(
+        metadata, statistics_splits=rule,
+        description=statistics_description(rule) if is_default_description(metadata.description)
+        else metadata.description,
+    ).with_statistics(split_statistics(directory, rule, metadata.periodic_box))
+    write_metadata(directory, restated)
+    return restated
 
 
 class LagrangeBenchTrajectoryWriter:

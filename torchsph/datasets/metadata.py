@@ -25,17 +25,28 @@ plus the informational keys the jax-sph generator writes (``case``, ``solver``,
 ``description``, ``sequence_length`` (frames − 1, the DeepMind/gns convention, so the
 same file also satisfies those loaders) and this project's own provenance keys
 (``scheme``, ``kernel``, ``rho0``, ``c0``, ``u_ref``, ``h_factor``, ``seeds``,
-``failed_seeds``).
+``failed_seeds``, ``statistics_splits``, and ``recipe_overrides`` for a quick dataset that is
+not its recipe's, e.g. ``{"trajectories": 3, "resolution": 16, "t_end": 0.2}``).
 LagrangeBench ignores keys it does not read, so the extras are harmless.
 
-Statistics convention (jax-sph ``gen_dataset.py``, ``compute_statistics_h5``):
-velocities ``v = disp(x[t+1], x[t])`` and accelerations ``a = v[t+1] - v[t]`` are
-**per-frame** finite differences of positions (m/frame and m/frame^2, *not* divided
-by ``dt * write_every``), minimum-image when periodic, over **fluid** particles
-(type 0) only, over the trajectories of **all three splits**.  The mean is the
-average over trajectories of each trajectory's mean over (frames, particles); the
-std is the square root of the average over trajectories of each trajectory's mean
-squared deviation from that global mean.  Any std below 1e-7 becomes 1.
+Statistics convention (LagrangeBench ``data_gen/lagrangebench_data/gen_dataset.py``, jax-sph
+``scripts/dataset_gen.py``, both ``compute_statistics_h5``): velocities ``v = disp(x[t+1], x[t])``
+and accelerations ``a = v[t+1] - v[t]`` are **per-frame** finite differences of positions
+(m/frame and m/frame^2, *not* divided by ``dt * write_every``), minimum-image when periodic,
+over **fluid** particles (type 0) only.  The mean is the average over trajectories of each
+trajectory's mean over (frames, particles) -- every trajectory weighs the same, whatever its
+length or particle count; it is not the pooled mean over all frames -- and the std is the square
+root of the average over trajectories of each trajectory's mean squared deviation from that
+global mean.  Any std below 1e-7 becomes 1.
+
+Which trajectories (``statistics_splits``, written to ``metadata.json``): by default the
+**training split only**, so the normalisation never saw a validation or test frame
+(``[dataset] statistics = "train"``, as a later LagrangeBench-style generator does).  The
+published LagrangeBench datasets pooled **all three splits** (both scripts above loop over
+``["train", "valid", "test"]``); ``statistics = "all"`` reproduces that.  A time-split dataset has
+one trajectory per split, so ``"train"`` means the training frame range.  LagrangeBench reads
+``metadata.json`` with ``json`` and picks the keys it needs, so the extra key is harmless; a file
+without it (written before the key existed) used ``"all"``.
 """
 
 from __future__ import annotations
@@ -56,6 +67,7 @@ from torch import Tensor
 from torchsph.checks import require
 from torchsph.trajectory.atomic import atomic_write_text
 from torchsph.datasets._fields import (
+    as_list as _as_list,
     json_object,
     normalise_fields,
     to_bool,
@@ -65,6 +77,7 @@ from torchsph.datasets._fields import (
     to_float_tuple,
     to_int,
     to_int_tuple,
+    to_pairs,
     to_str,
 )
 from torchsph.datasets.frames import frame_velocities
@@ -80,9 +93,19 @@ __all__ = [
     "write_metadata",
     "METADATA_FILENAME",
     "STATISTICS_DESCRIPTION",
+    "STATISTICS_RULES",
+    "SPLITS",
+    "statistics_splits",
+    "statistics_description",
 ]
 
 METADATA_FILENAME = "metadata.json"
+
+#: The fixed split names; LagrangeBench opens ``<dataset>/<split>.h5``.
+SPLITS: tuple[str, ...] = ("train", "valid", "test")
+
+#: The statistics rules a recipe names (``[dataset] statistics``) and the splits each pools.
+STATISTICS_RULES: dict[str, tuple[str, ...]] = {"train": ("train",), "all": SPLITS}
 
 #: The keys the LagrangeBench library itself reads; all must be present in a file.
 LAGRANGEBENCH_READ_KEYS: tuple[str, ...] = (
@@ -128,6 +151,7 @@ _KEY_ORDER: tuple[str, ...] = (
     "vel_std",
     "acc_mean",
     "acc_std",
+    "statistics_splits",
     "sequence_length",
     "description",
     "scheme",
@@ -138,10 +162,25 @@ _KEY_ORDER: tuple[str, ...] = (
     "h_factor",
     "seeds",
     "failed_seeds",
+    "recipe_overrides",
 )
 
-#: Written as the default ``description`` so a reader of the file knows the units.
-STATISTICS_DESCRIPTION = (
+def statistics_description(splits: Sequence[str] = ("train",)) -> str:
+    """The default ``description``: units and the statistics convention over ``splits``."""
+    names = statistics_splits(splits)
+    which = names[0] + " split" if len(names) == 1 else ", ".join(names[:-1]) + f" and {names[-1]} splits"
+    return (
+        "position: float32 [T, N, d] in m. vel_mean/vel_std and acc_mean/acc_std are per-frame finite "
+        "differences of positions (v = disp(x[t+1], x[t]) in m/frame, a = v[t+1] - v[t] in m/frame^2; "
+        "not divided by dt*write_every), minimum-image when periodic, over fluid particles (type 0) of "
+        f"the {which} (statistics_splits): mean = average over "
+        "trajectories of the per-trajectory mean; std = sqrt of the average over trajectories of the "
+        "per-trajectory mean squared deviation from that mean; std < 1e-7 set to 1."
+    )
+
+
+#: The ``description`` of files written before ``statistics_splits`` existed (all splits pooled).
+_UNSPLIT_DESCRIPTION = (
     "position: float32 [T, N, d] in m. vel_mean/vel_std and acc_mean/acc_std are per-frame finite "
     "differences of positions (v = disp(x[t+1], x[t]) in m/frame, a = v[t+1] - v[t] in m/frame^2; "
     "not divided by dt*write_every), minimum-image when periodic, over fluid particles (type 0) of "
@@ -149,6 +188,43 @@ STATISTICS_DESCRIPTION = (
     "the average over trajectories of the per-trajectory mean squared deviation from that mean; "
     "std < 1e-7 set to 1."
 )
+
+
+def is_default_description(text: str | None) -> bool:
+    """Whether ``text`` is a description this module wrote (for any rule), so a restatement may replace it."""
+    return text is None or text == _UNSPLIT_DESCRIPTION or any(
+        text == statistics_description(splits) for splits in STATISTICS_RULES.values())
+
+
+def statistics_splits(rule: str | Sequence[str]) -> tuple[str, ...]:
+    """The splits a statistics rule pools: ``"train"``, ``"all"`` or split names (in split order).
+
+    Raises:
+        ValueError: an unknown rule, an unknown or repeated split, or none.
+    """
+    if isinstance(rule, str):
+        if rule not in STATISTICS_RULES:
+            raise ValueError(f"statistics must be one of {', '.join(repr(r) for r in STATISTICS_RULES)} "
+                             f"(or a list of splits), got {rule!r}")
+        return STATISTICS_RULES[rule]
+    names = _as_list("statistics_splits", rule)
+    require(len(names) > 0 and all(n in SPLITS for n in names) and len(set(names)) == len(names),
+            "statistics_splits", f"a non-empty list of distinct splits from {list(SPLITS)}", rule)
+    return tuple(n for n in SPLITS if n in names)
+
+
+def statistics_rule(splits: Sequence[str] | None) -> str:
+    """The rule name of ``splits`` (``"train"``, ``"all"``, else the names joined by ``+``); ``None``
+    (a file from before the key) pooled all splits."""
+    splits = SPLITS if splits is None else tuple(splits)
+    for name, members in STATISTICS_RULES.items():
+        if splits == members:
+            return name
+    return "+".join(splits)
+
+
+#: Written as the default ``description`` so a reader of the file knows the units and the rule.
+STATISTICS_DESCRIPTION = statistics_description(("train",))
 
 #: jax-sph's LagrangeBench generator replaces a std below this by 1 (a constant component).
 _MIN_STD = 1e-7
@@ -191,7 +267,17 @@ _CONVERTERS: dict[str, Callable[[str, Any], Any]] = {
     "h_factor": to_float,
     "seeds": to_int_tuple,
     "failed_seeds": to_int_tuple,
+    "statistics_splits": lambda label, value: _checked_splits(label, value),
+    "recipe_overrides": to_pairs,
 }
+
+
+def _checked_splits(label: str, value: Any) -> tuple[str, ...]:
+    names = _as_list(label, value)
+    require(len(names) > 0 and all(isinstance(n, str) and n in SPLITS for n in names)
+            and len(set(names)) == len(names), label, f"a non-empty list of distinct splits from {list(SPLITS)}",
+            value)
+    return tuple(n for n in SPLITS if n in names)
 
 
 # ---------------------------------------------------------------- the dataclass
@@ -250,6 +336,12 @@ class DatasetMetadata:
         scheme, kernel, rho0 [kg/m^3], c0 [m/s], u_ref [m/s], h_factor, seeds:
             this project's provenance keys.
         failed_seeds: seeds whose run blew up and was left out (``torchsph dataset``).
+        statistics_splits: the splits the four statistics were computed over, in split order
+            (``("train",)`` by default; all three as the published LagrangeBench datasets).
+            ``None`` in a file written before the key: all three.
+        recipe_overrides: what a quick dataset changed of its recipe (``torchsph dataset
+            --trajectories/--resolution/--t-end/--dtype``) as ``(key, value)`` pairs, written as a
+            JSON object; absent for the recipe's own dataset.
 
     Raises:
         ValueError: On a wrong type or a value outside the allowed range; the
@@ -292,6 +384,8 @@ class DatasetMetadata:
     h_factor: float | None = None
     seeds: tuple[int, ...] | None = None
     failed_seeds: tuple[int, ...] | None = None
+    statistics_splits: tuple[str, ...] | None = None
+    recipe_overrides: tuple[tuple[str, Any], ...] | None = None
 
     def __post_init__(self) -> None:
         # Normalise first (lists -> tuples, numpy scalars -> Python), so the frozen
@@ -571,7 +665,7 @@ def frame_statistics(
 
     Args:
         trajectories: Sequence of ``(position [T, N, d], particle_type [N])`` pairs
-            over all splits; positions in m, T >= 3.  ``position`` may be a numpy
+            of the pooled splits; positions in m, T >= 3.  ``position`` may be a numpy
             array, a tensor or an h5py dataset (read in chunks of frames).
         periodic_box: Box lengths [d] [m] for minimum-image differences, or ``None``.
         fluid_type: The ``particle_type`` code of fluid particles (0 in LagrangeBench).
