@@ -91,6 +91,7 @@ import multiprocessing
 import os
 import signal
 import sys
+import threading
 import time as wall_clock
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -666,11 +667,13 @@ def _generate_trajectory(recipe: DatasetRecipe, directory: Path, seed: int, *, p
     bar = _frame_bar(recipe.num_frames, seed, progress, slot)
     writer = None
     try:  # the writer made inside: an interrupt right after it made its partial file still aborts it
+        _stop_if_interrupted()  # the relaxation of the initial state is not interrupted midway
         writer = _trajectory_writer(trajectory_path(directory, seed), scene, export)
         for frame in simulate(scene, state=state, t_end=recipe.run_end, frame_interval=recipe.frame_spacing,
                               dt=recipe.dt, progress=False, stats=stats):
             writer.append(frame)
             bar.update()
+            _stop_if_interrupted()
         if writer.num_frames != recipe.num_frames:
             raise RuntimeError(f"seed {seed}: the run gave {writer.num_frames} frames, expected {recipe.num_frames}")
         writer.set_attrs({"seed": seed, "steps": stats.steps, "wall_time_s": stats.wall_time,
@@ -726,6 +729,7 @@ def _generate_long_run(recipe: DatasetRecipe, directory: Path, seed: int, *, pro
                               on_checkpoint=output.save):
             output.writer.append(frame)
             bar.update()
+            _stop_if_interrupted()
         if output.writer.num_frames != total:
             raise RuntimeError(f"seed {seed}: the run gave {output.writer.num_frames} frames, expected {total}")
         output.writer.set_attrs({"seed": seed, "first_frame": 0, "steps": stats.steps,
@@ -763,25 +767,56 @@ def _run_seed(recipe: DatasetRecipe, directory: Path, seed: int, progress: bool,
 # ---------------------------------------------------------------------------------------------- workers
 
 _WORKER_SLOT = 0
-_WORKER_BUSY = False  # a worker is running a seed: SIGINT interrupts it (the writer then cleans up)
 _WORKER_STOP: Any = None  # the pool's stop event: set, a queued seed is not started
 
 
-def _worker_interrupt(signum: int, frame: object) -> None:
-    """A worker's SIGINT: interrupt the seed it runs, once; an idle worker ignores it (the pool's shutdown
-    ends it without a traceback)."""
-    global _WORKER_BUSY
-    if _WORKER_BUSY:
-        _WORKER_BUSY = False
+class _Interrupt:
+    """Whether this process was sent SIGINT during a generation. A worker's handler only sets it, and the
+    run stops at its next frame: a KeyboardInterrupt raised from a signal handler is swallowed (with a
+    printed "Exception ignored") when it lands in a weakref callback or ``__del__``, and would leave the
+    seed running."""
+
+    requested = False
+
+
+def _stop_if_interrupted() -> None:
+    if _Interrupt.requested:
         raise KeyboardInterrupt
+
+
+def _worker_interrupt(signum: int, frame: object) -> None:
+    _Interrupt.requested = True
+
+
+@contextlib.contextmanager
+def _interruptible() -> Iterator[None]:
+    """In the main thread, while the default SIGINT handler is installed: SIGINT raises KeyboardInterrupt
+    as usual and also marks the request, so one that was swallowed still stops the run at the next frame."""
+    if threading.current_thread() is not threading.main_thread() or \
+            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        yield
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        _Interrupt.requested = True
+        raise KeyboardInterrupt
+
+    _Interrupt.requested = False
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        _Interrupt.requested = False
 
 
 def _init_worker(counter: Any, stop: Any) -> None:
     global _WORKER_SLOT, _WORKER_STOP
     _WORKER_STOP = stop
+    _Interrupt.requested = False
+    signal.signal(signal.SIGINT, _worker_interrupt)
     torch.set_num_threads(1)
     retain_freed_memory()  # torchsph's own process: freed step temporaries are reused (torchsph.backend.memory)
-    signal.signal(signal.SIGINT, _worker_interrupt)
     with counter.get_lock():
         _WORKER_SLOT = counter.value
         counter.value += 1
@@ -789,20 +824,15 @@ def _init_worker(counter: Any, stop: Any) -> None:
 
 def _worker_run(recipe: DatasetRecipe, directory: str, seed: int, progress: bool,
                 device: torch.device | None) -> RunOutcome:
-    global _WORKER_BUSY
-    _WORKER_BUSY = True  # before the stop check: a SIGINT sent after the parent set stop then interrupts
-    try:
-        if _WORKER_STOP is not None and _WORKER_STOP.is_set():
-            raise KeyboardInterrupt
-        return _run_seed(recipe, Path(directory), seed, progress, _WORKER_SLOT, device)
-    finally:
-        _WORKER_BUSY = False
+    if (_WORKER_STOP is not None and _WORKER_STOP.is_set()) or _Interrupt.requested:
+        raise KeyboardInterrupt  # queued before the interrupt: never started
+    return _run_seed(recipe, Path(directory), seed, progress, _WORKER_SLOT, device)
 
 
 def _interrupt_pool(pool: ProcessPoolExecutor, stop: Any) -> None:
     """After the parent's KeyboardInterrupt: cancel the seeds not started (those already queued to a worker
-    see ``stop``), interrupt the running ones (their writers remove their temporaries) and wait for the
-    workers to exit. Committed files stay as they are."""
+    see ``stop``), interrupt the running ones at their next frame (their writers remove their partial
+    files) and wait for the workers to exit. Committed files stay as they are."""
     stop.set()
     processes = list(getattr(pool, "_processes", None) or {})  # pid -> Process; private, hence the guard
     pool.shutdown(wait=False, cancel_futures=True)
@@ -1105,59 +1135,60 @@ def generate_dataset(
     device = None if device is None else torch.device(device)
     directory = Path(out_dir)
     check_recipe(recipe, directory, device)
-    group = _process_group()
-    try:
-        _prepare_directory(directory, recipe, group)
-        needed = recipe.needed_runs
-        limit = needed + recipe.max_extra_seeds
-        succeeded: list[int] = []
-        failed: list[int] = []
-        generated: list[int] = []
-        skipped: list[int] = []
-        next_index = 0
-        overall = tqdm(total=needed, desc=recipe.name, unit="traj", position=0, disable=not progress or group.rank,
-                       dynamic_ncols=True)
+    with _interruptible():  # Ctrl-C stops at the next frame even when its exception is swallowed
+        group = _process_group()
         try:
-            while len(succeeded) < needed and next_index < limit:
-                wave = list(range(next_index, min(limit, next_index + needed - len(succeeded))))
-                mine = [recipe.seed + k for k in wave if k % group.world_size == group.rank]
-                for outcome in _run_many(recipe, directory, mine, workers=workers, progress=progress,
-                                         overall=overall, device=device):
-                    if outcome.status == "generated":
-                        generated.append(outcome.seed)
-                    elif outcome.status == "skipped":
-                        skipped.append(outcome.seed)
-                _barrier(group)
-                for k in wave:  # every rank reads the wave's outcome from the shared directory
-                    s = recipe.seed + k
-                    if _is_finished(directory, recipe, s):
-                        succeeded.append(s)
-                    elif failure_path(directory, s).exists():
-                        failed.append(s)
-                    else:
-                        raise RuntimeError(f"seed {s} has neither a trajectory nor a failure record after its wave")
-                next_index = wave[-1] + 1
+            _prepare_directory(directory, recipe, group)
+            needed = recipe.needed_runs
+            limit = needed + recipe.max_extra_seeds
+            succeeded: list[int] = []
+            failed: list[int] = []
+            generated: list[int] = []
+            skipped: list[int] = []
+            next_index = 0
+            overall = tqdm(total=needed, desc=recipe.name, unit="traj", position=0, disable=not progress or group.rank,
+                           dynamic_ncols=True)
+            try:
+                while len(succeeded) < needed and next_index < limit:
+                    wave = list(range(next_index, min(limit, next_index + needed - len(succeeded))))
+                    mine = [recipe.seed + k for k in wave if k % group.world_size == group.rank]
+                    for outcome in _run_many(recipe, directory, mine, workers=workers, progress=progress,
+                                             overall=overall, device=device):
+                        if outcome.status == "generated":
+                            generated.append(outcome.seed)
+                        elif outcome.status == "skipped":
+                            skipped.append(outcome.seed)
+                    _barrier(group)
+                    for k in wave:  # every rank reads the wave's outcome from the shared directory
+                        s = recipe.seed + k
+                        if _is_finished(directory, recipe, s):
+                            succeeded.append(s)
+                        elif failure_path(directory, s).exists():
+                            failed.append(s)
+                        else:
+                            raise RuntimeError(f"seed {s} has neither a trajectory nor a failure record after its wave")
+                    next_index = wave[-1] + 1
+            finally:
+                overall.close()
+            failed = sorted(set(failed))
+            if len(succeeded) < needed:
+                raise RuntimeError(f"only {len(succeeded)} of {needed} runs succeeded ({len(failed)} blew up: seeds "
+                                   f"{failed}); raise dataset.max_extra_seeds (now {recipe.max_extra_seeds}) to try more")
+            succeeded = sorted(succeeded)[:needed]
+            if recipe.splits is not None:
+                split_seeds, start = {}, 0
+                for split in SPLITS:
+                    count = getattr(recipe.splits, split)
+                    split_seeds[split] = tuple(succeeded[start:start + count])
+                    start += count
+            else:
+                split_seeds = {split: (succeeded[0],) for split in SPLITS}
+            metadata, merge = _merge(directory, recipe, split_seeds, failed) if group.rank == 0 else (None, "")
+            _barrier(group)
+            return GenerationReport(directory, split_seeds, tuple(failed), tuple(generated), tuple(skipped), metadata,
+                                    merge)
         finally:
-            overall.close()
-        failed = sorted(set(failed))
-        if len(succeeded) < needed:
-            raise RuntimeError(f"only {len(succeeded)} of {needed} runs succeeded ({len(failed)} blew up: seeds "
-                               f"{failed}); raise dataset.max_extra_seeds (now {recipe.max_extra_seeds}) to try more")
-        succeeded = sorted(succeeded)[:needed]
-        if recipe.splits is not None:
-            split_seeds, start = {}, 0
-            for split in SPLITS:
-                count = getattr(recipe.splits, split)
-                split_seeds[split] = tuple(succeeded[start:start + count])
-                start += count
-        else:
-            split_seeds = {split: (succeeded[0],) for split in SPLITS}
-        metadata, merge = _merge(directory, recipe, split_seeds, failed) if group.rank == 0 else (None, "")
-        _barrier(group)
-        return GenerationReport(directory, split_seeds, tuple(failed), tuple(generated), tuple(skipped), metadata,
-                                merge)
-    finally:
-        if group.owned:
-            import torch.distributed as dist
+            if group.owned:
+                import torch.distributed as dist
 
-            dist.destroy_process_group()
+                dist.destroy_process_group()
