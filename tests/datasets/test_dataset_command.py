@@ -97,7 +97,10 @@ def test_quick_dataset_is_recorded_as_not_the_recipes(place, capsys):
 
     # the same command again finds it finished and writes nothing
     stamp = (place / "2D_TGV_quick" / "metadata.json").stat().st_mtime_ns
-    assert main(["dataset", "tiny.toml", "--out", "2D_TGV_quick", *QUICK, "--quiet"]) == 0
+    assert main(["dataset", "tiny.toml", "--out", "2D_TGV_quick", *QUICK, "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["merge"] == "unchanged" and summary["generated"] == 0 and summary["skipped"] == 3
+    assert summary["recipe_overrides"] == overrides and summary["statistics_splits"] == ["train"]
     assert (place / "2D_TGV_quick" / "metadata.json").stat().st_mtime_ns == stamp
 
     # a resume with other overrides, or none, is refused naming both
@@ -107,6 +110,17 @@ def test_quick_dataset_is_recorded_as_not_the_recipes(place, capsys):
     assert "this run has trajectories = 3, resolution = 12, t_end = 0.16" in other
     plain = error_line(capsys, ["dataset", "tiny.toml", "--out", "2D_TGV_quick", "--quiet"])
     assert "this run has none (the recipe's dataset)" in plain
+
+
+def test_help_states_the_window_minimum(capsys):
+    from torchsph import cli
+
+    assert cli._MIN_WINDOW_FRAMES == MIN_WINDOW_FRAMES
+    with pytest.raises(SystemExit) as exit_info:
+        main(["dataset", "--help"])
+    assert exit_info.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert f"needs >= {MIN_WINDOW_FRAMES} frames" in text and "recipe_overrides" in text
 
 
 def test_the_recipes_own_values_are_no_override(place):

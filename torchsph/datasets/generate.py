@@ -330,10 +330,10 @@ class DatasetRecipe:
         """Successful runs the dataset needs."""
         return self.splits.total if self.splits is not None else 1
 
-    def with_trajectories(self, total: int | None, *, field: str = "trajectories") -> "DatasetRecipe":
+    def with_trajectories(self, total: int | None) -> "DatasetRecipe":
         """The recipe with ``total`` trajectories spread over the splits in the recipe's proportions,
         recorded as an override when it differs from the recipe's count."""
-        return self.with_overrides(trajectories=total, names={"trajectories": field})
+        return self.with_overrides(trajectories=total)
 
     def with_seed(self, seed: int | None) -> "DatasetRecipe":
         return self if seed is None else dataclasses.replace(self, seed=seed)
