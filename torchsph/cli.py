@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import difflib
 import json
 import logging
 import os
+import re
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 from torchsph._version import __version__
 from torchsph.backend import retain_freed_memory
@@ -36,8 +39,60 @@ def _device(args: argparse.Namespace):
         raise ValueError(f"--device: {exc}") from None
 
 
+_TYPE_NAMES = {"int": "an integer", "float": "a number", "Path": "a path"}
+
+
+def _suggestion(given: str, names: list[str]) -> str:
+    """``"; did you mean X?"`` for the closest of ``names`` (difflib), else ``""``."""
+    close = difflib.get_close_matches(given, names, n=1)
+    return f"; did you mean {close[0]}?" if close else ""
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose usage errors are one line, ``<prog>: error: <flag> must be <allowed>, got
+    <value>``, exit status 2 (argparse prints the usage and its own wording; ``--help`` shows the usage)."""
+
+    def error(self, message: str) -> "NoReturn":  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {self.one_line(message)}\n")
+
+    def options(self) -> list[str]:
+        return [name for action in self._actions for name in action.option_strings]
+
+    def one_line(self, message: str) -> str:
+        """argparse's message in the house format, with a close name where a name was mistyped."""
+        if match := re.fullmatch(r"argument (\S+): invalid (\w+) value: (.*)", message):
+            flag, kind, value = match.groups()
+            return f"{flag} must be {_TYPE_NAMES.get(kind, kind)}, got {value}"
+        if match := re.fullmatch(r"argument (\S+): invalid choice: (.*?) \(choose from (.*)\)", message):
+            flag, value, choices = match.groups()
+            names = [c.strip().strip("'\"") for c in choices.split(",")]
+            hint = _suggestion(value.strip("'\""), names)
+            return f"{flag} must be one of {', '.join(names)}, got {value}{hint}"
+        if match := re.fullmatch(r"argument (\S+): expected one argument", message):
+            return f"{match.group(1)} must be followed by a value, got none"
+        if match := re.fullmatch(r"argument (\S+): ignored explicit argument (.*)", message):
+            return f"{match.group(1)} takes no value, got {match.group(2)}"
+        if match := re.fullmatch(r"the following arguments are required: (.*)", message):
+            names = match.group(1).split(", ")
+            helps = {name: action.help for action in self._actions if action.help
+                     for name in (action.dest, action.metavar, *action.option_strings)}
+            first = names[0]
+            what = helps.get(first, f"see {self.prog} --help")
+            return f"missing {first}: {what}" if len(names) == 1 else f"missing {', '.join(names)} ({first}: {what})"
+        if match := re.fullmatch(r"unrecognized arguments: (.*)", message):
+            first = match.group(1).split()[0]
+            if first.startswith("-"):
+                flag = first.split("=", 1)[0]
+                hint = _suggestion(flag, self.options())
+                return f"{flag} is not an option of {self.prog}{hint or f' (see {self.prog} --help)'}"
+            return f"unexpected argument {first!r} (see {self.prog} --help)"
+        return " ".join(message.split())
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="torchsph", description="EISPH fluid solver in PyTorch")
+    # No abbreviated flags: --frame would silently mean --frames, and a new flag could change what an
+    # abbreviation means; a mistyped flag gets a close-name suggestion instead.
+    parser = _Parser(prog="torchsph", description="EISPH fluid solver in PyTorch", allow_abbrev=False)
     parser.add_argument("--version", action="version", version=f"torchsph {__version__}")
     parser.add_argument("--debug", action="store_true",
                         help="on an error, show the traceback (also with the environment variable TORCHSPH_DEBUG=1)")
@@ -109,6 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--quiet", action="store_true", help="no log lines, no output")
     plot.add_argument("--json", action="store_true", help="print the written path as JSON")
     for command in (run, dataset, render, plot):  # also after the subcommand; SUPPRESS keeps the top-level value
+        command.allow_abbrev = False
         command.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                              help="on an error, show the traceback")
     return parser
@@ -292,11 +348,21 @@ def _os_error_line(exc: OSError) -> str:
     return _one_line(str(exc))
 
 
+def _parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """``parser.parse_args``, an unknown flag reported by its own subcommand (which knows the close names)."""
+    args, extras = parser.parse_known_args(argv)
+    if extras:
+        commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+        command = commands.get(args.command, parser)
+        command.error(f"unrecognized arguments: {' '.join(extras)}")
+    return args
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; an error is one line on stderr (exit 2; 1 for a blow-up), with its traceback
     under ``--debug`` or ``TORCHSPH_DEBUG=1``."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = _parse(parser, argv)
     if args.command is None:
         parser.print_help()
         return 0
