@@ -17,7 +17,8 @@ from torchsph.checks import finite_float, integer, require
 from torchsph.datasets import generate as _generate
 from torchsph.datasets.generate import DatasetRecipe, GenerationReport
 from torchsph.integrate.loop import simulate
-from torchsph.io.resume import checkpoint_path, open_run_file
+from torchsph.io.lock import output_lock
+from torchsph.io.resume import check_replaceable, checkpoint_path, open_run_file
 from torchsph.io.runfile import RunFileFrames, partial_path
 from torchsph.io.xdmf import write_xdmf
 from torchsph.scene.files import config_from_dict, config_to_dict, with_overrides
@@ -41,12 +42,14 @@ class RunResult:
             with ``run(out=...)`` by default a ``RunFileFrames`` that reads the run file on access.
         summary: wall time [s], steps, particle-steps per second and the scene's validation metric.
         path: the run file written, if any.
+        picture: the PNG of its last frame beside it; ``None`` without a run file or without matplotlib.
     """
 
     scene: Scene
     frames: Sequence[Frame]
     summary: dict
     path: Path | None = None
+    picture: Path | None = None
 
 
 def check_device(device: torch.device | str | None) -> torch.device | None:
@@ -174,6 +177,7 @@ def run(
     keep_frames: bool | None = None,
     device: torch.device | str | None = None,
     dtype: torch.dtype | str | None = None,
+    overwrite: bool = False,
     **overrides: Any,
 ) -> RunResult:
     """Run a built-in scene (``"dam-break"``), a scene file or a config.
@@ -211,15 +215,23 @@ def run(
             on it; the run file, metrics and pictures are written from CPU copies.
         dtype: float dtype of the scene (``torch.float32`` or ``"float32"``): sets the config's
             ``solver.dtype`` (so the run file's config records it).
+        overwrite: replace a file at ``out`` that another run wrote. Without it, a run file at ``out``
+            written from another config, another ``frame_interval``/``frame_count`` or ``max_steps``
+            (the summary's ``request``), a file there that is not a run file, or a PNG beside it with
+            no run file, is refused before the scene is built; the same run is rerun in place.
         **overrides: scene keys (``resolution=30``) and solver keys (``kernel="cubic_spline"``).
 
-    Without ``resume``, an earlier partial file and checkpoint at ``out`` are replaced.
+    Without ``resume``, an earlier partial file and checkpoint at ``out`` are replaced. One process at a
+    time writes ``out``: it holds ``<out>.lock`` (``torchsph.io.lock``) from before the scene is built to
+    the end. The summary says whether the run ``resumed`` and from which frame and step.
 
     Raises:
         ValueError: ``t_end``, ``frame_interval`` or ``frame_count`` not finite and > 0, ``max_steps`` < 0,
             ``out`` an existing directory (all checked before the scene is built); ``resume`` or
             ``keep_frames=False`` without ``out``; a resume that does not fit; a device that does not
-            exist here or a dtype that is not a float dtype.
+            exist here or a dtype that is not a float dtype; ``OutputExists`` (``torchsph.io.resume``):
+            ``out`` holds another run's file; ``OutputLocked`` (``torchsph.io.lock``): another process
+            is writing ``out``.
 
     Example:
         >>> result = torchsph.run("dam-break", resolution=10, t_end=0.01)  # doctest: +SKIP
@@ -235,29 +247,48 @@ def run(
         max_steps = integer("max_steps", max_steps, 0)
     if out is not None:
         require(not Path(out).is_dir(), "out", "a run file path, not a directory", str(out))
-    device = check_device(device)
-    dtype = check_dtype(dtype)
-    if dtype is not None:  # into the config: the run file records it and a resume must match it
-        overrides["dtype"] = str(dtype).removeprefix("torch.")
-    config = resolve_config(scene, t_end=t_end, **overrides)
-    built = build_scene(config, device=device)
-    output = getattr(config, "output", None)
+        require(Path(out).suffix.lower() not in (".png", ".xdmf"), "out",
+                "a run file path other than its picture (.png) and ParaView index (.xdmf)", str(out))
     if frame_interval is not None and frame_count is not None:
         raise ValueError("run: pass frame_interval or frame_count, not both")
-    if frame_count is not None:
-        frame_interval = built.t_end / frame_count
-    elif frame_interval is None and isinstance(output, OutputSettings):
-        frame_interval = built.t_end / output.frames
     if resume and out is None:
         raise ValueError("resume=True needs out=, the run file of the interrupted run")
     keep_frames = out is None if keep_frames is None else bool(keep_frames)
     if not keep_frames and out is None:
         raise ValueError("keep_frames=False needs out=: the summary's metrics are computed from the frames")
+    device = check_device(device)
+    dtype = check_dtype(dtype)
+    if dtype is not None:  # into the config: the run file records it and a resume must match it
+        overrides["dtype"] = str(dtype).removeprefix("torch.")
+    config = resolve_config(scene, t_end=t_end, **overrides)
+    # What shapes the run file besides the config: recorded in its summary, compared on a rerun.
+    request = {"frame_count": frame_count, "frame_interval_s": frame_interval, "max_steps": max_steps}
+    if out is None:
+        return _run(config, None, request, frame_interval=frame_interval, frame_count=frame_count,
+                    progress=progress, max_steps=max_steps, resume=False, keep_frames=keep_frames, device=device)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with output_lock(out):
+        check_replaceable(out, config=config_to_dict(config), request=request, pictures=(out.with_suffix(".png"),),
+                          overwrite=overwrite)
+        return _run(config, out, request, frame_interval=frame_interval, frame_count=frame_count,
+                    progress=progress, max_steps=max_steps, resume=resume, keep_frames=keep_frames, device=device)
+
+
+def _run(config: object, out: Path | None, request: dict, *, frame_interval: float | None, frame_count: int | None,
+         progress: bool, max_steps: int | None, resume: bool, keep_frames: bool,
+         device: torch.device | None) -> RunResult:
+    """``run`` after its checks (and, writing ``out``, holding its lock)."""
+    built = build_scene(config, device=device)
+    output = getattr(config, "output", None)
+    if frame_count is not None:
+        frame_interval = built.t_end / frame_count
+    elif frame_interval is None and isinstance(output, OutputSettings):
+        frame_interval = built.t_end / output.frames
     like = built.state.position  # the dtype and device of the frames simulate yields
     stats = RunStats()
     output_file = None
     if out is not None:
-        Path(out).parent.mkdir(parents=True, exist_ok=True)
         output_file = open_run_file(out, particle_type=built.state.kind[built.state.particle_id.argsort()],
                                     config=config_to_dict(config), resume=resume, device=like.device)
     checkpoint = None if output_file is None else output_file.checkpoint
@@ -285,7 +316,10 @@ def run(
             "min_dt_s": stats.min_dt,
             "max_dt_s": stats.max_dt,
             "simulated_time_s": series[-1].time,
+            "resumed": checkpoint is not None,
+            "resumed_from_frame": None if checkpoint is None else checkpoint.frames,
             "resumed_from_step": None if checkpoint is None else checkpoint.step,
+            "request": request,
             "metrics": scene_metrics(built, series),
         }
         if output_file is not None:
@@ -301,14 +335,14 @@ def run(
                            "--resume) to continue from the last checkpointed frame", partial_path(out),
                            checkpoint_path(out))
         raise
-    path = Path(out) if out is not None else None
-    if path is not None:
+    picture = None
+    if out is not None:
         try:  # <out>.xdmf: the run file opens in ParaView (its name is final only now)
-            write_xdmf(path)
+            write_xdmf(out)
         except ValueError as exc:  # e.g. a ':' in the file name; the run file is what matters
             logger.warning("no XDMF index written: %s", exc)
-        _save_pictures(built, RunFileFrames(path, like=like), path)
-    return RunResult(built, frames if frames is not None else RunFileFrames(path, like=like), summary, path)
+        picture = _save_pictures(built, RunFileFrames(out, like=like), out)
+    return RunResult(built, frames if frames is not None else RunFileFrames(out, like=like), summary, out, picture)
 
 
 def scene_metrics(scene: Scene, frames: Sequence[Frame]) -> dict:
@@ -317,17 +351,22 @@ def scene_metrics(scene: Scene, frames: Sequence[Frame]) -> dict:
     return case.metrics(scene, frames) if case.metrics is not None else {}
 
 
-def _save_pictures(scene: Scene, frames: Sequence[Frame], path: Path) -> None:
+def _save_pictures(scene: Scene, frames: Sequence[Frame], path: Path) -> Path | None:
+    """Draw the PNGs beside the run file ``path`` (its last frame, and the case's own); the frame's PNG, or
+    ``None`` without matplotlib."""
     try:
-        from torchsph.io.plots import plot_frame
-        from torchsph.io.runfile import read_run_file
-    except ImportError:  # matplotlib missing: the run file is what matters
-        logger.warning("matplotlib not installed; no PNG written (pip install torchsph[viz])")
-        return
-    plot_frame(read_run_file(path, frames=slice(-1, None)), path.with_suffix(".png"), color_by="pressure")
+        import matplotlib  # noqa: F401 - only whether it is there
+    except ImportError:  # the run file is what matters; the pictures can be drawn later (torchsph plot)
+        logger.warning("matplotlib is not installed: run file written, no pictures drawn (pip install torchsph[viz])")
+        return None
+    from torchsph.io.plots import plot_frame
+    from torchsph.io.runfile import read_run_file
+
+    picture = plot_frame(read_run_file(path, frames=slice(-1, None)), path.with_suffix(".png"), color_by="pressure")
     pictures = case_named(scene.name).pictures
     if pictures is not None:
         pictures(scene, frames, path)
+    return Path(picture)
 
 
 def validation_scenes() -> tuple[str, ...]:

@@ -101,7 +101,10 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Run a scene; writes an HDF5 run file and a PNG beside it. The run file is "
                                      "--out, else the scene file's [output] path, else runs/<scene file stem>.h5 "
                                      "(runs/<scene name>.h5 for a built-in scene). --frames N writes N + 1 frames, "
-                                     "t = 0 included, evenly spaced over the run.")
+                                     "t = 0 included, evenly spaced over the run. A run file written by the same "
+                                     "scene, config, --frames and --max-steps is rerun in place; one from another "
+                                     "run (or any other file there) is replaced only with --overwrite. One run at a "
+                                     "time writes a file (OUT.lock holds its pid).")
     run.add_argument("scene", help=_scene_help())
     run.add_argument("--resolution", type=int, help="particles across the scene's reference length (>= 1; each "
                                                     "scene has its own minimum)")
@@ -118,6 +121,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--print-config", action="store_true", help="print the full config as TOML and exit")
     run.add_argument("--quiet", action="store_true", help="no progress bar, no log lines")
     run.add_argument("--json", action="store_true", help="print the summary as JSON")
+    run.add_argument("--overwrite", action="store_true",
+                     help="replace the run file and its pictures even if another scene or config wrote them")
     run.add_argument("--resume", action="store_true",
                      help="continue an interrupted run from its last complete frame (OUT.partial and "
                           "OUT.resume.pt), bitwise as if uninterrupted; same scene, options and --frames; "
@@ -183,16 +188,21 @@ def _output(args: argparse.Namespace, config: object, name: str) -> tuple[Path, 
         return args.out, "--out", frames
     if output is not None and output.path is not None:
         return Path(output.path), "output.path", frames
-    # A scene file's own name tells its runs apart (several files may describe "custom" scenes).
-    source = scene_file(args.scene) if output is not None else Path(args.scene)
-    stem = source.stem if output is not None and source.suffix == ".toml" else name
+    # The one rule: a scene file's stem names its run (several files may describe one scene), a built-in
+    # scene's name names its run.
+    from torchsph.cases import CASES
+
+    stem = name if str(args.scene) in CASES else scene_file(args.scene).stem
     return Path("runs") / f"{stem}.h5", "the default run file", frames
 
 
-def _output_file(field: str, path: Path) -> Path:
+def _output_file(field: str, path: Path, *, run_file: bool = False) -> Path:
     """``path`` checked before any compute: not a directory, its folder made and writable; ``field`` names
-    where it came from (``--out``)."""
+    where it came from (``--out``). A run file's name leaves room for its picture and ParaView index."""
     require(not path.is_dir(), field, "a file path, not a directory", str(path))
+    if run_file:
+        require(path.suffix.lower() not in (".png", ".xdmf"), field,
+                "a run file path other than its picture (.png) and ParaView index (.xdmf)", str(path))
     folder = next(parent for parent in path.absolute().parents if parent.exists())
     require(folder.is_dir(), field, f"a path through directories ({folder} is a file)", str(path))
     require(os.access(folder, os.W_OK), field, f"a path this user can write ({folder} is not writable)", str(path))
@@ -214,6 +224,7 @@ def _check_run_options(args: argparse.Namespace) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from torchsph.api import resolve_config, run
+    from torchsph.io.resume import OutputExists
     from torchsph.scene.files import config_to_toml, scene_name
 
     _check_run_options(args)
@@ -225,23 +236,28 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     name = scene_name(config)
     out, field, frames = _output(args, config, name)
-    _output_file(field, out)
+    _output_file(field, out, run_file=True)
     try:
-        result = run(config, out=out, frame_count=frames, progress=not args.quiet,
-                     resume=args.resume, max_steps=args.max_steps, device=device, dtype=args.dtype)
+        result = run(config, out=out, frame_count=frames, progress=not args.quiet, resume=args.resume,
+                     max_steps=args.max_steps, device=device, dtype=args.dtype, overwrite=args.overwrite)
+    except OutputExists as exc:
+        raise exc.asking("--overwrite") from None
     except KeyboardInterrupt:
         print(f"torchsph: interrupted; rerun the same command with --resume to continue {out}", file=sys.stderr)
         return 130
     s = result.summary
+    picture = None if result.picture is None else str(result.picture)
     if args.json:
-        print(json.dumps({**s, "run_file": str(out)}, indent=2))
+        print(json.dumps({**s, "run_file": str(out), "picture": picture}, indent=2))
     elif not args.quiet:
         print(f"{name}: {s['num_particles']} particles ({s['num_fluid']} fluid), {s['steps']} steps, "
               f"t = {s['simulated_time_s']:.4g} s")
         print(f"wall time {s['wall_time_s']:.1f} s, {s['particle_steps_per_s']:.3g} particle-steps/s")
         for key, value in s["metrics"].items():
             print(f"  {key}: {value:.4g}")
-        print(f"run file: {out} (picture: {out.with_suffix('.png')})")
+        if s["resumed"]:
+            print(f"resumed from frame {s['resumed_from_frame']} (step {s['resumed_from_step']})")
+        print(f"run file: {out}" + (f" (picture: {picture})" if picture is not None else ""))
     return 0
 
 

@@ -12,6 +12,7 @@ frames and steps bitwise those of an uninterrupted run.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 from pathlib import Path
@@ -20,11 +21,14 @@ from typing import Callable, Generic, Protocol, TypeVar
 import numpy as np
 import torch
 
-from torchsph.io.runfile import RunFileWriter, partial_path
+import h5py
+
+from torchsph.io.runfile import RunFileWriter, _config_difference, _to_json, partial_path
 from torchsph.trajectory import Frame, FrameWriter, LoopCheckpoint, frame_of
 from torchsph.trajectory.atomic import remove_dead_temporaries
 
-__all__ = ["ResumableWriter", "ResumableOutput", "checkpoint_path", "open_resumable", "open_run_file"]
+__all__ = ["ResumableWriter", "ResumableOutput", "OutputExists", "check_replaceable", "checkpoint_path",
+           "open_resumable", "open_run_file"]
 
 logger = logging.getLogger(__name__)
 
@@ -155,3 +159,70 @@ def open_run_file(out: str | os.PathLike[str], *, particle_type: torch.Tensor, c
         reopen=lambda frames: RunFileWriter.reopen(out, particle_type=particle_type, config=config,
                                                    num_frames=frames),
         device=device, what=f"run file {partial_path(out)}")
+
+
+class OutputExists(ValueError):
+    """A run file (or its picture) exists from another run: replacing it needs ``option``.
+
+    ``reason`` says what differs; :meth:`asking` restates the refusal for another spelling of the option.
+    """
+
+    def __init__(self, path: Path, reason: str, option: str = "overwrite=True") -> None:
+        self.path = Path(path)
+        self.reason = reason
+        self.option = option
+        super().__init__(f"{path} {reason}; pass {option} to replace it, or write elsewhere")
+
+    def asking(self, option: str) -> "OutputExists":
+        return OutputExists(self.path, self.reason, option)
+
+
+def _stored_run(path: Path) -> tuple[dict, dict | None] | None:
+    """The config and ``request`` of a run file, or ``None`` if it is not one that can be read."""
+    try:
+        with h5py.File(path, "r") as f:
+            config = json.loads(_attr_str(f.attrs["config"]))
+            summary = json.loads(_attr_str(f.attrs["summary"])) if "summary" in f.attrs else {}
+    except (OSError, KeyError, ValueError):
+        return None
+    return config, summary.get("request") if isinstance(summary, dict) else None
+
+
+def _attr_str(value: object) -> str:
+    return value.decode("utf-8") if isinstance(value, bytes) else str(value)
+
+
+def check_replaceable(out: str | os.PathLike[str], *, config: dict, request: dict, pictures: tuple[Path, ...] = (),
+                      overwrite: bool = False) -> None:
+    """Refuse, before any compute, to replace a run file at ``out`` that another run wrote.
+
+    The same run (the stored config and ``request``, the frame schedule and step limit that shape
+    the file, equal to these) is rerun in place: its file is replaced atomically at commit and holds
+    the same frames. Anything else at ``out`` (another config, another request, a file that is not a
+    run file), and ``pictures`` present where no run file is, is replaced only with ``overwrite``.
+
+    Raises:
+        OutputExists: naming what differs.
+    """
+    out = Path(out)
+    if overwrite:
+        return
+    if not out.exists():
+        for picture in pictures:
+            if picture.exists():
+                raise OutputExists(picture, f"exists and is not drawn from a run file {out}")
+        return
+    stored = _stored_run(out)
+    if stored is None:
+        raise OutputExists(out, "exists and is not a torchsph run file")
+    stored_config, stored_request = stored
+    wanted = json.loads(_to_json(config, "config"))
+    if stored_config != wanted:
+        raise OutputExists(out, f"was written from another scene or config ({_config_difference(stored_config, wanted)})")
+    wanted_request = json.loads(_to_json(request, "request"))
+    if stored_request != wanted_request:
+        if stored_request is None:
+            raise OutputExists(out, "was written without a record of its frames and step limit")
+        raise OutputExists(out, f"was written with other output settings "
+                                f"({_config_difference(stored_request, wanted_request)})")
+
