@@ -17,6 +17,7 @@ from torchsph.checks import finite_float, integer, require
 from torchsph.datasets import generate as _generate
 from torchsph.datasets.generate import DatasetRecipe, GenerationReport
 from torchsph.integrate.loop import simulate
+from torchsph.integrate.memory import check_run_memory
 from torchsph.io.lock import output_lock
 from torchsph.io.resume import check_replaceable, checkpoint_path, open_run_file
 from torchsph.io.runfile import RunFileFrames, partial_path
@@ -261,6 +262,7 @@ def run(
     if dtype is not None:  # into the config: the run file records it and a resume must match it
         overrides["dtype"] = str(dtype).removeprefix("torch.")
     config = resolve_config(scene, t_end=t_end, **overrides)
+    _check_memory_before_building(config, device)
     # What shapes the run file besides the config: recorded in its summary, compared on a rerun.
     request = {"frame_count": frame_count, "frame_interval_s": frame_interval, "max_steps": max_steps}
     if out is None:
@@ -280,6 +282,8 @@ def _run(config: object, out: Path | None, request: dict, *, frame_interval: flo
          device: torch.device | None) -> RunResult:
     """``run`` after its checks (and, writing ``out``, holding its lock)."""
     built = build_scene(config, device=device)
+    check_run_memory(built.state.num_particles, built.state.dim, built.solver, shifting=_shifting(config),
+                     device=like_device(built), what=f"{built.name} ({built.state.num_particles} particles)")
     output = getattr(config, "output", None)
     if frame_count is not None:
         frame_interval = built.t_end / frame_count
@@ -343,6 +347,52 @@ def _run(config: object, out: Path | None, request: dict, *, frame_interval: flo
             logger.warning("no XDMF index written: %s", exc)
         picture = _save_pictures(built, RunFileFrames(out, like=like), out)
     return RunResult(built, frames if frames is not None else RunFileFrames(out, like=like), summary, out, picture)
+
+
+def like_device(scene: Scene) -> torch.device:
+    return scene.state.position.device
+
+
+def _shifting(config: object) -> bool:
+    return bool(getattr(config, "shifting", 0.0))
+
+
+# A coarse build this fine or finer costs next to nothing; the particle counts of finer ones are
+# extrapolated from it, so an absurd resolution is refused without sampling its particles.
+_COARSE_RESOLUTION = 16
+
+
+def _check_memory_before_building(config: object, device: torch.device | None) -> None:
+    """Refuse a scene whose estimated memory exceeds what is available, before sampling its particles.
+
+    The particle count comes from a coarse build of the same scene: fluid particles scale as the
+    refinement to the power d, wall particles (a fixed number of layers) as its power d - 1. Scenes
+    no finer than the coarse build are checked after their own build instead.
+    """
+    if hasattr(config, "resolution") and isinstance(config.resolution, int):
+        key, value = "resolution", config.resolution
+        if value <= _COARSE_RESOLUTION:
+            return
+        coarse_value, scale = _COARSE_RESOLUTION, value / _COARSE_RESOLUTION
+    elif hasattr(config, "spacing") and hasattr(config, "domain"):
+        key, value = "spacing", config.spacing
+        extent = min(u - l for l, u in zip(config.domain.lower, config.domain.upper))
+        coarse_value = extent / _COARSE_RESOLUTION
+        if value >= coarse_value:
+            return
+        scale = coarse_value / value
+    else:
+        return
+    try:
+        coarse = build_scene(with_overrides(config, **{key: coarse_value}))
+    except ValueError:  # the coarse scene is not a valid one (e.g. below a case's minimum): build it and see
+        return
+    state = coarse.state
+    dim = state.dim
+    fluid = int(state.is_fluid.sum())
+    estimate = fluid * scale ** dim + (state.num_particles - fluid) * scale ** (dim - 1)
+    check_run_memory(int(estimate), dim, config.solver, shifting=_shifting(config), device=device,
+                     what=f"{key} = {value}")
 
 
 def scene_metrics(scene: Scene, frames: Sequence[Frame]) -> dict:
