@@ -183,8 +183,8 @@ def test_the_api_asks_for_overwrite_too(tmp_path, no_pictures):
     torchsph.run("dam-break", resolution=6, t_end=0.01, frame_count=2, out=out)
     with pytest.raises(OutputExists, match=r"t_end: 0\.01 in the file, 0\.02 now\); pass overwrite=True"):
         torchsph.run("dam-break", resolution=6, t_end=0.02, frame_count=2, out=out)
-    assert torchsph.run("dam-break", resolution=6, t_end=0.02, frame_count=2, out=out, overwrite=True).summary["simulated_time_s"] \
-        == pytest.approx(0.02)
+    result = torchsph.run("dam-break", resolution=6, t_end=0.02, frame_count=2, out=out, overwrite=True)
+    assert result.summary["simulated_time_s"] == pytest.approx(0.02)
 
 
 # ---------------------------------------------------------------------------------------- one writer

@@ -283,7 +283,7 @@ def _run(config: object, out: Path | None, request: dict, *, frame_interval: flo
     """``run`` after its checks (and, writing ``out``, holding its lock)."""
     built = build_scene(config, device=device)
     check_run_memory(built.state.num_particles, built.state.dim, built.solver, shifting=_shifting(config),
-                     device=like_device(built), what=f"{built.name} ({built.state.num_particles} particles)")
+                     device=built.state.position.device, what=f"the {built.name} scene")
     output = getattr(config, "output", None)
     if frame_count is not None:
         frame_interval = built.t_end / frame_count
@@ -349,50 +349,65 @@ def _run(config: object, out: Path | None, request: dict, *, frame_interval: flo
     return RunResult(built, frames if frames is not None else RunFileFrames(out, like=like), summary, out, picture)
 
 
-def like_device(scene: Scene) -> torch.device:
-    return scene.state.position.device
-
-
 def _shifting(config: object) -> bool:
     return bool(getattr(config, "shifting", 0.0))
 
 
-# A coarse build this fine or finer costs next to nothing; the particle counts of finer ones are
-# extrapolated from it, so an absurd resolution is refused without sampling its particles.
+# The coarse build that sizes a finer scene before its particles are sampled (so an absurd resolution
+# is refused at once): a few thousand particles at most, even in 3D.
 _COARSE_RESOLUTION = 16
+_COARSE_FLUID = 200
+_SPACING_LADDER = (256.0, 64.0, 16.0, 4.0)
+
+
+def _coarse_scene(config: object, key: str, value: float) -> Scene | None:
+    try:
+        return build_scene(with_overrides(config, **{key: value}))
+    except ValueError:  # e.g. below a case's minimum resolution, or no fluid at that spacing
+        return None
+
+
+def _estimated_particles(config: object) -> tuple[str, int, int] | None:
+    """``(what sized it, particles, d)`` of a scene finer than a coarse build of it, without sampling it.
+
+    Fluid particles scale as the refinement to the power d, wall particles (a fixed number of layers)
+    as its power d - 1, from a coarse build: at ``_COARSE_RESOLUTION`` particles across, or at the
+    coarsest of a ladder of multiples of the spacing that still holds ``_COARSE_FLUID`` fluid
+    particles. ``None`` for a scene no finer than its coarse build (its own build is as cheap).
+    """
+    resolution = getattr(config, "resolution", None)
+    key = next((name for name in ("spacing", "particle_spacing") if isinstance(getattr(config, name, None), float)),
+               None)
+    if isinstance(resolution, int) and not isinstance(resolution, bool):
+        if resolution <= _COARSE_RESOLUTION:
+            return None
+        key, value, scale = "resolution", resolution, resolution / _COARSE_RESOLUTION
+        coarse = _coarse_scene(config, key, _COARSE_RESOLUTION)
+    elif key is not None:
+        value = getattr(config, key)
+        coarse = None
+        for scale in _SPACING_LADDER:
+            coarse = _coarse_scene(config, key, value * scale)
+            if coarse is not None and int(coarse.state.is_fluid.sum()) >= _COARSE_FLUID:
+                break
+        else:
+            return None
+    else:
+        return None
+    if coarse is None:
+        return None
+    state = coarse.state
+    fluid = int(state.is_fluid.sum())
+    count = fluid * scale ** state.dim + (state.num_particles - fluid) * scale ** (state.dim - 1)
+    return f"{key} = {value}", int(round(count)), state.dim
 
 
 def _check_memory_before_building(config: object, device: torch.device | None) -> None:
-    """Refuse a scene whose estimated memory exceeds what is available, before sampling its particles.
-
-    The particle count comes from a coarse build of the same scene: fluid particles scale as the
-    refinement to the power d, wall particles (a fixed number of layers) as its power d - 1. Scenes
-    no finer than the coarse build are checked after their own build instead.
-    """
-    if hasattr(config, "resolution") and isinstance(config.resolution, int):
-        key, value = "resolution", config.resolution
-        if value <= _COARSE_RESOLUTION:
-            return
-        coarse_value, scale = _COARSE_RESOLUTION, value / _COARSE_RESOLUTION
-    elif hasattr(config, "spacing") and hasattr(config, "domain"):
-        key, value = "spacing", config.spacing
-        extent = min(u - l for l, u in zip(config.domain.lower, config.domain.upper))
-        coarse_value = extent / _COARSE_RESOLUTION
-        if value >= coarse_value:
-            return
-        scale = coarse_value / value
-    else:
-        return
-    try:
-        coarse = build_scene(with_overrides(config, **{key: coarse_value}))
-    except ValueError:  # the coarse scene is not a valid one (e.g. below a case's minimum): build it and see
-        return
-    state = coarse.state
-    dim = state.dim
-    fluid = int(state.is_fluid.sum())
-    estimate = fluid * scale ** dim + (state.num_particles - fluid) * scale ** (dim - 1)
-    check_run_memory(int(estimate), dim, config.solver, shifting=_shifting(config), device=device,
-                     what=f"{key} = {value}")
+    """Refuse a scene whose estimated memory exceeds what is available, before sampling its particles."""
+    estimate = _estimated_particles(config)
+    if estimate is not None:
+        what, count, dim = estimate
+        check_run_memory(count, dim, config.solver, shifting=_shifting(config), device=device, what=what)
 
 
 def scene_metrics(scene: Scene, frames: Sequence[Frame]) -> dict:
