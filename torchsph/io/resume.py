@@ -218,7 +218,8 @@ def check_replaceable(out: str | os.PathLike[str], *, config: dict, request: dic
     stored_config, stored_request = stored
     wanted = json.loads(_to_json(config, "config"))
     if stored_config != wanted:
-        raise OutputExists(out, f"was written from another scene or config ({_config_difference(stored_config, wanted)})")
+        difference = _config_difference(stored_config, wanted)
+        raise OutputExists(out, f"was written from another scene or config ({difference})")
     wanted_request = json.loads(_to_json(request, "request"))
     if stored_request != wanted_request:
         if stored_request is None:
