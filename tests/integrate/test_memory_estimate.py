@@ -18,29 +18,34 @@ from torchsph.scene.scene import SolverSettings
 
 REPO = Path(__file__).resolve().parents[2]
 
-# The peak resident memory of stepping a scene (Verlet rebuilds included) over that of the built scene,
-# as the command line runs it (retained freed memory), against the estimate.
+# The anonymous memory of stepping a scene (Verlet rebuilds included) over that of the built scene, as
+# the command line runs it. With freed memory retained (never returned to the kernel) the anonymous
+# resident memory after the steps is their high-water mark. File-backed pages (the libraries' code)
+# are left out: how many of them a process maps depends on what other processes left in the page cache.
 _PEAK = """
-import json, resource, sys, torch
+import json, sys, torch
 from torchsph.api import build_scene, resolve_config
 from torchsph.backend import retain_freed_memory
 from torchsph.integrate.loop import simulate
 from torchsph.integrate.memory import run_memory_bytes
-retain_freed_memory()
+
+def anonymous():
+    return [int(line.split()[1]) * 1024 for line in open("/proc/self/status") if line.startswith("RssAnon")][0]
+
+assert retain_freed_memory()
 torch.set_num_threads(1)
 config = resolve_config(sys.argv[1], resolution=int(sys.argv[2]), dtype=sys.argv[3])
 scene = build_scene(config)
-start = [int(line.split()[1]) * 1024 for line in open("/proc/self/status") if line.startswith("VmRSS")][0]
+start = anonymous()
 for _ in simulate(scene, max_steps=12, progress=False, frame_interval=1e9):
     pass
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 estimate = run_memory_bytes(scene.state.num_particles, scene.state.dim, scene.solver,
                             shifting=bool(getattr(config, "shifting", 0.0)))
-print(json.dumps({"measured": peak - start, "estimate": estimate}))
+print(json.dumps({"measured": anonymous() - start, "estimate": estimate}))
 """
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/status")
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc and /proc/self/status")
 @pytest.mark.parametrize("scene, resolution, dtype", [("dam-break", 40, "float64"), ("taylor-green-3d", 12, "float32")])
 def test_the_estimate_is_the_measured_peak_within_a_factor(scene, resolution, dtype):
     done = subprocess.run([sys.executable, "-c", _PEAK, scene, str(resolution), dtype], capture_output=True, text=True,
