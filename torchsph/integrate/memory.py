@@ -6,7 +6,7 @@ geometry and the per-pair terms of each stage, and at a rebuild the candidate pa
 stencil, which outnumber the kept pairs by the stencil's volume over the sphere's (more so in 3D).
 The estimate counts those arrays per Verlet pair, as int64 index arrays and float arrays of the
 scene's dtype, plus the particles' own state; ``tests/integrate/test_memory_estimate.py`` holds it
-against the peak resident memory of small runs.
+against the anonymous memory high-water mark of small runs.
 """
 
 from __future__ import annotations
