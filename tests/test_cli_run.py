@@ -229,11 +229,11 @@ def test_a_second_writer_is_refused_and_a_killed_one_leaves_no_lock(place, capsy
 
 def test_a_run_larger_than_the_machine_is_refused_before_its_particles_exist(place, capsys):
     start = time.monotonic()
-    line = _error_line(capsys, ["run", "dam-break", "--resolution", "100000", "--out", "big.h5", "--quiet"])
+    line = _error_line(capsys, ["run", "dam-break", "--resolution", "100000", "--quiet"])
     assert time.monotonic() - start < 5
     assert line.startswith("torchsph: error: resolution = 100000: the run's estimated memory must fit the "), line
     assert " available, got " in line and "particles, 42 neighbours each)" in line
-    assert list(place.iterdir()) == []
+    assert list(place.iterdir()) == []  # not even runs/
 
 
 # ------------------------------------------------------------------------------------------ no matplotlib
@@ -278,7 +278,7 @@ def test_json_says_whether_and_where_a_run_resumed(place, capsys, monkeypatch, n
     capsys.readouterr()
     assert main(argv + ["--resume"]) == 0
     summary = json.loads(capsys.readouterr().out)
-    assert summary["resumed"] is True and summary["resumed_from_frame"] == 3
+    assert summary["resumed"] is True and summary["resumed_from_frame"] == 2  # the last of the 3 kept frames
     assert summary["resumed_from_step"] == appended[-1].step
     assert main(argv) == 0  # the same run again, from t = 0
     summary = json.loads(capsys.readouterr().out)

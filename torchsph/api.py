@@ -224,7 +224,8 @@ def run(
 
     Without ``resume``, an earlier partial file and checkpoint at ``out`` are replaced. One process at a
     time writes ``out``: it holds ``<out>.lock`` (``torchsph.io.lock``) from before the scene is built to
-    the end. The summary says whether the run ``resumed`` and from which frame and step.
+    the end. The summary says whether the run ``resumed`` and from which frame (its last kept one,
+    0-based) and step.
 
     Raises:
         ValueError: ``t_end``, ``frame_interval`` or ``frame_count`` not finite and > 0, ``max_steps`` < 0,
@@ -321,7 +322,7 @@ def _run(config: object, out: Path | None, request: dict, *, frame_interval: flo
             "max_dt_s": stats.max_dt,
             "simulated_time_s": series[-1].time,
             "resumed": checkpoint is not None,
-            "resumed_from_frame": None if checkpoint is None else checkpoint.frames,
+            "resumed_from_frame": None if checkpoint is None else checkpoint.frames - 1,  # its last kept frame
             "resumed_from_step": None if checkpoint is None else checkpoint.step,
             "request": request,
             "metrics": scene_metrics(built, series),

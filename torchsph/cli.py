@@ -50,7 +50,7 @@ def _suggestion(given: str, names: list[str]) -> str:
 
 class _Parser(argparse.ArgumentParser):
     """An ``ArgumentParser`` whose usage errors are one line, ``<prog>: error: <flag> must be <allowed>, got
-    <value>``, exit status 2 (argparse prints the usage and its own wording; ``--help`` shows the usage)."""
+    <value>``, exit status 2, in place of argparse's usage block and wording (``--help`` shows the usage)."""
 
     def error(self, message: str) -> "NoReturn":  # type: ignore[override]
         self.exit(2, f"{self.prog}: error: {self.one_line(message)}\n")
@@ -197,8 +197,9 @@ def _output(args: argparse.Namespace, config: object, name: str) -> tuple[Path, 
 
 
 def _output_file(field: str, path: Path, *, run_file: bool = False) -> Path:
-    """``path`` checked before any compute: not a directory, its folder made and writable; ``field`` names
-    where it came from (``--out``). A run file's name leaves room for its picture and ParaView index."""
+    """``path`` checked before any compute: not a directory, its folder writable (and made, except for a run
+    file: ``torchsph.run`` makes it once the run is found to fit); ``field`` names where it came from
+    (``--out``). A run file's name leaves room for its picture and ParaView index."""
     require(not path.is_dir(), field, "a file path, not a directory", str(path))
     if run_file:
         require(path.suffix.lower() not in (".png", ".xdmf"), field,
@@ -206,7 +207,8 @@ def _output_file(field: str, path: Path, *, run_file: bool = False) -> Path:
     folder = next(parent for parent in path.absolute().parents if parent.exists())
     require(folder.is_dir(), field, f"a path through directories ({folder} is a file)", str(path))
     require(os.access(folder, os.W_OK), field, f"a path this user can write ({folder} is not writable)", str(path))
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if not run_file:
+        path.parent.mkdir(parents=True, exist_ok=True)
     return path
 
 
