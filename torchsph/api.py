@@ -362,8 +362,8 @@ _SPACING_LADDER = (256.0, 64.0, 16.0, 4.0)
 
 
 def _coarse_scene(config: object, key: str, value: float) -> Scene | None:
-    try:
-        return build_scene(with_overrides(config, **{key: value}))
+    try:  # on the CPU whatever the run's device (or torch's default device) is: only its counts are read
+        return build_scene(with_overrides(config, **{key: value}), device=torch.device("cpu"))
     except ValueError:  # e.g. below a case's minimum resolution, or no fluid at that spacing
         return None
 
