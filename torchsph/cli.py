@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import difflib
 import json
 import logging
 import os
+import re
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 from torchsph._version import __version__
 from torchsph.backend import retain_freed_memory
@@ -38,8 +41,60 @@ def _device(args: argparse.Namespace):
         raise ValueError(f"--device: {exc}") from None
 
 
+_TYPE_NAMES = {"int": "an integer", "float": "a number", "Path": "a path"}
+
+
+def _suggestion(given: str, names: list[str]) -> str:
+    """``"; did you mean X?"`` for the closest of ``names`` (difflib), else ``""``."""
+    close = difflib.get_close_matches(given, names, n=1)
+    return f"; did you mean {close[0]}?" if close else ""
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose usage errors are one line, ``<prog>: error: <flag> must be <allowed>, got
+    <value>``, exit status 2, in place of argparse's usage block and wording (``--help`` shows the usage)."""
+
+    def error(self, message: str) -> "NoReturn":  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {self.one_line(message)}\n")
+
+    def options(self) -> list[str]:
+        return [name for action in self._actions for name in action.option_strings]
+
+    def one_line(self, message: str) -> str:
+        """argparse's message in the house format, with a close name where a name was mistyped."""
+        if match := re.fullmatch(r"argument (\S+): invalid (\w+) value: (.*)", message):
+            flag, kind, value = match.groups()
+            return f"{flag} must be {_TYPE_NAMES.get(kind, kind)}, got {value}"
+        if match := re.fullmatch(r"argument (\S+): invalid choice: (.*?) \(choose from (.*)\)", message):
+            flag, value, choices = match.groups()
+            names = [c.strip().strip("'\"") for c in choices.split(",")]
+            hint = _suggestion(value.strip("'\""), names)
+            return f"{flag} must be one of {', '.join(names)}, got {value}{hint}"
+        if match := re.fullmatch(r"argument (\S+): expected one argument", message):
+            return f"{match.group(1)} must be followed by a value, got none"
+        if match := re.fullmatch(r"argument (\S+): ignored explicit argument (.*)", message):
+            return f"{match.group(1)} takes no value, got {match.group(2)}"
+        if match := re.fullmatch(r"the following arguments are required: (.*)", message):
+            names = match.group(1).split(", ")
+            helps = {name: action.help for action in self._actions if action.help
+                     for name in (action.dest, action.metavar, *action.option_strings)}
+            first = names[0]
+            what = helps.get(first, f"see {self.prog} --help")
+            return f"missing {first}: {what}" if len(names) == 1 else f"missing {', '.join(names)} ({first}: {what})"
+        if match := re.fullmatch(r"unrecognized arguments: (.*)", message):
+            first = match.group(1).split()[0]
+            if first.startswith("-"):
+                flag = first.split("=", 1)[0]
+                hint = _suggestion(flag, self.options())
+                return f"{flag} is not an option of {self.prog}{hint or f' (see {self.prog} --help)'}"
+            return f"unexpected argument {first!r} (see {self.prog} --help)"
+        return " ".join(message.split())
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="torchsph", description="EISPH fluid solver in PyTorch")
+    # No abbreviated flags: --frame would silently mean --frames, and a new flag could change what an
+    # abbreviation means; a mistyped flag gets a close-name suggestion instead.
+    parser = _Parser(prog="torchsph", description="EISPH fluid solver in PyTorch", allow_abbrev=False)
     parser.add_argument("--version", action="version", version=f"torchsph {__version__}")
     parser.add_argument("--debug", action="store_true",
                         help="on an error, show the traceback (also with the environment variable TORCHSPH_DEBUG=1)")
@@ -48,7 +103,10 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Run a scene; writes an HDF5 run file and a PNG beside it. The run file is "
                                      "--out, else the scene file's [output] path, else runs/<scene file stem>.h5 "
                                      "(runs/<scene name>.h5 for a built-in scene). --frames N writes N + 1 frames, "
-                                     "t = 0 included, evenly spaced over the run.")
+                                     "t = 0 included, evenly spaced over the run. A run file written by the same "
+                                     "scene, config, --frames and --max-steps is rerun in place; one from another "
+                                     "run (or any other file there) is replaced only with --overwrite. One run at a "
+                                     "time writes a file (OUT.lock holds its pid).")
     run.add_argument("scene", help=_scene_help())
     run.add_argument("--resolution", type=int, help="particles across the scene's reference length (>= 1; each "
                                                     "scene has its own minimum)")
@@ -65,6 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--print-config", action="store_true", help="print the full config as TOML and exit")
     run.add_argument("--quiet", action="store_true", help="no progress bar, no log lines")
     run.add_argument("--json", action="store_true", help="print the summary as JSON")
+    run.add_argument("--overwrite", action="store_true",
+                     help="replace the run file and its pictures even if another scene or config wrote them")
     run.add_argument("--resume", action="store_true",
                      help="continue an interrupted run from its last complete frame (OUT.partial and "
                           "OUT.resume.pt), bitwise as if uninterrupted; same scene, options and --frames; "
@@ -127,6 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--quiet", action="store_true", help="no log lines, no output")
     plot.add_argument("--json", action="store_true", help="print the written path as JSON")
     for command in (run, dataset, render, plot):  # also after the subcommand; SUPPRESS keeps the top-level value
+        command.allow_abbrev = False
         command.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                              help="on an error, show the traceback")
     return parser
@@ -145,20 +206,27 @@ def _output(args: argparse.Namespace, config: object, name: str) -> tuple[Path, 
         return args.out, "--out", frames
     if output is not None and output.path is not None:
         return Path(output.path), "output.path", frames
-    # A scene file's own name tells its runs apart (several files may describe "custom" scenes).
-    source = scene_file(args.scene) if output is not None else Path(args.scene)
-    stem = source.stem if output is not None and source.suffix == ".toml" else name
+    # The one rule: a scene file's stem names its run (several files may describe one scene), a built-in
+    # scene's name names its run.
+    from torchsph.cases import CASES
+
+    stem = name if str(args.scene) in CASES else scene_file(args.scene).stem
     return Path("runs") / f"{stem}.h5", "the default run file", frames
 
 
-def _output_file(field: str, path: Path) -> Path:
-    """``path`` checked before any compute: not a directory, its folder made and writable; ``field`` names
-    where it came from (``--out``)."""
+def _output_file(field: str, path: Path, *, run_file: bool = False) -> Path:
+    """``path`` checked before any compute: not a directory, its folder writable (and made, except for a run
+    file: ``torchsph.run`` makes it once the run is found to fit); ``field`` names where it came from
+    (``--out``). A run file's name leaves room for its picture and ParaView index."""
     require(not path.is_dir(), field, "a file path, not a directory", str(path))
+    if run_file:
+        require(path.suffix.lower() not in (".png", ".xdmf"), field,
+                "a run file path other than its picture (.png) and ParaView index (.xdmf)", str(path))
     folder = next(parent for parent in path.absolute().parents if parent.exists())
     require(folder.is_dir(), field, f"a path through directories ({folder} is a file)", str(path))
     require(os.access(folder, os.W_OK), field, f"a path this user can write ({folder} is not writable)", str(path))
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if not run_file:
+        path.parent.mkdir(parents=True, exist_ok=True)
     return path
 
 
@@ -176,6 +244,7 @@ def _check_run_options(args: argparse.Namespace) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from torchsph.api import resolve_config, run
+    from torchsph.io.resume import OutputExists
     from torchsph.scene.files import config_to_toml, scene_name
 
     _check_run_options(args)
@@ -187,23 +256,28 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     name = scene_name(config)
     out, field, frames = _output(args, config, name)
-    _output_file(field, out)
+    _output_file(field, out, run_file=True)
     try:
-        result = run(config, out=out, frame_count=frames, progress=not args.quiet,
-                     resume=args.resume, max_steps=args.max_steps, device=device, dtype=args.dtype)
+        result = run(config, out=out, frame_count=frames, progress=not args.quiet, resume=args.resume,
+                     max_steps=args.max_steps, device=device, dtype=args.dtype, overwrite=args.overwrite)
+    except OutputExists as exc:
+        raise exc.asking("--overwrite") from None
     except KeyboardInterrupt:
         print(f"torchsph: interrupted; rerun the same command with --resume to continue {out}", file=sys.stderr)
         return 130
     s = result.summary
+    picture = None if result.picture is None else str(result.picture)
     if args.json:
-        print(json.dumps({**s, "run_file": str(out)}, indent=2))
+        print(json.dumps({**s, "run_file": str(out), "picture": picture}, indent=2))
     elif not args.quiet:
         print(f"{name}: {s['num_particles']} particles ({s['num_fluid']} fluid), {s['steps']} steps, "
               f"t = {s['simulated_time_s']:.4g} s")
         print(f"wall time {s['wall_time_s']:.1f} s, {s['particle_steps_per_s']:.3g} particle-steps/s")
         for key, value in s["metrics"].items():
             print(f"  {key}: {value:.4g}")
-        print(f"run file: {out} (picture: {out.with_suffix('.png')})")
+        if s["resumed"]:
+            print(f"resumed from frame {s['resumed_from_frame']} (step {s['resumed_from_step']})")
+        print(f"run file: {out}" + (f" (picture: {picture})" if picture is not None else ""))
     return 0
 
 
@@ -332,11 +406,21 @@ def _os_error_line(exc: OSError) -> str:
     return _one_line(str(exc))
 
 
+def _parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """``parser.parse_args``, an unknown flag reported by its own subcommand (which knows the close names)."""
+    args, extras = parser.parse_known_args(argv)
+    if extras:
+        commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+        command = commands.get(args.command, parser)
+        command.error(f"unrecognized arguments: {' '.join(extras)}")
+    return args
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; an error is one line on stderr (exit 2; 1 for a blow-up), with its traceback
     under ``--debug`` or ``TORCHSPH_DEBUG=1``."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = _parse(parser, argv)
     if args.command is None:
         parser.print_help()
         return 0
