@@ -7,6 +7,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -70,7 +71,7 @@ def error_line(capsys, argv) -> str:
         main(argv)
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
-    assert len(err.splitlines()) == 1 and err.startswith("torchsph: error:") and "Traceback" not in err, err
+    assert len(err.splitlines()) == 1 and re.match(r"torchsph( \w+)?: error: ", err) and "Traceback" not in err, err
     return err.strip()
 
 
@@ -167,18 +168,13 @@ BAD_FLAGS = [
     (["--t-end", "nan"], "--t-end must be a finite number"),
     (["--t-end", "inf"], "--t-end must be a finite number"),
     (["--t-end", "0.1"], "--t-end must be >= 0.14 s (8 frames at the recipe's frame spacing 0.02 s"),
-    (["--statistics", "valid"], "argument --statistics: invalid choice"),
+    (["--statistics", "valid"], "--statistics must be one of train, all, got 'valid'"),
 ]
 
 
 @pytest.mark.parametrize("flags, message", BAD_FLAGS, ids=[" ".join(f) for f, _ in BAD_FLAGS])
 def test_bad_quick_flags_are_one_line_before_anything_is_written(place, capsys, flags, message):
-    if flags[0] == "--statistics":  # argparse's own usage error: two lines, exit 2
-        with pytest.raises(SystemExit) as exit_info:
-            main(["dataset", "tiny.toml", "--out", "data", *flags])
-        assert exit_info.value.code == 2 and message in capsys.readouterr().err
-    else:
-        assert message in error_line(capsys, ["dataset", "tiny.toml", "--out", "data", *flags, "--quiet"])
+    assert message in error_line(capsys, ["dataset", "tiny.toml", "--out", "data", *flags, "--quiet"])
     assert sorted(p.name for p in place.iterdir()) == ["tiny.toml"]
 
 
