@@ -295,6 +295,10 @@ def run(
         if output_file is not None:
             output_file.discard()
         raise
+    except OSError as exc:  # a write failed (a full disk): kept for a resume where the file is intact
+        if output_file is None:
+            raise
+        raise output_file.failed(exc) from exc
     except BaseException:
         if output_file is not None and output_file.interrupt():
             logger.warning("run interrupted: kept %s and %s; run again with resume=True (torchsph run ... "

@@ -26,13 +26,13 @@ from typing import Any, Callable, Sequence, Union
 import h5py
 import numpy as np
 
-from torchsph.io.h5frames import FrameStore
+from torchsph.io.h5frames import FrameStore, new_file
 from torchsph.trajectory import Frame
 from torchsph.trajectory.atomic import building
 from torchsph.datasets.lagrangebench import lagrangebench_particle_type, split_path
 
 __all__ = ["prepare_positions", "TrajectoryFileWriter", "write_trajectory_file", "read_trajectory_attrs", "FrameSegments",
-           "write_lagrangebench_split"]
+           "write_lagrangebench_split", "build_lagrangebench_split"]
 
 
 def prepare_positions(position: np.ndarray, periodic_box: Sequence[float] | None) -> np.ndarray:
@@ -275,22 +275,43 @@ def write_lagrangebench_split(directory: str | os.PathLike[str], split: str,
     target = split_path(directory, split)
     if len(trajectories) == 0:
         raise ValueError(f"split {split!r} needs at least one trajectory")
-    num_frames = None
     with building(target) as temporary:
-        with h5py.File(temporary, "w") as f:
-            for index, source in enumerate(trajectories):
-                name = f"{index:05d}"
-                if isinstance(source, FrameSegments):
-                    group = f.create_group(name)
-                    frames = _copy_segments(source, group)
-                else:
-                    with h5py.File(source, "r") as src:
-                        group = f.create_group(name)
-                        src.copy(src["position"], group, "position")
-                        src.copy(src["particle_type"], group, "particle_type")
-                        frames = int(src["position"].shape[0])
-                if num_frames is not None and frames != num_frames:
-                    raise ValueError(f"every trajectory of a split must have the same T: {split} has "
-                                     f"T = {num_frames}, trajectory {index} has T = {frames}")
-                num_frames = frames
+        build_lagrangebench_split(temporary, split, trajectories)
     return target
+
+
+def _stored_bytes(source: TrajectorySource) -> int:
+    """About the bytes ``source`` takes in a split file (its compressed share of the files it is read from)."""
+    if not isinstance(source, FrameSegments):
+        return os.path.getsize(source)
+    total = 0
+    for path in source.paths:
+        first, last = _segment_span(path)
+        used = max(0, min(last, source.stop) - max(first, source.start))
+        total += os.path.getsize(path) * used // max(1, last - first)
+    return total
+
+
+def build_lagrangebench_split(path: str | os.PathLike[str], split: str,
+                              trajectories: Sequence[TrajectorySource]) -> None:
+    """Write the split file of :func:`write_lagrangebench_split` at ``path`` itself (a temporary that the
+    caller commits). The room it needs is checked first (``torchsph.io.h5frames.new_file``)."""
+    if len(trajectories) == 0:
+        raise ValueError(f"split {split!r} needs at least one trajectory")
+    num_frames = None
+    with new_file(path, reserve=sum(_stored_bytes(source) for source in trajectories)) as f:
+        for index, source in enumerate(trajectories):
+            name = f"{index:05d}"
+            if isinstance(source, FrameSegments):
+                group = f.create_group(name)
+                frames = _copy_segments(source, group)
+            else:
+                with h5py.File(source, "r") as src:
+                    group = f.create_group(name)
+                    src.copy(src["position"], group, "position")
+                    src.copy(src["particle_type"], group, "particle_type")
+                    frames = int(src["position"].shape[0])
+            if num_frames is not None and frames != num_frames:
+                raise ValueError(f"every trajectory of a split must have the same T: {split} has "
+                                 f"T = {num_frames}, trajectory {index} has T = {frames}")
+            num_frames = frames

@@ -85,11 +85,12 @@ import torch
 from tqdm.auto import tqdm
 
 from torchsph.checks import fail, finite_float, integer, one_of, table
-from torchsph.trajectory.atomic import atomic_write_text, remove_dead_temporaries, remove_dead_temporaries_in
-from torchsph.datasets.bulk import FrameSegments, TrajectoryFileWriter, write_lagrangebench_split
+from torchsph.trajectory.atomic import (WriteError, atomic_write_text, commit_temporary, remove_dead_temporaries,
+                                       remove_dead_temporaries_in, temporary_sibling)
+from torchsph.datasets.bulk import FrameSegments, TrajectoryFileWriter, build_lagrangebench_split
 from torchsph.datasets.export import CaseExport, DatasetCase, randomised_state
 from torchsph.datasets.frames import wrap_into_box
-from torchsph.datasets.lagrangebench import SPLITS, LagrangeBenchWriter, lagrangebench_name
+from torchsph.datasets.lagrangebench import SPLITS, LagrangeBenchWriter, lagrangebench_name, split_path
 from torchsph.datasets.metadata import METADATA_FILENAME, DatasetMetadata, default_connectivity_radius
 from torchsph.backend import retain_freed_memory
 from torchsph.integrate.loop import simulate
@@ -506,6 +507,10 @@ def _frame_bar(total: int, seed: int, progress: bool, slot: int) -> tqdm:
                 disable=not progress, dynamic_ncols=True)
 
 
+#: How to continue a generation, in the message of a failed write.
+_RESUME_HINT = "rerun the same command to resume"
+
+
 def _generate_trajectory(recipe: DatasetRecipe, directory: Path, seed: int, *, progress: bool, slot: int,
                          device: torch.device | None = None) -> RunOutcome:
     scene, export, state = _prepare_run(recipe, seed, device)
@@ -525,6 +530,10 @@ def _generate_trajectory(recipe: DatasetRecipe, directory: Path, seed: int, *, p
     except SimulationError as exc:
         writer.abort()
         return _write_failure(directory, seed, exc)
+    except OSError as exc:  # a full disk: this seed's partial file goes, the committed trajectories stay
+        writer.abort()
+        raise WriteError(f"{exc}; the trajectories committed so far are kept: make room, then {_RESUME_HINT}",
+                         getattr(exc, "errno", None)) from exc
     except BaseException:
         writer.abort()
         raise
@@ -559,7 +568,8 @@ def _generate_long_run(recipe: DatasetRecipe, directory: Path, seed: int, *, pro
         checkpoint_path(path), resume=True, has_partial=partial_path(path).exists(),
         create=lambda: _trajectory_writer(path, scene, export, resumable=True),
         reopen=lambda frames: _trajectory_writer(path, scene, export, num_frames=frames),
-        device=scene.state.position.device, what=f"trajectory {partial_path(path)}", every=recipe.checkpoint_frames)
+        device=scene.state.position.device, what=f"trajectory {partial_path(path)}", every=recipe.checkpoint_frames,
+        partial_file=partial_path(path), resume_hint=_RESUME_HINT)
     stats = RunStats()
     started = wall_clock.perf_counter()
     bar = _frame_bar(total, seed, progress, slot)
@@ -579,6 +589,8 @@ def _generate_long_run(recipe: DatasetRecipe, directory: Path, seed: int, *, pro
     except SimulationError as exc:
         output.discard()
         return _write_failure(directory, seed, exc)
+    except OSError as exc:  # a full disk: kept for the rerun where the partial file is intact
+        raise output.failed(exc) from exc
     except BaseException:
         output.interrupt()
         raise
@@ -746,18 +758,36 @@ def _base_metadata(recipe: DatasetRecipe, scene: Scene, export: CaseExport, seed
 
 def _merge(directory: Path, recipe: DatasetRecipe, split_seeds: dict[str, tuple[int, ...]],
            failed: Sequence[int]) -> DatasetMetadata:
-    """Rank 0: the split files in one go each, then ``force.py`` and ``metadata.json``."""
-    (directory / METADATA_FILENAME).unlink(missing_ok=True)  # a half-merged directory never looks finished
+    """Rank 0: the split files in one go each, then ``force.py`` and ``metadata.json``.
+
+    All three split files are built under temporary names before any replaces its target: a merge
+    that fails (a full disk) leaves the earlier split files and ``metadata.json`` as they were. Only
+    then is ``metadata.json`` removed (a directory whose splits are being replaced never looks
+    finished) and the three renamed into place.
+    """
     remove_dead_temporaries_in(directory)  # of a merge killed before its renames
     if recipe.time_split is None:
-        for split in SPLITS:
-            write_lagrangebench_split(directory, split, [trajectory_path(directory, s) for s in split_seeds[split]])
+        sources = {split: [trajectory_path(directory, s) for s in split_seeds[split]] for split in SPLITS}
     else:
         (seed,) = split_seeds["train"]
         paths = (_long_run_path(directory, seed),)
+        sources = {split: [FrameSegments(paths, *recipe.time_split.frame_range(split))] for split in SPLITS}
+    built: dict[str, Path] = {}
+    try:
         for split in SPLITS:
-            start, stop = recipe.time_split.frame_range(split)
-            write_lagrangebench_split(directory, split, [FrameSegments(paths, start, stop)])
+            built[split] = temporary_sibling(split_path(directory, split))
+            build_lagrangebench_split(built[split], split, sources[split])
+    except BaseException as exc:
+        for temporary in built.values():
+            temporary.unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise WriteError(f"{exc}; the split files and metadata are as before and every committed trajectory "
+                             f"is kept: make room, then rerun the same command to finish",
+                             getattr(exc, "errno", None)) from exc
+        raise
+    (directory / METADATA_FILENAME).unlink(missing_ok=True)
+    for split in SPLITS:
+        commit_temporary(built[split], split_path(directory, split))
     scene = recipe.case.build(recipe.scene, device=_CPU)  # read for the metadata only
     export = recipe.case.export(scene)
     used = [s for split in SPLITS for s in split_seeds[split]]

@@ -8,34 +8,101 @@ target atomically (``torchsph.trajectory.atomic.commit_temporary``). Appending a
 chunks only: a chunk shared by several frames would be rewritten, compressed, at every append, and
 a process killed during that write would damage frames already flushed. The partial file has a
 stable name, so an interrupted writer can continue it (:meth:`FrameStore.reopen`).
+
+A failed write: HDF5 cannot survive one (its superblock already points past the end of the file,
+which then no longer opens, and the next close of the file may crash the process). So before each
+frame (and before the commit) the room it needs is reserved and released
+(``torchsph.trajectory.atomic.reserve_space``): a full disk is found before HDF5 writes anything, the
+partial file stays as last flushed, and :class:`WriteError` says so (the caller keeps it for a
+resume). Should HDF5 fail all the same, the file is detached from its descriptor before it is
+closed (nothing more reaches the disk, nothing crashes) and, damaged, removed.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import shutil
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 import h5py
 import numpy as np
 
-from torchsph.trajectory.atomic import commit_temporary
+from torchsph.trajectory.atomic import WriteError, commit_temporary, failure_reason, reserve_space
 
-__all__ = ["FrameStore", "partial_path"]
+__all__ = ["FrameStore", "WriteError", "partial_path", "detach_and_close", "new_file"]
 
 logger = logging.getLogger(__name__)
 
 _GZIP_LEVEL = 4
 _CHUNK_BYTES_MAX = 1024 * 1024
 _SERIES_CHUNK = 1024
+#: Room reserved beyond a frame's raw bytes (gzip's worst case adds well under 1 %): chunk headers, index
+#: nodes and heap growth of one append.
+_RESERVE_MARGIN = 16 * 1024
+
+
+def _vfd_handle(file: h5py.File) -> int | None:
+    """The POSIX file descriptor under ``file`` (the default driver), else ``None``."""
+    try:
+        handle = file.id.get_vfd_handle()
+    except Exception:  # noqa: BLE001 - another driver, or a file HDF5 has given up on
+        return None
+    return handle if isinstance(handle, int) and os.name == "posix" else None
+
+
+def detach_and_close(file: h5py.File) -> None:
+    """Close ``file`` without writing anything more to it: its descriptor is pointed at ``os.devnull``
+    first, so HDF5's last flush goes nowhere. For a file that is to be deleted, or that a failed write
+    has damaged (closing that one normally may crash the process)."""
+    handle = _vfd_handle(file)
+    if handle is not None:
+        null = os.open(os.devnull, os.O_RDWR)
+        try:
+            os.dup2(null, handle)
+        finally:
+            os.close(null)
+    try:
+        file.close()
+    except Exception:  # noqa: BLE001 - nothing of it reaches the disk any more
+        logger.debug("closing a detached HDF5 file failed", exc_info=True)
 
 
 def partial_path(path: str | os.PathLike[str]) -> Path:
     """Where a :class:`FrameStore` streams the file ``path`` until it is complete: ``<path>.partial``."""
     path = Path(path)
     return path.with_name(f"{path.name}.partial")
+
+
+@contextlib.contextmanager
+def new_file(path: str | os.PathLike[str], *, reserve: int = 0) -> Iterator[h5py.File]:
+    """A new HDF5 file at ``path`` written in the block, for a file built whole (e.g. a temporary sibling
+    that is then committed): ``reserve`` bytes are checked to fit on the disk first, and on an
+    exception in the block the file is closed without a last flush (``detach_and_close``).
+
+    Raises:
+        WriteError: no room for ``reserve`` bytes (nothing written), or HDF5 failed to write.
+    """
+    path = Path(path)
+    try:
+        with open(path, "wb") as fh:
+            reserve_space(fh.fileno(), int(reserve) + int(reserve) // 64 + _RESERVE_MARGIN)
+    except OSError as exc:
+        reason, number = failure_reason(exc)
+        raise WriteError(f"could not write {path}: {reason}", number) from exc
+    file = h5py.File(path, "w")
+    try:
+        yield file
+        file.flush()
+    except BaseException as exc:
+        detach_and_close(file)
+        if isinstance(exc, Exception) and not isinstance(exc, (ValueError, WriteError)):
+            reason, number = failure_reason(exc)
+            raise WriteError(f"could not write {path}: {reason}", number) from exc
+        raise
+    file.close()
 
 
 class FrameStore:
@@ -122,11 +189,15 @@ class FrameStore:
     def keep(self, num_frames: int) -> None:
         """Drop every frame after the first ``num_frames`` from each per-frame dataset (those resizable
         along the frame axis) and continue after them."""
-        for name, dataset in self.root.items():
-            if isinstance(dataset, h5py.Dataset) and dataset.maxshape and dataset.maxshape[0] is None \
-                    and dataset.shape[0] > num_frames:
-                dataset.resize(num_frames, axis=0)
-        self.file.flush()
+        self.reserve(0, "the kept frames")
+        try:
+            for name, dataset in self.root.items():
+                if isinstance(dataset, h5py.Dataset) and dataset.maxshape and dataset.maxshape[0] is None \
+                        and dataset.shape[0] > num_frames:
+                    dataset.resize(num_frames, axis=0)
+            self.file.flush()
+        except Exception as exc:  # noqa: BLE001 - HDF5 failed to write
+            raise self._damaged(exc, "the kept frames") from exc
         self._num_frames = num_frames
 
     def add_series(self, name: str, dtype: Any) -> None:
@@ -153,37 +224,81 @@ class FrameStore:
         then flush."""
         root = self.root
         t = self._num_frames
-        for name in values:
-            root[name].resize(t + 1, axis=0)
-        for name, value in values.items():
-            root[name][t] = value
-        self.file.flush()
+        arrays = {name: np.asarray(value) for name, value in values.items()}
+        self.reserve(sum(a.nbytes for a in arrays.values()), f"frame {t}")
+        try:
+            for name in arrays:
+                root[name].resize(t + 1, axis=0)
+            for name, value in arrays.items():
+                root[name][t] = value
+            self.file.flush()
+        except Exception as exc:  # HDF5 failed midway; a KeyboardInterrupt lands between its calls
+            raise self._damaged(exc, f"frame {t}") from exc
         self._num_frames = t + 1
+
+    def reserve(self, nbytes: int, what: str = "the file") -> None:
+        """Check that ``nbytes`` (plus a margin for HDF5's own structures) fit on the disk before they are
+        written, writing nothing.
+
+        Raises:
+            WriteError: no room (full disk, quota, file size limit); the file is as last flushed.
+        """
+        handle = _vfd_handle(self.file)
+        if handle is None:
+            return
+        try:
+            reserve_space(handle, int(nbytes) + int(nbytes) // 64 + _RESERVE_MARGIN)
+        except OSError as exc:
+            reason, number = failure_reason(exc)
+            raise WriteError(f"could not write {what} to {self.tmp_path}: {reason}", number) from exc
+
+    def _damaged(self, exc: BaseException, what: str) -> WriteError:
+        """After HDF5 itself failed to write: close the file without touching the disk, delete it (it no
+        longer opens as written), and the error saying so."""
+        reason, number = failure_reason(exc)
+        if self._file is not None:
+            detach_and_close(self._file)
+            self._file = None
+        self._closed = True
+        with contextlib.suppress(OSError):
+            os.remove(self.tmp_path)
+        return WriteError(f"could not write {what} to {self.tmp_path}: {reason}; the partial file was "
+                          f"damaged by the failed write and is removed", number)
 
     def sync(self) -> None:
         """Flush and ``fsync``: the frames appended so far survive a crash of the machine."""
         f = self.file
-        f.flush()
+        try:
+            f.flush()
+        except Exception as exc:  # noqa: BLE001 - nothing is dirty after append's flush, yet HDF5 failed
+            raise self._damaged(exc, "the frames") from exc
         handle = f.id.get_vfd_handle()
         if isinstance(handle, int):  # the POSIX driver's file descriptor; other drivers: flush only
-            os.fsync(handle)
+            try:
+                os.fsync(handle)
+            except OSError as exc:
+                reason, number = failure_reason(exc)
+                raise WriteError(f"could not make {self.tmp_path} durable: {reason}", number) from exc
 
     def suspend(self) -> None:
-        """Close the file but keep the partial file for :meth:`reopen`; the target is untouched."""
+        """Close the file but keep the partial file for :meth:`reopen`; the target is untouched.
+
+        Nothing more is written: the file stays as last flushed (after the last complete frame),
+        which is what a resume continues; a half-appended frame or attributes set since are dropped
+        (a resume drops the frames after its checkpoint anyway), and a disk with no room cannot fail
+        the close.
+        """
         if self._closed:
             return
         if self._file is not None:
-            try:
-                self._file.close()
-            except Exception:  # noqa: BLE001 - best effort on the way out; reopen checks the file
-                logger.warning("closing %s failed; it may not be resumable", self.tmp_path, exc_info=True)
+            detach_and_close(self._file)
             self._file = None
         self._closed = True
 
     def refuse(self) -> None:
-        """Close a reopened file that is not to be continued, keeping it as it is."""
+        """Close a reopened file that is not to be continued, keeping it as it is (nothing more is written)."""
         if self._file is not None:
-            self._file.close()
+            detach_and_close(self._file)
             self._file = None
         self._closed = True
 
@@ -195,6 +310,14 @@ class FrameStore:
         """
         if self._closed:
             return
+        self.reserve(0, "the file's last changes")  # attributes set since the last frame
+        try:
+            self.file.flush()
+        except Exception as exc:  # noqa: BLE001 - HDF5 failed to write
+            raise self._damaged(exc, "the file's last changes") from exc
+        except BaseException:
+            self.abort()
+            raise
         try:
             self.file.close()
         except BaseException:
@@ -212,10 +335,7 @@ class FrameStore:
     def abort(self) -> None:
         """Close and delete the partial file; the target is untouched. Safe to call more than once."""
         if self._file is not None:
-            try:
-                self._file.close()
-            except Exception:  # noqa: BLE001 - best effort on the way out
-                logger.debug("closing %s during abort failed", self.tmp_path, exc_info=True)
+            detach_and_close(self._file)  # a file about to be deleted gets no last flush
             self._file = None
         if not self._closed:
             try:

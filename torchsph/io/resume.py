@@ -8,6 +8,11 @@ atomically. A crash between the two leaves one frame more in the partial file th
 counts, which a resume drops. Resuming reopens the writer after ``checkpoint.frames`` frames, checks
 that its last kept frame is the checkpoint's state, and continues ``simulate(resume_from=checkpoint)``:
 frames and steps bitwise those of an uninterrupted run.
+
+A write that fails (a full disk) is an interruption too: :meth:`ResumableOutput.failed` keeps the
+partial file and checkpoint when the writer left the file as it was after its last frame (it found
+there was no room before writing, ``torchsph.io.h5frames``), and says in one line what was kept
+and how to continue.
 """
 
 from __future__ import annotations
@@ -22,7 +27,8 @@ import torch
 
 from torchsph.io.runfile import RunFileWriter, partial_path
 from torchsph.trajectory import Frame, FrameWriter, LoopCheckpoint, frame_of
-from torchsph.trajectory.atomic import remove_dead_temporaries
+from torchsph.trajectory.atomic import (WriteError, failure_reason, remove_dead_temporaries, reserve_space,
+                                       temporary_sibling)
 
 __all__ = ["ResumableWriter", "ResumableOutput", "checkpoint_path", "open_resumable", "open_run_file"]
 
@@ -57,19 +63,32 @@ class ResumableOutput(Generic[W]):
     """
 
     def __init__(self, writer: W, checkpoint_file: Path, checkpoint: LoopCheckpoint | None, *,
-                 every: int = 1) -> None:
+                 every: int = 1, partial_file: Path | None = None,
+                 resume_hint: str = "rerun with resume=True to continue") -> None:
         self.writer = writer
         self.checkpoint_file = Path(checkpoint_file)
         self.checkpoint = checkpoint
         self.every = every
+        self.partial_file = partial_file
+        self.resume_hint = resume_hint
+        self.saved_frames = None if checkpoint is None else checkpoint.frames
 
     def save(self, loop_checkpoint: LoopCheckpoint) -> None:
         """Make the frames so far durable, then commit ``loop_checkpoint`` (which counts them); only at
-        every ``every``-th frame (a resume drops the frames written after the last checkpoint)."""
+        every ``every``-th frame (a resume drops the frames written after the last checkpoint).
+
+        Raises:
+            WriteError: the checkpoint could not be written (the previous one is kept).
+        """
         if loop_checkpoint.frames % self.every:
             return
         self.writer.sync()
-        loop_checkpoint.save(self.checkpoint_file)
+        try:
+            loop_checkpoint.save(self.checkpoint_file)
+        except (OSError, RuntimeError) as exc:  # torch.save reports a failed write as a RuntimeError
+            reason, number = _why_not_written(self.checkpoint_file, exc)
+            raise WriteError(f"could not write the checkpoint {self.checkpoint_file}: {reason}", number) from exc
+        self.saved_frames = loop_checkpoint.frames
 
     def finish(self) -> None:
         """Commit the output atomically and delete the checkpoint."""
@@ -82,18 +101,55 @@ class ResumableOutput(Generic[W]):
         self.checkpoint_file.unlink(missing_ok=True)
 
     def interrupt(self) -> bool:
-        """Keep the partial output for a resume if a checkpoint counts its frames (else discard it);
+        """Keep the partial output for a resume if a checkpoint counts its frames (else discard both);
         whether it was kept."""
-        if self.checkpoint_file.exists():
+        if self.checkpoint_file.exists() and (self.partial_file is None or self.partial_file.exists()):
             self.writer.suspend()
             return True
-        self.writer.abort()
+        self.discard()
         return False
+
+    def failed(self, exc: BaseException) -> WriteError:
+        """After a write failed with ``exc``: :meth:`interrupt`, and the one-line error saying why, what
+        was kept and how to continue (raise it ``from exc``)."""
+        kept = self.interrupt()
+        reason = (str(exc) if isinstance(exc, WriteError) else
+                  f"could not write {self.partial_file or 'the output'}: {failure_reason(exc)[0]}")
+        if kept:
+            where = "" if self.partial_file is None else f"{self.partial_file} and "
+            n = self.saved_frames
+            upto = "" if n is None else f" ({n} complete frame{'' if n == 1 else 's'})"
+            tail = f"kept {where}{self.checkpoint_file}{upto}: make room, then {self.resume_hint}"
+        else:
+            tail = "nothing of this run was kept: make room, then rerun"
+        return WriteError(f"{reason}; {tail}", getattr(exc, "errno", None))
+
+
+def _why_not_written(path: Path, exc: BaseException) -> tuple[str, int | None]:
+    """The reason a file could not be written at ``path``: ``exc``'s when it names one, else whether the
+    disk has room for a file of that size (torch.save's errors do not say)."""
+    reason, number = failure_reason(exc)
+    if number is not None:
+        return reason, number
+    probe = temporary_sibling(path.with_name(path.name + ".probe"))
+    try:
+        fd = os.open(probe, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
+    except OSError as probe_exc:
+        return failure_reason(probe_exc)
+    try:
+        reserve_space(fd, max(path.stat().st_size if path.exists() else 0, 1 << 20))
+    except OSError as probe_exc:
+        return failure_reason(probe_exc)
+    finally:
+        os.close(fd)
+        probe.unlink(missing_ok=True)
+    return reason, number
 
 
 def open_resumable(checkpoint_file: Path, *, resume: bool, has_partial: bool, create: Callable[[], W],
                    reopen: Callable[[int], W], device: torch.device | str | None = None,
-                   what: str = "output", every: int = 1) -> ResumableOutput[W]:
+                   what: str = "output", every: int = 1, partial_file: Path | None = None,
+                   resume_hint: str = "rerun with resume=True to continue") -> ResumableOutput[W]:
     """A new output, or with ``resume`` the interrupted one (its partial file and checkpoint both present).
 
     Args:
@@ -105,6 +161,8 @@ def open_resumable(checkpoint_file: Path, *, resume: bool, has_partial: bool, cr
         device: where the checkpoint's tensors go (the scene's device).
         what: the output's name in messages.
         every: checkpoint at every ``every``-th frame only.
+        partial_file: the writer's partial file (kept by an interruption only while it exists).
+        resume_hint: how to continue, in the message of a failed write ("rerun with resume=True ...").
 
     Raises:
         ValueError: the partial file does not match its checkpoint, or is damaged; both are left as they are.
@@ -130,14 +188,16 @@ def open_resumable(checkpoint_file: Path, *, resume: bool, has_partial: bool, cr
                 raise
             logger.info("resuming %s at t = %.6g s (step %d, frame %d)", what, checkpoint.state.time,
                         checkpoint.step, checkpoint.frames)
-            return ResumableOutput(writer, checkpoint_file, checkpoint, every=every)
+            return ResumableOutput(writer, checkpoint_file, checkpoint, every=every, partial_file=partial_file,
+                                   resume_hint=resume_hint)
         missing = " and ".join(name for name, present in (("partial file", has_partial),
                                                           (str(checkpoint_file), checkpoint_file.exists()))
                                if not present)
         logger.info("nothing to resume (no %s): starting %s from t = 0", missing, what)
     # A stale checkpoint must never be paired with the new partial file.
     checkpoint_file.unlink(missing_ok=True)
-    return ResumableOutput(create(), checkpoint_file, None, every=every)
+    return ResumableOutput(create(), checkpoint_file, None, every=every, partial_file=partial_file,
+                           resume_hint=resume_hint)
 
 
 def open_run_file(out: str | os.PathLike[str], *, particle_type: torch.Tensor, config: dict, resume: bool,
@@ -154,4 +214,5 @@ def open_run_file(out: str | os.PathLike[str], *, particle_type: torch.Tensor, c
         create=lambda: RunFileWriter(out, particle_type=particle_type, config=config, dtype=dtype),
         reopen=lambda frames: RunFileWriter.reopen(out, particle_type=particle_type, config=config,
                                                    num_frames=frames),
-        device=device, what=f"run file {partial_path(out)}")
+        device=device, what=f"run file {partial_path(out)}", partial_file=partial_path(out),
+        resume_hint="rerun the same command with --resume (resume=True) to continue")

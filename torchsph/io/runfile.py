@@ -374,6 +374,9 @@ class RunFileWriter:
             ValueError: On a wrong shape, or on a non-finite time or
                 non-finite field value (also after conversion to the storage
                 dtype); the message names the field and the frame time.
+            WriteError: The disk had no room for the frame (the partial file is
+                as after the previous frame) or HDF5 failed to write it (the
+                partial file is removed); an ``OSError``.
             RuntimeError: If the writer is closed.
         """
         self._check_open()
@@ -417,19 +420,21 @@ class RunFileWriter:
 
         assert dim is not None
         assert self._store is not None
-        try:
-            if self._dim is None:
+        if self._dim is None:
+            try:
                 for name, ndim in _FIELD_NDIM.items():
                     self._store.add_field(name, (self._n, dim) if ndim == 2 else (self._n,), self._dtype)
                 self._store.file.attrs["dim"] = dim
-                self._dim = dim
-            self._store.append({"time": time, "step": step, **arrays})
-        except Exception:
-            logger.error("writing frame at t=%.6g s to %s failed; discarding the run file", time, self.tmp_path)
-            self.abort()
-            raise
-        # A KeyboardInterrupt or SystemExit mid-write is an interruption, not a bad file: the caller
-        # decides between abort() and suspend() (a resume drops the half-written frame).
+            except Exception:
+                logger.error("declaring the fields of %s failed; discarding the run file", self.tmp_path)
+                self.abort()
+                raise
+            self._dim = dim
+        # A WriteError leaves the partial file as it was after the last frame (no room for this one:
+        # the caller may keep it for a resume) or removes it (HDF5 failed midway). A KeyboardInterrupt
+        # or SystemExit mid-write is an interruption: the caller decides between abort() and suspend()
+        # (a resume drops the half-written frame).
+        self._store.append({"time": time, "step": step, **arrays})
 
     def read_frames(self) -> list[Frame]:
         """The frames in the file so far, as CPU tensors of the storage dtype (e.g. after :meth:`reopen`).

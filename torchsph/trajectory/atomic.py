@@ -11,6 +11,7 @@ old file or the complete new one, never a mix.
 from __future__ import annotations
 
 import contextlib
+import errno
 import glob
 import os
 import re
@@ -19,7 +20,67 @@ from pathlib import Path
 from typing import Iterator
 
 __all__ = ["fsync_path", "temporary_sibling", "commit_temporary", "building", "atomic_write_text",
-           "remove_dead_temporaries", "remove_dead_temporaries_in"]
+           "remove_dead_temporaries", "remove_dead_temporaries_in", "WriteError", "reserve_space",
+           "failure_reason"]
+
+#: The errors of a disk that has no room for a write (full, over quota, or over the process's file size limit).
+NO_ROOM = (errno.ENOSPC, errno.EFBIG, getattr(errno, "EDQUOT", errno.ENOSPC))
+
+
+class WriteError(OSError):
+    """A file could not be written; ``str()`` is the one-line message for the user (what, where, why, and
+    what was kept), ``errno`` the cause's error number when known."""
+
+    def __init__(self, message: str, errno_: int | None = None) -> None:
+        super().__init__(message)
+        self.errno = errno_
+
+
+def failure_reason(exc: BaseException) -> tuple[str, int | None]:
+    """Why a write failed, in a few words, and its error number: ``("File too large", 27)``.
+
+    HDF5's messages carry the reason inside a long text (``... errno = 27, error message = 'File too
+    large', buf = 0x...``); ``OSError`` has it as ``strerror``; anything else is its text on one line.
+    """
+    number = getattr(exc, "errno", None)
+    if isinstance(exc, OSError) and exc.strerror and not isinstance(exc, WriteError):
+        return exc.strerror, number
+    text = " ".join(str(exc).split())
+    found = re.search(r"errno = (\d+)", text)
+    if number is None and found:
+        number = int(found.group(1))
+    said = re.search(r"error message = '([^']*)'", text)
+    if said:
+        return said.group(1), number
+    if number is not None:
+        return os.strerror(number), number
+    return text[:200] or type(exc).__name__, number
+
+
+def reserve_space(fd: int, nbytes: int) -> None:
+    """Check that the file open as ``fd`` can grow by ``nbytes``, leaving it as it was.
+
+    The room is allocated past the end (``posix_fallocate``; where that is missing, the size is
+    extended, which finds a size limit but not a full disk) and released again. A writer that cannot
+    survive a failed write (HDF5: its superblock then points past the end of the file, and a later
+    close may crash the process) calls this first, so a full disk is found before it writes anything.
+    Another process filling the disk in between is not covered.
+
+    Raises:
+        OSError: ``ENOSPC``, ``EFBIG`` or ``EDQUOT``: there is no room. Other errors of the probe
+            (a filesystem without ``fallocate``) are ignored: the write itself then tells.
+    """
+    size = os.fstat(fd).st_size
+    try:
+        if hasattr(os, "posix_fallocate"):
+            os.posix_fallocate(fd, size, max(1, int(nbytes)))
+        else:
+            os.ftruncate(fd, size + max(1, int(nbytes)))
+    except OSError as exc:
+        if exc.errno in NO_ROOM:
+            raise
+    finally:
+        os.ftruncate(fd, size)
 
 
 def fsync_path(path: str | os.PathLike[str]) -> None:
@@ -110,15 +171,19 @@ def building(target: Path) -> Iterator[Path]:
     """Context manager yielding a temporary sibling of ``target`` to write into.
 
     On a clean exit the temporary file is committed onto ``target``; on an
-    exception it is removed and ``target`` is left untouched.
+    exception it is removed and ``target`` is left untouched (an ``OSError`` comes out as a
+    :class:`WriteError` naming ``target``).
     """
     temporary = temporary_sibling(target)
     try:
         yield temporary
         commit_temporary(temporary, target)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             temporary.unlink()
+        if isinstance(exc, OSError) and not isinstance(exc, WriteError):
+            reason, number = failure_reason(exc)
+            raise WriteError(f"could not write {target}: {reason}", number) from exc
         raise
 
 
