@@ -301,9 +301,10 @@ def run(
         raise output_file.failed(exc) from exc
     except BaseException:
         if output_file is not None and output_file.interrupt():
-            logger.warning("run interrupted: kept %s and %s; run again with resume=True (torchsph run ... "
-                           "--resume) to continue from the last checkpointed frame", partial_path(out),
-                           checkpoint_path(out))
+            # info, not warning: the command line says it in its one line, and an API caller gets the exception
+            logger.info("run interrupted: kept %s and %s; run again with resume=True (torchsph run ... "
+                        "--resume) to continue from the last checkpointed frame", partial_path(out),
+                        checkpoint_path(out))
         raise
     path = Path(out) if out is not None else None
     if path is not None:

@@ -276,7 +276,7 @@ def write_lagrangebench_split(directory: str | os.PathLike[str], split: str,
     if len(trajectories) == 0:
         raise ValueError(f"split {split!r} needs at least one trajectory")
     with building(target) as temporary:
-        build_lagrangebench_split(temporary, split, trajectories)
+        build_lagrangebench_split(temporary, split, trajectories, name=target)
     return target
 
 
@@ -292,14 +292,15 @@ def _stored_bytes(source: TrajectorySource) -> int:
     return total
 
 
-def build_lagrangebench_split(path: str | os.PathLike[str], split: str,
-                              trajectories: Sequence[TrajectorySource]) -> None:
+def build_lagrangebench_split(path: str | os.PathLike[str], split: str, trajectories: Sequence[TrajectorySource],
+                              *, name: str | os.PathLike[str] | None = None) -> None:
     """Write the split file of :func:`write_lagrangebench_split` at ``path`` itself (a temporary that the
-    caller commits). The room it needs is checked first (``torchsph.io.h5frames.new_file``)."""
+    caller commits; ``name``: the file in messages). The room it needs is checked first
+    (``torchsph.io.h5frames.new_file``)."""
     if len(trajectories) == 0:
         raise ValueError(f"split {split!r} needs at least one trajectory")
     num_frames = None
-    with new_file(path, reserve=sum(_stored_bytes(source) for source in trajectories)) as f:
+    with new_file(path, reserve=sum(_stored_bytes(source) for source in trajectories), name=name) as f:
         for index, source in enumerate(trajectories):
             name = f"{index:05d}"
             if isinstance(source, FrameSegments):

@@ -776,7 +776,7 @@ def _merge(directory: Path, recipe: DatasetRecipe, split_seeds: dict[str, tuple[
     try:
         for split in SPLITS:
             built[split] = temporary_sibling(split_path(directory, split))
-            build_lagrangebench_split(built[split], split, sources[split])
+            build_lagrangebench_split(built[split], split, sources[split], name=split_path(directory, split))
     except BaseException as exc:
         for temporary in built.values():
             temporary.unlink(missing_ok=True)

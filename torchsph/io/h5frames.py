@@ -77,21 +77,24 @@ def partial_path(path: str | os.PathLike[str]) -> Path:
 
 
 @contextlib.contextmanager
-def new_file(path: str | os.PathLike[str], *, reserve: int = 0) -> Iterator[h5py.File]:
+def new_file(path: str | os.PathLike[str], *, reserve: int = 0,
+             name: str | os.PathLike[str] | None = None) -> Iterator[h5py.File]:
     """A new HDF5 file at ``path`` written in the block, for a file built whole (e.g. a temporary sibling
     that is then committed): ``reserve`` bytes are checked to fit on the disk first, and on an
-    exception in the block the file is closed without a last flush (``detach_and_close``).
+    exception in the block the file is closed without a last flush (``detach_and_close``). ``name``:
+    the file in messages (the target a temporary is built for), default ``path``.
 
     Raises:
         WriteError: no room for ``reserve`` bytes (nothing written), or HDF5 failed to write.
     """
     path = Path(path)
+    name = path if name is None else name
     try:
         with open(path, "wb") as fh:
             reserve_space(fh.fileno(), int(reserve) + int(reserve) // 64 + _RESERVE_MARGIN)
     except OSError as exc:
         reason, number = failure_reason(exc)
-        raise WriteError(f"could not write {path}: {reason}", number) from exc
+        raise WriteError(f"could not write {name}: {reason}", number) from exc
     file = h5py.File(path, "w")
     try:
         yield file
@@ -100,7 +103,7 @@ def new_file(path: str | os.PathLike[str], *, reserve: int = 0) -> Iterator[h5py
         detach_and_close(file)
         if isinstance(exc, Exception) and not isinstance(exc, (ValueError, WriteError)):
             reason, number = failure_reason(exc)
-            raise WriteError(f"could not write {path}: {reason}", number) from exc
+            raise WriteError(f"could not write {name}: {reason}", number) from exc
         raise
     file.close()
 
