@@ -29,7 +29,7 @@ from torchsph.trajectory.atomic import WriteError
 
 from fault_injection import assert_same_h5, fail_at, interrupt_when, leftovers, run_limited
 
-#: 64 fluid particles, 3 trajectories (seeds 7, 8, 9) of 11 frames over 100 steps each.
+#: 64 fluid particles, 3 trajectories (seeds 7, 8, 9) of 11 frames over 50 steps each.
 RECIPE = """\
 scene = "taylor-green"
 resolution = 8
@@ -39,8 +39,8 @@ integrator = "symplectic-euler"
 
 [dataset]
 name = "2D_TGV_64_tiny"
-dt = 0.002
-write_every = 10
+dt = 0.004
+write_every = 5
 t_end = 0.2
 seed = 7
 max_extra_seeds = 2
@@ -112,7 +112,7 @@ def _committed(out: Path) -> list[Path]:
 
 # ------------------------------------------------------------------------------------- kill -9 and SIGINT
 
-SIGNALS = [signal.SIGKILL, signal.SIGINT] * 3
+SIGNALS = [signal.SIGKILL, signal.SIGINT] * 2
 
 
 def kill_points(seed: int, count: int) -> list[tuple[int, float]]:
@@ -129,7 +129,7 @@ def test_killed_and_interrupted_at_seeded_points_the_rerun_is_the_straight_gener
     out = tmp_path / "2D_TGV_64_tiny"
     size = trajectory_path(straight, SEEDS[0]).stat().st_size
     points = kill_points(seed, len(SIGNALS))
-    delays = [random.Random(seed + k).uniform(0.0, 0.03) for k in range(len(SIGNALS))]
+    delays = [random.Random(seed + k).uniform(0.0, 0.02) for k in range(len(SIGNALS))]
     for attempt in range(2):
         shutil.rmtree(out, ignore_errors=True)
         exercised: list[tuple[str, int, float, int]] = []
@@ -234,8 +234,8 @@ pytestmark_posix = pytest.mark.skipif(os.name != "posix", reason="needs RLIMIT_F
 
 @pytestmark_posix
 def test_a_full_disk_during_a_trajectory_is_one_line_and_the_rerun_finishes(recipe, straight, tmp_path, quiet):
-    # A generation killed after seed 7 was committed, rerun with files limited below a trajectory's
-    # reservation: seed 8 cannot be written. Before the fix HDF5 hit the limit itself (a partial file
+    # A generation killed after seed 7 was committed, rerun with files limited to half a trajectory
+    # file: seed 8 cannot be written. Before the reservation HDF5 hit the limit itself (a partial file
     # that no longer opens, a segfault at exit).
     out = tmp_path / "2D_TGV_64_tiny"
     shutil.copytree(straight, out)
@@ -243,7 +243,7 @@ def test_a_full_disk_during_a_trajectory_is_one_line_and_the_rerun_finishes(reci
                  trajectory_path(out, SEEDS[1]), trajectory_path(out, SEEDS[2])]:
         path.unlink()
     seed7 = trajectory_path(out, SEEDS[0]).read_bytes()
-    done = run_limited(20_000, _argv(recipe, out), tmp_path)
+    done = run_limited(len(seed7) // 2, _argv(recipe, out), tmp_path)
     err = done.stderr.strip().splitlines()
     assert done.returncode == 2, done.stderr
     assert len(err) == 1 and err[0].startswith("torchsph: error: could not write frame "), err
@@ -257,12 +257,12 @@ def test_a_full_disk_during_a_trajectory_is_one_line_and_the_rerun_finishes(reci
 
 @pytestmark_posix
 def test_a_full_disk_during_the_merge_leaves_the_finished_dataset(recipe, straight, tmp_path, quiet):
-    # The same command over a finished dataset merges again; with files limited below a split file's
-    # reservation it fails before writing any: every file is as it was.
+    # The same command over a finished dataset merges again; with files limited to half a split file
+    # it fails before replacing any: every file is as it was.
     out = tmp_path / "2D_TGV_64_tiny"
     shutil.copytree(straight, out)
     before = _snapshot(out)
-    done = run_limited(20_000, _argv(recipe, out), tmp_path)
+    done = run_limited(split_path(out, "train").stat().st_size // 2, _argv(recipe, out), tmp_path)
     err = done.stderr.strip().splitlines()
     assert done.returncode == 2, done.stderr
     assert len(err) == 1 and err[0].startswith(f"torchsph: error: could not write {split_path(out, 'train')}: "

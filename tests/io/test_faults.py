@@ -200,12 +200,12 @@ def test_a_checkpoint_that_cannot_be_written_keeps_the_previous_one(straight, tm
 
 @pytest.mark.skipif(os.name != "posix", reason="needs RLIMIT_FSIZE (POSIX)")
 def test_a_full_disk_mid_run_is_one_line_and_the_run_resumes(straight, tmp_path, no_pictures):
-    # Files limited to the straight run file's size: the frames before the last few fit, the
-    # reservation of a later one does not. Before this was fixed HDF5 hit the limit itself, the
-    # partial file no longer opened, and the process segfaulted at exit.
+    # Files limited to 16 KiB less than the straight run file: its first frames fit, its last ones
+    # cannot (the reservation before a frame finds there is no room). Before the reservation HDF5 hit
+    # the limit itself: the partial file no longer opened and the process segfaulted at exit.
     out = tmp_path / "run.h5"
     before = _earlier_run_file(out, straight)
-    done = run_limited(straight.stat().st_size, _argv(out), tmp_path)
+    done = run_limited(straight.stat().st_size - 16 * 1024, _argv(out), tmp_path)
     err = done.stderr.strip().splitlines()
     assert done.returncode == 2, done.stderr
     assert len(err) == 1 and err[0].startswith("torchsph: error: could not write frame "), err
