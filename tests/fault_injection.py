@@ -75,15 +75,18 @@ def run_limited(limit: int, argv: list[str], scratch: Path) -> subprocess.Comple
                           text=True, timeout=300)
 
 
-def fail_at(monkeypatch, target, name: str, call: int, error: BaseException) -> list[int]:
-    """Make ``target.name`` raise ``error`` on its call number ``call`` (0-based); the calls counted."""
+def fail_at(monkeypatch, target, name: str, call: int, error: BaseException,
+            when: Callable[..., bool] | None = None) -> list[int]:
+    """Make ``target.name`` raise ``error`` on its call number ``call`` (0-based), counting only the calls
+    whose arguments satisfy ``when`` (default all); the calls counted."""
     original = getattr(target, name)
     calls = [0]
 
     def failing(*args, **kwargs):
-        calls[0] += 1
-        if calls[0] - 1 == call:
-            raise error
+        if when is None or when(*args, **kwargs):
+            calls[0] += 1
+            if calls[0] - 1 == call:
+                raise error
         return original(*args, **kwargs)
 
     monkeypatch.setattr(target, name, failing)

@@ -169,11 +169,12 @@ def test_killed_and_interrupted_at_seeded_points_the_rerun_is_the_straight_gener
 # ------------------------------------------------------------------------------------- a trajectory write that fails
 
 FAULTS = {
-    # the reservation before seed 8's frame 4 finds the disk full (HDF5 has written nothing of it);
-    # seed 7 made FRAMES + 1 reservations (its frames and its commit)
-    "no-room": (FrameStore, "reserve", (FRAMES + 1) + 4, WriteError("could not write frame 4: No space left on device")),
+    # the reservation before seed 8's frame 4 (the second frame 4) finds the disk full: HDF5 has
+    # written nothing of it
+    "no-room": (FrameStore, "reserve", 1, WriteError("could not write frame 4: No space left on device"),
+                lambda store, nbytes, what="": what == "frame 4"),
     # h5py's own write raises in seed 8's frame 4 (one write per frame: positions)
-    "hdf5-midway": (h5py.Dataset, "__setitem__", FRAMES + 4, OSError(5, "Input/output error")),
+    "hdf5-midway": (h5py.Dataset, "__setitem__", FRAMES + 4, OSError(5, "Input/output error"), None),
 }
 
 
@@ -181,8 +182,8 @@ FAULTS = {
 def test_a_failed_trajectory_write_keeps_the_committed_ones(recipe, straight, tmp_path, monkeypatch, quiet, capsys,
                                                             fault):
     out = tmp_path / "2D_TGV_64_tiny"
-    target, name, call, error = FAULTS[fault]
-    fail_at(monkeypatch, target, name, call, error)
+    target, name, call, error, when = FAULTS[fault]
+    fail_at(monkeypatch, target, name, call, error, when)
     with pytest.raises(SystemExit) as stop:
         main(_argv(recipe, out))
     assert stop.value.code == 2

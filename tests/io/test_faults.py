@@ -142,7 +142,8 @@ def test_no_room_for_a_frame_keeps_the_run_resumable(straight, tmp_path, monkeyp
     # The reservation before frame 7 finds the disk full: HDF5 has written nothing of it.
     out = tmp_path / "run.h5"
     before = _earlier_run_file(out, straight)
-    fail_at(monkeypatch, FrameStore, "reserve", 7, WriteError("could not write frame 7: No space left on device"))
+    fail_at(monkeypatch, FrameStore, "reserve", 0, WriteError("could not write frame 7: No space left on device"),
+            when=lambda store, nbytes, what="": what == "frame 7")
     with pytest.raises(SystemExit) as stop:
         main(_argv(out))
     assert stop.value.code == 2

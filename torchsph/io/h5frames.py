@@ -136,14 +136,22 @@ class FrameStore:
             group: write the per-frame datasets into this new group instead of the root.
         """
         partial = partial_path(path)
-        if base is not None:
-            shutil.copyfile(base, partial)
-        file = h5py.File(partial, "a" if base is not None else "w")
+        try:
+            if base is not None:
+                shutil.copyfile(base, partial)
+            file = h5py.File(partial, "a" if base is not None else "w")
+        except OSError as exc:  # a full disk during the copy, or the superblock that could not be written
+            partial.unlink(missing_ok=True)
+            reason, number = failure_reason(exc)
+            raise WriteError(f"could not write {partial}: {reason}", number) from exc
+        except BaseException:
+            partial.unlink(missing_ok=True)
+            raise
         try:
             if group is not None:
                 file.create_group(group)
         except BaseException:
-            file.close()
+            detach_and_close(file)
             partial.unlink(missing_ok=True)
             raise
         return cls(Path(path), file, 0, group)
@@ -238,6 +246,17 @@ class FrameStore:
         except Exception as exc:  # HDF5 failed midway; a KeyboardInterrupt lands between its calls
             raise self._damaged(exc, f"frame {t}") from exc
         self._num_frames = t + 1
+
+    def flush(self, what: str = "the file") -> None:
+        """Flush what was written through :attr:`file` (after :meth:`reserve` for it).
+
+        Raises:
+            WriteError: HDF5 failed to write; the partial file is removed (damaged).
+        """
+        try:
+            self.file.flush()
+        except Exception as exc:  # noqa: BLE001 - HDF5 failed to write
+            raise self._damaged(exc, what) from exc
 
     def reserve(self, nbytes: int, what: str = "the file") -> None:
         """Check that ``nbytes`` (plus a margin for HDF5's own structures) fit on the disk before they are

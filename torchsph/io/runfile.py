@@ -258,6 +258,7 @@ class RunFileWriter:
             logger.info("replacing the partial run file %s left by an earlier, unfinished run", self.tmp_path)
         self._store = FrameStore.create(self.path)
         try:
+            self._store.reserve(len(config_json) + self._particle_type.nbytes, "the run file's header")
             f = self._store.file
             f.attrs["config"] = config_json
             f.attrs["torchsph_version"] = __version__
@@ -265,7 +266,7 @@ class RunFileWriter:
             f.create_dataset("particle_type", data=self._particle_type)
             self._store.add_series("time", np.float64)
             self._store.add_series("step", np.int64)
-            f.flush()
+            self._store.flush("the run file's header")
         except BaseException:
             self.abort()
             raise
