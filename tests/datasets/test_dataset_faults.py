@@ -17,6 +17,7 @@ import signal
 from pathlib import Path
 
 import h5py
+import numpy as np
 import pytest
 
 from torchsph.cases import CASES
@@ -270,3 +271,33 @@ def test_a_full_disk_during_the_merge_leaves_the_finished_dataset(recipe, straig
                                                f"File too large"), err
     assert "the split files and metadata are as before" in err[0]
     assert _snapshot(out) == before
+
+
+# ------------------------------------------------------------------------------------- appending to a split file
+
+
+@pytest.mark.parametrize("fault", ["no-room", "hdf5-midway"])
+def test_a_failed_append_to_a_split_file_leaves_it_as_it_was(tmp_path, monkeypatch, fault):
+    # LagrangeBenchWriter.append rebuilds <split>.h5 under its partial name: a write failing in the
+    # second trajectory leaves the file with the first one, byte for byte, and no partial file.
+    from torchsph.datasets.lagrangebench import LagrangeBenchWriter
+    from torchsph.datasets.metadata import DatasetMetadata
+
+    metadata = DatasetMetadata(dim=2, dx=0.1, dt=1e-3, write_every=40, bounds=((0.0, 1.0), (0.0, 1.0)),
+                               default_connectivity_radius=0.14, periodic_boundary_conditions=(True, True, True))
+    writer = LagrangeBenchWriter(tmp_path, metadata)
+    generator = np.random.default_rng(28)
+    kinds = np.zeros(16, dtype=np.int64)
+    writer.append("train", generator.random((5, 16, 2)), kinds)
+    before = split_path(tmp_path, "train").read_bytes()
+    if fault == "no-room":
+        fail_at(monkeypatch, FrameStore, "reserve", 0, WriteError("could not write frame 2: No space left on device"),
+                when=lambda store, nbytes, what="": what == "frame 2")
+    else:
+        fail_at(monkeypatch, h5py.Dataset, "__setitem__", 2, OSError(5, "Input/output error"))
+    with pytest.raises(WriteError, match="could not write frame 2"):
+        writer.append("train", generator.random((5, 16, 2)), kinds)
+    assert split_path(tmp_path, "train").read_bytes() == before
+    assert leftovers(tmp_path) == [] and writer.num_trajectories("train") == 1
+    monkeypatch.undo()
+    assert writer.append("train", generator.random((5, 16, 2)), kinds) == 1
