@@ -30,7 +30,7 @@ from typing import Any, Iterator, Mapping
 import h5py
 import numpy as np
 
-from torchsph.trajectory.atomic import WriteError, commit_temporary, failure_reason, reserve_space
+from torchsph.trajectory.atomic import NO_ROOM, WriteError, commit_temporary, failure_reason, reserve_space
 
 __all__ = ["FrameStore", "WriteError", "partial_path", "detach_and_close", "new_file"]
 
@@ -140,13 +140,12 @@ class FrameStore:
             if base is not None:
                 shutil.copyfile(base, partial)
             file = h5py.File(partial, "a" if base is not None else "w")
-        except OSError as exc:  # a full disk during the copy, or the superblock that could not be written
-            partial.unlink(missing_ok=True)
+        except OSError as exc:
             reason, number = failure_reason(exc)
+            if number not in NO_ROOM:  # e.g. locked by another writer: its file is not ours to delete
+                raise
+            partial.unlink(missing_ok=True)  # a full disk during the copy, or no room for the superblock
             raise WriteError(f"could not write {partial}: {reason}", number) from exc
-        except BaseException:
-            partial.unlink(missing_ok=True)
-            raise
         try:
             if group is not None:
                 file.create_group(group)
@@ -328,18 +327,16 @@ class FrameStore:
         """Close the file and move it onto the target atomically.
 
         Raises:
+            WriteError: no room for the last changes (the file is left open, as last flushed) or HDF5
+                failed to write them (the partial file is removed).
             OSError: the rename failed; the complete partial file is then left in place (and logged).
         """
         if self._closed:
             return
-        self.reserve(0, "the file's last changes")  # attributes set since the last frame
-        try:
-            self.file.flush()
-        except Exception as exc:  # noqa: BLE001 - HDF5 failed to write
-            raise self._damaged(exc, "the file's last changes") from exc
-        except BaseException:
-            self.abort()
-            raise
+        # The attributes set since the last frame: room first, then a flush whose failure is a damaged
+        # file; a KeyboardInterrupt leaves the file open for the caller (suspend keeps it as last flushed).
+        self.reserve(0, "the file's last changes")
+        self.flush("the file's last changes")
         try:
             self.file.close()
         except BaseException:

@@ -43,15 +43,16 @@ def failure_reason(exc: BaseException) -> tuple[str, int | None]:
     large', buf = 0x...``); ``OSError`` has it as ``strerror``; anything else is its text on one line.
     """
     number = getattr(exc, "errno", None)
-    if isinstance(exc, OSError) and exc.strerror and not isinstance(exc, WriteError):
-        return exc.strerror, number
-    text = " ".join(str(exc).split())
+    has_strerror = isinstance(exc, OSError) and bool(exc.strerror) and not isinstance(exc, WriteError)
+    text = " ".join(str(exc.strerror if has_strerror else exc).split())
     found = re.search(r"errno = (\d+)", text)
     if number is None and found:
         number = int(found.group(1))
     said = re.search(r"error message = '([^']*)'", text)
     if said:
         return said.group(1), number
+    if has_strerror:
+        return text, number
     if number is not None:
         return os.strerror(number), number
     return text[:200] or type(exc).__name__, number
