@@ -160,6 +160,23 @@ def test_no_room_for_a_frame_keeps_the_run_resumable(straight, tmp_path, monkeyp
     assert leftovers(tmp_path) == []
 
 
+def test_no_room_for_the_summary_at_the_commit_keeps_every_frame(straight, tmp_path, monkeypatch, no_pictures):
+    # Every frame is written; the room for the attributes set at the commit is missing: the partial
+    # file keeps all frames, and the resume only commits it.
+    out = tmp_path / "run.h5"
+    fail_at(monkeypatch, FrameStore, "reserve", 0, WriteError("could not write the summary: Disk quota exceeded"),
+            when=lambda store, nbytes, what="": what == "the file's last changes")
+    with pytest.raises(WriteError, match=f"\\({FRAMES + 1} complete frames\\)"):
+        torchsph.run("dam-break", out=out, resolution=RESOLUTION, t_end=T_END, frame_count=FRAMES)
+    assert not out.exists()
+    monkeypatch.undo()
+    monkeypatch.setattr("torchsph.api._save_pictures", lambda *args: None)
+    result = torchsph.run("dam-break", out=out, resume=True, resolution=RESOLUTION, t_end=T_END, frame_count=FRAMES)
+    assert result.summary["resumed_from_step"] is not None
+    assert_same_run_file(out, straight)
+    assert leftovers(tmp_path) == []
+
+
 def test_hdf5_failing_midway_removes_the_damaged_partial_file(straight, tmp_path, monkeypatch, no_pictures):
     # h5py's own write raises in the middle of frame 5 (after the time and step rows): the partial
     # file is no longer trusted, so it and its checkpoint go; the earlier run file stays.
