@@ -14,6 +14,7 @@ import os
 import random
 import shutil
 import signal
+import time
 from pathlib import Path
 
 import h5py
@@ -133,25 +134,28 @@ def test_killed_and_interrupted_at_seeded_points_the_rerun_is_the_straight_gener
     delays = [random.Random(seed + k).uniform(0.0, 0.02) for k in range(len(SIGNALS))]
     for attempt in range(2):
         shutil.rmtree(out, ignore_errors=True)
-        exercised: list[tuple[str, int, float, int]] = []
+        exercised: list[tuple[str, int, float, int, int]] = []
         for index, ((j, share), sig) in enumerate(zip(points, SIGNALS)):
             partial = partial_path(trajectory_path(out, SEEDS[j]))
+            started = time.time_ns()
 
-            def ready(j=j, share=share, partial=partial) -> bool:
+            def ready(j=j, share=share, partial=partial, started=started) -> bool:
                 done = len(_committed(out))
                 if done != j:
                     return done > j
                 if share >= 1.0:
                     return False
                 try:
-                    return partial.stat().st_size >= share * size
+                    stat = partial.stat()
                 except FileNotFoundError:
                     return False
+                # written by this process (a killed one's partial file may still be there)
+                return stat.st_mtime_ns > started and stat.st_size >= share * size
 
             interrupted = interrupt_when(_argv(recipe, out), ready, sig, delay=delays[index])
             if not interrupted.landed or (out / METADATA_FILENAME).exists():  # it finished first
                 break
-            exercised.append((signal.Signals(sig).name, j, share, len(_committed(out))))
+            exercised.append((signal.Signals(sig).name, j, share, len(_committed(out)), interrupted.returncode))
             assert interrupted.returncode == -signal.SIGKILL if sig == signal.SIGKILL else interrupted.returncode != 0
             # what a kill leaves: whole trajectories only, each the straight run's
             for path in _committed(out):
@@ -162,7 +166,7 @@ def test_killed_and_interrupted_at_seeded_points_the_rerun_is_the_straight_gener
     else:
         pytest.fail(f"a generation ended before its kill point twice; exercised {exercised}")
     assert len(exercised) == len(SIGNALS)
-    print("exercised (signal, trajectory, share, committed after the kill):", exercised)
+    print("exercised (signal, trajectory, share, committed after the kill, exit status):", exercised)
     assert main(_argv(recipe, out)) == 0
     assert_same_dataset(out, straight)
 
