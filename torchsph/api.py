@@ -335,11 +335,16 @@ def _run(config: object, out: Path | None, request: dict, *, frame_interval: flo
         if output_file is not None:
             output_file.discard()
         raise
+    except OSError as exc:  # a write failed (a full disk): kept for a resume where the file is intact
+        if output_file is None:
+            raise
+        raise output_file.failed(exc) from exc
     except BaseException:
         if output_file is not None and output_file.interrupt():
-            logger.warning("run interrupted: kept %s and %s; run again with resume=True (torchsph run ... "
-                           "--resume) to continue from the last checkpointed frame", partial_path(out),
-                           checkpoint_path(out))
+            # info, not warning: the command line says it in its one line, and an API caller gets the exception
+            logger.info("run interrupted: kept %s and %s; run again with resume=True (torchsph run ... "
+                        "--resume) to continue from the last checkpointed frame", partial_path(out),
+                        checkpoint_path(out))
         raise
     picture = None
     if out is not None:

@@ -104,8 +104,9 @@ import torch
 from tqdm.auto import tqdm
 
 from torchsph.checks import fail, finite_float, integer, one_of, table
-from torchsph.trajectory.atomic import atomic_write_text, remove_dead_temporaries, remove_dead_temporaries_in
-from torchsph.datasets.bulk import FrameSegments, TrajectoryFileWriter, write_lagrangebench_split
+from torchsph.trajectory.atomic import (WriteError, atomic_write_text, commit_temporary, remove_dead_temporaries,
+                                       remove_dead_temporaries_in, temporary_sibling)
+from torchsph.datasets.bulk import FrameSegments, TrajectoryFileWriter, build_lagrangebench_split
 from torchsph.datasets.export import CaseExport, DatasetCase, randomised_state
 from torchsph.datasets.frames import wrap_into_box
 from torchsph.datasets.lagrangebench import (
@@ -660,6 +661,10 @@ def _frame_bar(total: int, seed: int, progress: bool, slot: int) -> tqdm:
                 disable=not progress, dynamic_ncols=True)
 
 
+#: How to continue a generation, in the message of a failed write.
+_RESUME_HINT = "rerun the same command to resume"
+
+
 def _generate_trajectory(recipe: DatasetRecipe, directory: Path, seed: int, *, progress: bool, slot: int,
                          device: torch.device | None = None) -> RunOutcome:
     scene, export, state = _prepare_run(recipe, seed, device)
@@ -682,6 +687,10 @@ def _generate_trajectory(recipe: DatasetRecipe, directory: Path, seed: int, *, p
     except SimulationError as exc:
         writer.abort()
         return _write_failure(directory, seed, exc)
+    except OSError as exc:  # a full disk: this seed's partial file goes, the committed trajectories stay
+        writer.abort()
+        raise WriteError(f"{exc}; the trajectories committed so far are kept: make room, then {_RESUME_HINT}",
+                         getattr(exc, "errno", None)) from exc
     except BaseException:
         if writer is not None:
             writer.abort()
@@ -717,7 +726,8 @@ def _generate_long_run(recipe: DatasetRecipe, directory: Path, seed: int, *, pro
         checkpoint_path(path), resume=True, has_partial=partial_path(path).exists(),
         create=lambda: _trajectory_writer(path, scene, export, resumable=True),
         reopen=lambda frames: _trajectory_writer(path, scene, export, num_frames=frames),
-        device=scene.state.position.device, what=f"trajectory {partial_path(path)}", every=recipe.checkpoint_frames)
+        device=scene.state.position.device, what=f"trajectory {partial_path(path)}", every=recipe.checkpoint_frames,
+        partial_file=partial_path(path), resume_hint=_RESUME_HINT)
     stats = RunStats()
     started = wall_clock.perf_counter()
     bar = _frame_bar(total, seed, progress, slot)
@@ -738,6 +748,8 @@ def _generate_long_run(recipe: DatasetRecipe, directory: Path, seed: int, *, pro
     except SimulationError as exc:
         output.discard()
         return _write_failure(directory, seed, exc)
+    except OSError as exc:  # a full disk: kept for the rerun where the partial file is intact
+        raise output.failed(exc) from exc
     except BaseException:
         output.interrupt()
         raise
@@ -1005,7 +1017,13 @@ def _merge(directory: Path, recipe: DatasetRecipe, split_seeds: dict[str, tuple[
            failed: Sequence[int]) -> tuple[DatasetMetadata, str]:
     """Rank 0: the split files in one go each, then ``force.py`` and ``metadata.json``; for a finished
     dataset only ``metadata.json``, and only if its statistics rule changed. Returns the metadata and
-    what was done (``GenerationReport.merge``)."""
+    what was done (``GenerationReport.merge``).
+
+    All three split files are built under temporary names before any replaces its target: a merge
+    that fails (a full disk) leaves the earlier split files and ``metadata.json`` as they were. Only
+    then is ``metadata.json`` removed (a directory whose splits are being replaced never looks
+    finished) and the three renamed into place.
+    """
     scene = recipe.case.build(recipe.scene, device=_CPU)  # read for the metadata only
     export = recipe.case.export(scene)
     used = [s for split in SPLITS for s in split_seeds[split]]
@@ -1019,17 +1037,29 @@ def _merge(directory: Path, recipe: DatasetRecipe, split_seeds: dict[str, tuple[
         logger.info("%s: restating metadata.json with the statistics of %s (was %s); the split files are kept",
                     directory, statistics_rule(base.statistics_splits), statistics_rule(finished.statistics_splits))
         return restate_metadata(directory, base.statistics_splits), "restated"
-    (directory / METADATA_FILENAME).unlink(missing_ok=True)  # a half-merged directory never looks finished
     remove_dead_temporaries_in(directory)  # of a merge killed before its renames
     if recipe.time_split is None:
-        for split in SPLITS:
-            write_lagrangebench_split(directory, split, [trajectory_path(directory, s) for s in split_seeds[split]])
+        sources = {split: [trajectory_path(directory, s) for s in split_seeds[split]] for split in SPLITS}
     else:
         (seed,) = split_seeds["train"]
         paths = (_long_run_path(directory, seed),)
+        sources = {split: [FrameSegments(paths, *recipe.time_split.frame_range(split))] for split in SPLITS}
+    built: dict[str, Path] = {}
+    try:
         for split in SPLITS:
-            start, stop = recipe.time_split.frame_range(split)
-            write_lagrangebench_split(directory, split, [FrameSegments(paths, start, stop)])
+            built[split] = temporary_sibling(split_path(directory, split))
+            build_lagrangebench_split(built[split], split, sources[split], name=split_path(directory, split))
+    except BaseException as exc:
+        for temporary in built.values():
+            temporary.unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise WriteError(f"{exc}; the split files and metadata are as before and every committed trajectory "
+                             f"is kept: make room, then rerun the same command to finish",
+                             getattr(exc, "errno", None)) from exc
+        raise
+    (directory / METADATA_FILENAME).unlink(missing_ok=True)
+    for split in SPLITS:
+        commit_temporary(built[split], split_path(directory, split))
     if lagrangebench_name(directory) is None:
         logger.warning("LagrangeBench infers the case from the directory name; %s does not start with "
                        "%dD_%s_ (suggested: %s)", directory.name, base.dim, export.case, recipe.name)
