@@ -156,7 +156,12 @@ def test_killed_and_interrupted_at_seeded_points_the_rerun_is_the_straight_gener
             if not interrupted.landed or (out / METADATA_FILENAME).exists():  # it finished first
                 break
             exercised.append((signal.Signals(sig).name, j, share, len(_committed(out)), interrupted.returncode))
-            assert interrupted.returncode == -signal.SIGKILL if sig == signal.SIGKILL else interrupted.returncode != 0
+            if sig == signal.SIGINT:
+                assert interrupted.returncode == 130, interrupted.stderr
+                assert interrupted.stderr.strip().splitlines() == [
+                    f"torchsph: interrupted; rerun the same command to resume {out}"], interrupted.stderr
+            else:
+                assert interrupted.returncode == -signal.SIGKILL
             # what a kill leaves: whole trajectories only, each the straight run's
             for path in _committed(out):
                 assert_trajectory_complete(path, straight)
@@ -210,14 +215,17 @@ def _snapshot(directory: Path) -> dict[str, bytes]:
     return {str(p.relative_to(directory)): p.read_bytes() for p in sorted(directory.rglob("*")) if p.is_file()}
 
 
-@pytest.mark.parametrize("earlier", [True, False], ids=["over-a-finished-dataset", "first-merge"])
+@pytest.mark.parametrize("earlier", [True, False], ids=["over-earlier-split-files", "first-merge"])
 def test_a_failed_merge_leaves_the_earlier_split_files(recipe, straight, tmp_path, monkeypatch, quiet, earlier):
     # h5py's copy raises while valid.h5 is being built (train.h5's is already built): no split file
-    # is replaced, metadata.json stays, no temporary is left; the rerun finishes the dataset.
+    # is replaced, no temporary is left; the rerun finishes the dataset. A finished dataset is not
+    # merged again (only its metadata restated), so "earlier" split files are those of a merge whose
+    # metadata.json was never written.
     out = tmp_path / "2D_TGV_64_tiny"
     shutil.copytree(straight, out)
+    (out / METADATA_FILENAME).unlink()
     if not earlier:  # the trajectories committed, the merge not yet begun
-        for path in [*(split_path(out, split) for split in SPLITS), out / METADATA_FILENAME]:
+        for path in (split_path(out, split) for split in SPLITS):
             path.unlink()
     before = _snapshot(out)
     copies_per_trajectory = 2  # position, particle_type
@@ -262,11 +270,13 @@ def test_a_full_disk_during_a_trajectory_is_one_line_and_the_rerun_finishes(reci
 
 
 @pytestmark_posix
-def test_a_full_disk_during_the_merge_leaves_the_finished_dataset(recipe, straight, tmp_path, quiet):
-    # The same command over a finished dataset merges again; with files limited to half a split file
-    # it fails before replacing any: every file is as it was.
+def test_a_full_disk_during_the_merge_leaves_the_earlier_split_files(recipe, straight, tmp_path, quiet):
+    # Split files of an earlier merge whose metadata.json was never written: the same command merges
+    # again; with files limited to half a split file it fails before replacing any: every file is as
+    # it was. (A finished dataset is not merged again.)
     out = tmp_path / "2D_TGV_64_tiny"
     shutil.copytree(straight, out)
+    (out / METADATA_FILENAME).unlink()
     before = _snapshot(out)
     done = run_limited(split_path(out, "train").stat().st_size // 2, _argv(recipe, out), tmp_path)
     err = done.stderr.strip().splitlines()

@@ -28,7 +28,7 @@ from fault_injection import assert_same_h5, fail_at, interrupt_when, leftovers, 
 #: 419 particles, 21 frames over about 250 steps: long enough to be killed at a chosen frame.
 RESOLUTION, T_END, FRAMES = 8, 0.1, 20
 #: summary keys that differ between an interrupted and a straight run by design (wall clock, resume point)
-UNEQUAL_SUMMARY = ("wall_time_s", "particle_steps_per_s", "resumed_from_step")
+UNEQUAL_SUMMARY = ("wall_time_s", "particle_steps_per_s", "resumed", "resumed_from_frame", "resumed_from_step")
 
 
 def _argv(out: Path, *extra: str) -> list[str]:
