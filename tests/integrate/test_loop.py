@@ -107,19 +107,25 @@ def test_simulate_does_not_change_the_scene_state(scene) -> None:
     assert torch.equal(scene.state.pressure, before[2])
 
 
+def _step_times(scene, **kwargs) -> list[float]:
+    """The time after every step of a run (a frame interval shorter than any step: a frame per step)."""
+    frames = list(simulate(scene, frame_interval=1e-9, progress=False, **kwargs))
+    assert [f.step for f in frames] == list(range(len(frames)))
+    return [f.time for f in frames]
+
+
 @pytest.mark.parametrize("integrator", ["symplectic-euler", "rk2"])
-def test_frames_land_on_frame_interval_multiples(scene, integrator: str) -> None:
-    interval = 1e-3
+def test_frames_are_the_first_steps_at_or_after_each_interval(scene, integrator: str) -> None:
+    interval, t_end = 1e-3, 3e-3
     stats = RunStats()
-    frames = list(simulate(scene, t_end=3e-3, frame_interval=interval, integrator=integrator, progress=False,
+    frames = list(simulate(scene, t_end=t_end, frame_interval=interval, integrator=integrator, progress=False,
                            stats=stats))
-    times = [f.time for f in frames]
-    assert len(times) == 4  # t = 0, 1, 2, 3 ms
-    for k, t in enumerate(times):
-        assert t == pytest.approx(k * interval, abs=1e-12)
-    # several steps between frames (the adaptive dt is ~4e-4 s), spread evenly, not one tiny step
-    assert stats.steps >= 6
-    assert stats.max_dt / stats.min_dt < 1.5
+    steps = _step_times(scene, t_end=t_end, integrator=integrator)
+    assert stats.steps == len(steps) - 1 >= 6  # several steps between frames (the adaptive dt is ~4e-4 s)
+    want = [0] + [next(k for k, t in enumerate(steps) if t >= m * interval - 1e-15) for m in (1, 2)] + [stats.steps]
+    assert [f.step for f in frames] == want
+    assert [f.time for f in frames] == [steps[k] for k in want]  # each frame carries its step's time
+    assert frames[-1].time == pytest.approx(t_end, abs=1e-15)  # the last step lands on the end
 
 
 def test_fixed_dt_frames(scene) -> None:
@@ -189,17 +195,16 @@ def test_valid_run_raises_nothing(scene) -> None:
 
 
 def test_restart_from_a_later_time_keeps_frame_spacing_and_end_time(scene) -> None:
-    """``simulate(scene, state=s)`` with ``s.time = t0 > 0`` (a resumed run): frames stay ``frame_interval``
-    apart and the run ends on ``t_end``, as from t = 0."""
+    """``simulate(scene, state=s)`` with ``s.time = t0 > 0`` (a resumed run): frames at the first steps past
+    t0 + k ``frame_interval`` and the run ends on ``t_end``, as from t = 0."""
     t0, interval, t_end = 0.01, 1e-3, 0.012
-    frames = list(simulate(scene, state=scene.state.replace(time=t0), t_end=t_end, frame_interval=interval,
-                           progress=False))
+    start = scene.state.replace(time=t0)
+    frames = list(simulate(scene, state=start, t_end=t_end, frame_interval=interval, progress=False))
+    steps = _step_times(scene, state=start, t_end=t_end)
     times = [f.time for f in frames]
-    assert times[0] == pytest.approx(t0, abs=1e-12)
-    assert times[-1] == pytest.approx(t_end, abs=1e-12)
-    assert len(times) == 3  # t0, t0 + interval, t_end
-    for a, b in zip(times, times[1:]):
-        assert b - a == pytest.approx(interval, abs=1e-12)
+    assert times[0] == t0 and times[-1] == pytest.approx(t_end, abs=1e-15)
+    assert len(times) == 3  # t0, the first step past t0 + interval, t_end
+    assert times[1] == min(t for t in steps if t >= t0 + interval - 1e-15)
 
 
 # ---------------------------------------------------------------------------------------------- spills

@@ -8,7 +8,8 @@ import math
 import pytest
 import torch
 
-from torchsph.integrate.policies import FluidGuard, FrameSchedule, NeighbourRebuild, PairSearch, TimeStepRule
+from torchsph.integrate.policies import (LAST_STEP_STRETCH, FluidGuard, FrameSchedule, NeighbourRebuild, PairSearch,
+                                         TimeStepRule)
 from torchsph.integrate.batch import concatenate_states
 from torchsph.integrate.timestep import time_step_limits
 from torchsph.io.resume import ResumableOutput
@@ -26,32 +27,47 @@ def scene():
 
 def test_frame_schedule_hands_out_every_interval_and_the_last_state() -> None:
     frames = FrameSchedule(t_end=1.0, interval=0.25, next_time=0.0)
-    assert frames.due(0.0, 0, done=False) and frames.stop == 0.0
+    assert frames.due(0.0, 0, done=False)
     frames.taken(0.0, 0)
-    assert frames.next_time == 0.25 and frames.stop == 0.25
+    assert frames.next_time == 0.25
     assert not frames.due(0.2, 3, done=False)
     assert frames.due(0.2, 3, done=True)  # a run stopped by max_steps ends with a frame
     frames.taken(0.2, 3)
     assert not frames.due(0.2, 3, done=True)  # never twice for one step
-    frames.taken(0.9, 9)
-    assert frames.next_time == 1.0 and frames.stop == 1.0
+    assert frames.due(0.27, 4, done=False)  # the first step past a frame time takes its frame
+    frames.taken(0.27, 4)
+    assert frames.next_time == 0.5
+    frames.taken(0.9, 9)  # a step over two frame times: one frame, the next one after it
+    assert frames.next_time == 1.0
 
 
-def test_time_step_rule_lands_on_the_stop_with_whole_steps() -> None:
-    rule = TimeStepRule(smoothing_length=0.01, reference_speed=1.0, viscosity=1e-6, max_body_acceleration=9.81,
-                        cfl=0.1)
-    limit = time_step_limits(smoothing_length=0.01, max_speed=0.5, reference_speed=1.0, viscosity=1e-6,
-                             max_body_acceleration=9.81, cfl=0.1)
-    dt, limiting = rule(0.5, time=0.0, stop=0.0105, first=True)
-    assert limiting == limit.limiting and dt <= limit.dt
-    steps = 0.0105 / dt
-    assert math.isclose(steps, round(steps), rel_tol=1e-9) and round(steps) == math.ceil(0.0105 / limit.dt)
-    fixed = TimeStepRule(smoothing_length=0.01, reference_speed=1.0, viscosity=1e-6, max_body_acceleration=9.81,
-                         cfl=0.1, fixed_dt=1e-4)
-    assert fixed(0.5, time=0.0, stop=1.0, first=False) == (1e-4, None)
+_RULE = dict(smoothing_length=0.01, reference_speed=1.0, viscosity=1e-6, max_body_acceleration=9.81, cfl=0.1)
+
+
+def test_adaptive_time_step_ignores_the_frames_and_lands_only_on_the_end() -> None:
+    rule = TimeStepRule(**_RULE)
+    limit = time_step_limits(max_speed=0.5, **_RULE)
+    for next_frame in (0.0, 0.3 * limit.dt, 1.5 * limit.dt, 1.0):
+        assert rule(0.5, time=0.0, next_frame=next_frame, t_end=1.0, first=True) == (limit.dt, limit.limiting)
+    # The last step: shortened to the end, or stretched by up to LAST_STEP_STRETCH rather than leave a sliver.
+    for left in (0.4 * limit.dt, limit.dt, (1.0 + 0.9 * LAST_STEP_STRETCH) * limit.dt):
+        dt, _ = rule(0.5, time=1.0 - left, next_frame=2.0, t_end=1.0, first=False)
+        assert dt == 1.0 - (1.0 - left)
+    assert rule(0.5, time=1.0 - (1.0 + 1.1 * LAST_STEP_STRETCH) * limit.dt, next_frame=1.0, t_end=1.0,
+                first=False)[0] == limit.dt
+
+
+def test_fixed_time_step_lands_on_frames_only_within_rounding() -> None:
+    fixed = TimeStepRule(**_RULE, fixed_dt=1e-4)
+    assert fixed(0.5, time=0.0, next_frame=1.0, t_end=1.0, first=False) == (1e-4, None)
+    # A frame interval of whole steps: the interval spread over them (the step changes by rounding only).
+    dt, limiting = fixed(0.5, time=0.0, next_frame=7e-4, t_end=1.0, first=False)
+    assert limiting is None and dt == 7e-4 / 7 and math.isclose(dt, 1e-4, rel_tol=1e-12)
+    # Not whole steps: the step stays; the frame is taken at the first step past it.
+    assert fixed(0.5, time=0.0, next_frame=1.5e-4, t_end=1.0, first=False) == (1e-4, None)
+    assert fixed(0.5, time=1.0 - 0.3e-4, next_frame=2.0, t_end=1.0, first=False)[0] == 1.0 - (1.0 - 0.3e-4)
     with pytest.warns(RuntimeWarning, match="exceeds the") as caught:
-        TimeStepRule(smoothing_length=0.01, reference_speed=1.0, viscosity=1e-6, max_body_acceleration=9.81,
-                     cfl=0.1, fixed_dt=1.0)(0.5, time=0.0, stop=10.0, first=True)
+        TimeStepRule(**_RULE, fixed_dt=1.0)(0.5, time=0.0, next_frame=10.0, t_end=10.0, first=True)
     assert {str(w.message).split(" the ")[1].split(" ")[0] for w in caught} == {"advective", "body_force"}
 
 

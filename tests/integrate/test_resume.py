@@ -255,7 +255,7 @@ def test_a_killed_run_resumes_to_the_straight_result(straight, tmp_path) -> None
     """SIGKILL a run in a subprocess after its first frames: no ``finally`` runs, yet the partial file
     and checkpoint it leaves let a resume finish it bitwise."""
     out = tmp_path / "run.h5"
-    # 3x longer than CASE (150 steps): the kill lands mid-run; the first 11 frames are CASE's
+    # 3x longer than CASE (150 steps): the kill lands mid-run; the first 10 frames are CASE's
     kwargs = dict(resolution=8, t_end=0.06, frame_interval=0.002)
     code = f"import torchsph; torchsph.run('dam-break', out={str(out)!r}, **{kwargs!r})"
     # the same thread count as this process: reductions then add up in the same order
@@ -281,6 +281,9 @@ def test_a_killed_run_resumes_to_the_straight_result(straight, tmp_path) -> None
     reference = torchsph.run("dam-break", out=tmp_path / "straight.h5", **kwargs)
     _assert_same_run_file(out, reference.path)
     assert result.summary["steps"] == reference.summary["steps"]
-    # and its first frames are those of the short straight run
+    # and its first frames are those of the short straight run, all but the last (whose step landed on
+    # the short run's end)
     head = read_run_file(straight["dam-break"][0])
-    assert np.array_equal(read_run_file(out).position[: head.num_frames], head.position)
+    first = head.num_frames - 1
+    assert np.array_equal(read_run_file(out).position[:first], head.position[:first])
+    assert np.array_equal(read_run_file(out).step[:first], head.step[:first])

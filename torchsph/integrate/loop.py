@@ -57,7 +57,9 @@ def simulate(
         scene: a built ``Scene``.
         step: the EISPH step to integrate (an ``EISPHStep``); default the scene's.
         t_end: end time [s]; default ``scene.t_end``.
-        frame_interval: simulated time between frames [s]; default t_end / 100.
+        frame_interval: simulated time between frames [s]; default t_end / 100. A frame is the state
+            at the first step at or after each multiple of it (``Frame.time`` is that step's time);
+            the steps never depend on it (only the last one is shortened, to land on ``t_end``).
         integrator: an ``Integrator``, a name, or ``None`` for the scene's setting.
         dt: fixed time step [s]; default adaptive (``scene.solver.dt`` if set).
         max_steps: stop after this many steps in all (a resumed run counts the steps before it).
@@ -131,7 +133,8 @@ def simulate(
                     checkpoints.after_frame(state, step_index, frames, neighbours, stats, guard.spilled)
                 if done:
                     break
-                step_dt, limiting = time_step(max_speed, time=state.time, stop=frames.stop, first=step_index == 0)
+                step_dt, limiting = time_step(max_speed, time=state.time, next_frame=frames.next_time, t_end=t_end,
+                                               first=step_index == 0)
                 if limiting is not None:
                     stats.limiting[limiting] = stats.limiting.get(limiting, 0) + 1
                 state, pairs, rebuilt = neighbours.pairs(state, step_dt, max_speed)

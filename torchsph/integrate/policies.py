@@ -24,8 +24,8 @@ from torchsph.neighbours.verlet import VerletList, build_verlet_list
 from torchsph.particles.state import ParticleState
 from torchsph.trajectory import LoopCheckpoint, RunStats, SimulationError
 
-__all__ = ["SPEED_LIMIT_FACTOR", "PairSearch", "NeighbourRebuild", "TimeStepRule", "FrameSchedule",
-           "CheckpointPolicy", "FluidGuard"]
+__all__ = ["SPEED_LIMIT_FACTOR", "LAST_STEP_STRETCH", "FIXED_STEP_LANDING", "PairSearch", "NeighbourRebuild",
+           "TimeStepRule", "FrameSchedule", "CheckpointPolicy", "FluidGuard"]
 
 logger = logging.getLogger("torchsph.integrate.loop")
 
@@ -102,10 +102,25 @@ class NeighbourRebuild:
         return state, self.verlet.within(state.position, self.support + 2.0 * margin), rebuilt
 
 
+#: the last step may exceed the step limit by this fraction to land on the end time instead of
+#: leaving a sliver of a step after it (the explicit pressure and the artificial viscosity scale as 1/dt)
+LAST_STEP_STRETCH = 0.25
+
+#: a fixed step lands on a frame only where that changes it by rounding (by at most this fraction)
+FIXED_STEP_LANDING = 1e-6
+
+
 @dataclass(frozen=True)
 class TimeStepRule:
-    """The step [s]: the adaptive stability limit (``time_step_limits``) or a fixed one, shortened to
-    land on the next frame or end time.
+    """The step [s]: the adaptive stability limit (``time_step_limits``) or a fixed one; only the
+    last step is shortened (or stretched by up to ``LAST_STEP_STRETCH``) to land on the end time.
+
+    The output cadence never sets a step: frames are taken at the first step that reaches their
+    time, so the step sequence of a run does not depend on its frame interval, and its end time
+    changes only its last step. A fixed step whose frame interval is a whole number of steps (a
+    dataset's ``dt * write_every``) still lands on each frame by spreading the interval over its
+    steps, which changes the step by rounding only and keeps the frame times on the multiples of
+    the interval.
 
     Attributes:
         smoothing_length: h [m]. reference_speed: U_ref [m/s]. viscosity: nu [m^2/s].
@@ -120,8 +135,10 @@ class TimeStepRule:
     cfl: float
     fixed_dt: float | None = None
 
-    def __call__(self, max_speed: float, *, time: float, stop: float, first: bool) -> tuple[float, str | None]:
-        """The step from ``time`` towards ``stop`` [s] and the limit that set it (``None`` when fixed)."""
+    def __call__(self, max_speed: float, *, time: float, next_frame: float, t_end: float,
+                 first: bool) -> tuple[float, str | None]:
+        """The step from ``time`` [s] and the limit that set it (``None`` when fixed); ``next_frame``
+        [s] is the time of the next frame, ``t_end`` [s] the end of the run."""
         limits = time_step_limits(smoothing_length=self.smoothing_length, max_speed=max_speed,
                                   reference_speed=self.reference_speed, viscosity=self.viscosity,
                                   max_body_acceleration=self.max_body_acceleration, cfl=self.cfl)
@@ -129,19 +146,23 @@ class TimeStepRule:
             if first:
                 check_time_step(self.fixed_dt, limits)
             dt, limiting = self.fixed_dt, None
+            to_frame = min(next_frame, t_end) - time
+            if to_frame > 0:
+                landing = to_frame / max(math.ceil(to_frame / dt - 1e-9), 1)
+                if abs(landing - dt) <= FIXED_STEP_LANDING * dt:
+                    return landing, limiting
         else:
             dt, limiting = limits.dt, limits.limiting
-        # Land on frame times and the end time by spreading the remaining interval over whole steps:
-        # never one tiny step, since the explicit pressure scales as (div u*) / dt.
-        remaining = stop - time
-        if remaining > 0:
-            dt = remaining / max(math.ceil(remaining / dt - 1e-9), 1)
+        to_end = t_end - time
+        if 0 < to_end <= (1.0 + LAST_STEP_STRETCH) * dt:
+            dt = to_end
         return dt, limiting
 
 
 @dataclass
 class FrameSchedule:
-    """Frames every ``interval`` [s] from the start, and one at the end (``t_end`` or the last step).
+    """Frames at the first step at or after each multiple of ``interval`` [s] from the start, and
+    one at the end (``t_end`` or the last step); each frame carries the time it was taken at.
 
     Attributes:
         t_end: the run's end time [s]. interval: time between frames [s].
@@ -157,19 +178,20 @@ class FrameSchedule:
     def _slack(self) -> float:
         return 1e-12 * max(1.0, self.t_end)
 
-    @property
-    def stop(self) -> float:
-        """Where the next step must not step past [s]: the next frame or the end."""
-        return min(self.next_time, self.t_end)
-
     def due(self, time: float, step: int, done: bool) -> bool:
         """Whether the state at ``time`` [s] after ``step`` steps is a frame (the last state always is)."""
         return time >= self.next_time - self._slack or (done and self.last_step != step)
 
     def taken(self, time: float, step: int) -> None:
-        """Record the frame at ``time`` [s], ``step``; move ``next_time`` past it."""
+        """Record the frame at ``time`` [s], ``step``; move ``next_time`` past it (a step longer than
+        the interval passes frame times without a frame of their own)."""
         self.last_step = step
-        while self.next_time <= time + self._slack:
+        if self.next_time > time + self._slack:  # a last frame before its time (max_steps)
+            return
+        self.next_time += self.interval
+        if self.next_time <= time + self._slack:  # passed several: jump, not one interval at a time
+            self.next_time += math.floor((time + self._slack - self.next_time) / self.interval + 1.0) * self.interval
+        while self.next_time <= time + self._slack:  # rounding of the jump
             self.next_time += self.interval
 
 
