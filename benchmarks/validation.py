@@ -77,8 +77,10 @@ def _plots(rows: list[dict], out: Path) -> None:
             for i, (label, (y, u)) in enumerate(sorted(r["profiles"].items(), key=lambda kv: float(kv[0]))):
                 y = np.asarray(y)
                 fine = np.linspace(0.0, r["channel_width"], 101)
-                exact = poiseuille_velocity(fine, float(label), width=r["channel_width"],
-                                                    body_force=r["body_force"], viscosity=r["viscosity"])
+                # the frame's recorded time (the first step at or after the reference time ``label``)
+                exact = poiseuille_velocity(fine, r.get("profile_times", {}).get(label, float(label)),
+                                            width=r["channel_width"], body_force=r["body_force"],
+                                            viscosity=r["viscosity"])
                 colour = f"C{i % 10}"
                 curves.append((f"t = {label} s", y / r["channel_width"], np.asarray(u) / r["max_velocity"],
                                {"marker": "o", "ls": "", "ms": 3, "color": colour}))

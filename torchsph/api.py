@@ -196,7 +196,8 @@ def run(
             file's ``[output]`` table, else the loop's default). The file's ``[output] path`` is
             used by ``torchsph run`` only; here nothing is written without ``out``.
         frame_count: instead of ``frame_interval``, the number of intervals between frames over the
-            run (``frame_interval = t_end / frame_count``; ``frame_count + 1`` frames, t = 0 included).
+            run (``frame_interval = t_end / frame_count``; ``frame_count + 1`` frames, t = 0 included,
+            each the state at the first step at or after its time; fewer where a step spans an interval).
         progress: show a progress bar.
         max_steps: stop after this many steps in all (smoke tests).
         resume: continue the interrupted run at ``out`` (needs ``out``). The config, ``t_end`` and

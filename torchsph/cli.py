@@ -46,7 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Run a scene; writes an HDF5 run file and a PNG beside it. The run file is "
                                      "--out, else the scene file's [output] path, else runs/<scene file stem>.h5 "
                                      "(runs/<scene name>.h5 for a built-in scene). --frames N writes N + 1 frames, "
-                                     "t = 0 included, evenly spaced over the run.")
+                                     "t = 0 included: the states at the first time step at or after each of N + 1 "
+                                     "evenly spaced times (the run file records each frame's time); the time "
+                                     "steps do not depend on N.")
     run.add_argument("scene", help=_scene_help())
     run.add_argument("--resolution", type=int, help="particles across the scene's reference length (>= 1; each "
                                                     "scene has its own minimum)")

@@ -172,7 +172,9 @@ def validate(resolution: int, integrator: str | None = None, t_end_nd: float = 8
     frames, stats = run_frames(scene, t_end=t_end_nd * cfg.time_scale, frame_interval=0.05 * cfg.time_scale)
     times, front = dam_break_front(scene, frames)
     ref = martin_moyce_front(max_time=2.5)
-    early = times <= 2.5 + 1e-9
+    # Frames up to the first at or after T = 2.5: a frame is the first step past its time, and the
+    # front is interpolated between frames at the recorded times, up to the experiment's T = 2.5.
+    early = np.arange(times.size) <= np.searchsorted(times, 2.5 - 1e-9)
     rms = front_rms_error(times[early], front[early], ref)
     # No fluid particle inside a wall: walls are x < 0, x > L, y < 0.
     fluid = fluid_in_id_order(scene)

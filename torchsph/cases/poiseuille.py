@@ -132,21 +132,27 @@ def validate(resolution: int, integrator: str | None = None, t_end: float = 1.0,
     cfg = with_solver(PoiseuilleConfig(resolution=resolution, t_end=t_end), integrator, solver)
     scene = build_poiseuille(cfg)
     frames, stats = run_frames(scene, frame_interval=0.0225)
-    transient, profiles, curves = 0.0, {}, {}
-    for f in frames:
-        near = [t for t in POISEUILLE_TIMES if abs(f.time - t) < 1e-9]
-        if not near and abs(f.time - t_end) > 1e-9:
-            continue
+    # Each reference time's profile is the first frame at or after it (frames are taken at the first
+    # step past their time), against the series solution at that frame's recorded time: the series
+    # is known at any time, so no interpolation between frames (which would add an error of its own).
+    picks = {f"{t:.4g}": next(f for f in frames if f.time >= t - 1e-9)
+             for t in POISEUILLE_TIMES if t <= frames[-1].time + 1e-9}
+    transient_keys = set(picks)
+    picks[f"{t_end:.4g}"] = frames[-1]  # the last step lands on t_end
+    transient, profiles, curves, times = 0.0, {}, {}, {}
+    for key, f in picks.items():
         y, u, exact = _profile(scene, f)
         err = float(np.abs(u - exact).max() / cfg.max_velocity)
-        profiles[f"{f.time:.4g}"] = err
+        profiles[key] = err
         order = np.argsort(y)
-        curves[f"{f.time:.4g}"] = (y[order].tolist(), u[order].tolist())
-        if near:
+        curves[key] = (y[order].tolist(), u[order].tolist())
+        times[key] = f.time
+        if key in transient_keys:
             transient = max(transient, err)
     steady = profiles[f"{t_end:.4g}"]
     return validation_row("poiseuille", resolution, scene, "max |u - u_exact| / u_max at t_end (steady)", steady,
                           stats, {"transient_error": transient, "errors_by_time": profiles, "profiles": curves,
+                                  "profile_times": times,
                                   "channel_width": cfg.channel_width, "body_force": cfg.body_force,
                                   "viscosity": cfg.viscosity, "max_velocity": cfg.max_velocity})
 

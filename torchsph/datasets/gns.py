@@ -206,7 +206,9 @@ class GNSSplitWriter:
         split = GNSSplitWriter(directory, "train")
         for scene in scenes:
             writer = split.trajectory(kinds)          # ParticleKind codes [N]
-            for frame in torchsph.simulate(scene):
+            # a fixed dt, frames every write_every steps: an adaptive run's frames are taken at
+            # the first step past each frame time, not equally spaced
+            for frame in torchsph.simulate(scene, dt=dt, frame_interval=write_every * dt):
                 writer.append(frame)
             writer.close()
         split.close()
