@@ -22,7 +22,7 @@ from torchsph.trajectory import RunStats
 
 DATASETS = Path(__file__).parents[2] / "datasets"
 
-T_END = 0.02  # [s]: 90 adaptive steps of 0.8e-4 to 2.3e-4 s
+T_END = 0.02  # [s]: some tens of adaptive steps, of changing length
 FIELDS = ("position", "velocity", "pressure", "density")
 
 
