@@ -70,7 +70,10 @@ def _plots(rows: list[dict], out: Path) -> None:
                                  title=f"Cavity{' 3D, z-averaged' if three_d else ''}, Re = 100, "
                                        f"{r['resolution']} across: centrelines")
         if r["case"] == "poiseuille":
-            profiles = sorted(((float(t), y, u) for t, (y, u) in r["profiles"].items()), key=lambda p: p[0])
+            # each profile at its frame's recorded time (the first step at or after the reference time)
+            times = r.get("profile_times", {})
+            profiles = sorted(((float(times.get(t, t)), y, u) for t, (y, u) in r["profiles"].items()),
+                              key=lambda p: p[0])
             plot_poiseuille_profiles(profiles, out / f"validation_poiseuille_{r['resolution']}.png",
                                      width=r["channel_width"], body_force=r["body_force"], viscosity=r["viscosity"],
                                      max_velocity=r["max_velocity"],
