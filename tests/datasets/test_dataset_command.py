@@ -303,3 +303,34 @@ def test_sigint_with_workers_stops_soon_and_keeps_what_was_committed(tmp_path):
     assert rerun.returncode == 0, rerun.stderr
     assert sorted(p.name for p in trajectories.glob("seed-*.h5")) == [f"seed-{s:06d}.h5" for s in range(7, 15)]
     assert {name: (trajectories / name).read_bytes() for name in committed} == committed
+
+
+def test_a_second_generation_into_the_same_directory_is_refused(place, capsys):
+    """One generation per directory: a second gets "locked by another run (pid ...)" before writing;
+    the first, killed, leaves a lock nobody holds."""
+    from torchsph.io.lock import lock_path
+
+    out = place / "2D_TGV_busy"
+    argv = ["dataset", "tiny.toml", "--out", out.name, "--t-end", "60", "--quiet"]
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    env.pop("TORCHSPH_DEBUG", None)
+    first = subprocess.Popen([sys.executable, "-m", "torchsph", *argv], cwd=place, env=env,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while not (lock_path(out).exists() and lock_path(out).read_text().strip()):
+            assert first.poll() is None and time.monotonic() < deadline, "the first generation never took the lock"
+            time.sleep(0.05)
+        before = sorted(p.relative_to(out).as_posix() for p in out.rglob("*")) if out.exists() else []
+        line = error_line(capsys, argv)
+        assert line == (f"torchsph: error: {out.name} is locked by another run (pid {first.pid}); wait for it to "
+                        f"end or write elsewhere")
+        after = sorted(p.relative_to(out).as_posix() for p in out.rglob("*")) if out.exists() else []
+        assert [p for p in after if not p.endswith(".partial")] == [p for p in before if not p.endswith(".partial")]
+    finally:
+        first.kill()
+        first.wait(timeout=30)
+    # the kernel dropped the dead generation's lock: the next one gets past it (to the overrides check)
+    assert "holds a dataset made with overrides t_end = 60.0" in error_line(
+        capsys, ["dataset", "tiny.toml", "--out", out.name, "--quiet"])
+    assert not lock_path(out).exists()

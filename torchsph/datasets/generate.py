@@ -128,6 +128,7 @@ from torchsph.datasets.metadata import (
 from torchsph.backend import retain_freed_memory
 from torchsph.integrate.loop import simulate
 from torchsph.io.h5frames import partial_path
+from torchsph.io.lock import output_lock
 from torchsph.io.resume import checkpoint_path, open_resumable
 from torchsph.trajectory import RunStats, SimulationError
 from torchsph.particles.state import ParticleState
@@ -1165,9 +1166,13 @@ def generate_dataset(
     device = None if device is None else torch.device(device)
     directory = Path(out_dir)
     check_recipe(recipe, directory, device)
-    with _interruptible():  # Ctrl-C stops at the next frame even when its exception is swallowed
+    # Ctrl-C stops at the next frame even when its exception is swallowed.
+    with _interruptible(), contextlib.ExitStack() as held:
         group = _process_group()
         try:
+            if group.world_size == 1:  # one generation per directory; torchrun's ranks share theirs by design
+                directory.parent.mkdir(parents=True, exist_ok=True)
+                held.enter_context(output_lock(directory))
             _prepare_directory(directory, recipe, group)
             needed = recipe.needed_runs
             limit = needed + recipe.max_extra_seeds
