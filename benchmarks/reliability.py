@@ -249,7 +249,7 @@ def _cases() -> list[Case]:
     scene("unknown fluid shape", _custom({'shape = "box"': 'shape = "blob"'}), "shape")
     scene("box fluid without upper", _custom({'upper = [0.4, 0.4]\n': ''}), "upper")
     scene("self-intersecting polygon wall",
-          _custom(append=POLYGON_WALL.format(vertices="[[0.6, 0.6], [0.9, 0.6], [0.6, 0.8], [0.9, 0.9]]")),
+          _custom(append=POLYGON_WALL.format(vertices="[[0.6, 0.6], [0.8, 0.6], [0.6, 0.7], [0.7, 0.8]]")),
           "vertices")
     scene("polygon wall with 2 vertices",
           _custom(append=POLYGON_WALL.format(vertices="[[0.6, 0.6], [0.9, 0.9]]")), "vertices")
