@@ -7,7 +7,7 @@ import enum
 import numpy as np
 import pytest
 
-from torchsph.checks import fail, finite_float, integer, one_of, require, table
+from torchsph.checks import close_name, fail, finite_float, integer, one_of, require, table
 
 
 class Colour(str, enum.Enum):
@@ -56,5 +56,16 @@ def test_table():
     assert table("dataset.splits", {"train": 1}, ("train", "valid")) == {"train": 1}
     with pytest.raises(ValueError, match=r"^dataset\.splits must be a table, got 3$"):
         table("dataset.splits", 3, ("train",))
-    with pytest.raises(ValueError, match=r"unknown key\(s\) b in \[dataset\.splits\]; valid keys: train, valid"):
+    with pytest.raises(ValueError, match=r"^unknown key 'b' in \[dataset\.splits\]; valid keys: train, valid$"):
         table("dataset.splits", {"b": 1}, ("train", "valid"))
+    with pytest.raises(ValueError, match=r"^unknown key 'trian' in \[dataset\.splits\]; did you mean 'train'\?$"):
+        table("dataset.splits", {"trian": 1}, ("train", "valid"))
+    with pytest.raises(ValueError, match=r"^unknown table \[intial\] in \[dataset\]; did you mean \[initial\]\?$"):
+        table("dataset", {"intial": {}}, ("name", "initial"))
+
+
+def test_close_name():
+    assert close_name("resolutoin", ["resolution", "t_end"]) == "resolution"
+    assert close_name("T_END", ["resolution", "t_end"]) == "t_end"
+    assert close_name("colour", ["resolution", "t_end"]) is None
+    assert close_name(3, ["resolution"]) is None

@@ -71,13 +71,24 @@ def test_base_is_valid():
 DELETE = object()  # a BAD value: remove the key
 BAD = [
     # (path, value, expected message fragment); value DELETE removes the key
-    ("colour", "blue", "unknown key(s) colour at the top level"),
-    ("fluid.1.colour", "blue", "unknown key(s) colour in fluid[1]"),
-    ("domain.origin", [0, 0], "unknown key(s) origin in [domain]"),
-    ("solver.kernal", "x", "unknown key(s) kernal in [solver]"),
-    ("output.every", 3, "unknown key(s) every in [output]"),
-    ("spacing", "0.05", "spacing must be float, got '0.05' (str)"),
-    ("dimension", 2.0, "dimension must be int"),
+    ("colour", "blue", "unknown key 'colour' at the top level; valid keys: dimension, spacing"),
+    ("spacng", 0.05, "unknown key 'spacng' at the top level; did you mean 'spacing'?"),
+    ("Spacing", 0.05, "unknown key 'Spacing' at the top level; did you mean 'spacing'?"),
+    ("solvr", {"cfl": 0.1}, "unknown table [solvr] at the top level; did you mean [solver]?"),
+    ("walls", [{"shape": "box"}], "unknown table [walls] at the top level; did you mean [wall]?"),
+    ("fluid.0.jiter", 0.1, "unknown key 'jiter' in fluid[0]; did you mean 'jitter'?"),
+    ("fluid.1.colour", "blue", "unknown key 'colour' in fluid[1]"),
+    ("domain.origin", [0, 0], "unknown key 'origin' in [domain]; valid keys: lower, upper, periodic"),
+    ("domain.uper", [2.0, 1.5], "unknown key 'uper' in [domain]; did you mean 'upper'?"),
+    ("solver.kernal", "x", "unknown key 'kernal' in [solver]; did you mean 'kernel'?"),
+    ("output.every", 3, "unknown key 'every' in [output]"),
+    ("output.frame", 3, "unknown key 'frame' in [output]; did you mean 'frames'?"),
+    ("spacing", "0.05", "spacing must be a number, got '0.05'"),
+    ("spacing", [0.05], "spacing must be a number, got [0.05]"),
+    ("spacing", 10**400, "spacing must be a finite number, got inf"),
+    ("spacing", float("nan"), "spacing must be a finite number, got nan"),
+    ("dimension", 2.0, "dimension must be an integer, got 2.0"),
+    ("dimension", True, "dimension must be an integer, got True"),
     ("spacing", -0.05, "spacing must be a finite value > 0 [m]"),
     ("spacing", 0, "spacing must be a finite value > 0"),
     ("dimension", 4, "dimension must be 2 or 3"),
@@ -87,21 +98,24 @@ BAD = [
     ("domain.upper", [2.0, 0.0], "domain.upper must be > domain.lower = [0.0, 0.0] on every axis"),
     ("domain.upper", [2.0], "domain.upper must be 2 numbers, as domain.lower"),
     ("domain.lower", [0.0, 0.0, 0.0], "domain.upper must be 3 numbers"),
-    ("domain.lower", 0.0, "domain.lower must be a list of float, got 0.0"),
+    ("domain.lower", 0.0, "domain.lower must be a list of numbers, got 0.0"),
+    ("domain", {"lower": [-1e308, 0.0], "upper": [1e308, 1.5]},
+     "domain.upper must be a finite distance from domain.lower"),
     ("domain.periodic", [True], "domain.periodic must be a list of 2 booleans (one per axis)"),
     ("domain.periodic", [True, False, False], "domain.periodic must be a list of 2 booleans"),
-    ("domain.periodic", [1, 0], "domain.periodic[0] must be bool, got 1 (int)"),
+    ("domain.periodic", [1, 0], "domain.periodic[0] must be true or false, got 1"),
     ("domain", DELETE, "a custom scene needs the key(s) domain"),
     ("fluid", DELETE, "a custom scene needs the key(s) fluid"),
     ("fluid", [], "fluid must be at least one [[fluid]] block"),
     ("fluid", {"shape": "box"}, "fluid must be an array of tables"),
     ("fluid.0", 3, "fluid[0] must be a table, got 3"),
     ("fluid.1.shape", "blob", "fluid[1].shape must be one of box, polygon, circle, sphere, got 'blob'"),
-    ("fluid.1.shape", DELETE, "missing key(s) shape in fluid[1]"),
+    ("fluid.1.shape", DELETE, "missing key 'shape' in fluid[1]"),
     ("fluid.0.upper", [0.5, 0.0], "fluid[0].upper must be > lower = [0.0, 0.0] on every axis"),
     ("fluid.0.upper", DELETE, "fluid[0].upper is required by shape 'box' (which takes lower, upper)"),
     ("fluid.0.radius", 0.1, "fluid[0].radius is not a key of shape 'box'"),
-    ("fluid.0.lower", [0.0, "a"], "fluid[0].lower[1] must be float, got 'a' (str)"),
+    ("fluid.0.lower", [0.0, "a"], "fluid[0].lower[1] must be a number, got 'a'"),
+    ("fluid.0.lower", [0.0, float("inf")], "fluid[0].lower[1] must be a finite number, got inf"),
     ("fluid.0.lower", [0.0, 0.0, 0.0], "fluid[0].upper must be 3 numbers, as lower"),
     ("fluid.0.upper", [0.5, 1.6], "fluid[0] must lie inside the domain"),
     ("fluid.2.center", [1.0, 1.4], "fluid[2] must lie inside the domain"),
@@ -111,10 +125,22 @@ BAD = [
     ("fluid.2.shape", "sphere", "fluid[2].shape 'sphere' is 3D but dimension = 2; use circle"),
     ("fluid.1.vertices", [[1.0, 0.0], [1.5, 0.0]], "fluid[1].vertices must be a list of >= 3 points"),
     ("fluid.1.vertices", [[1.0, 0.0], [1.5, 0.0], [1.25]], "fluid[1].vertices[2] must be a point [x, y]"),
-    ("fluid.1.vertices", [[1.0, 0.0], [1.5, 0.0], [2.0, 0.0]], "fluid[1].vertices must be a polygon of non-zero"),
+    ("fluid.1.vertices", [[1.0, 0.0], [1.5, 0.0], [2.0, 0.0]],
+     "fluid[1].vertices must be a simple polygon (zero area: every vertex on one line)"),
+    ("fluid.1.vertices", [[1.0, 0.0], [1.5, 0.4], [1.5, 0.0], [1.0, 0.4]],
+     "fluid[1].vertices must be a simple polygon (edges 0 and 2 cross), got [[1.0, 0.0], [1.5, 0.4]"),
+    ("fluid.1.vertices", [[1.0, 0.0], [1.5, 0.0], [1.5, 0.0], [1.25, 0.4]],
+     "fluid[1].vertices must be a simple polygon (vertices 1 and 2 are the same point)"),
+    ("fluid.1.vertices", [[1.0, 0.0], [1.5, 0.0], [1.2, 0.0], [1.25, 0.4]],
+     "fluid[1].vertices must be a simple polygon (edges 0 and 1 overlap)"),
+    ("fluid.1.vertices", [[1.0, 0.0], [1.5, 0.0], [1.5, 0.4], [1.25, 0.0], [1.0, 0.4]],
+     "fluid[1].vertices must be a simple polygon (edges 0 and 2 cross)"),  # vertex 3 touches edge 0
+    ("fluid.1.vertices", "triangle", "fluid[1].vertices must be a list of lists of numbers or unset, got 'triangle'"),
+    ("fluid.0.upper", [0.0, 0.5], "fluid[0].upper must be > lower = [0.0, 0.0] on every axis"),
+    ("fluid.2.radius", 0.0, "fluid[2].radius must be a finite value > 0 [m]"),
     ("fluid.0.jitter", 0.5, "fluid[0].jitter must be in [0, 0.5)"),
     ("fluid.0.seed", -1, "fluid[0].seed must be an integer >= 0"),
-    ("fluid.0.hydrostatic", "yes", "fluid[0].hydrostatic must be bool"),
+    ("fluid.0.hydrostatic", "yes", "fluid[0].hydrostatic must be true or false, got 'yes'"),
     ("wall.0.shape", "bucket", "wall[0].shape must be one of tank, box, polygon, circle, sphere"),
     ("wall.0.layers", 0, "wall[0].layers must be an integer >= 1"),
     ("wall.1.open_top", True, "wall[1].open_top is a key of shape 'tank' only"),
@@ -128,9 +154,13 @@ BAD = [
     ("solver.pressure_sweeps", 0, "solver.pressure_sweeps must be an integer >= 1"),
     ("solver.dtype", "float16", "solver.dtype must be float32 or float64"),
     ("output.frames", 0, "output.frames must be an integer >= 1"),
-    ("output.path", 3, "output.path must be str or unset"),
+    ("output.path", 3, "output.path must be a string or unset, got 3"),
     ("output", [1], "output must be a table"),
     ("scene", "custum", "key 'scene' must name a built-in scene"),
+    ("scene", "custum", "got 'custum'; did you mean 'custom'?"),
+    ("scene", ["custom"], "key 'scene' must name a built-in scene"),
+    ("scene", {"name": "custom"}, "key 'scene' must name a built-in scene"),
+    ("scene", DELETE, "missing key 'scene' at the top level"),
 ]
 
 
@@ -168,13 +198,32 @@ def test_not_toml(tmp_path):
     path.write_text("scene = \n")
     with pytest.raises(ValueError, match="not valid TOML"):
         load_scene_file(path)
+    path.write_bytes(b"\xff\xfe\x00scene")
+    with pytest.raises(ValueError, match=r"bad.toml: not a scene file \(TOML text\): byte 0 is not UTF-8$"):
+        load_scene_file(path)
+    path.write_text("# nothing but a comment\n")
+    with pytest.raises(ValueError, match=r"bad.toml: an empty scene file: it needs at least scene = "):
+        load_scene_file(path)
+    path.write_text("scene = 'dam-break'\nresolution = 10\n\x00")
+    with pytest.raises(ValueError, match="not valid TOML"):
+        load_scene_file(path)
 
 
 def test_builtin_scene_errors_keep_their_names():
-    with pytest.raises(ValueError, match=r"dam-break.resolution must be int, got 'x'"):
-        config_from_dict({"scene": "dam-break", "resolution": "x"})
-    with pytest.raises(ValueError, match=r"unknown key\(s\) fluid in \[dam-break\]"):
+    with pytest.raises(ValueError, match=r"^dam-break.resolution must be an integer, got 'ten'$"):
+        config_from_dict({"scene": "dam-break", "resolution": "ten"})
+    with pytest.raises(ValueError, match=r"^unknown key 'fluid' in \[dam-break\]; valid keys: resolution, "):
         config_from_dict({"scene": "dam-break", "fluid": []})
+    with pytest.raises(ValueError, match=r"^unknown key 'resolutoin' in \[dam-break\]; did you mean 'resolution'\?$"):
+        config_from_dict({"scene": "dam-break", "resolutoin": 10})
+    with pytest.raises(ValueError, match=r"^unknown table \[solvr\] at the top level; did you mean \[solver\]\?$"):
+        config_from_dict({"scene": "dam-break", "solvr": {"cfl": 0.1}})
+    with pytest.raises(ValueError, match=r"^unknown keys 'colour', 'resolutoin' in \[dam-break\]; did you mean "
+                                         r"'resolution' for 'resolutoin'\? valid keys: resolution, "):
+        config_from_dict({"scene": "dam-break", "resolutoin": 10, "colour": 1})
+    with pytest.raises(ValueError, match=r"^key 'scene' must name a built-in scene .*, got 'dam-brake'; did you "
+                                         r"mean 'dam-break'\?$"):
+        config_from_dict({"scene": "dam-brake"})
     with pytest.raises(ValueError, match=r"solver.kernel must be one of"):
         config_from_dict({"scene": "hydrostatic", "solver": {"kernel": "gaussian"}})
     # A built-in file keeps the scene's own solver defaults under a partial [solver].
@@ -238,7 +287,7 @@ def test_written_custom_file_lists_unset_keys_and_omits_other_shapes_keys():
 def test_overrides_apply_to_custom_scenes():
     config = with_overrides(config_from_dict(BASE), viscosity=1e-3, kernel="cubic_spline")
     assert config.viscosity == 1e-3 and config.solver.kernel == "cubic_spline"
-    with pytest.raises(ValueError, match=r"unknown key\(s\) resolution for scene custom"):
+    with pytest.raises(ValueError, match=r"unknown key 'resolution' for scene custom; valid keys: "):
         with_overrides(config, resolution=20)
     with pytest.raises(ValueError, match="spacing must be a finite value > 0"):
         with_overrides(config, spacing=-1.0)

@@ -31,11 +31,12 @@ from torch import Tensor
 from torchsph.boundary.sdf import Box, Circle, Polygon2D, SignedDistance, Sphere
 from torchsph.cases._common import build_dtype
 from torchsph.cases.case import Case
-from torchsph.checks import require
+from torchsph.checks import fail, require
 from torchsph.eisph.config import EISPHConfig
 from torchsph.neighbours.domain import Domain
 from torchsph.particles.kinds import ParticleKind
 from torchsph.scene.assemble import assemble_state
+from torchsph.scene.geometry import polygon_defect
 from torchsph.scene.sampling import jitter as jitter_positions
 from torchsph.scene.sampling import lattice_block
 from torchsph.scene.scene import Scene, SolverSettings, wall_layer_count
@@ -96,6 +97,8 @@ def _check_geometry(block: object, key: str, shapes: dict[str, tuple[str, ...]])
                 block.upper)
         require(all(b > a for a, b in zip(block.lower, block.upper)), f"{key}.upper",
                 f"> lower = {list(block.lower)} on every axis", block.upper)
+        require(all(math.isfinite(b - a) for a, b in zip(block.lower, block.upper)), f"{key}.upper",
+                f"a finite distance from lower = {list(block.lower)}", block.upper)
     if shape == "polygon":
         verts = block.vertices
         require(isinstance(verts, tuple) and len(verts) >= 3, f"{key}.vertices", "a list of >= 3 points [x, y]",
@@ -103,18 +106,13 @@ def _check_geometry(block: object, key: str, shapes: dict[str, tuple[str, ...]])
         for i, v in enumerate(verts):
             require(isinstance(v, tuple) and len(v) == 2 and _finite(v), f"{key}.vertices[{i}]",
                     "a point [x, y] of finite numbers", v)
-        require(abs(_polygon_area(verts)) > 0, f"{key}.vertices", "a polygon of non-zero area", verts)
+        defect = polygon_defect(verts)
+        if defect is not None:
+            fail(f"{key}.vertices", f"a simple polygon ({defect})", [list(v) for v in verts])
     if "center" in needed:
         _vector(block.center, f"{key}.center")
         require(isinstance(block.radius, (int, float)) and math.isfinite(block.radius) and block.radius > 0,
                 f"{key}.radius", "a finite value > 0 [m]", block.radius)
-
-
-def _polygon_area(vertices: Sequence[Sequence[float]]) -> float:
-    """Signed shoelace area [m^2]."""
-    n = len(vertices)
-    return 0.5 * sum(vertices[i][0] * vertices[(i + 1) % n][1] - vertices[(i + 1) % n][0] * vertices[i][1]
-                     for i in range(n))
 
 
 # --------------------------------------------------------------------------------------------- blocks
@@ -148,6 +146,8 @@ class DomainSpec:
                 self.upper)
         require(all(b > a for a, b in zip(self.lower, self.upper)), "domain.upper",
                 f"> domain.lower = {list(self.lower)} on every axis", self.upper)
+        require(all(math.isfinite(b - a) for a, b in zip(self.lower, self.upper)), "domain.upper",
+                f"a finite distance from domain.lower = {list(self.lower)}", self.upper)
         if self.periodic is None:  # filled in so that a written file says what was used
             object.__setattr__(self, "periodic", (False,) * len(self.lower))
         require(isinstance(self.periodic, tuple) and all(isinstance(p, bool) for p in self.periodic)

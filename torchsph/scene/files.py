@@ -57,7 +57,7 @@ import typing
 from pathlib import Path
 from typing import Any, Mapping
 
-from torchsph.checks import require
+from torchsph.checks import close_name, require, unknown_keys
 from torchsph.scene.scene import SolverSettings
 
 if sys.version_info >= (3, 11):
@@ -65,10 +65,13 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["config_from_dict", "config_to_dict", "config_to_toml", "load_scene_file", "with_overrides",
+__all__ = ["config_from_dict", "config_to_dict", "config_to_toml", "load_scene_file", "read_toml", "with_overrides",
            "scene_name"]
 
-_SCALARS = {int: "int", float: "float", str: "str", bool: "bool"}
+#: what a file must hold for each scalar field type, as the messages say it
+_SCALARS = {int: "an integer", float: "a number", str: "a string", bool: "true or false"}
+#: the plural, for lists (``a list of numbers``)
+_PLURALS = {int: "integers", float: "numbers", str: "strings", bool: "booleans"}
 
 
 def scene_name(config: object) -> str:
@@ -93,7 +96,12 @@ def _type_name(hint: Any) -> str:
     if typing.get_origin(hint) is tuple and dataclasses.is_dataclass(args[0]):
         return "an array of tables"
     if typing.get_origin(hint) is tuple:
-        return f"a list of {_type_name(args[0])}"
+        inner = args[0]
+        if inner in _PLURALS:
+            return f"a list of {_PLURALS[inner]}"
+        if typing.get_origin(inner) is tuple and typing.get_args(inner)[0] in _PLURALS:
+            return f"a list of lists of {_PLURALS[typing.get_args(inner)[0]]}"
+        return f"a list of {_type_name(inner)}"
     return str(hint)
 
 
@@ -115,7 +123,7 @@ def _coerce(key: str, hint: Any, value: Any) -> Any:
         if isinstance(value, base):
             return value
         if not isinstance(value, dict):
-            raise ValueError(f"{key} must be a table, got {value!r} ({type(value).__name__})")
+            raise ValueError(f"{key} must be a table, got {value!r}")
         return _build(base, key, value)
     origin, args = typing.get_origin(base), typing.get_args(base)
     if origin is tuple:
@@ -123,17 +131,20 @@ def _coerce(key: str, hint: Any, value: Any) -> Any:
             raise ValueError(f"{key}: unsupported field type {hint}")
         if not isinstance(value, (list, tuple)):
             kind = f"{_type_name(base)} or unset" if optional else _type_name(base)
-            raise ValueError(f"{key} must be {kind}, got {value!r} ({type(value).__name__})")
+            raise ValueError(f"{key} must be {kind}, got {value!r}")
         return tuple(_coerce(f"{key}[{i}]", args[0], v) for i, v in enumerate(value))
     if base not in _SCALARS:
         raise ValueError(f"{key}: unsupported field type {hint}")
     allowed = (int, float) if base is float else (base,)
     if isinstance(value, bool) and base is not bool or not isinstance(value, allowed):
         kind = f"{_SCALARS[base]} or unset" if optional else _SCALARS[base]
-        raise ValueError(f"{key} must be {kind}, got {value!r} ({type(value).__name__})")
+        raise ValueError(f"{key} must be {kind}, got {value!r}")
     if base is float:
-        value = float(value)
-        require(math.isfinite(value), key, "finite", value)
+        try:
+            value = float(value)
+        except OverflowError:  # an integer beyond the float range (TOML integers are 64-bit; Python's are not)
+            value = math.inf if value > 0 else -math.inf
+        require(math.isfinite(value), key, "a finite number", value)
     return value
 
 
@@ -145,15 +156,19 @@ def _build(cls: type, path: str, data: dict, *, label: str | None = None) -> obj
     """
     fields = {f.name: f for f in dataclasses.fields(cls)}
     hints = typing.get_type_hints(cls)
-    unknown = sorted(set(data) - set(fields))
+    unknown = set(data) - set(fields)
     where = (f"in [{label}]" if label else f"in [{path}]" if path and "[" not in path else f"in {path}" if path
              else "at the top level")
     if unknown:
-        raise ValueError(f"unknown key(s) {', '.join(unknown)} {where}; valid keys: {', '.join(fields)}")
+        # A table the file wrote at the top ([solvr]) is named as the file wrote it.
+        tables = [name for name in unknown if isinstance(data[name], dict)
+                  or (isinstance(data[name], list) and data[name] and all(isinstance(v, dict) for v in data[name]))]
+        raise unknown_keys("at the top level" if label and tables else where, [str(u) for u in unknown],
+                           list(fields), tables=tables)
     missing = [name for name, f in fields.items() if name not in data and f.default is dataclasses.MISSING
                and f.default_factory is dataclasses.MISSING]
     if missing:
-        raise ValueError(f"missing key(s) {', '.join(missing)} {where}")
+        raise ValueError(f"missing key{'s' if len(missing) > 1 else ''} {', '.join(map(repr, missing))} {where}")
     kwargs = {}
     for name, value in data.items():
         table = dataclasses.is_dataclass(_optional(hints[name])[0])
@@ -174,17 +189,27 @@ def _build(cls: type, path: str, data: dict, *, label: str | None = None) -> obj
 def config_from_dict(data: dict, configs: Mapping[str, type]) -> object:
     """A typed scene config from a dict: key ``scene`` names one of ``configs`` (config classes by scene
     name), table ``solver`` optional."""
+    if not isinstance(data, dict):
+        raise ValueError(f"a scene must be a table of keys, got {data!r}")
     data = dict(data)
-    name = data.pop("scene", None)
-    if name not in configs:
-        raise ValueError(f"key 'scene' must name a built-in scene ({', '.join(configs)}), got {name!r}")
+    if "scene" not in data:
+        close = [key for key in data if close_name(key, ["scene"]) == "scene"]
+        hint = f" (the file has {close[0]!r}: did you mean 'scene'?)" if close else ""
+        raise ValueError(f"missing key 'scene' at the top level: scene = \"<name>\" names a built-in scene "
+                         f"({', '.join(configs)}){hint}")
+    name = data.pop("scene")
+    if not isinstance(name, str) or name not in configs:
+        close = close_name(name, list(configs))
+        hint = f"; did you mean {close!r}?" if close else ""
+        raise ValueError(f"key 'scene' must name a built-in scene ({', '.join(configs)}), got {name!r}{hint}")
     cls = configs[name]
     if "solver" in data and isinstance(data["solver"], dict):
         # Start from the scene's own solver defaults, then apply the file's.
         defaults = dataclasses.asdict(cls().solver)
-        unknown = sorted(set(data["solver"]) - set(defaults))
+        unknown = set(data["solver"]) - set(defaults)
         if unknown:
-            raise ValueError(f"unknown key(s) {', '.join(unknown)} in [solver]; valid keys: {', '.join(defaults)}")
+            raise unknown_keys("in [solver]", [str(u) for u in unknown], list(defaults),
+                               tables=[u for u in unknown if isinstance(data["solver"][u], dict)])
         data["solver"] = {**defaults, **data["solver"]}
     required = getattr(cls, "FILE_REQUIRED", None)
     if required is not None:
@@ -202,12 +227,25 @@ def config_from_dict(data: dict, configs: Mapping[str, type]) -> object:
 
 def load_scene_file(path: str | Path, configs: Mapping[str, type]) -> object:
     """Read a TOML scene file into a typed config (``configs``: config classes by scene name)."""
+    return config_from_dict(read_toml(path, "scene file"), configs)
+
+
+def read_toml(path: str | Path, what: str) -> dict:
+    """The TOML document at ``path``; a file that is not UTF-8 text, not TOML or empty is a ``ValueError``
+    naming it (``what``: ``scene file``, ``recipe``)."""
     path = Path(path)
+    raw = path.read_bytes()
     try:
-        data = tomllib.loads(path.read_text())
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not a {what} (TOML text): byte {exc.start} is not UTF-8") from None
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: not valid TOML: {exc}") from exc
-    return config_from_dict(data, configs)
+        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+    if not data:
+        raise ValueError(f"{path}: an empty {what}: it needs at least scene = \"<name>\"")
+    return data
 
 
 def config_to_dict(config: object) -> dict:
@@ -221,10 +259,9 @@ def with_overrides(config: object, **changes: Any) -> object:
     solver_keys = {f.name for f in dataclasses.fields(SolverSettings)}
     solver_changes = {k: changes.pop(k) for k in list(changes) if k in solver_keys}
     scene_keys = {f.name for f in dataclasses.fields(config)}
-    unknown = sorted(set(changes) - scene_keys)
+    unknown = set(changes) - scene_keys
     if unknown:
-        raise ValueError(f"unknown key(s) {', '.join(unknown)} for scene {scene_name(config)}; "
-                         f"valid keys: {', '.join(sorted(scene_keys | solver_keys))}")
+        raise unknown_keys(f"for scene {scene_name(config)}", list(unknown), sorted(scene_keys | solver_keys))
     if solver_changes:
         changes["solver"] = dataclasses.replace(config.solver, **solver_changes)
     return dataclasses.replace(config, **changes)
