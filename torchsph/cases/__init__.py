@@ -95,8 +95,19 @@ def default_config(name: str) -> object:
 def build_scene(config: object, *, device: torch.device | str | None = None,
                 dtype: torch.dtype | None = None) -> Scene:
     """Build the scene a typed config describes, its tensors on ``device`` in ``dtype`` (default: CPU and
-    the config's ``solver.dtype``)."""
-    return case_of(config).build(config, device=device, dtype=dtype)
+    the config's ``solver.dtype``).
+
+    Raises:
+        ValueError: values that pass their own checks but overflow or divide by zero together (a
+            length of 1e308, a speed of 1e-308) are named with the scene, never an ``ArithmeticError``.
+    """
+    case = case_of(config)
+    try:
+        return case.build(config, device=device, dtype=dtype)
+    except ArithmeticError as exc:
+        raise ValueError(f"{case.name}: the scene's values overflow or divide by zero when it is built "
+                         f"({exc}); check the keys far from their defaults (torchsph run {case.name} "
+                         "--print-config shows them)") from exc
 
 
 def load_scene_file(path: str | Path) -> object:

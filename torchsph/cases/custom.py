@@ -38,7 +38,7 @@ from torchsph.particles.kinds import ParticleKind
 from torchsph.scene.assemble import assemble_state
 from torchsph.scene.geometry import polygon_defect
 from torchsph.scene.sampling import jitter as jitter_positions
-from torchsph.scene.sampling import lattice_block
+from torchsph.scene.sampling import MAX_LATTICE_POINTS, lattice_block
 from torchsph.scene.scene import Scene, SolverSettings, wall_layer_count
 
 __all__ = [
@@ -56,8 +56,6 @@ WALL_SHAPES: dict[str, tuple[str, ...]] = {"tank": ("lower", "upper"), **FLUID_S
 _GEOMETRY_KEYS = ("lower", "upper", "vertices", "center", "radius")
 #: 2D-only and 3D-only shapes
 _SHAPE_DIMENSION = {"polygon": 2, "circle": 2, "sphere": 3}
-#: the most lattice points a scene may sample (1.2 GB of float64 positions in 3D, and the masks)
-MAX_LATTICE_POINTS = 50_000_000
 #: relative tolerance of "on the lattice" and "inside the domain" tests
 _TOL = 1e-9
 

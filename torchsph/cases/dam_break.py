@@ -64,6 +64,12 @@ class DamBreakConfig:
     def __post_init__(self) -> None:
         require(self.resolution >= 4, "dam-break.resolution", "an integer >= 4", self.resolution)
         require(self.column_width > 0, "dam-break.column_width", "> 0", self.column_width)
+        require(self.gravity > 0, "dam-break.gravity", "> 0 (the magnitude g [m/s^2])", self.gravity)
+        require(self.rest_density > 0, "dam-break.rest_density", "> 0", self.rest_density)
+        require(self.viscosity >= 0, "dam-break.viscosity", ">= 0", self.viscosity)
+        for name in ("column_height", "tank_height", "t_end"):
+            value = getattr(self, name)
+            require(value is None or value > 0, f"dam-break.{name}", "> 0 or unset", value)
         if self.tank_length is not None:
             require(self.tank_length >= self.column_width, "dam-break.tank_length", ">= column_width",
                     self.tank_length)

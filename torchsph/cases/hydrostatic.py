@@ -66,6 +66,8 @@ class HydrostaticConfig:
         require(self.resolution >= 4, "hydrostatic.resolution", "an integer >= 4", self.resolution)
         for name in ("depth", "width", "gravity", "rest_density"):
             require(getattr(self, name) > 0, f"hydrostatic.{name}", "> 0", getattr(self, name))
+        require(self.viscosity >= 0, "hydrostatic.viscosity", ">= 0", self.viscosity)
+        require(self.t_end is None or self.t_end > 0, "hydrostatic.t_end", "> 0 or unset", self.t_end)
         check_walls("hydrostatic", self.walls)
 
 

@@ -47,6 +47,8 @@ class LidDrivenCavityConfig:
     def __post_init__(self) -> None:
         require(self.resolution >= 8, "lid-driven-cavity.resolution", "an integer >= 8", self.resolution)
         require(self.reynolds > 0, "lid-driven-cavity.reynolds", "> 0", self.reynolds)
+        for name in ("lid_velocity", "rest_density", "t_end"):
+            require(getattr(self, name) > 0, f"lid-driven-cavity.{name}", "> 0", getattr(self, name))
         require(self.background_pressure is None or self.background_pressure >= 0,
                 "lid-driven-cavity.background_pressure", ">= 0 (or unset)", self.background_pressure)
 

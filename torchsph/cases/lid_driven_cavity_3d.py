@@ -52,6 +52,8 @@ class LidDrivenCavity3DConfig:
         owner = "lid-driven-cavity-3d"
         require(self.resolution >= 8, f"{owner}.resolution", "an integer >= 8", self.resolution)
         require(self.reynolds > 0, f"{owner}.reynolds", "> 0", self.reynolds)
+        for name in ("lid_velocity", "rest_density", "t_end"):
+            require(getattr(self, name) > 0, f"{owner}.{name}", "> 0", getattr(self, name))
         require(self.background_pressure is None or self.background_pressure >= 0, f"{owner}.background_pressure",
                 ">= 0 (or unset)", self.background_pressure)
         cells = self.depth * self.resolution

@@ -61,6 +61,10 @@ class PoiseuilleConfig:
     def __post_init__(self) -> None:
         require(self.resolution >= 8, "poiseuille.resolution", "an integer >= 8", self.resolution)
         require(self.viscosity > 0, "poiseuille.viscosity", "> 0", self.viscosity)
+        for name in ("channel_width", "body_force", "rest_density", "t_end"):
+            require(getattr(self, name) > 0, f"poiseuille.{name}", "> 0", getattr(self, name))
+        require(self.channel_length is None or self.channel_length > 0, "poiseuille.channel_length", "> 0 or unset",
+                self.channel_length)
 
     @property
     def max_velocity(self) -> float:

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -61,7 +62,7 @@ class ReversePoiseuilleConfig:
         require(self.t_end > 0, f"{owner}.t_end", "> 0", self.t_end)
         for name in ("length", "height", "depth")[: self.dim]:
             cells = getattr(self, name) / self.particle_spacing
-            require(cells >= 8 and abs(cells - round(cells)) < 1e-6, f"{owner}.{name}",
+            require(math.isfinite(cells) and cells >= 8 and abs(cells - round(cells)) < 1e-6, f"{owner}.{name}",
                     "a whole number (>= 8) of particle spacings", getattr(self, name))
 
     @property

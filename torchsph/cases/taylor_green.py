@@ -60,6 +60,8 @@ class TaylorGreenConfig:
         require(self.shifting >= 0, "taylor-green.shifting", ">= 0", self.shifting)
         require(self.resolution >= 8, "taylor-green.resolution", "an integer >= 8", self.resolution)
         require(self.reynolds > 0, "taylor-green.reynolds", "> 0", self.reynolds)
+        for name in ("velocity", "rest_density", "t_end"):  # the metrics scale by the initial energy
+            require(getattr(self, name) > 0, f"taylor-green.{name}", "> 0", getattr(self, name))
 
     @property
     def viscosity(self) -> float:
@@ -108,7 +110,9 @@ def taylor_green_metrics(scene: Scene, frames: Sequence[Frame]) -> dict:
     """E(t) / E(0) of the last frame against e^{2bt}."""
     fluid = fluid_in_id_order(scene)
     last = frames[-1]
-    ratio = _energy(last, fluid) / _energy(frames[0], fluid)
+    initial = _energy(frames[0], fluid)
+    # A velocity below the run file's float32 range stores no energy: no ratio to report.
+    ratio = _energy(last, fluid) / initial if initial > 0 else math.nan
     exact = math.exp(2.0 * scene.config.decay_rate * last.time)
     return {"kinetic_energy_ratio": ratio, "analytic_ratio": exact,
             "kinetic_energy_relative_error": abs(ratio - exact) / exact, "time": last.time}

@@ -47,6 +47,8 @@ class TaylorGreen3DConfig:
         require(self.resolution >= 8, f"{owner}.resolution", "an integer >= 8", self.resolution)
         require(self.reynolds > 0, f"{owner}.reynolds", "> 0", self.reynolds)
         require(self.velocity > 0, f"{owner}.velocity", "> 0", self.velocity)
+        for name in ("rest_density", "t_end"):
+            require(getattr(self, name) > 0, f"{owner}.{name}", "> 0", getattr(self, name))
 
     @property
     def viscosity(self) -> float:

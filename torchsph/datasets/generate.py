@@ -84,7 +84,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from torchsph.checks import fail, finite_float, integer, one_of, table
+from torchsph.checks import close_name, fail, finite_float, integer, one_of, table
 from torchsph.trajectory.atomic import atomic_write_text, remove_dead_temporaries, remove_dead_temporaries_in
 from torchsph.datasets.bulk import FrameSegments, TrajectoryFileWriter, write_lagrangebench_split
 from torchsph.datasets.export import CaseExport, DatasetCase, randomised_state
@@ -97,7 +97,7 @@ from torchsph.io.h5frames import partial_path
 from torchsph.io.resume import checkpoint_path, open_resumable
 from torchsph.trajectory import RunStats, SimulationError
 from torchsph.particles.state import ParticleState
-from torchsph.scene.files import config_from_dict, config_to_dict, with_overrides
+from torchsph.scene.files import config_from_dict, config_to_dict, read_toml, with_overrides
 from torchsph.scene.scene import Scene
 
 if sys.version_info >= (3, 11):
@@ -325,9 +325,14 @@ _DATASET_KEYS = ("name", "dt", "write_every", "frame_spacing", "t_end", "seed", 
 def recipe_from_dict(data: dict, cases: Mapping[str, DatasetCase]) -> DatasetRecipe:
     """A recipe from a parsed TOML document (scene keys, ``[solver]``, ``[dataset]``); ``cases``: the
     cases by scene name (``torchsph.cases.CASES``)."""
+    if not isinstance(data, dict):
+        raise ValueError(f"a recipe must be a table of keys, got {data!r}")
     data = dict(data)
     if "dataset" not in data:
-        raise ValueError("a recipe needs a [dataset] table (name, dt, write_every, t_end, splits or time_split)")
+        close = [key for key in data if close_name(key, ["dataset"]) == "dataset"]
+        hint = f" (the file has [{close[0]}]: did you mean [dataset]?)" if close else ""
+        raise ValueError("a recipe needs a [dataset] table (name, dt, write_every, t_end, splits or time_split)"
+                         + hint)
     section = table("dataset", data.pop("dataset"), _DATASET_KEYS)
     for key in ("name", "dt", "write_every", "t_end"):
         if key not in section:
@@ -352,7 +357,7 @@ def recipe_from_dict(data: dict, cases: Mapping[str, DatasetCase]) -> DatasetRec
         raise ValueError("shifting must be 0 in a dataset recipe: shifted particles do not move with their "
                          "velocity, and finite differences of positions would not be velocities")
     exportable = {name: case for name, case in cases.items() if case.export is not None}
-    if data.get("scene") in cases and data.get("scene") not in exportable:
+    if isinstance(data.get("scene"), str) and data["scene"] in cases and data["scene"] not in exportable:
         raise ValueError(f"scene {data['scene']!r} cannot be exported as a dataset; supported scenes: "
                          f"{', '.join(exportable)}")
     scene = config_from_dict(data, {name: case.config for name, case in cases.items()})
@@ -390,11 +395,7 @@ def recipe_from_dict(data: dict, cases: Mapping[str, DatasetCase]) -> DatasetRec
 def load_recipe(path: str | os.PathLike[str], cases: Mapping[str, DatasetCase]) -> DatasetRecipe:
     """Read a TOML recipe (a scene file with a ``[dataset]`` table); ``cases`` as ``recipe_from_dict``."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: not valid TOML: {exc}") from exc
-    return recipe_from_dict(data, cases)
+    return recipe_from_dict(read_toml(path, "recipe"), cases)
 
 
 # ---------------------------------------------------------------------------------------------- paths

@@ -86,7 +86,10 @@ class ReversePoiseuilleAcceleration:
 
     def __call__(self, position: Tensor) -> Tensor:
         out = torch.zeros_like(position)
-        out[:, 0] = torch.where(position[:, 1] > self.interface_y, -self.magnitude, self.magnitude)
+        # As a tensor of the positions' dtype: a magnitude beyond float32 becomes inf (the run's guard
+        # reports it) instead of failing the scalar conversion.
+        magnitude = position.new_tensor(self.magnitude)
+        out[:, 0] = torch.where(position[:, 1] > self.interface_y, -magnitude, magnitude)
         return out
 
     def force_fn_source(self) -> str:

@@ -131,7 +131,8 @@ def simulate(
                     checkpoints.after_frame(state, step_index, frames, neighbours, stats, guard.spilled)
                 if done:
                     break
-                step_dt, limiting = time_step(max_speed, time=state.time, stop=frames.stop, first=step_index == 0)
+                step_dt, limiting = time_step(max_speed, time=state.time, stop=frames.stop, first=step_index == 0,
+                                              step=step_index)
                 if limiting is not None:
                     stats.limiting[limiting] = stats.limiting.get(limiting, 0) + 1
                 state, pairs, rebuilt = neighbours.pairs(state, step_dt, max_speed)

@@ -120,8 +120,12 @@ class TimeStepRule:
     cfl: float
     fixed_dt: float | None = None
 
-    def __call__(self, max_speed: float, *, time: float, stop: float, first: bool) -> tuple[float, str | None]:
-        """The step from ``time`` towards ``stop`` [s] and the limit that set it (``None`` when fixed)."""
+    def __call__(self, max_speed: float, *, time: float, stop: float, first: bool,
+                 step: int = 0) -> tuple[float, str | None]:
+        """The step from ``time`` towards ``stop`` [s] and the limit that set it (``None`` when fixed).
+
+        Raises ``SimulationError`` (at ``step``) when the step underflows to 0 or the steps to ``stop``
+        are beyond counting: the run could never reach it."""
         limits = time_step_limits(smoothing_length=self.smoothing_length, max_speed=max_speed,
                                   reference_speed=self.reference_speed, viscosity=self.viscosity,
                                   max_body_acceleration=self.max_body_acceleration, cfl=self.cfl)
@@ -134,6 +138,10 @@ class TimeStepRule:
         # Land on frame times and the end time by spreading the remaining interval over whole steps:
         # never one tiny step, since the explicit pressure scales as (div u*) / dt.
         remaining = stop - time
+        if not (dt > 0 and math.isfinite(remaining / dt)):
+            raise SimulationError(step, time, f"time step dt = {dt:.3g} s ({limiting or 'solver.dt'}) cannot cover "
+                                  f"{remaining:.3g} s in a countable number of steps; check solver.dt, solver.cfl, "
+                                  "the viscosity and t_end")
         if remaining > 0:
             dt = remaining / max(math.ceil(remaining / dt - 1e-9), 1)
         return dt, limiting
@@ -169,6 +177,12 @@ class FrameSchedule:
     def taken(self, time: float, step: int) -> None:
         """Record the frame at ``time`` [s], ``step``; move ``next_time`` past it."""
         self.last_step = step
+        behind = (time + self._slack - self.next_time) / self.interval
+        if behind > 1000:
+            # An interval below the schedule's time resolution (the slack, or the float spacing at
+            # this time): adding it would take for ever or change nothing. The next frame is then
+            # just past this one.
+            self.next_time = math.nextafter(time + self._slack, math.inf)
         while self.next_time <= time + self._slack:
             self.next_time += self.interval
 

@@ -177,6 +177,10 @@ def _build(cls: type, path: str, data: dict, *, label: str | None = None) -> obj
         kwargs[name] = _coerce(key, hints[name], value)
     try:
         return cls(**kwargs)
+    except ArithmeticError as exc:  # a check's own arithmetic overflowed: values far beyond any scene's
+        raise ValueError(f"{label or path or 'the scene'}: a value is out of the range its checks can compute "
+                         f"with ({exc}): {', '.join(f'{k} = {v!r}' for k, v in data.items() if isinstance(v, (int, float)))}"
+                         ) from None
     except ValueError as exc:
         # Blocks check themselves under their generic name (``fluid.radius``); name the entry instead.
         generic = getattr(cls, "KEY", None)

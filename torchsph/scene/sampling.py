@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import torch
 from torch import Tensor
 
-__all__ = ["lattice_block", "wall_layers_around", "jitter"]
+__all__ = ["lattice_block", "wall_layers_around", "jitter", "MAX_LATTICE_POINTS"]
+
+#: the most points one lattice block may hold (1.2 GB of float64 positions in 3D): a scene asking for
+#: more is an input error, refused before memory is allocated
+MAX_LATTICE_POINTS = 50_000_000
 
 
 def lattice_block(lower: Sequence[float], upper: Sequence[float], spacing: float, *,
@@ -16,6 +21,13 @@ def lattice_block(lower: Sequence[float], upper: Sequence[float], spacing: float
 
     The number of points per axis is ``round((upper - lower) / spacing)``; the first axis varies fastest.
     """
+    if not (math.isfinite(spacing) and spacing > 0):
+        raise ValueError(f"the particle spacing must be a finite number > 0 [m], got {spacing!r}")
+    cells = [(hi - lo) / spacing for lo, hi in zip(lower, upper)]
+    total = math.prod(max(c, 0.0) for c in cells) if all(math.isfinite(c) for c in cells) else math.inf
+    if not total <= MAX_LATTICE_POINTS:  # a spacing far below the scene's size, or sizes beyond float range
+        raise ValueError(f"the particle spacing must be larger: {spacing!r} m over the box {list(lower)} to "
+                         f"{list(upper)} [m] gives {total:.3g} lattice points (at most {MAX_LATTICE_POINTS})")
     axes = []
     for lo, hi in zip(lower, upper):
         count = int(round((hi - lo) / spacing))

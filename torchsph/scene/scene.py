@@ -15,6 +15,7 @@ from torchsph.checks import require
 from torchsph.eisph.config import EISPHConfig
 from torchsph.eisph.forces import BodyForce
 from torchsph.neighbours.domain import Domain
+from torchsph.particles.kinds import ParticleKind
 from torchsph.particles.state import ParticleState
 from torchsph.scene.map_walls import MapWall
 from torchsph.sph.kernels import KERNELS, Kernel, kernel_from_name
@@ -22,6 +23,10 @@ from torchsph.sph.kernels import KERNELS, Kernel, kernel_from_name
 __all__ = ["SolverSettings", "Scene", "smoothing_length", "scene_kernel", "wall_layer_count"]
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+#: the most Jacobi pressure sweeps per step ``SolverSettings.pressure_sweeps`` allows
+MAX_PRESSURE_SWEEPS = 1000
 
 
 @dataclass(frozen=True)
@@ -56,8 +61,11 @@ class SolverSettings:
 
     def __post_init__(self) -> None:
         owner = "solver"
+        # Bounded: each sweep costs about a step's pressure pass, and a Jacobi iteration this explicit
+        # scheme needs converges in a few; a huge count is a typo that would run for ever.
         require(isinstance(self.pressure_sweeps, int) and not isinstance(self.pressure_sweeps, bool)
-                and self.pressure_sweeps >= 1, f"{owner}.pressure_sweeps", "an integer >= 1", self.pressure_sweeps)
+                and 1 <= self.pressure_sweeps <= MAX_PRESSURE_SWEEPS, f"{owner}.pressure_sweeps",
+                f"an integer in [1, {MAX_PRESSURE_SWEEPS}]", self.pressure_sweeps)
         require(self.artificial_viscosity >= 0, f"{owner}.artificial_viscosity", ">= 0", self.artificial_viscosity)
         require(self.kernel in KERNELS, f"{owner}.kernel", f"one of {sorted(KERNELS)}", self.kernel)
         require(0.8 < self.smoothing_length_ratio <= 3.0, f"{owner}.smoothing_length_ratio", "in (0.8, 3]",
@@ -136,6 +144,24 @@ class Scene:
     body_force: BodyForce | tuple[float, ...] | None = None
     map_walls: tuple[MapWall, ...] = ()
     spill_height: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.state.position.device.type != "meta" and not bool((self.state.kind == int(ParticleKind.FLUID)).any()):
+            raise ValueError(f"{self.name}: the scene holds no fluid particle at particle spacing "
+                             f"{self.particle_spacing!r} m (a fluid region thinner than the spacing?)")
+        # The neighbour search needs a unique minimum image of its reach, (1 + skin) support, on every
+        # periodic axis (neighbours.pairs): refused here, before a run file is opened, not at step 1.
+        if self.domain is None:
+            return
+        support = self.kernel.support_radius
+        reach = support + self.solver.skin_ratio * support  # the Verlet list's cutoff + skin
+        for axis, (length, periodic) in enumerate(zip(self.domain.size, self.domain.periodic)):
+            if periodic and length < 2.0 * reach:
+                raise ValueError(
+                    f"{self.name}: the periodic box is {length:g} m long on axis {axis}, less than the "
+                    f"2 (1 + solver.skin_ratio) support = {2.0 * reach:g} m the neighbour search needs; use a "
+                    "finer resolution (particle spacing) or a smaller solver.smoothing_length_ratio or "
+                    "solver.skin_ratio")
 
     @property
     def dim(self) -> int:
