@@ -1,10 +1,11 @@
 """Fuzz scene files and dataset recipes with more examples than the test suite, and print the counts.
 
-    PYTHONPATH=. python benchmarks/fuzz_inputs.py --examples 500 [--seed 0] [--show-rejections]
+    PYTHONPATH=. python benchmarks/fuzz_inputs.py --examples 500 [--seed 0] [--show-rejections] [--no-grid]
 
 Runs the strategies of tests/test_fuzz_inputs.py (valid and mutated scene files through
 ``torchsph run FILE --max-steps 2`` in-process, valid and mutated recipes through ``load_recipe`` and
-the first seed's build) and prints, per input class, how many ran / were accepted, were rejected
+the first seed's build, and the exhaustive schema grid: every numeric key of every scene at every
+bad number) and prints, per input class, how many ran / were accepted, were rejected
 with one line, or blew up (exit 1, one line naming the step). Any other answer (a traceback, a
 second stderr line, a hang past the per-example limit, a file left behind by a rejected run) is
 printed in full and makes the exit status 1. ``--seed`` picks another reproducible sample.
@@ -38,6 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--examples", type=int, default=200, help="examples per strategy (default 200)")
     parser.add_argument("--seed", type=int, default=None, help="hypothesis seed (default: derandomised)")
     parser.add_argument("--show-rejections", action="store_true", help="print every rejection line")
+    parser.add_argument("--no-grid", action="store_true",
+                        help="skip the exhaustive grid (every numeric key x every bad number, ~2700 runs)")
     args = parser.parse_args(argv)
     fuzz = _fuzz_module()
     import torchsph.api
@@ -80,6 +83,16 @@ def main(argv: list[str] | None = None) -> int:
 
             one = hypothesis_seed(args.seed)(one)
         one()
+    if not args.no_grid:  # every numeric key of the schema at every bad number, exhaustively
+        for label, doc, flags in fuzz.schema_grid(fuzz.BAD_NUMBERS):
+            try:
+                outcome, detail = fuzz.run_scene_file(directory, doc, flags)
+            except Exception as exc:  # noqa: BLE001 - every wrong answer is reported, the run goes on
+                outcome, detail = "WRONG", "".join(traceback.format_exception(exc))[-3000:]
+                failures.append(f"[schema grid, {label}]\n{detail}")
+            table[("scene file", "schema grid")][outcome] += 1
+            if args.show_rejections and outcome == "rejected":
+                print(f"  schema grid / {label}: {detail}")
     elapsed = time.perf_counter() - started
     outcomes = ["ran", "accepted", "rejected", "blew up", "WRONG"]
     print(f"| input | class | {' | '.join(outcomes)} |")

@@ -381,6 +381,14 @@ def recipe_from_dict(data: dict, cases: Mapping[str, DatasetCase]) -> DatasetRec
             fail(f"dataset.vary.{key}", "[low, high]", bounds)
         vary.append((key, finite_float(f"dataset.vary.{key}[0]", bounds[0]),
                      finite_float(f"dataset.vary.{key}[1]", bounds[1])))
+    for key, low, high in vary:  # both ends must give a valid scene: a draw is made only at generation
+        if key in {f.name for f in dataclasses.fields(scene)} and key != "solver":
+            for end in (low, high):
+                try:
+                    with_overrides(scene, **{key: end})
+                except (ValueError, TypeError) as exc:
+                    raise ValueError(f"dataset.vary.{key} must give a valid scene at both ends, but at {key} = "
+                                     f"{end!r}: {exc}") from None
     return DatasetRecipe(
         name=section["name"], scene=scene, dt=dt, write_every=write_every,
         t_end=finite_float("dataset.t_end", section["t_end"], positive=True),

@@ -135,7 +135,10 @@ def simulate(
                                               step=step_index)
                 if limiting is not None:
                     stats.limiting[limiting] = stats.limiting.get(limiting, 0) + 1
-                state, pairs, rebuilt = neighbours.pairs(state, step_dt, max_speed)
+                try:
+                    state, pairs, rebuilt = neighbours.pairs(state, step_dt, max_speed)
+                except ValueError as exc:  # particles the search cannot place: moved there by the run itself
+                    raise SimulationError(step_index, state.time, str(exc)) from exc
                 stats.rebuilds += rebuilt
                 state = integrator(state, pairs, step_dt).state
                 step_index += 1
