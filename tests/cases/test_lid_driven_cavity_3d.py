@@ -30,7 +30,7 @@ def test_lid_driven_cavity_3d_full():
 def test_3d_cavity_centrelines_are_the_z_average_of_its_layers():
     # A velocity field that does not vary along z: the 3D cavity's centrelines (particles projected
     # onto x-y, 2D kernel of the same h) equal those of any single z layer of it.
-    scene = build_scene(LidDrivenCavity3DConfig(resolution=12, depth=0.25))
+    scene = build_scene(LidDrivenCavity3DConfig(resolution=12, depth=0.5))
     state = scene.state.in_id_order()
     x = state.position
     u = torch.stack([torch.sin(torch.pi * x[:, 0]) * (2 * x[:, 1] - 1), -x[:, 0] * (1 - x[:, 0]),

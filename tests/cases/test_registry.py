@@ -169,7 +169,7 @@ def _small(name: str) -> object:
         if any(f.name == key for f in dataclasses.fields(cfg)):
             cfg = dataclasses.replace(cfg, **{key: value})
     if name == "lid-driven-cavity-3d":
-        cfg = dataclasses.replace(cfg, depth=0.5)
+        cfg = dataclasses.replace(cfg, depth=0.75)  # periodic: more than twice the search reach
     return cfg
 
 

@@ -12,6 +12,7 @@ import torch
 
 from torchsph.io import Frame, RunFile, RunFileWriter, plot_curves, plot_frame, plot_front, read_run_file
 from torchsph.io.runfile import partial_path
+from torchsph.trajectory import SimulationError
 
 N, D = 7, 2
 CONFIG = {
@@ -134,7 +135,7 @@ def test_existing_file_survives_failed_writer(tmp_path):
         writer.append(_frame(0.0, 0, gen))
     before = path.read_bytes()
 
-    with pytest.raises(ValueError, match="pressure"):
+    with pytest.raises(SimulationError, match="pressure"):
         with RunFileWriter(path, particle_type=_particle_type(), config={"version": "new"}) as writer:
             writer.append(_frame(0.0, 0, gen))
             writer.append(_frame(0.1, 1, gen, pressure=torch.full((N,), float("inf"))))
@@ -170,7 +171,7 @@ def test_nan_pressure_rejected(tmp_path):
     writer.append(_frame(0.0, 0, gen))
     bad = _frame(0.25, 7, gen)
     bad.pressure[3] = float("nan")
-    with pytest.raises(ValueError, match="pressure") as info:
+    with pytest.raises(SimulationError, match="pressure") as info:
         writer.append(bad)
     assert "0.25" in str(info.value)
     assert writer.num_frames == 1  # nothing of the rejected frame was written
@@ -183,7 +184,7 @@ def test_nan_pressure_rejected(tmp_path):
 def test_float32_overflow_rejected(tmp_path):
     gen = torch.Generator().manual_seed(6)
     writer = RunFileWriter(tmp_path / "run.h5", particle_type=_particle_type(), config={})
-    with pytest.raises(ValueError, match="velocity"):
+    with pytest.raises(SimulationError, match="velocity"):
         writer.append(_frame(0.0, 0, gen, velocity=torch.full((N, D), 1e40, dtype=torch.float64)))
     writer.abort()
 

@@ -46,7 +46,7 @@ from torch import Tensor
 
 from torchsph._version import __version__
 from torchsph.io.h5frames import FrameStore, partial_path
-from torchsph.trajectory import Frame
+from torchsph.trajectory import Frame, SimulationError
 
 __all__ = ["Frame", "RunFile", "RunFileFrames", "RunFileWriter", "partial_path", "read_run_file"]
 
@@ -371,9 +371,10 @@ class RunFileWriter:
             frame: The frame to store.
 
         Raises:
-            ValueError: On a wrong shape, or on a non-finite time or
-                non-finite field value (also after conversion to the storage
-                dtype); the message names the field and the frame time.
+            ValueError: On a wrong shape or a non-finite time.
+            SimulationError: On a non-finite field value (also after conversion
+                to the storage dtype): a blow-up; the message names the field,
+                the step and the frame time.
             RuntimeError: If the writer is closed.
         """
         self._check_open()
@@ -409,10 +410,10 @@ class RunFileWriter:
             finite = np.isfinite(stored)
             if not finite.all():
                 bad = int(finite.size - np.count_nonzero(finite))
-                raise ValueError(
-                    f"frame at t={time:.6g} s (step {step}): field '{name}' has {bad} non-finite value(s) "
-                    f"(as {self._dtype}); refusing to write a blown-up state"
-                )
+                # A blow-up (finite in the run's dtype, perhaps, but not in the file's): reported as one,
+                # so the run discards its partial file instead of keeping it to resume.
+                raise SimulationError(step, time, f"field '{name}' has {bad} non-finite value(s) as {self._dtype}; "
+                                      "refusing to write a blown-up state")
             arrays[name] = stored
 
         assert dim is not None
