@@ -581,3 +581,30 @@ def test_mutated_recipes_are_accepted_or_get_one_line(tmp_path):
     counts = fuzz_recipes(tmp_path, valid=False, examples=100)
     print(f"mutated recipes: {dict(counts)}")
     assert counts["rejected"] >= 50, counts
+
+
+RECIPE_ERRORS = [
+    # (change to the tgv2d recipe, the one error line it must give)
+    (lambda d: d["dataset"].update(wirte_every=10), "unknown key 'wirte_every' in [dataset]; did you mean 'write_every'?"),
+    (lambda d: d["dataset"]["splits"].update(trian=1), "unknown key 'trian' in [dataset.splits]; did you mean 'train'?"),
+    (lambda d: d["dataset"].update(intial=d["dataset"].pop("initial")),
+     "unknown table [intial] in [dataset]; did you mean [initial]?"),
+    (lambda d: d.update(datset=d.pop("dataset")), "a recipe needs a [dataset] table (name, dt, write_every, t_end, "
+                                                 "splits or time_split) (the file has [datset]: did you mean [dataset]?)"),
+    (lambda d: d.update(resolutoin=d.pop("resolution")),
+     "unknown key 'resolutoin' in [taylor-green]; did you mean 'resolution'?"),
+    (lambda d: d.update(scene=["taylor-green"]), "key 'scene' must name a built-in scene"),
+    (lambda d: d.update(scene="taylor-gren"), "got 'taylor-gren'; did you mean 'taylor-green'?"),
+    (lambda d: d["dataset"].update(write_every="ten"), "dataset.write_every must be an integer >= 1, got 'ten'"),
+    (lambda d: d["dataset"].update(vary={"velocity": [-1.0, 1.0]}),
+     "dataset.vary.velocity must give a valid scene at both ends, but at velocity = -1.0: taylor-green.velocity "
+     "must be > 0, got -1.0"),
+]
+
+
+@pytest.mark.parametrize("change, message", RECIPE_ERRORS, ids=[m[:40] for _, m in RECIPE_ERRORS])
+def test_recipe_errors_name_the_key(tmp_path, change, message):
+    doc = tomllib.loads((REPO / "datasets" / "tgv2d" / "recipe.toml").read_text())
+    change(doc)
+    outcome, line = check_recipe(tmp_path, doc)
+    assert outcome == "rejected" and message in line, line

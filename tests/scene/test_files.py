@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -143,6 +144,12 @@ BAD = [
     ("fluid.0.hydrostatic", "yes", "fluid[0].hydrostatic must be true or false, got 'yes'"),
     ("wall.0.shape", "bucket", "wall[0].shape must be one of tank, box, polygon, circle, sphere"),
     ("wall.0.layers", 0, "wall[0].layers must be an integer >= 1"),
+    ("wall.1", {"shape": "polygon", "vertices": [[1.8, 0.0], [1.9, 0.2], [1.9, 0.0], [1.8, 0.2]]},
+     "wall[1].vertices must be a simple polygon (edges 0 and 2 cross), got [[1.8, 0.0], [1.9, 0.2], [1.9, 0.0], "
+     "[1.8, 0.2]]"),
+    ("wall.1", {"shape": "box", "lower": [1.8, 0.0], "upper": [1.8, 0.2]}, "wall[1].upper must be > lower"),
+    ("wall.1", {"shape": "circle", "center": [1.8, math.inf], "radius": 0.1},
+     "wall[1].center[1] must be a finite number, got inf"),
     ("wall.1.open_top", True, "wall[1].open_top is a key of shape 'tank' only"),
     ("wall.1.velocity", [1.0, 0.0, 0.0], "wall[1].velocity must be 2 numbers"),
     ("gravity", [0.0, 0.0, -9.81], "gravity must be 2 numbers (dimension = 2)"),

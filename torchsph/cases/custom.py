@@ -166,7 +166,8 @@ class FluidBlock:
         shape: ``box`` (``lower``, ``upper``), ``polygon`` (2D ``vertices``), ``circle`` (2D) or
             ``sphere`` (3D) (``center``, ``radius``).
         lower, upper: ``[d]`` corners of a box [m].
-        vertices: ``[M, 2]`` polygon vertices in order [m], ``M >= 3``.
+        vertices: ``[M, 2]`` polygon vertices in order [m], ``M >= 3``: a simple polygon (distinct
+            vertices, non-zero area, no two edges crossing or touching but neighbours at their vertex).
         center: ``[d]`` centre [m]. radius: [m], > 0.
         velocity: ``[d]`` initial velocity [m/s]; default at rest.
         hydrostatic: start at the hydrostatic pressure ``rho_0 |a| (top - height)`` of the body
@@ -218,7 +219,7 @@ class WallBlock:
             the last axis left open with ``open_top``), ``box`` (a solid block ``[lower, upper]``),
             ``polygon`` (2D ``vertices``), ``circle`` (2D) or ``sphere`` (3D) (``center``, ``radius``).
         lower, upper: ``[d]`` corners [m]: of the solid box, or of the region a tank holds.
-        vertices: ``[M, 2]`` polygon vertices in order [m], ``M >= 3``.
+        vertices: ``[M, 2]`` polygon vertices in order [m], ``M >= 3``, a simple polygon (as a fluid block's).
         center: ``[d]`` centre [m]. radius: [m], > 0.
         open_top: tank only: no wall on the upper face of the last axis (y in 2D, z in 3D); default
             ``true``.

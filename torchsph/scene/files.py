@@ -36,7 +36,8 @@ A custom file must give ``dimension``, ``spacing``, ``[domain]`` and at least on
 ``[[wall]]`` blocks it has no walls. Every other key starts from the scene's default.
 
 Unknown keys and values of the wrong type or outside their range are errors that name the key path
-(``fluid[1].shape``, counting blocks from 0) and what is allowed. ``torchsph run SCENE --print-config``
+(``fluid[1].shape``, counting blocks from 0) and what is allowed; an unknown key or table is named
+with the closest valid one (``unknown key 'resolutoin' in [dam-break]; did you mean 'resolution'?``). ``torchsph run SCENE --print-config``
 prints a complete file to start from.
 
 This module knows no case: a config class names its scene in its ``SCENE`` class variable, and
