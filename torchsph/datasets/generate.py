@@ -103,7 +103,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from torchsph.checks import fail, finite_float, integer, one_of, table
+from torchsph.checks import close_name, fail, finite_float, integer, one_of, table
 from torchsph.trajectory.atomic import (WriteError, atomic_write_text, commit_temporary, remove_dead_temporaries,
                                        remove_dead_temporaries_in, temporary_sibling)
 from torchsph.datasets.bulk import FrameSegments, TrajectoryFileWriter, build_lagrangebench_split
@@ -132,13 +132,8 @@ from torchsph.io.lock import output_lock
 from torchsph.io.resume import checkpoint_path, open_resumable
 from torchsph.trajectory import RunStats, SimulationError
 from torchsph.particles.state import ParticleState
-from torchsph.scene.files import config_from_dict, config_to_dict, with_overrides
+from torchsph.scene.files import config_from_dict, config_to_dict, read_toml, with_overrides
 from torchsph.scene.scene import Scene
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 __all__ = ["SplitCounts", "TimeSplit", "DatasetRecipe", "GenerationReport", "load_recipe", "recipe_from_dict",
            "generate_dataset", "check_recipe", "trajectory_path", "failure_path", "MIN_WINDOW_FRAMES"]
@@ -481,9 +476,14 @@ _DATASET_KEYS = ("name", "dt", "write_every", "frame_spacing", "t_end", "seed", 
 def recipe_from_dict(data: dict, cases: Mapping[str, DatasetCase]) -> DatasetRecipe:
     """A recipe from a parsed TOML document (scene keys, ``[solver]``, ``[dataset]``); ``cases``: the
     cases by scene name (``torchsph.cases.CASES``)."""
+    if not isinstance(data, dict):
+        raise ValueError(f"a recipe must be a table of keys, got {data!r}")
     data = dict(data)
     if "dataset" not in data:
-        raise ValueError("a recipe needs a [dataset] table (name, dt, write_every, t_end, splits or time_split)")
+        close = [key for key in data if close_name(key, ["dataset"]) == "dataset"]
+        hint = f" (the file has [{close[0]}]: did you mean [dataset]?)" if close else ""
+        raise ValueError("a recipe needs a [dataset] table (name, dt, write_every, t_end, splits or time_split)"
+                         + hint)
     section = table("dataset", data.pop("dataset"), _DATASET_KEYS)
     for key in ("name", "dt", "write_every", "t_end"):
         if key not in section:
@@ -508,7 +508,7 @@ def recipe_from_dict(data: dict, cases: Mapping[str, DatasetCase]) -> DatasetRec
         raise ValueError("shifting must be 0 in a dataset recipe: shifted particles do not move with their "
                          "velocity, and finite differences of positions would not be velocities")
     exportable = {name: case for name, case in cases.items() if case.export is not None}
-    if data.get("scene") in cases and data.get("scene") not in exportable:
+    if isinstance(data.get("scene"), str) and data["scene"] in cases and data["scene"] not in exportable:
         raise ValueError(f"scene {data['scene']!r} cannot be exported as a dataset; supported scenes: "
                          f"{', '.join(exportable)}")
     scene = config_from_dict(data, {name: case.config for name, case in cases.items()})
@@ -532,6 +532,14 @@ def recipe_from_dict(data: dict, cases: Mapping[str, DatasetCase]) -> DatasetRec
             fail(f"dataset.vary.{key}", "[low, high]", bounds)
         vary.append((key, finite_float(f"dataset.vary.{key}[0]", bounds[0]),
                      finite_float(f"dataset.vary.{key}[1]", bounds[1])))
+    for key, low, high in vary:  # both ends must give a valid scene: a draw is made only at generation
+        if key in {f.name for f in dataclasses.fields(scene)} and key != "solver":
+            for end in (low, high):
+                try:
+                    with_overrides(scene, **{key: end})
+                except (ValueError, TypeError) as exc:
+                    raise ValueError(f"dataset.vary.{key} must give a valid scene at both ends, but at {key} = "
+                                     f"{end!r}: {exc}") from None
     return DatasetRecipe(
         name=section["name"], scene=scene, dt=dt, write_every=write_every,
         t_end=finite_float("dataset.t_end", section["t_end"], positive=True),
@@ -546,11 +554,7 @@ def recipe_from_dict(data: dict, cases: Mapping[str, DatasetCase]) -> DatasetRec
 def load_recipe(path: str | os.PathLike[str], cases: Mapping[str, DatasetCase]) -> DatasetRecipe:
     """Read a TOML recipe (a scene file with a ``[dataset]`` table); ``cases`` as ``recipe_from_dict``."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: not valid TOML: {exc}") from exc
-    return recipe_from_dict(data, cases)
+    return recipe_from_dict(read_toml(path, "recipe"), cases)
 
 
 # ---------------------------------------------------------------------------------------------- paths

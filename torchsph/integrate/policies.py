@@ -136,9 +136,12 @@ class TimeStepRule:
     fixed_dt: float | None = None
 
     def __call__(self, max_speed: float, *, time: float, next_frame: float, t_end: float,
-                 first: bool) -> tuple[float, str | None]:
+                 first: bool, step: int = 0) -> tuple[float, str | None]:
         """The step from ``time`` [s] and the limit that set it (``None`` when fixed); ``next_frame``
-        [s] is the time of the next frame, ``t_end`` [s] the end of the run."""
+        [s] is the time of the next frame, ``t_end`` [s] the end of the run.
+
+        Raises ``SimulationError`` (at ``step``) when the step underflows to 0 or the steps to ``t_end``
+        are beyond counting: the run could never reach it."""
         limits = time_step_limits(smoothing_length=self.smoothing_length, max_speed=max_speed,
                                   reference_speed=self.reference_speed, viscosity=self.viscosity,
                                   max_body_acceleration=self.max_body_acceleration, cfl=self.cfl)
@@ -154,6 +157,10 @@ class TimeStepRule:
         else:
             dt, limiting = limits.dt, limits.limiting
         to_end = t_end - time
+        if not (dt > 0 and math.isfinite(to_end / dt)):
+            raise SimulationError(step, time, f"time step dt = {dt:.3g} s ({limiting or 'solver.dt'}) cannot cover "
+                                  f"{to_end:.3g} s in a countable number of steps; check solver.dt, solver.cfl, "
+                                  "the viscosity and t_end")
         if 0 < to_end <= (1.0 + LAST_STEP_STRETCH) * dt:
             dt = to_end
         return dt, limiting
@@ -191,8 +198,13 @@ class FrameSchedule:
         self.next_time += self.interval
         if self.next_time <= time + self._slack:  # passed several: jump, not one interval at a time
             self.next_time += math.floor((time + self._slack - self.next_time) / self.interval + 1.0) * self.interval
-        while self.next_time <= time + self._slack:  # rounding of the jump
+        for _ in range(4):  # rounding of the jump
+            if self.next_time > time + self._slack:
+                return
             self.next_time += self.interval
+        # An interval below the schedule's time resolution (the slack, or the float spacing at this
+        # time): adding it changes nothing. The next frame is then just past this one.
+        self.next_time = math.nextafter(time + self._slack, math.inf)
 
 
 class CheckpointPolicy:
