@@ -192,7 +192,7 @@ BAD_RECIPES = {
     "invalid scene": dict(scene_extra="reynolds = -5.0\n", named="reynolds"),
     "vary into an invalid scene": dict(scene_extra="velocity = 1.0\n",
                                        tables="[dataset.vary]\nvelocity = [-1.0, 1.0]\n",
-                                       named="dataset.vary.velocity = -1.0: "),
+                                       named="dataset.vary.velocity must give a valid scene at both ends"),
     "frames that don't fit": dict(dataset_extra="", tables="", named="dataset.time_split", time_split=True),
     "unknown statistics rule": dict(dataset_extra='statistics = "test"\n', named="dataset.statistics"),
 }

@@ -149,11 +149,6 @@ class TimeStepRule:
             if first:
                 check_time_step(self.fixed_dt, limits)
             dt, limiting = self.fixed_dt, None
-            to_frame = min(next_frame, t_end) - time
-            if to_frame > 0:
-                landing = to_frame / max(math.ceil(to_frame / dt - 1e-9), 1)
-                if abs(landing - dt) <= FIXED_STEP_LANDING * dt:
-                    return landing, limiting
         else:
             dt, limiting = limits.dt, limits.limiting
         to_end = t_end - time
@@ -161,6 +156,12 @@ class TimeStepRule:
             raise SimulationError(step, time, f"time step dt = {dt:.3g} s ({limiting or 'solver.dt'}) cannot cover "
                                   f"{to_end:.3g} s in a countable number of steps; check solver.dt, solver.cfl, "
                                   "the viscosity and t_end")
+        if self.fixed_dt is not None:
+            to_frame = min(next_frame, t_end) - time
+            if to_frame > 0:
+                landing = to_frame / max(math.ceil(to_frame / dt - 1e-9), 1)
+                if abs(landing - dt) <= FIXED_STEP_LANDING * dt:
+                    return landing, limiting
         if 0 < to_end <= (1.0 + LAST_STEP_STRETCH) * dt:
             dt = to_end
         return dt, limiting
