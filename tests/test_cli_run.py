@@ -219,8 +219,9 @@ def test_a_second_writer_is_refused_and_a_killed_one_leaves_no_lock(place, capsy
     finally:
         first.send_signal(signal.SIGKILL)
         first.wait(timeout=30)
-    # the kernel dropped the dead run's lock: the next run takes the file over
-    assert main(["run", "dam-break", "--out", str(out), *TINY]) == 0
+    # the kernel dropped the dead run's lock: the next run takes the file over (its frames, if any
+    # were checkpointed, are an interrupted run: replaced only with --overwrite)
+    assert main(["run", "dam-break", "--out", str(out), "--overwrite", *TINY]) == 0
     assert out.exists() and not lock_path(out).exists()
 
 
@@ -283,3 +284,31 @@ def test_json_says_whether_and_where_a_run_resumed(place, capsys, monkeypatch, n
     assert main(argv) == 0  # the same run again, from t = 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["resumed"] is False and summary["resumed_from_frame"] is None
+
+
+def test_an_interrupted_run_is_kept_until_resumed_or_overwritten(place, capsys, no_pictures):
+    """Ctrl-C leaves OUT.partial and its checkpoint; the same command without --resume refuses to
+    throw those frames away, naming --resume and --overwrite; --resume finishes the run."""
+    import torchsph.integrate.loop as loop
+
+    out = place / "cut.h5"
+    argv = ["run", "dam-break", "--resolution", "6", "--t-end", "0.02", "--frames", "8", "--out", str(out), "--quiet"]
+    real = loop.simulate
+
+    def interrupted(*args, **kwargs):
+        for k, frame in enumerate(real(*args, **kwargs)):
+            if k == 4:
+                raise KeyboardInterrupt
+            yield frame
+
+    loop_patch = pytest.MonkeyPatch()
+    loop_patch.setattr("torchsph.api.simulate", interrupted)
+    try:
+        assert main(argv) == 130
+    finally:
+        loop_patch.undo()
+    capsys.readouterr()
+    line = _error_line(capsys, argv)
+    assert line == (f"torchsph: error: {out}.partial holds an interrupted run that resume=True (--resume) "
+                    f"continues; pass --overwrite to replace it, or write elsewhere")
+    assert main([*argv, "--resume"]) == 0 and out.exists()

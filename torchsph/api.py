@@ -26,6 +26,7 @@ from torchsph.io.xdmf import write_xdmf
 from torchsph.scene.files import config_from_dict, config_to_dict, with_overrides
 from torchsph.scene.scene import Scene
 from torchsph.trajectory import Frame, RunStats, SimulationError
+from torchsph.trajectory.interrupt import interruptible, stop_if_interrupted
 
 __all__ = ["RunResult", "run", "check_device", "check_dtype", "resolve_config", "scene_file", "recipe_file",
            "checkpoint_path", "build_scene", "scene_metrics", "plot_validation", "validation_scenes",
@@ -269,13 +270,14 @@ def run(
     # What shapes the run file besides the config: recorded in its summary, compared on a rerun.
     request = {"frame_count": frame_count, "frame_interval_s": frame_interval, "max_steps": max_steps}
     if out is None:
-        return _run(config, None, request, frame_interval=frame_interval, frame_count=frame_count,
-                    progress=progress, max_steps=max_steps, resume=False, keep_frames=keep_frames, device=device)
+        with interruptible():
+            return _run(config, None, request, frame_interval=frame_interval, frame_count=frame_count,
+                        progress=progress, max_steps=max_steps, resume=False, keep_frames=keep_frames, device=device)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    with output_lock(out):
+    with output_lock(out), interruptible():
         check_replaceable(out, config=config_to_dict(config), request=request, pictures=(out.with_suffix(".png"),),
-                          overwrite=overwrite)
+                          overwrite=overwrite, resume=resume)
         return _run(config, out, request, frame_interval=frame_interval, frame_count=frame_count,
                     progress=progress, max_steps=max_steps, resume=resume, keep_frames=keep_frames, device=device)
 
@@ -306,6 +308,7 @@ def _run(config: object, out: Path | None, request: dict, *, frame_interval: flo
         for frame in simulate(built, frame_interval=frame_interval, progress=progress, max_steps=max_steps,
                               stats=stats, resume_from=checkpoint,
                               on_checkpoint=None if output_file is None else output_file.save):
+            stop_if_interrupted()  # a Ctrl-C Python swallowed somewhere (torchsph.trajectory.interrupt)
             if output_file is not None:
                 output_file.writer.append(frame)
             if frames is not None:

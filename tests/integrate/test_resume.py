@@ -19,6 +19,7 @@ import pytest
 import torch
 
 import torchsph
+from torchsph.io.resume import OutputExists
 from torchsph.io.resume import checkpoint_path
 from torchsph.cases import build_scene
 from torchsph.cases.dam_break import DamBreakConfig
@@ -218,11 +219,18 @@ def test_resume_with_nothing_to_resume_starts_from_zero(straight, tmp_path, capl
     assert _leftovers(tmp_path) == []
 
 
-def test_a_run_without_resume_replaces_an_earlier_partial_file(straight, tmp_path, monkeypatch, caplog) -> None:
+def test_an_interrupted_run_is_replaced_only_with_overwrite(straight, tmp_path, monkeypatch, caplog) -> None:
+    """Without resume=True an interrupted run's frames are kept (the refusal names both ways on);
+    overwrite=True starts over."""
     out = tmp_path / "run.h5"
     _interrupt(monkeypatch, "dam-break", out, at_frame=3, after_write=True)
-    with caplog.at_level(logging.INFO, logger="torchsph.io.runfile"):
+    kept = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    with pytest.raises(OutputExists, match=r"run\.h5\.partial holds an interrupted run that resume=True \(--resume\) "
+                                           r"continues; pass overwrite=True to replace it"):
         torchsph.run("dam-break", out=out, **CASE)
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == kept
+    with caplog.at_level(logging.INFO, logger="torchsph.io.runfile"):
+        torchsph.run("dam-break", out=out, overwrite=True, **CASE)
     assert "replacing the partial run file" in caplog.text
     _assert_same_run_file(out, straight["dam-break"][0])
     assert _leftovers(tmp_path) == []

@@ -134,6 +134,8 @@ from torchsph.trajectory import RunStats, SimulationError
 from torchsph.particles.state import ParticleState
 from torchsph.scene.files import config_from_dict, config_to_dict, read_toml, with_overrides
 from torchsph.scene.scene import Scene
+from torchsph.trajectory.interrupt import (clear_interrupt, interrupt_requested, interruptible, request_interrupt,
+                                           stop_if_interrupted)
 
 __all__ = ["SplitCounts", "TimeSplit", "DatasetRecipe", "GenerationReport", "load_recipe", "recipe_from_dict",
            "generate_dataset", "check_recipe", "trajectory_path", "failure_path", "MIN_WINDOW_FRAMES"]
@@ -677,13 +679,13 @@ def _generate_trajectory(recipe: DatasetRecipe, directory: Path, seed: int, *, p
     bar = _frame_bar(recipe.num_frames, seed, progress, slot)
     writer = None
     try:  # the writer made inside: an interrupt right after it made its partial file still aborts it
-        _stop_if_interrupted()  # the relaxation of the initial state is not interrupted midway
+        stop_if_interrupted()  # the relaxation of the initial state is not interrupted midway
         writer = _trajectory_writer(trajectory_path(directory, seed), scene, export)
         for frame in simulate(scene, state=state, t_end=recipe.run_end, frame_interval=recipe.frame_spacing,
                               dt=recipe.dt, progress=False, stats=stats):
             writer.append(frame)
             bar.update()
-            _stop_if_interrupted()
+            stop_if_interrupted()
         if writer.num_frames != recipe.num_frames:
             raise RuntimeError(f"seed {seed}: the run gave {writer.num_frames} frames, expected {recipe.num_frames}")
         writer.set_attrs({"seed": seed, "steps": stats.steps, "wall_time_s": stats.wall_time,
@@ -744,7 +746,7 @@ def _generate_long_run(recipe: DatasetRecipe, directory: Path, seed: int, *, pro
                               on_checkpoint=output.save):
             output.writer.append(frame)
             bar.update()
-            _stop_if_interrupted()
+            stop_if_interrupted()
         if output.writer.num_frames != total:
             raise RuntimeError(f"seed {seed}: the run gave {output.writer.num_frames} frames, expected {total}")
         output.writer.set_attrs({"seed": seed, "first_frame": 0, "steps": stats.steps,
@@ -787,51 +789,11 @@ _WORKER_SLOT = 0
 _WORKER_STOP: Any = None  # the pool's stop event: set, a queued seed is not started
 
 
-class _Interrupt:
-    """Whether this process was sent SIGINT during a generation. A worker's handler only sets it, and the
-    run stops at its next frame: a KeyboardInterrupt raised from a signal handler is swallowed (with a
-    printed "Exception ignored") when it lands in a weakref callback or ``__del__``, and would leave the
-    seed running."""
-
-    requested = False
-
-
-def _stop_if_interrupted() -> None:
-    if _Interrupt.requested:
-        raise KeyboardInterrupt
-
-
-def _worker_interrupt(signum: int, frame: object) -> None:
-    _Interrupt.requested = True
-
-
-@contextlib.contextmanager
-def _interruptible() -> Iterator[None]:
-    """In the main thread, while the default SIGINT handler is installed: SIGINT raises KeyboardInterrupt
-    as usual and also marks the request, so one that was swallowed still stops the run at the next frame."""
-    if threading.current_thread() is not threading.main_thread() or \
-            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
-        yield
-        return
-
-    def handler(signum: int, frame: object) -> None:
-        _Interrupt.requested = True
-        raise KeyboardInterrupt
-
-    _Interrupt.requested = False
-    previous = signal.signal(signal.SIGINT, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-        _Interrupt.requested = False
-
-
 def _init_worker(counter: Any, stop: Any) -> None:
     global _WORKER_SLOT, _WORKER_STOP
     _WORKER_STOP = stop
-    _Interrupt.requested = False
-    signal.signal(signal.SIGINT, _worker_interrupt)
+    clear_interrupt()
+    signal.signal(signal.SIGINT, request_interrupt)  # a worker stops at its next frame (trajectory.interrupt)
     torch.set_num_threads(1)
     retain_freed_memory()  # torchsph's own process: freed step temporaries are reused (torchsph.backend.memory)
     with counter.get_lock():
@@ -841,7 +803,7 @@ def _init_worker(counter: Any, stop: Any) -> None:
 
 def _worker_run(recipe: DatasetRecipe, directory: str, seed: int, progress: bool,
                 device: torch.device | None) -> RunOutcome:
-    if (_WORKER_STOP is not None and _WORKER_STOP.is_set()) or _Interrupt.requested:
+    if (_WORKER_STOP is not None and _WORKER_STOP.is_set()) or interrupt_requested():
         raise KeyboardInterrupt  # queued before the interrupt: never started
     return _run_seed(recipe, Path(directory), seed, progress, _WORKER_SLOT, device)
 
@@ -1171,7 +1133,7 @@ def generate_dataset(
     directory = Path(out_dir)
     check_recipe(recipe, directory, device)
     # Ctrl-C stops at the next frame even when its exception is swallowed.
-    with _interruptible(), contextlib.ExitStack() as held:
+    with interruptible(), contextlib.ExitStack() as held:
         group = _process_group()
         try:
             if group.world_size == 1:  # one generation per directory; torchrun's ranks share theirs by design

@@ -254,13 +254,14 @@ def _attr_str(value: object) -> str:
 
 
 def check_replaceable(out: str | os.PathLike[str], *, config: dict, request: dict, pictures: tuple[Path, ...] = (),
-                      overwrite: bool = False) -> None:
+                      overwrite: bool = False, resume: bool = False) -> None:
     """Refuse, before any compute, to replace a run file at ``out`` that another run wrote.
 
     The same run (the stored config and ``request``, the frame schedule and step limit that shape
     the file, equal to these) is rerun in place: its file is replaced atomically at commit and holds
     the same frames. Anything else at ``out`` (another config, another request, a file that is not a
-    run file), and ``pictures`` present where no run file is, is replaced only with ``overwrite``.
+    run file), and ``pictures`` present where no run file is, is replaced only with ``overwrite``;
+    so is an interrupted run's partial file and checkpoint, unless this run ``resume``s it.
 
     Raises:
         OutputExists: naming what differs.
@@ -268,6 +269,9 @@ def check_replaceable(out: str | os.PathLike[str], *, config: dict, request: dic
     out = Path(out)
     if overwrite:
         return
+    if not resume and partial_path(out).exists() and checkpoint_path(out).exists():
+        # an interrupted run's frames: starting over would throw them away
+        raise OutputExists(partial_path(out), "holds an interrupted run that resume=True (--resume) continues")
     if not out.exists():
         for picture in pictures:
             if picture.exists():
