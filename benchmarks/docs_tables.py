@@ -22,7 +22,7 @@ PAGES = {
     "docs/performance.md": ("peers", "neighbours", "gradients", "stages", "compile", "datasets", "scaling",
                             "batching", "gpu"),
     "docs/validation.md": ("validation",),
-    "docs/reliability.md": ("reliability",),
+    "docs/reliability.md": ("fuzz_inputs", "reliability"),
 }
 
 

@@ -1,6 +1,6 @@
 """Fuzz scene files and dataset recipes with more examples than the test suite, and print the counts.
 
-    PYTHONPATH=. python benchmarks/fuzz_inputs.py --examples 500 [--seed 0] [--show-rejections] [--no-grid]
+    PYTHONPATH=. python benchmarks/fuzz_inputs.py --examples 500 [--seed 0] [--show-rejections] [--no-grid] [--save]
 
 Runs the strategies of tests/test_fuzz_inputs.py (valid and mutated scene files through
 ``torchsph run FILE --max-steps 2`` in-process, valid and mutated recipes through ``load_recipe`` and
@@ -14,6 +14,7 @@ printed in full and makes the exit status 1. ``--seed`` picks another reproducib
 from __future__ import annotations
 
 import argparse
+import platform
 import importlib.util
 import sys
 import tempfile
@@ -25,6 +26,17 @@ from pathlib import Path
 from hypothesis import HealthCheck, given, settings
 
 ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def _fuzz_module():
@@ -39,6 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--examples", type=int, default=200, help="examples per strategy (default 200)")
     parser.add_argument("--seed", type=int, default=None, help="hypothesis seed (default: derandomised)")
     parser.add_argument("--show-rejections", action="store_true", help="print every rejection line")
+    parser.add_argument("--save", action="store_true",
+                        help="also write the table to benchmarks/results/fuzz_inputs.md (docs/reliability.md §5)")
     parser.add_argument("--no-grid", action="store_true",
                         help="skip the exhaustive grid (every numeric key x every bad number, ~2700 runs)")
     args = parser.parse_args(argv)
@@ -95,14 +109,25 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  schema grid / {label}: {detail}")
     elapsed = time.perf_counter() - started
     outcomes = ["ran", "accepted", "rejected", "blew up", "WRONG"]
-    print(f"| input | class | {' | '.join(outcomes)} |")
-    print("|---|---|" + "---|" * len(outcomes))
+    lines = [f"| input | class | {' | '.join(outcomes)} |", "|---|---|" + "---|" * len(outcomes)]
     totals: Counter = Counter()
     for (what, label), counts in sorted(table.items()):
         totals.update(counts)
-        print(f"| {what} | {label} | " + " | ".join(str(counts[o]) for o in outcomes) + " |")
-    print(f"| all | | " + " | ".join(str(totals[o]) for o in outcomes) + " |")
+        lines.append(f"| {what} | {label} | " + " | ".join(str(counts[o]) for o in outcomes) + " |")
+    lines.append("| all | | " + " | ".join(str(totals[o]) for o in outcomes) + " |")
+    text = "\n".join(lines)
+    print(text)
     print(f"{sum(totals.values())} inputs in {elapsed:.0f} s")
+    if args.save:
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        (RESULTS / "fuzz_inputs.md").write_text(
+            "# Fuzzed scene files and recipes\n\n"
+            f"`benchmarks/fuzz_inputs.py --examples {args.examples}`"
+            + (f" (hypothesis seed {args.seed})" if args.seed is not None else " (hypothesis derandomised)") + ", "
+            f"{sum(totals.values())} inputs in {elapsed:.0f} s on {_cpu_name()}. "
+            "ran / accepted: exit 0 (a scene ran 2 steps; a recipe loaded and its first seed built); rejected: "
+            "exit 2 with one line; blew up: exit 1 with one line naming the step; WRONG: anything else (a "
+            "traceback, a second line, a hang, a file left by a rejected run).\n\n" + text + "\n")
     for failure in failures:
         print("\n" + failure)
     return 1 if failures else 0

@@ -144,6 +144,7 @@ def _cases() -> list[Case]:
     g = "run-flags"
     for value in ("inf", "-inf", "nan", "0", "-1", "abc", "1e999"):
         add(Case(g, f"--t-end {value}", ["run", "dam-break", "--t-end", value, *SMALL_RUN], named="--t-end"))
+    add(Case(g, "--t-end=-inf", ["run", "dam-break", "--t-end=-inf", *SMALL_RUN], named="--t-end"))
     for value in ("0", "-5", "x", "1.5"):
         add(Case(g, f"--frames {value}", ["run", "dam-break", "--frames", value, *SMALL_RUN], named="--frames"))
     for value in ("-3", "x"):
@@ -293,8 +294,9 @@ def _cases() -> list[Case]:
     recipe("--resolution 0", TINY_RECIPE, "--resolution", ("--resolution", "0"))
     recipe("--t-end -1", TINY_RECIPE, "--t-end", ("--t-end", "-1"))
     recipe("--t-end inf", TINY_RECIPE, "--t-end", ("--t-end", "inf"))
-    recipe("--trajectories 3 --resolution 8 --t-end 0.1 (a quick small dataset)", TINY_RECIPE, "",
-           ("--trajectories", "3", "--resolution", "8", "--t-end", "0.1"), expect="runs")
+    recipe("--t-end 0.1 (fewer frames than one training window)", TINY_RECIPE, "--t-end", ("--t-end", "0.1"))
+    recipe("--trajectories 3 --resolution 8 --t-end 0.16 (a quick small dataset)", TINY_RECIPE, "",
+           ("--trajectories", "3", "--resolution", "8", "--t-end", "0.16"), expect="runs")
     return c
 
 
@@ -393,18 +395,27 @@ def _equal(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> bool:
     return a.keys() == b.keys() and all(np.array_equal(a[k], b[k], equal_nan=True) for k in a)
 
 
-def _kill_after(argv: list[str], cwd: Path, delay: float, sig: int) -> tuple[int | None, str]:
-    """Start ``argv``, send ``sig`` after ``delay`` seconds (if still running); its status and stderr."""
+def _kill_when(argv: list[str], cwd: Path, ready, sig: int, delay: float) -> tuple[int | None, str]:
+    """Start ``argv``, send ``sig`` ``delay`` seconds after ``ready()`` first holds (polled); its exit status
+    and stderr, status ``None`` when it finished before the signal (the point was not exercised)."""
     process = subprocess.Popen([sys.executable, "-m", "torchsph", *argv], cwd=cwd, env=_env(),
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
-        process.wait(timeout=delay)
+    deadline = time.monotonic() + TIME_LIMIT_S
+    while process.poll() is None and not ready() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(delay)
+    if process.poll() is not None:
         _, err = process.communicate()
-        return None, err  # finished before the signal: this point was not exercised
-    except subprocess.TimeoutExpired:
-        process.send_signal(sig)
+        return None, err
+    process.send_signal(sig)
     _, err = process.communicate(timeout=TIME_LIMIT_S)
     return process.returncode, err
+
+
+def _message(err: str) -> str:
+    """The line torchsph printed (log warnings left out)."""
+    lines = [line for line in err.splitlines() if line.strip()]
+    return next((line for line in lines if line.startswith("torchsph")), lines[0] if lines else "")
 
 
 @dataclass
@@ -419,41 +430,49 @@ class FaultResult:
 
 
 def _checkpoint_frames(path: Path) -> str:
-    import torch
-
     from torchsph.io.resume import checkpoint_path
+    from torchsph.trajectory import LoopCheckpoint
 
     ckpt = checkpoint_path(path)
     if not ckpt.exists():
         return "before the first checkpoint"
-    checkpoint = torch.load(ckpt, weights_only=False)
-    return f"frame {checkpoint.stats.frames}, step {checkpoint.step}"
+    checkpoint = LoopCheckpoint.load(ckpt)
+    return f"frame {checkpoint.frames}, step {checkpoint.step}"
 
 
 def _run_faults(points: int) -> list[FaultResult]:
-    argv = ["run", "dam-break", "--resolution", "10", "--t-end", "0.12", "--frames", "24", "--quiet",
+    from torchsph.io.resume import checkpoint_path
+    from torchsph.trajectory import LoopCheckpoint
+
+    frames = 24
+    argv = ["run", "dam-break", "--resolution", "10", "--t-end", "0.12", "--frames", str(frames), "--quiet",
             "--out", "r.h5"]
     results = []
     with tempfile.TemporaryDirectory(prefix="torchsph-faults-") as tmp:
         cwd = Path(tmp)
-        start = time.perf_counter()
         status, err, _ = _torchsph(argv, cwd)
-        whole_seconds = time.perf_counter() - start
         if status != 0:
             raise RuntimeError(f"the uninterrupted run failed: {err.strip()[-300:]}")
         reference = _run_file_arrays(cwd / "r.h5")
         rng = np.random.default_rng(28)
         for sig in (signal.SIGKILL, signal.SIGINT):
-            for fraction in sorted(rng.uniform(0.35, 0.9, points)):
-                work = cwd / f"{sig.name}-{fraction:.2f}"
+            for target in sorted(rng.choice(np.arange(2, frames - 2), points, replace=False)):
+                work = cwd / f"{sig.name}-{target}"
                 work.mkdir()
-                code, err = _kill_after(argv, work, fraction * whole_seconds, sig)
+                ckpt = checkpoint_path(work / "r.h5")
+
+                def ready(ckpt=ckpt, target=int(target)) -> bool:
+                    try:
+                        return LoopCheckpoint.load(ckpt).frames >= target
+                    except (OSError, ValueError):
+                        return False
+
+                code, err = _kill_when(argv, work, ready, sig, delay=float(rng.uniform(0.0, 0.05)))
                 at = _checkpoint_frames(work / "r.h5") if code is not None else "finished first"
-                message = next((line for line in err.splitlines() if line.strip()), "")
                 status, err2, _ = _torchsph([*argv, "--resume"], work)
                 equal = _equal(reference, _run_file_arrays(work / "r.h5")) if status == 0 else None
-                leftovers = [p.name for p in work.iterdir() if p.name != "r.h5"]
-                results.append(FaultResult("run", sig.name, at, code, message, equal,
+                leftovers = [p.name for p in work.iterdir() if p.suffix in (".partial", ".pt", ".lock")]
+                results.append(FaultResult("run", sig.name, at, code, _message(err), equal,
                                            ", ".join(leftovers) or "nothing left over"))
     return results
 
@@ -467,37 +486,43 @@ def _dataset_arrays(directory: Path) -> dict[str, np.ndarray]:
 
 
 def _dataset_faults(points: int) -> list[FaultResult]:
-    argv = ["dataset", "r.toml", "--out", "data", "--quiet"]
+    argv = ["dataset", "r.toml", "--out", "2D_TGV_64_tiny", "--quiet"]
     results = []
     with tempfile.TemporaryDirectory(prefix="torchsph-faults-") as tmp:
         cwd = Path(tmp)
         (cwd / "r.toml").write_text(TINY_RECIPE)
-        start = time.perf_counter()
         status, err, _ = _torchsph(argv, cwd)
-        whole_seconds = time.perf_counter() - start
         if status != 0:
             raise RuntimeError(f"the uninterrupted generation failed: {err.strip()[-300:]}")
-        reference = _dataset_arrays(cwd / "data")
+        reference = _dataset_arrays(cwd / "2D_TGV_64_tiny")
         rng = np.random.default_rng(28)
         for sig in (signal.SIGKILL, signal.SIGINT):
-            for fraction in sorted(rng.uniform(0.4, 0.95, points)):
-                work = cwd / f"{sig.name}-{fraction:.2f}"
-                work.mkdir()
+            for committed in sorted(rng.choice(3, points, replace=points > 3)):
+                work = cwd / f"{sig.name}-{committed}"
+                work.mkdir(exist_ok=True)
                 shutil.copy(cwd / "r.toml", work / "r.toml")
-                code, err = _kill_after(argv, work, fraction * whole_seconds, sig)
-                done = sorted(p.name for p in (work / "data" / "trajectories").glob("*.h5")) \
-                    if (work / "data" / "trajectories").exists() else []
-                at = f"{len(done)} trajectories committed" if code is not None else "finished first"
-                message = next((line for line in err.splitlines() if line.strip()), "")
+                trajectories = work / "2D_TGV_64_tiny" / "trajectories"
+
+                def ready(trajectories=trajectories, committed=int(committed)) -> bool:
+                    done = list(trajectories.glob("seed-*.h5")) if trajectories.exists() else []
+                    return len([p for p in done if not p.name.endswith("-run.h5")]) >= committed and \
+                        (committed > 0 or trajectories.exists())
+
+                code, err = _kill_when(argv, work, ready, sig, delay=float(rng.uniform(0.0, 0.1)))
+                done = sorted(p.name for p in trajectories.glob("seed-*.h5")) if trajectories.exists() else []
+                at = f"{len(done)} of 3 trajectories committed" if code is not None else "finished first"
+                if code is not None and (work / "2D_TGV_64_tiny" / "metadata.json").exists():
+                    at = "after the merge (the dataset was complete)"
                 status, err2, _ = _torchsph(argv, work)
                 equal = None
                 lost = "rerun failed: " + err2.strip()[-200:] if status != 0 else ""
                 if status == 0:
-                    again = _dataset_arrays(work / "data")
+                    again = _dataset_arrays(work / "2D_TGV_64_tiny")
                     equal = _equal(reference, again)
-                    keys = [k.split("/")[1] for k in again if k.endswith("/position")]
-                    lost = "none lost or duplicated" if len(keys) == len(set(keys)) == 3 else f"trajectories {keys}"
-                results.append(FaultResult("dataset", sig.name, at, code, message, equal, lost))
+                    keys = [k.rsplit("/", 1)[0] for k in again if k.endswith("/position")]
+                    lost = ("none lost or duplicated" if len(keys) == len(set(keys)) == 3
+                            else f"trajectories {keys}")
+                results.append(FaultResult("dataset", sig.name, at, code, _message(err), equal, lost))
     return results
 
 

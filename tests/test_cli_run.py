@@ -71,7 +71,11 @@ USAGE_ERRORS = [
     (["run", "dam-break", "--frame", "3"], "torchsph run: error: --frame is not an option of torchsph run; "
                                            "did you mean --frames?"),
     (["run", "dam-break", "-x"], "torchsph run: error: -x is not an option of torchsph run (see torchsph run --help)"),
-    (["run", "dam-break", "--frames"], "torchsph run: error: --frames must be followed by a value, got none"),
+    (["run", "dam-break", "--frames"], "torchsph run: error: --frames must be followed by a value, got none "
+                                       "(a value starting with '-': --frames=VALUE)"),
+    (["run", "dam-break", "--t-end", "-inf"], "torchsph run: error: --t-end must be followed by a value, got none "
+                                              "(a value starting with '-': --t-end=VALUE)"),
+    (["run", "dam-break", "--t-end=-inf"], "torchsph: error: --t-end must be a finite number, got -inf"),
     (["run", "dam-break", "--quiet=3"], "torchsph run: error: --quiet takes no value, got '3'"),
     (["run", "dam-break", "extra"], "torchsph run: error: unexpected argument 'extra' (see torchsph run --help)"),
     (["rn"], "torchsph: error: command must be one of run, dataset, render, plot, got 'rn'; did you mean run?"),

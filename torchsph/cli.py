@@ -71,7 +71,8 @@ class _Parser(argparse.ArgumentParser):
             hint = _suggestion(value.strip("'\""), names)
             return f"{flag} must be one of {', '.join(names)}, got {value}{hint}"
         if match := re.fullmatch(r"argument (\S+): expected one argument", message):
-            return f"{match.group(1)} must be followed by a value, got none"
+            flag = match.group(1)  # also for a value argparse takes for a flag, such as -inf
+            return f"{flag} must be followed by a value, got none (a value starting with '-': {flag}=VALUE)"
         if match := re.fullmatch(r"argument (\S+): ignored explicit argument (.*)", message):
             return f"{match.group(1)} takes no value, got {match.group(2)}"
         if match := re.fullmatch(r"the following arguments are required: (.*)", message):
