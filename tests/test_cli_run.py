@@ -316,3 +316,17 @@ def test_an_interrupted_run_is_kept_until_resumed_or_overwritten(place, capsys, 
     assert line == (f"torchsph: error: {out}.partial holds an interrupted run that resume=True (--resume) "
                     f"continues; pass --overwrite to replace it, or write elsewhere")
     assert main([*argv, "--resume"]) == 0 and out.exists()
+
+
+def test_warnings_and_a_blow_up_are_one_line_each(place, capsys):
+    """A fixed dt over the stability limit: each warning one ``torchsph: warning:`` line (no file, line
+    or source), then the blow-up's one line with its step, exit 1, nothing written."""
+    (place / "s.toml").write_text('scene = "dam-break"\nresolution = 8\n[solver]\ndt = 0.01\n')
+    with pytest.raises(SystemExit) as exit_info:
+        main(["run", "s.toml", "--t-end", "0.2", "--quiet"])
+    assert exit_info.value.code == 1
+    lines = capsys.readouterr().err.splitlines()
+    assert lines and all(line.startswith("torchsph: warning: dt = ") for line in lines[:-1]), lines
+    assert any("exceeds the advective stability limit" in line for line in lines[:-1]), lines
+    assert lines[-1].startswith("torchsph: simulation failed at step "), lines
+    assert [p.name for p in place.rglob("*") if p.is_file()] == ["s.toml"]  # runs/ was made, nothing in it

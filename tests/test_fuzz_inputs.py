@@ -65,7 +65,7 @@ CHOICES = {"kernel": ["wendland_c2", "wendland_c4", "cubic_spline", "quintic_spl
 #: a hard limit per example [s]: a hang fails the test instead of stalling the suite
 HARD_LIMIT_S = 60
 #: a Python warning as stderr shows it: ``file:line: XWarning: text``, then its indented source line
-WARNING_LINE = re.compile(r"^(\S.*:\d+: \w*Warning: |\s)")
+WARNING_LINE = re.compile(r"^torchsph: warning: ")  # the command line shows each warning as one line
 
 
 # ------------------------------------------------------------------------------------------ TOML text
@@ -460,8 +460,8 @@ def run_scene_file(directory: Path, content: object, flags: list[str]) -> tuple[
         assert len(lines) == 1 and lines[0].startswith("torchsph: error: "), where
         assert not out.exists() and not out.with_name(out.name + ".partial").exists(), where
         return "rejected", lines[0]
-    # A blow-up: one line naming the step, after any warning the run gave on the way (a fixed dt
-    # beyond the stability limit is warned about at the first step).
+    # A blow-up: one line naming the step, after the one-line warnings the run gave on the way (a
+    # fixed dt beyond the stability limit is warned about at the first step).
     assert code == 1 and lines and lines[-1].startswith("torchsph: simulation failed at step"), where
     assert all(WARNING_LINE.match(line) for line in lines[:-1]), where
     return "blew up", lines[-1]

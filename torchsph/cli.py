@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import difflib
 import json
 import logging
 import os
 import re
 import sys
+import warnings
 from pathlib import Path
-from typing import NoReturn
+from typing import Iterator, NoReturn
 
 from torchsph._version import __version__
 from torchsph.backend import retain_freed_memory
@@ -419,6 +421,21 @@ def _parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.
     return args
 
 
+@contextlib.contextmanager
+def _one_line_warnings(args: argparse.Namespace) -> Iterator[None]:
+    """Python warnings as ``torchsph: warning: <message>``, one line each (not file, line and source),
+    unless ``--debug``; restored afterwards, since ``main`` also runs inside other programs."""
+    if args.debug or os.environ.get("TORCHSPH_DEBUG", "") not in ("", "0"):
+        yield
+        return
+    with warnings.catch_warnings():
+        def show(message, category, filename, lineno, file=None, line=None) -> None:
+            print(f"torchsph: warning: {_one_line(str(message))}", file=sys.stderr if file is None else file)
+
+        warnings.showwarning = show
+        yield
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; an error is one line on stderr (exit 2; 1 for a blow-up), with its traceback
     under ``--debug`` or ``TORCHSPH_DEBUG=1``."""
@@ -432,14 +449,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.command in ("run", "dataset"):
         retain_freed_memory()  # a process of its own: freed step temporaries are reused (torchsph.backend.memory)
     try:
-        if args.command == "run":
-            return _run(args)
-        if args.command == "dataset":
-            return _dataset(args)
-        if args.command == "render":
-            return _render(args)
-        if args.command == "plot":
-            return _plot(args)
+        with _one_line_warnings(args):
+            if args.command == "run":
+                return _run(args)
+            if args.command == "dataset":
+                return _dataset(args)
+            if args.command == "render":
+                return _render(args)
+            if args.command == "plot":
+                return _plot(args)
     except (ValueError, OSError, RuntimeError) as exc:  # h5py's errors are OSErrors
         if args.debug or os.environ.get("TORCHSPH_DEBUG", "") not in ("", "0"):
             raise
