@@ -271,6 +271,9 @@ def _cases() -> list[Case]:
     scene("dam-break resolution negative", 'scene = "dam-break"\nresolution = -3\n', "resolution")
     scene("dam-break misspelt key", 'scene = "dam-break"\nresolutoin = 8\n', "resolution")
     scene("taylor-green reynolds zero", 'scene = "taylor-green"\nresolution = 8\nreynolds = 0.0\n', "reynolds")
+    add(Case(g, "solver.dt 20x the stability limit (warned, then blows up)",
+             ["run", "s.toml", "--t-end", "0.2", "--quiet", "--out", "s.h5"], expect="blow-up", named="step",
+             files={"s.toml": 'scene = "dam-break"\nresolution = 8\n[solver]\ndt = 0.01\n'}))
 
     g = "recipes"
 
@@ -343,6 +346,7 @@ class Answer:
     traceback: bool
     wrote: list[str]
     seconds: float
+    lines_seen: list[str] = field(default_factory=list)
 
     @property
     def verdict(self) -> str:
@@ -352,6 +356,12 @@ class Answer:
             return "TRACEBACK"
         if self.case.expect == "runs":
             return "ok" if self.status == 0 else "FAILED"
+        if self.case.expect == "blow-up":  # one line per warning, then the step's line; nothing written
+            warned = all(line.startswith("torchsph: warning: ") for line in self.lines_seen[:-1])
+            failed = bool(self.lines_seen) and self.lines_seen[-1].startswith("torchsph: simulation failed at step")
+            if self.status != 1 or not (warned and failed):
+                return "UNCLEAR"
+            return "ok" if not self.wrote else "WROTE"
         if self.status == 0:
             return "ACCEPTED"
         clear = (self.status == 2 and self.lines == 1 and self.first_line.startswith("torchsph")
@@ -378,7 +388,8 @@ def _answer(case: Case) -> Answer:
         after = _listing(cwd)
     lines = [line for line in err.splitlines() if line.strip()]
     wrote = sorted(after - before) if case.expect != "runs" else []
-    return Answer(case, status, lines[0] if lines else "", len(lines), "Traceback" in err, wrote, seconds)
+    first = lines[-1] if case.expect == "blow-up" and lines else (lines[0] if lines else "")
+    return Answer(case, status, first, len(lines), "Traceback" in err, wrote, seconds, lines)
 
 
 # ------------------------------------------------------------------ faults: kill, then resume
@@ -547,15 +558,17 @@ def _markdown(answers: list[Answer], faults: list[FaultResult], machine: str, se
         f"{counts['UNCLEAR']} | {counts['WROTE']} | {counts['FAILED']} |",
         "",
         "Expected: a bad input exits with status 2 and one line on stderr naming the flag or key (the "
-        "`named` column), writing nothing; a good one exits 0.",
+        "`named` column), writing nothing; a good one exits 0; a run that blows up exits 1 with one line per "
+        "warning and one naming the step, writing nothing.",
     ]
     group = None
     for a in answers:
         if a.case.group != group:
             group = a.case.group
-            out += ["", f"## {group}", "", "| input | expected | status | answer (first stderr line) | verdict |",
+            out += ["", f"## {group}", "", "| input | expected | status | answer (its stderr line; a blow-up's last) | verdict |",
                     "|---|---|---|---|---|"]
-        expected = "runs" if a.case.expect == "runs" else f"error naming `{a.case.named}`"
+        expected = {"runs": "runs", "blow-up": "warnings, then the blow-up's step (exit 1)"}.get(
+            a.case.expect, f"error naming `{a.case.named}`")
         line = a.first_line if len(a.first_line) <= 160 else a.first_line[:157] + "..."
         status = "hang" if a.status is None else str(a.status)
         verdict = a.verdict if not a.wrote else f"{a.verdict} ({', '.join(a.wrote[:3])})"
