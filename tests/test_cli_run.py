@@ -330,3 +330,17 @@ def test_warnings_and_a_blow_up_are_one_line_each(place, capsys):
     assert any("exceeds the advective stability limit" in line for line in lines[:-1]), lines
     assert lines[-1].startswith("torchsph: simulation failed at step "), lines
     assert [p.name for p in place.rglob("*") if p.is_file()] == ["s.toml"]  # runs/ was made, nothing in it
+
+
+@pytest.mark.parametrize("t_end, status, start", [
+    ("5e-324", 2, "torchsph: error: t_end must be large enough that t_end / frames is a positive time [s]"),
+    ("1e-320", 1, "torchsph: simulation failed at step 1"),
+])
+def test_a_vanishing_t_end_is_one_line(place, capsys, t_end, status, start):
+    """t_end so small that t_end / frames underflows is refused naming t_end; one that is merely tiny
+    runs into a blow-up at its first step, reported in one line (no traceback from the frame schedule)."""
+    with pytest.raises(SystemExit) as exit_info:
+        main(["run", "dam-break", "--resolution", "8", "--t-end", t_end, "--quiet", "--out", "r.h5"])
+    assert exit_info.value.code == status
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(start), lines

@@ -290,10 +290,12 @@ def _run(config: object, out: Path | None, request: dict, *, frame_interval: flo
     check_run_memory(built.state.num_particles, built.state.dim, built.solver, shifting=_shifting(config),
                      device=built.state.position.device, what=f"the {built.name} scene")
     output = getattr(config, "output", None)
-    if frame_count is not None:
-        frame_interval = built.t_end / frame_count
-    elif frame_interval is None and isinstance(output, OutputSettings):
-        frame_interval = built.t_end / output.frames
+    if frame_count is not None or (frame_interval is None and isinstance(output, OutputSettings)):
+        count = frame_count if frame_count is not None else output.frames
+        frame_interval = built.t_end / count
+        if not frame_interval > 0:  # underflow: a subnormal t_end
+            raise ValueError(f"t_end must be large enough that t_end / frames is a positive time [s], got "
+                             f"t_end = {built.t_end!r} over {count} frame intervals")
     like = built.state.position  # the dtype and device of the frames simulate yields
     stats = RunStats()
     output_file = None

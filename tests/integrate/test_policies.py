@@ -168,3 +168,12 @@ def test_simulate_takes_the_step_to_integrate(scene) -> None:
     heavier = step.replace(config=dataclasses.replace(step.config, viscosity=10 * step.config.viscosity))
     other = list(simulate(scene, step=heavier, t_end=0.004, frame_interval=0.002, progress=False))
     assert not torch.equal(other[-1].velocity, default[-1].velocity)
+
+
+def test_a_frame_interval_below_the_schedule_resolution_never_overflows_or_stalls():
+    """A subnormal interval (t_end = 1e-320 over 100 frames): taken() moves the next frame time past
+    the frame it recorded, without the jump's division overflowing."""
+    schedule = FrameSchedule(t_end=1e-320, interval=1e-322, next_time=0.0)
+    schedule.taken(0.0, 0)
+    schedule.taken(1e-320, 1)
+    assert schedule.next_time > 1e-320 + schedule._slack

@@ -197,8 +197,9 @@ class FrameSchedule:
         if self.next_time > time + self._slack:  # a last frame before its time (max_steps)
             return
         self.next_time += self.interval
-        if self.next_time <= time + self._slack:  # passed several: jump, not one interval at a time
-            self.next_time += math.floor((time + self._slack - self.next_time) / self.interval + 1.0) * self.interval
+        behind = (time + self._slack - self.next_time) / self.interval
+        if behind >= 0 and math.isfinite(behind):  # passed several: jump, not one interval at a time
+            self.next_time += math.floor(behind + 1.0) * self.interval
         for _ in range(4):  # rounding of the jump
             if self.next_time > time + self._slack:
                 return
