@@ -344,3 +344,5 @@ def test_a_vanishing_t_end_is_one_line(place, capsys, t_end, status, start):
     assert exit_info.value.code == status
     lines = capsys.readouterr().err.splitlines()
     assert len(lines) == 1 and lines[0].startswith(start), lines
+    if status == 2:  # refused before anything was written
+        assert list(place.iterdir()) == []

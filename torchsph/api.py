@@ -256,6 +256,9 @@ def run(
                 "a run file path other than its picture (.png) and ParaView index (.xdmf)", str(out))
     if frame_interval is not None and frame_count is not None:
         raise ValueError("run: pass frame_interval or frame_count, not both")
+    if t_end is not None and frame_count is not None and not t_end / frame_count > 0:
+        raise ValueError(f"t_end must be large enough that t_end / frames is a positive time [s], got "
+                         f"t_end = {t_end!r} over {frame_count} frame intervals")  # before anything is written
     if resume and out is None:
         raise ValueError("resume=True needs out=, the run file of the interrupted run")
     keep_frames = out is None if keep_frames is None else bool(keep_frames)
