@@ -14,7 +14,6 @@ printed in full and makes the exit status 1. ``--seed`` picks another reproducib
 from __future__ import annotations
 
 import argparse
-import platform
 import importlib.util
 import sys
 import tempfile
@@ -25,18 +24,10 @@ from pathlib import Path
 
 from hypothesis import HealthCheck, given, settings
 
+from neighbours import cpu_model  # the script's own folder is on sys.path
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _fuzz_module():
@@ -124,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
             "# Fuzzed scene files and recipes\n\n"
             f"`benchmarks/fuzz_inputs.py --examples {args.examples}`"
             + (f" (hypothesis seed {args.seed})" if args.seed is not None else " (hypothesis derandomised)") + ", "
-            f"{sum(totals.values())} inputs in {elapsed:.0f} s on {_cpu_name()}. "
+            f"{sum(totals.values())} inputs in {elapsed:.0f} s on {cpu_model()}. "
             "ran / accepted: exit 0 (a scene ran 2 steps; a recipe loaded and its first seed built); rejected: "
             "exit 2 with one line; blew up: exit 1 with one line naming the step; WRONG: anything else (a "
             "traceback, a second line, a hang, a file left by a rejected run).\n\n" + text + "\n")

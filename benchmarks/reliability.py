@@ -36,6 +36,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from neighbours import cpu_model  # the script's own folder is on sys.path
+
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
 TIME_LIMIT_S = 180.0  # a hang is a run that outlives this; every input here finishes in seconds
@@ -585,16 +587,6 @@ def _markdown(answers: list[Answer], faults: list[FaultResult], machine: str, se
     return "\n".join(out) + "\n"
 
 
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--only", help="comma-separated groups (run-flags, paths, scene-files, recipes, faults)")
@@ -615,7 +607,7 @@ def main(argv: list[str] | None = None) -> int:
         faults = _run_faults(args.points) + _dataset_faults(args.points)
         for f in faults:
             print(f"fault {f.what} {f.signal} at {f.at}: exit {f.status}, equal {f.equal}, {f.lost}", flush=True)
-    machine = f"{_cpu_name()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    machine = f"{cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}"
     text = _markdown(answers, faults, machine, time.perf_counter() - start)
     print(text)
     if not args.no_save and groups is None:

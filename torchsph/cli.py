@@ -421,11 +421,16 @@ def _parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.
     return args
 
 
+def _debugging(args: argparse.Namespace) -> bool:
+    """``--debug`` or ``TORCHSPH_DEBUG=1``: tracebacks and Python's own warning format."""
+    return bool(args.debug) or os.environ.get("TORCHSPH_DEBUG", "") not in ("", "0")
+
+
 @contextlib.contextmanager
 def _one_line_warnings(args: argparse.Namespace) -> Iterator[None]:
     """Python warnings as ``torchsph: warning: <message>``, one line each (not file, line and source),
     unless ``--debug``; restored afterwards, since ``main`` also runs inside other programs."""
-    if args.debug or os.environ.get("TORCHSPH_DEBUG", "") not in ("", "0"):
+    if _debugging(args):
         yield
         return
     with warnings.catch_warnings():
@@ -459,7 +464,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.command == "plot":
                 return _plot(args)
     except (ValueError, OSError, RuntimeError) as exc:  # h5py's errors are OSErrors
-        if args.debug or os.environ.get("TORCHSPH_DEBUG", "") not in ("", "0"):
+        if _debugging(args):
             raise
         if isinstance(exc, ValueError):
             parser.exit(2, f"torchsph: error: {_one_line(str(exc))}\n")
