@@ -9,7 +9,7 @@ import torch
 from torch import Tensor, nn
 
 from torchsph.backend import where_rows
-from torchsph.eisph.config import EISPHConfig
+from torchsph.eisph.config import EISPHConfig, ViscosityForm
 from torchsph.eisph.forces import BodyForce, as_body_force
 from torchsph.eisph.map_boundaries import (MapBoundaryStage, MapBody, MapContact, boundary_position_divergence,
                                            boundary_pressure_acceleration, boundary_velocity_divergence,
@@ -207,6 +207,22 @@ class EISPHStep(nn.Module):
         if self.map_boundaries is None:
             return state
         return self.map_boundaries.project(state, previous=previous, contact=contact)
+
+    @property
+    def reads_wall_pairs(self) -> bool:
+        """Whether a sum of this step may read a pair between two wall particles.
+
+        The default stages read a wall receiver's sums only in the wall pass, whose senders are
+        fluid, and keep no other wall row (walls hold their velocity, p_w and rho_0), so a caller
+        may leave the wall-wall pairs out of the list (``build_verlet_list(passive=...)``): the
+        fluid's sums are the same, bitwise. The normalised viscosity reads every sender's own
+        neighbour moment, walls' included, and a learned acceleration or a replaced stage may read
+        any pair: those keep them.
+        """
+        return (self.config.viscosity_form is ViscosityForm.NORMALISED or self.learned_acceleration is not None
+                or type(self.walls) is not AdamiWalls or type(self.non_pressure) is not NonPressureAcceleration
+                or type(self.pressure) is not ExplicitPressure
+                or type(self.pressure_gradient) is not PressureGradientAcceleration)
 
     def effective_kernel(self) -> Kernel:
         """The kernel in use: ``self.kernel``, or a ``ScaledKernel`` with the tensor smoothing length."""

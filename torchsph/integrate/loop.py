@@ -15,6 +15,7 @@ import torch
 from tqdm.auto import tqdm
 
 from torchsph.checks import require
+from torchsph.eisph.step import EISPHStep
 from torchsph.integrate.compile import CompiledStep, compile_step
 from torchsph.integrate.integrators import Integrator, integrator_from_name
 from torchsph.integrate.policies import (SPEED_LIMIT_FACTOR, CheckpointPolicy, FluidGuard, FrameSchedule,
@@ -104,7 +105,8 @@ def simulate(
                              viscosity=step.config.viscosity, max_body_acceleration=scene.max_body_acceleration,
                              cfl=scene.solver.cfl, fixed_dt=dt if dt is not None else scene.solver.dt)
     neighbours = NeighbourRebuild(support=kernel.support_radius, skin=scene.solver.skin_ratio * kernel.support_radius,
-                                  domain=scene.domain, stage_reach=_stage_reach(integrator))
+                                  domain=scene.domain, stage_reach=_stage_reach(integrator),
+                                  skip_wall_pairs=not _reads_wall_pairs(integrator))
     guard = FluidGuard(bounds=scene.bounds, spill_height=scene.spill_height,
                        particle_spacing=scene.particle_spacing, reference_speed=scene.reference_speed)
     if resume_from is None:
@@ -165,7 +167,7 @@ def _restore(checkpoint: LoopCheckpoint, scene: Scene, stats: RunStats, neighbou
         setattr(stats, f.name, getattr(checkpoint.stats, f.name))
     stats.limiting = dict(checkpoint.stats.limiting)
     if checkpoint.verlet_reference_position is not None:
-        neighbours.restore(checkpoint.verlet_reference_position.to(device))
+        neighbours.restore(checkpoint.verlet_reference_position.to(device), checkpoint.state.is_fluid.to(device))
     # The checkpoint was taken right after this step's frame.
     frames = FrameSchedule(checkpoint.t_end, checkpoint.frame_interval, next_time=checkpoint.next_frame_time,
                            last_step=checkpoint.step)
@@ -177,6 +179,14 @@ def _stage_reach(integrator: torch.nn.Module) -> float:
     it does not say (a whole step: safe for any explicit scheme)."""
     inner = integrator.module if isinstance(integrator, CompiledStep) else integrator
     return float(getattr(inner, "stage_reach", 1.0))
+
+
+def _reads_wall_pairs(integrator: torch.nn.Module) -> bool:
+    """Whether the step ``integrator`` (or the one a ``CompiledStep`` wraps) evaluates may read a pair
+    between two wall particles (``EISPHStep.reads_wall_pairs``); true when it does not say."""
+    inner = integrator.module if isinstance(integrator, CompiledStep) else integrator
+    step = inner if isinstance(inner, EISPHStep) else getattr(inner, "step", None)
+    return not isinstance(step, EISPHStep) or step.reads_wall_pairs
 
 
 def _check_resumable(checkpoint: LoopCheckpoint, scene: Scene, t_end: float, frame_interval: float) -> None:

@@ -59,13 +59,17 @@ class NeighbourRebuild:
         skin: extra search distance [m].
         domain: periodic axes, or ``None``.
         stage_reach: how far past one step's motion an integrator's stages evaluate (``Integrator.stage_reach``).
+        skip_wall_pairs: leave the pairs between two wall particles out of the list (for a step
+            that never reads them: ``EISPHStep.reads_wall_pairs``).
     """
 
-    def __init__(self, *, support: float, skin: float, domain: Domain | None, stage_reach: float) -> None:
+    def __init__(self, *, support: float, skin: float, domain: Domain | None, stage_reach: float,
+                 skip_wall_pairs: bool = False) -> None:
         self.support = support
         self.skin = skin
         self.domain = domain
         self.stage_reach = stage_reach
+        self.skip_wall_pairs = skip_wall_pairs
         self.verlet: VerletList | None = None
 
     @property
@@ -73,11 +77,16 @@ class NeighbourRebuild:
         """``[N, d]`` positions [m] the current list was built at, or ``None`` before a build."""
         return None if self.verlet is None else self.verlet.reference_position
 
-    def restore(self, reference_position: torch.Tensor | None) -> None:
-        """Rebuild the list a checkpoint names from the very positions of its build: the same pairs in
-        the same order, and the same rebuild schedule from there on (bitwise identical steps)."""
+    def restore(self, reference_position: torch.Tensor | None, is_fluid: torch.Tensor | None = None) -> None:
+        """Rebuild the list a checkpoint names from the very positions of its build (``is_fluid``: the
+        checkpoint state's): the same pairs in the same order, and the same rebuild schedule from
+        there on (bitwise identical steps)."""
         self.verlet = None if reference_position is None else build_verlet_list(
-            reference_position, cutoff=self.support, skin=self.skin, domain=self.domain)
+            reference_position, cutoff=self.support, skin=self.skin, domain=self.domain,
+            passive=self._passive(is_fluid))
+
+    def _passive(self, is_fluid: torch.Tensor | None) -> torch.Tensor | None:
+        return ~is_fluid if self.skip_wall_pairs and is_fluid is not None else None
 
     def invalidate(self) -> None:
         """Forget the list (rows were taken out of the state: its index lists no longer fit)."""
@@ -98,7 +107,8 @@ class NeighbourRebuild:
         if rebuilt:
             order = cell_order(state.position, cell_size=self.support + self.skin, domain=self.domain)
             state = state.permute(order)
-            self.verlet = build_verlet_list(state.position, cutoff=self.support, skin=self.skin, domain=self.domain)
+            self.verlet = build_verlet_list(state.position, cutoff=self.support, skin=self.skin, domain=self.domain,
+                                            passive=self._passive(state.is_fluid))
         return state, self.verlet.within(state.position, self.support + 2.0 * margin), rebuilt
 
 

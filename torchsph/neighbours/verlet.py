@@ -105,10 +105,13 @@ def _kept_index_cache(listed: NeighbourPairs, keep: Tensor) -> PairIndexCache:
 
 
 def build_verlet_list(position: Tensor, *, cutoff: float, skin: float, domain: Domain | None = None,
-                      batch: Tensor | None = None) -> VerletList:
+                      batch: Tensor | None = None, passive: Tensor | None = None) -> VerletList:
     """Search pairs within ``cutoff + skin`` and remember the positions [m].
 
     ``batch``: optional ``[N]`` scene index, as in ``find_pairs`` (no pair joins two scenes).
+    ``passive``: optional ``[N]`` bool; pairs whose receiver and sender are both passive are left out
+    (wall particles, where no sum of the step reads a wall-wall pair). The other pairs keep their
+    order, so every row of an active receiver is the same as without ``passive``.
 
     Raises:
         ValueError: ``skin < 0``, or any input ``find_pairs`` rejects.
@@ -116,4 +119,21 @@ def build_verlet_list(position: Tensor, *, cutoff: float, skin: float, domain: D
     if not skin >= 0:
         raise ValueError(f"skin must be >= 0, got {skin!r}")
     pairs = find_pairs(position, cutoff=cutoff + skin, domain=domain, batch=batch)
+    if passive is not None:
+        pairs = _without_passive_pairs(pairs, passive)
     return VerletList(pairs, position.detach().clone(), float(cutoff), float(skin))
+
+
+def _without_passive_pairs(pairs: NeighbourPairs, passive: Tensor) -> NeighbourPairs:
+    """``pairs`` less those between two ``passive`` particles, in list order (the kept rows' CSR
+    pointer from the full list's, as ``within``)."""
+    if passive.shape != (pairs.num_particles,) or passive.dtype != torch.bool:
+        raise ValueError(f"passive must be a bool tensor of shape [{pairs.num_particles}], got "
+                         f"{getattr(passive, 'dtype', type(passive))} {tuple(getattr(passive, 'shape', ()))}")
+    if pairs.num_pairs == 0 or not bool(passive.any()):
+        return pairs
+    keep = true_indices(~(gather_rows(passive, pairs.receiver) & gather_rows(passive, pairs.sender)))
+    return NeighbourPairs(gather_rows(pairs.receiver, keep), gather_rows(pairs.sender, keep),
+                          gather_rows(pairs.r_ij, keep), gather_rows(pairs.dist, keep), pairs.num_particles,
+                          pairs.cutoff, pairs.domain, pairs.evaluated_at, pairs.evaluated_version,
+                          _kept_index_cache(pairs, keep))
