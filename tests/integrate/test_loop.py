@@ -72,7 +72,8 @@ def test_frames_in_id_order_and_stats(scene) -> None:
 @pytest.mark.parametrize("name", ["symplectic-euler", "rk2", "rk4"])
 def test_every_evaluation_sees_every_pair_within_the_support(name: str) -> None:
     """The reused Verlet list holds, at every stage's positions, all pairs closer than the support
-    (brute force): the projection step evaluates at x^n only, so it needs no margin beyond the skin."""
+    (brute force) but those between two wall particles, which the default step never reads: the
+    projection step evaluates at x^n only, so it needs no margin beyond the skin."""
     base = build_scene(DamBreakConfig(resolution=8))
     solver = dataclasses.replace(base.solver, cfl=0.5, skin_ratio=0.15)
     scene = build_scene(dataclasses.replace(base.config, solver=solver))
@@ -84,9 +85,12 @@ def test_every_evaluation_sees_every_pair_within_the_support(name: str) -> None:
 
     def checked(state, pairs, dt):
         exact = brute_force_pairs(state.position, cutoff=support)
+        fluid = state.is_fluid.tolist()
         have = set(zip(pairs.receiver.tolist(), pairs.sender.tolist()))
-        missing = set(zip(exact.receiver.tolist(), exact.sender.tolist())) - have
+        needed = {(i, j) for i, j in zip(exact.receiver.tolist(), exact.sender.tolist()) if fluid[i] or fluid[j]}
+        missing = needed - have
         assert not missing, f"{len(missing)} pair(s) within the support missing at evaluation {len(evaluated)}"
+        assert not any(not fluid[i] and not fluid[j] for i, j in have), "a wall-wall pair was handed to the step"
         evaluated.append(len(have))
         return acceleration(state, pairs, dt)
 
