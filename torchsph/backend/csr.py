@@ -127,11 +127,23 @@ def _sender_columns(sender: Tensor, index_dtype: torch.dtype, cache: PairIndexCa
     return cache.sender_columns
 
 
+class _Once:
+    """Whether a CSR tensor was made in this process (``_csr``)."""
+
+    made = False
+
+
 def _csr(rows: Tensor, columns: Tensor, values: Tensor, size: tuple[int, int]) -> Tensor:
+    if _Once.made:
+        # torch warns once per process, at the first CSR tensor; a warnings context at every call
+        # would cost more than the tensor itself.
+        return torch.sparse_csr_tensor(rows, columns, values, size=size)
     with warnings.catch_warnings():
         # torch marks CSR tensors as beta; the product used here is its core operation.
         warnings.filterwarnings("ignore", message=".*[Ss]parse.*")
-        return torch.sparse_csr_tensor(rows, columns, values, size=size)
+        out = torch.sparse_csr_tensor(rows, columns, values, size=size)
+    _Once.made = True
+    return out
 
 
 def _row_sum_matrix(values_ij: Tensor, num_particles: int, cache: PairIndexCache) -> Tensor | None:

@@ -36,11 +36,21 @@ class ConstantAcceleration:
 
     def __init__(self, acceleration: Sequence[float]) -> None:
         self.acceleration = tuple(float(a) for a in acceleration)
+        self._vectors: dict[tuple[torch.dtype, torch.device], Tensor] = {}
 
     def __call__(self, position: Tensor) -> Tensor:
-        a = torch.tensor(self.acceleration, dtype=position.dtype, device=position.device)
-        if a.shape[0] != position.shape[1]:
-            raise ValueError(f"body force has {a.shape[0]} components, positions have d = {position.shape[1]}")
+        if len(self.acceleration) != position.shape[1]:
+            raise ValueError(f"body force has {len(self.acceleration)} components, positions have d = "
+                             f"{position.shape[1]}")
+        if torch.compiler.is_compiling():
+            a = torch.tensor(self.acceleration, dtype=position.dtype, device=position.device)
+        else:
+            # Made once per dtype and device: a tensor from a Python tuple costs more than the step's
+            # small ops. The expanded view is read-only by convention, as before.
+            key = (position.dtype, position.device)
+            a = self._vectors.get(key)
+            if a is None:
+                a = self._vectors[key] = torch.tensor(self.acceleration, dtype=position.dtype, device=position.device)
         return a.expand_as(position)
 
     @property

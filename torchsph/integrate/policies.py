@@ -287,17 +287,16 @@ class FluidGuard:
         return state.select(~over_wall), max_speed, True
 
     def _check(self, state: ParticleState, step: int) -> tuple[float, torch.Tensor | None]:
-        if not (bool(torch.isfinite(state.position).all()) and bool(torch.isfinite(state.velocity).all())
-                and bool(torch.isfinite(state.pressure).all())):
+        # x * 0 is exactly 0 for every finite x and NaN otherwise: one sum decides all three tensors.
+        zeros = (state.position * 0).sum() + (state.velocity * 0).sum() + (state.pressure * 0).sum()
+        if not bool(torch.isfinite(zeros)):
             raise SimulationError(step, state.time, "non-finite position, velocity or pressure")
         fluid = state.is_fluid
         over_wall = None
         if self.bounds is not None:
             x = state.position
-            lower = torch.tensor(self.bounds[0], dtype=x.dtype, device=x.device)
-            upper = torch.tensor(self.bounds[1], dtype=x.dtype, device=x.device)
-            slack = 0.5 * self.particle_spacing
-            outside = fluid & ((x < lower - slack) | (x > upper + slack)).any(dim=1)
+            lower, upper = self._limits(x)
+            outside = fluid & ((x < lower) | (x > upper)).any(dim=1)
             if bool(outside.any()):
                 if self.spill_height is not None:
                     over_wall = outside & (x[:, -1] > self.spill_height)
@@ -314,3 +313,14 @@ class FluidGuard:
                                                     f"{SPEED_LIMIT_FACTOR:g} x the reference speed "
                                                     f"{self.reference_speed:.3g} m/s")
         return max_speed, over_wall
+
+    def _limits(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The bounds less and plus dx / 2 of slack, as tensors like ``x`` (made once per dtype and device)."""
+        key = (x.dtype, x.device)
+        if getattr(self, "_limits_for", None) != key:
+            slack = 0.5 * self.particle_spacing
+            lower = torch.tensor(self.bounds[0], dtype=x.dtype, device=x.device)
+            upper = torch.tensor(self.bounds[1], dtype=x.dtype, device=x.device)
+            self._limits_tensors = (lower - slack, upper + slack)
+            self._limits_for = key
+        return self._limits_tensors
