@@ -6,6 +6,7 @@ Everything runs in float64 on small lattices unless a test says otherwise.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -535,3 +536,37 @@ def test_float32_state_gives_float32_results(dam_break_8, name: str) -> None:
     ref = integrator_from_name(name, build_step(scene))(scene.state, _pairs(scene, scene.state), 1e-4)
     scale = float(ref.state.velocity.abs().max())
     assert float((result.state.velocity.double() - ref.state.velocity).abs().max()) < 1e-3 * scale
+
+
+# ---------------------------------------------------------------------------------------------- wall pairs
+
+
+def test_the_default_step_reads_no_wall_wall_pair(dam_break_8) -> None:
+    """Leaving the pairs between two wall particles out changes no fluid value, bitwise, nor a wall's
+    pressure, velocity or density: the default stages never read them (``reads_wall_pairs``)."""
+    from torchsph.neighbours.verlet import build_verlet_list
+
+    scene = dam_break_8
+    step = build_step(scene)
+    assert not step.reads_wall_pairs
+    state = scene.state
+    # A state that moved: a few steps of the dam break, so that pressures and velocities are not trivial.
+    pairs = _pairs(scene, state)
+    for _ in range(5):
+        state = step(state, pairs, 2e-4).state
+    support = scene.kernel.support_radius
+    full = build_verlet_list(state.position, cutoff=support, skin=0.0)
+    kept = build_verlet_list(state.position, cutoff=support, skin=0.0, passive=~state.is_fluid)
+    assert kept.pairs.num_pairs < full.pairs.num_pairs
+    a = step(state, full.pairs, 2e-4)
+    b = step(state, kept.pairs, 2e-4)
+    for name in ("position", "velocity", "pressure", "density"):
+        assert torch.equal(getattr(a.state, name), getattr(b.state, name)), name
+    fluid = state.is_fluid
+    for name in ("velocity_divergence", "position_divergence", "density_star"):
+        assert torch.equal(getattr(a.fields, name)[fluid], getattr(b.fields, name)[fluid]), name
+    # Steps that may read wall-wall pairs say so.
+    normalised = step.replace(config=dataclasses.replace(step.config, viscosity_form=ViscosityForm.NORMALISED))
+    assert normalised.reads_wall_pairs
+    assert step.replace(learned_acceleration=torch.nn.Identity()).reads_wall_pairs
+    assert step.replace(pressure_stage=lambda inputs: inputs.previous_pressure).reads_wall_pairs

@@ -220,3 +220,30 @@ def test_within_row_pointer_equals_one_built_from_its_receivers(at_build):
     values = pairs.dist.unsqueeze(1) * pairs.r_ij
     expected = torch.zeros(400, 2, dtype=F64).index_add_(0, pairs.receiver, values)
     assert torch.allclose(sum_over_neighbours(values, pairs, 400), expected, rtol=1e-13, atol=1e-13)
+
+
+def test_passive_particles_lose_only_their_mutual_pairs():
+    """``passive``: the pairs between two passive particles are left out; every other pair stays, in
+    list order, so each active receiver's row (and the CSR row pointer) is the full list's."""
+    g = _gen(21)
+    x = torch.rand(300, 2, generator=g, dtype=F64)
+    passive = torch.rand(300, generator=g) < 0.4
+    full = build_verlet_list(x, cutoff=0.1, skin=0.03)
+    kept = build_verlet_list(x, cutoff=0.1, skin=0.03, passive=passive)
+    mask = ~(passive[full.pairs.receiver] & passive[full.pairs.sender])
+    assert 0 < int(mask.sum()) < full.pairs.num_pairs
+    for name in ("receiver", "sender", "r_ij", "dist"):
+        assert torch.equal(getattr(kept.pairs, name), getattr(full.pairs, name)[mask])
+    moved = _move(x, 0.01, 22)
+    within = kept.within(moved, 0.1)
+    whole = full.within(moved, 0.1)
+    keep = ~(passive[whole.receiver] & passive[whole.sender])
+    assert torch.equal(within.receiver, whole.receiver[keep]) and torch.equal(within.r_ij, whole.r_ij[keep])
+    if fast_paths_enabled():
+        from torchsph.neighbours.csr import receiver_row_pointer
+
+        rows = receiver_row_pointer(within)
+        counts = torch.bincount(within.receiver, minlength=300)
+        assert torch.equal(rows[1:] - rows[:-1], counts.to(rows.dtype))
+    with pytest.raises(ValueError, match="passive"):
+        build_verlet_list(x, cutoff=0.1, skin=0.03, passive=passive[:10])

@@ -85,47 +85,32 @@ def test_gradients_first_second_and_forward_mode():
 
 
 @fast_path_only
-def test_the_compiled_sums_operators_equal_the_eager_sums_and_pass_opcheck():
+def test_the_compiled_sums_equal_index_add_bitwise_and_have_its_gradients():
+    """Under torch.compile the sums are segment sums over the receivers' rows, each row summed in
+    order from 0: index_add's arithmetic exactly (the reference path), with the adjoints of a sum."""
     from torchsph.sph.scatter import prepare_compiled_sums, sum_weighted_senders
 
     pairs = _cloud()
     n = pairs.num_particles
-    dynamic = prepare_compiled_sums(pairs)
-    assert [t.shape[0] for t in dynamic] == [pairs.num_pairs, pairs.num_pairs]
-    cache = pairs.index_cache
+    assert prepare_compiled_sums(pairs) == () and isinstance(pairs.index_cache.row_pointer, torch.Tensor)
     g = torch.Generator().manual_seed(3)
     values = torch.randn(pairs.num_pairs, 3, dtype=torch.float64, generator=g)
     weight = torch.randn(pairs.num_pairs, dtype=torch.float64, generator=g)
-    node = torch.randn(n, dtype=torch.float64, generator=g)
-    summed = torch.ops.torchsph.receiver_sum(values, cache.row_pointer, cache.pair_columns, pairs.receiver)
-    torch.testing.assert_close(summed, _loop_sum(values, pairs, n), rtol=0, atol=1e-12)
-    weighted = torch.ops.torchsph.weighted_sender_sum(weight, node, cache.row_pointer, cache.sender_columns,
-                                                      pairs.receiver, pairs.sender)
-    torch.testing.assert_close(weighted, sum_weighted_senders(weight, node, pairs), rtol=0, atol=1e-12)
-    # Fake (meta) shapes, autograd registration and schema, as torch.compile uses them.
-    torch.library.opcheck(torch.ops.torchsph.receiver_sum,
-                          (values.requires_grad_(), cache.row_pointer, cache.pair_columns, pairs.receiver))
-    torch.library.opcheck(torch.ops.torchsph.weighted_sender_sum,
-                          (weight.requires_grad_(), node.requires_grad_(), cache.row_pointer, cache.sender_columns,
-                           pairs.receiver, pairs.sender))
+    node = torch.randn(n, 2, dtype=torch.float64, generator=g)
 
+    def sums(v, w, x):
+        return sum_over_neighbours(v, pairs, n), sum_weighted_senders(w, x, pairs)
 
-@fast_path_only
-def test_compiled_sums_gradients_equal_a_gather_and_its_adjoint():
-    from torchsph.sph.scatter import prepare_compiled_sums
-
-    pairs = _cloud(n=60)
-    prepare_compiled_sums(pairs)
-    cache = pairs.index_cache
-    g = torch.Generator().manual_seed(4)
-    values = torch.randn(pairs.num_pairs, 2, dtype=torch.float64, generator=g, requires_grad=True)
-    weight = torch.randn(pairs.num_pairs, dtype=torch.float64, generator=g, requires_grad=True)
-    node = torch.randn(pairs.num_particles, 2, dtype=torch.float64, generator=g, requires_grad=True)
-    assert torch.autograd.gradcheck(
-        lambda v: torch.ops.torchsph.receiver_sum(v, cache.row_pointer, cache.pair_columns, pairs.receiver), (values,))
-    assert torch.autograd.gradcheck(
-        lambda w, x: torch.ops.torchsph.weighted_sender_sum(w, x, cache.row_pointer, cache.sender_columns,
-                                                            pairs.receiver, pairs.sender), (weight, node))
+    compiled = torch.compile(sums, backend="aot_eager", fullgraph=True)
+    summed, weighted = compiled(values, weight, node)
+    assert torch.equal(summed, values.new_zeros(n, 3).index_add(0, pairs.receiver, values))
+    assert torch.equal(weighted, node.new_zeros(n, 2).index_add(0, pairs.receiver,
+                                                                 weight.unsqueeze(1) * node[pairs.sender]))
+    leaves = [t.clone().requires_grad_() for t in (values[:, :2], weight, node)]
+    got = torch.autograd.grad(sum((o * o).sum() for o in compiled(*leaves)), leaves)
+    want = torch.autograd.grad(sum((o * o).sum() for o in sums(*leaves)), leaves)
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
 
 
 def test_unsorted_pairs_prepare_no_compiled_sums():
@@ -136,3 +121,4 @@ def test_unsorted_pairs_prepare_no_compiled_sums():
     shuffled = NeighbourPairs(pairs.receiver[perm], pairs.sender[perm], pairs.r_ij[perm], pairs.dist[perm],
                               pairs.num_particles, pairs.cutoff)
     assert prepare_compiled_sums(shuffled) == ()
+    assert shuffled.index_cache.row_pointer is False  # no row pointer: the compiled sums keep index_add

@@ -9,9 +9,12 @@ rows; every row is still summed in pair order by one thread, so results are dete
 equal ``index_add``'s to rounding.
 
 Where no derivative is traced the products call ``autograd.Function.forward`` directly (``apply``
-binds its arguments through ``inspect.signature`` at every call). Under ``torch.compile`` the same
-products are the operators ``torchsph::receiver_sum`` and ``torchsph::weighted_sender_sum``, on CSR
-indices built outside the graph (``compiled_sum_indices``).
+binds its arguments through ``inspect.signature`` at every call). Under ``torch.compile`` the sums
+are ``torch.segment_reduce`` over the same rows, on the row pointer built outside the graph
+(``torchsph.sph.scatter.prepare_compiled_sums``): an aten operator with a C++ kernel that inductor
+calls as it is (a Python operator around the CSR product cost more per call than the product; it has
+no CSR kernel, and ``index_add``, its own reduction, runs serially), which sums each row in order
+from 0, as ``index_add`` does: the compiled sums equal the reference path's, bitwise.
 """
 
 from __future__ import annotations
@@ -25,25 +28,24 @@ from torchsph.backend.autograd import tracks_derivatives
 from torchsph.backend.primitives import gather_rows
 from torchsph.backend.switch import fast_paths
 
-__all__ = ["PairIndexCache", "row_pointer_dtype", "receiver_sum", "weighted_sender_sum", "compiled_sum_indices"]
+__all__ = ["PairIndexCache", "row_pointer_dtype", "receiver_sum", "weighted_sender_sum"]
 
 
 class PairIndexCache:
     """Structures derived from a pair list's index tensors alone, built on first use.
 
     The receivers' CSR rows (``row_pointer``, ``None`` until built, ``False`` when the receivers are
-    not sorted), the senders as CSR column indices, the receivers' incidence matrix, and (for a
-    compiled step) the pair indices as its columns. Every re-evaluation of the same lists shares the
-    cache, so a Verlet list builds it once per rebuild. Never compared or printed.
+    not sorted), the senders as CSR column indices and the receivers' incidence matrix. Every
+    re-evaluation of the same lists shares the cache, so a Verlet list builds it once per rebuild.
+    Never compared or printed.
     """
 
-    __slots__ = ("row_pointer", "sender_columns", "row_sum_matrix", "pair_columns")
+    __slots__ = ("row_pointer", "sender_columns", "row_sum_matrix")
 
     def __init__(self) -> None:
         self.row_pointer: Tensor | bool | None = None
         self.sender_columns: Tensor | None = None
         self.row_sum_matrix: Tensor | None = None
-        self.pair_columns: Tensor | None = None
 
 
 def row_pointer_dtype(num_pairs: int, num_particles: int) -> torch.dtype:
@@ -59,11 +61,10 @@ def receiver_sum(values_ij: Tensor, receiver: Tensor, num_particles: int, cache:
         return None
     flat = values_ij if values_ij.dim() <= 2 else values_ij.reshape(values_ij.shape[0], -1)
     if torch.compiler.is_compiling():
-        csr = _compiled_csr(cache)
-        if csr is None:
+        rows = cache.row_pointer
+        if not isinstance(rows, Tensor):
             return None
-        rows, _, pair_columns = csr
-        out = torch.ops.torchsph.receiver_sum(flat, rows, pair_columns, receiver)
+        out = _segment_sum(flat, rows)
     else:
         matrix = _row_sum_matrix(values_ij, num_particles, cache)
         if matrix is None:
@@ -80,11 +81,11 @@ def weighted_sender_sum(weight_ij: Tensor, values: Tensor, receiver: Tensor, sen
             or values.dtype != weight_ij.dtype or values.device != weight_ij.device):
         return None
     if torch.compiler.is_compiling():
-        csr = _compiled_csr(cache)
-        if csr is None:
+        rows = cache.row_pointer
+        if not isinstance(rows, Tensor):
             return None
-        rows, sender_columns, _ = csr
-        return torch.ops.torchsph.weighted_sender_sum(weight_ij, values, rows, sender_columns, receiver, sender)
+        weights = weight_ij if values.dim() == 1 else weight_ij.unsqueeze(1)
+        return _segment_sum(weights * values.index_select(0, sender), rows)
     rows = cache.row_pointer
     if not isinstance(rows, Tensor):
         return None
@@ -92,17 +93,11 @@ def weighted_sender_sum(weight_ij: Tensor, values: Tensor, receiver: Tensor, sen
                  _sender_columns(sender, rows.dtype, cache), receiver, sender)
 
 
-def compiled_sum_indices(sender: Tensor, cache: PairIndexCache) -> tuple[Tensor, ...]:
-    """Build, outside a compiled region, what the compiled sums read besides the row pointer in
-    ``cache``: the senders as CSR columns and the pair indices ``0..E-1`` (both ``[E]``, to be marked
-    dynamic along E); ``()`` where no CSR product applies."""
-    rows = cache.row_pointer
-    if not isinstance(rows, Tensor) or not fast_paths(sender):
-        return ()
-    columns = _sender_columns(sender, rows.dtype, cache)
-    if cache.pair_columns is None:
-        cache.pair_columns = torch.arange(sender.shape[0], dtype=rows.dtype, device=rows.device)
-    return columns, cache.pair_columns
+def _segment_sum(values: Tensor, rows: Tensor) -> Tensor:
+    """``out[i] = sum(values[rows[i]:rows[i + 1]])``, each row summed in order from 0: ``index_add``'s
+    sums over sorted receivers, bitwise. An aten operator with a C++ kernel, so a compiled graph calls
+    it without a Python operator around it."""
+    return torch.segment_reduce(values, "sum", offsets=rows, axis=0, unsafe=True)
 
 
 def _call(function: type[torch.autograd.Function], differentiable: tuple[Tensor, ...], *args):
@@ -111,14 +106,6 @@ def _call(function: type[torch.autograd.Function], differentiable: tuple[Tensor,
     if any(tracks_derivatives(t) for t in differentiable):
         return function.apply(*args)
     return function.forward(*args)
-
-
-def _compiled_csr(cache: PairIndexCache) -> tuple[Tensor, Tensor, Tensor] | None:
-    """Under torch.compile: the CSR indices ``compiled_sum_indices`` built, or ``None``."""
-    rows, columns, pair_columns = cache.row_pointer, cache.sender_columns, cache.pair_columns
-    if not isinstance(rows, Tensor) or columns is None or pair_columns is None:
-        return None
-    return rows, columns, pair_columns
 
 
 def _sender_columns(sender: Tensor, index_dtype: torch.dtype, cache: PairIndexCache) -> Tensor:
@@ -233,58 +220,3 @@ class _WeightedSenderSum(torch.autograd.Function):
             term = _csr(rows, columns, weight_ij, (n, n)) @ values_tangent
             out = term if out is None else out + term
         return out
-
-
-# The same products as operators for torch.compile: inductor fuses the pair arithmetic around them
-# and calls them as they are (it has no CSR kernel; index_add, its own reduction, runs serially on
-# the CPU). Their indices come from compiled_sum_indices, built outside the compiled region.
-
-
-@torch.library.custom_op("torchsph::receiver_sum", mutates_args=())
-def _receiver_sum_op(values: Tensor, rows: Tensor, pair_columns: Tensor, receiver: Tensor) -> Tensor:
-    e = values.shape[0]
-    ones = torch.ones(e, dtype=values.dtype, device=values.device)
-    return _csr(rows, pair_columns, ones, (rows.shape[0] - 1, e)) @ values
-
-
-@_receiver_sum_op.register_fake
-def _(values: Tensor, rows: Tensor, pair_columns: Tensor, receiver: Tensor) -> Tensor:
-    return values.new_empty((rows.shape[0] - 1, *values.shape[1:]))
-
-
-def _receiver_sum_setup(ctx, inputs, output) -> None:
-    ctx.save_for_backward(inputs[3])
-
-
-def _receiver_sum_backward(ctx, grad: Tensor):
-    (receiver,) = ctx.saved_tensors
-    return gather_rows(grad, receiver), None, None, None
-
-
-_receiver_sum_op.register_autograd(_receiver_sum_backward, setup_context=_receiver_sum_setup)
-
-
-@torch.library.custom_op("torchsph::weighted_sender_sum", mutates_args=())
-def _weighted_sender_sum_op(weight: Tensor, values: Tensor, rows: Tensor, columns: Tensor, receiver: Tensor,
-                            sender: Tensor) -> Tensor:
-    n = values.shape[0]
-    return _csr(rows, columns, weight, (n, n)) @ values
-
-
-@_weighted_sender_sum_op.register_fake
-def _(weight: Tensor, values: Tensor, rows: Tensor, columns: Tensor, receiver: Tensor, sender: Tensor) -> Tensor:
-    return torch.empty_like(values)
-
-
-def _weighted_sender_sum_setup(ctx, inputs, output) -> None:
-    weight, values, _, _, receiver, sender = inputs
-    ctx.save_for_backward(weight, values, receiver, sender)
-
-
-def _weighted_sender_sum_backward(ctx, grad: Tensor):
-    weight, values, receiver, sender = ctx.saved_tensors
-    grad_weight, grad_values = _weighted_sender_sum_grads(grad, weight, values, receiver, sender, True, True)
-    return grad_weight, grad_values, None, None, None, None
-
-
-_weighted_sender_sum_op.register_autograd(_weighted_sender_sum_backward, setup_context=_weighted_sender_sum_setup)

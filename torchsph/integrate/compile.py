@@ -22,10 +22,12 @@ free of graph breaks and recompiles:
 * The step's own data-dependent branches take a static form under ``torch.compiler.is_compiling()``
   (the wall pass always runs; Adami's wall sums mask pairs instead of selecting them).
 
-With ``"dynamic"`` pairs on the CPU the sums over neighbours stay CSR products in the graph (the
-operators of ``torchsph.sph.scatter``, their indices built here before each new list), as in eager;
-inductor fuses the pair arithmetic between them. Padded pairs are not sorted by receiver and keep
-``index_add``, which inductor runs serially on the CPU.
+With ``"dynamic"`` pairs on the CPU the sums over neighbours are segment sums over the receivers'
+rows in the graph (``torch.segment_reduce`` on the row pointer built here before each new list;
+``torchsph.sph.scatter``): each row summed in order, as ``index_add`` sums it, so the compiled sums
+equal the reference path's bitwise, whatever the thread count; inductor fuses the pair arithmetic
+between them. Padded pairs are not sorted by receiver and keep ``index_add``, which inductor runs
+serially on the CPU.
 
 The number of particles ``N`` is static: a new N (another scene) compiles once more. Steps with
 map boundaries (``EISPHStep(boundaries=...)``) still break the graph in their projection, which
@@ -243,7 +245,7 @@ class CompiledStep(nn.Module):
         else:
             # Without the eager reuse cache (NeighbourPairs.at): its version counter would be a guard.
             prepared = dataclasses.replace(pairs, evaluated_at=None, evaluated_version=-1)
-            # The CSR indices of the sums over neighbours (the receivers sorted): built here, eagerly.
+            # The row pointer of the sums over neighbours (the receivers sorted): built here, eagerly.
             csr = prepare_compiled_sums(prepared)
             if prepared.num_pairs >= 2:  # dynamo specialises sizes 0 and 1 whatever the marks
                 for t in (prepared.receiver, prepared.sender, prepared.r_ij, prepared.dist, *csr):

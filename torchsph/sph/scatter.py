@@ -3,16 +3,17 @@
 ``index_add`` over the receivers is the reduction's definition and its reference path (every device
 but the CPU, and the CPU under ``TORCHSPH_REFERENCE=1``). On the CPU the backend computes the same
 sums as CSR products over the receivers' rows (``torchsph.backend.csr``), deterministic and equal
-to ``index_add``'s to rounding; under ``torch.compile`` as the operators ``torchsph::receiver_sum``
-and ``torchsph::weighted_sender_sum``, on CSR indices that ``CompiledStep`` builds outside the graph
-(``prepare_compiled_sums``). Without them (padded pairs, not sorted) the graph keeps ``index_add``.
+to ``index_add``'s to rounding; under ``torch.compile`` as segment sums over the same rows
+(``torch.segment_reduce``, bitwise ``index_add``'s sums), on the row pointer that ``CompiledStep``
+builds outside the graph (``prepare_compiled_sums``). Without it (padded pairs, not sorted) the graph
+keeps ``index_add``.
 """
 
 from __future__ import annotations
 
 from torch import Tensor
 
-from torchsph.backend import compiled_sum_indices, gather_rows, receiver_sum, weighted_sender_sum
+from torchsph.backend import gather_rows, receiver_sum, weighted_sender_sum
 from torchsph.neighbours.csr import receiver_row_pointer
 from torchsph.neighbours.pairs import NeighbourPairs
 
@@ -52,14 +53,12 @@ def sum_weighted_senders(weight_ij: Tensor, values: Tensor, pairs: NeighbourPair
 
 def prepare_compiled_sums(pairs: NeighbourPairs) -> tuple[Tensor, ...]:
     """Build, outside a compiled region, what the compiled sums over ``pairs`` read: the receivers'
-    row pointer, the senders as CSR columns and the pair indices ``0..E-1`` (int32 where they fit).
-    Returns the ``[E]`` tensors among them (to be marked dynamic along E), or ``()`` where no CSR
-    product applies (the reference path, pairs not sorted by receiver: the compiled step keeps
-    ``index_add``).
+    row pointer (``[N + 1]``, int32 where it fits). Returns the ``[E]`` tensors among them, to be
+    marked dynamic along E: none (the row pointer's size is the particles'). Without a row pointer
+    (the reference path, pairs not sorted by receiver) the compiled step keeps ``index_add``.
     """
-    if receiver_row_pointer(pairs) is None:
-        return ()
-    return compiled_sum_indices(pairs.sender, pairs.index_cache)
+    receiver_row_pointer(pairs)
+    return ()
 
 
 def _serves(values_ij: Tensor, pairs: NeighbourPairs, num_particles: int) -> bool:
