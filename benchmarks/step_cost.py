@@ -94,9 +94,10 @@ class Method:
         if name == "eager, wall-wall pairs kept":
             step = _StepReadingWallPairs(step.config, step.kernel, step.body_force)
         integrator = integrator_from_name(scene.solver.integrator, step)
-        self.pairs_seen: list[int] = []
-        integrator.register_forward_pre_hook(lambda module, args: self.pairs_seen.append(args[1].num_pairs))
         self.integrator = compile_step(integrator) if name == "compiled" else integrator
+        self.pairs_seen: list[int] = []
+        # On the outermost module: a compiled step's hook then runs outside the compiled region.
+        self.integrator.register_forward_pre_hook(lambda module, args: self.pairs_seen.append(args[1].num_pairs))
 
     def run(self, scene, steps: int) -> tuple[float, int]:
         """Wall seconds of ``steps`` steps of the loop, and the steps taken."""
