@@ -59,13 +59,17 @@ class NeighbourRebuild:
         skin: extra search distance [m].
         domain: periodic axes, or ``None``.
         stage_reach: how far past one step's motion an integrator's stages evaluate (``Integrator.stage_reach``).
+        skip_wall_pairs: leave the pairs between two wall particles out of the list (for a step
+            that never reads them: ``EISPHStep.reads_wall_pairs``).
     """
 
-    def __init__(self, *, support: float, skin: float, domain: Domain | None, stage_reach: float) -> None:
+    def __init__(self, *, support: float, skin: float, domain: Domain | None, stage_reach: float,
+                 skip_wall_pairs: bool = False) -> None:
         self.support = support
         self.skin = skin
         self.domain = domain
         self.stage_reach = stage_reach
+        self.skip_wall_pairs = skip_wall_pairs
         self.verlet: VerletList | None = None
 
     @property
@@ -73,11 +77,16 @@ class NeighbourRebuild:
         """``[N, d]`` positions [m] the current list was built at, or ``None`` before a build."""
         return None if self.verlet is None else self.verlet.reference_position
 
-    def restore(self, reference_position: torch.Tensor | None) -> None:
-        """Rebuild the list a checkpoint names from the very positions of its build: the same pairs in
-        the same order, and the same rebuild schedule from there on (bitwise identical steps)."""
+    def restore(self, reference_position: torch.Tensor | None, is_fluid: torch.Tensor | None = None) -> None:
+        """Rebuild the list a checkpoint names from the very positions of its build (``is_fluid``: the
+        checkpoint state's): the same pairs in the same order, and the same rebuild schedule from
+        there on (bitwise identical steps)."""
         self.verlet = None if reference_position is None else build_verlet_list(
-            reference_position, cutoff=self.support, skin=self.skin, domain=self.domain)
+            reference_position, cutoff=self.support, skin=self.skin, domain=self.domain,
+            passive=self._passive(is_fluid))
+
+    def _passive(self, is_fluid: torch.Tensor | None) -> torch.Tensor | None:
+        return ~is_fluid if self.skip_wall_pairs and is_fluid is not None else None
 
     def invalidate(self) -> None:
         """Forget the list (rows were taken out of the state: its index lists no longer fit)."""
@@ -98,7 +107,8 @@ class NeighbourRebuild:
         if rebuilt:
             order = cell_order(state.position, cell_size=self.support + self.skin, domain=self.domain)
             state = state.permute(order)
-            self.verlet = build_verlet_list(state.position, cutoff=self.support, skin=self.skin, domain=self.domain)
+            self.verlet = build_verlet_list(state.position, cutoff=self.support, skin=self.skin, domain=self.domain,
+                                            passive=self._passive(state.is_fluid))
         return state, self.verlet.within(state.position, self.support + 2.0 * margin), rebuilt
 
 
@@ -277,17 +287,16 @@ class FluidGuard:
         return state.select(~over_wall), max_speed, True
 
     def _check(self, state: ParticleState, step: int) -> tuple[float, torch.Tensor | None]:
-        if not (bool(torch.isfinite(state.position).all()) and bool(torch.isfinite(state.velocity).all())
-                and bool(torch.isfinite(state.pressure).all())):
+        # x * 0 is exactly 0 for every finite x and NaN otherwise: one sum decides all three tensors.
+        zeros = (state.position * 0).sum() + (state.velocity * 0).sum() + (state.pressure * 0).sum()
+        if not bool(torch.isfinite(zeros)):
             raise SimulationError(step, state.time, "non-finite position, velocity or pressure")
         fluid = state.is_fluid
         over_wall = None
         if self.bounds is not None:
             x = state.position
-            lower = torch.tensor(self.bounds[0], dtype=x.dtype, device=x.device)
-            upper = torch.tensor(self.bounds[1], dtype=x.dtype, device=x.device)
-            slack = 0.5 * self.particle_spacing
-            outside = fluid & ((x < lower - slack) | (x > upper + slack)).any(dim=1)
+            lower, upper = self._limits(x)
+            outside = fluid & ((x < lower) | (x > upper)).any(dim=1)
             if bool(outside.any()):
                 if self.spill_height is not None:
                     over_wall = outside & (x[:, -1] > self.spill_height)
@@ -304,3 +313,14 @@ class FluidGuard:
                                                     f"{SPEED_LIMIT_FACTOR:g} x the reference speed "
                                                     f"{self.reference_speed:.3g} m/s")
         return max_speed, over_wall
+
+    def _limits(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The bounds less and plus dx / 2 of slack, as tensors like ``x`` (made once per dtype and device)."""
+        key = (x.dtype, x.device)
+        if getattr(self, "_limits_for", None) != key:
+            slack = 0.5 * self.particle_spacing
+            lower = torch.tensor(self.bounds[0], dtype=x.dtype, device=x.device)
+            upper = torch.tensor(self.bounds[1], dtype=x.dtype, device=x.device)
+            self._limits_tensors = (lower - slack, upper + slack)
+            self._limits_for = key
+        return self._limits_tensors
