@@ -70,6 +70,10 @@ class EISPHConfig:
             dataset runs keep it off; free-surface particles and their neighbours are not shifted.
             A shifted particle's velocity gets the Taylor correction (δr · ∇) u (Lind et al. 2012),
             which is not a pair force: total momentum is then conserved only to O(δr²).
+        wall_contact_distance: r_c [m] of the no-penetration contact with wall particles
+            (``torchsph.eisph.wall_contact``): after the position update a fluid particle closer than
+            this to a wall particle is moved back out to it and its velocity into the wall dropped.
+            >= 0; 0 (default) turns it off.
     """
 
     rest_density: float = 1000.0
@@ -85,6 +89,7 @@ class EISPHConfig:
     pressure_sweeps: int = 1
     artificial_viscosity: float = 0.0
     shifting: float = 0.0
+    wall_contact_distance: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "viscosity_form", ViscosityForm(self.viscosity_form))
@@ -102,6 +107,8 @@ class EISPHConfig:
                 and self.pressure_sweeps >= 1, "EISPHConfig.pressure_sweeps", "an integer >= 1", self.pressure_sweeps)
         require(self.artificial_viscosity >= 0, "EISPHConfig.artificial_viscosity", ">= 0", self.artificial_viscosity)
         require(self.shifting >= 0, "EISPHConfig.shifting", ">= 0", self.shifting)
+        require(self.wall_contact_distance >= 0 and math.isfinite(self.wall_contact_distance),
+                "EISPHConfig.wall_contact_distance", "a finite value >= 0 [m]", self.wall_contact_distance)
         if self.shifting > 0 and self.free_surface:
             raise ValueError("EISPHConfig.shifting needs free_surface=False: shifting without the normal "
                              "correction at a free surface spreads the surface")

@@ -17,6 +17,7 @@ from torchsph.eisph.map_boundaries import (MapBoundaryStage, MapBody, MapContact
 from torchsph.eisph.parameters import PhysicalParameters, ScaledKernel
 from torchsph.eisph.pressure import velocity_and_position_divergence
 from torchsph.eisph.shifting import fickian_shift, shifted_velocity_correction
+from torchsph.eisph.wall_contact import wall_contact
 from torchsph.eisph.stages import (AdamiWalls, ExplicitPressure, NonPressureAcceleration, PressureGradientAcceleration,
                                    PressureInputs, PressureStage)
 from torchsph.neighbours.pairs import NeighbourPairs
@@ -200,10 +201,15 @@ class EISPHStep(nn.Module):
         return self.map_boundaries.boundaries if self.map_boundaries is not None else ()
 
     def constrain(self, state: ParticleState, *, previous: ParticleState | None = None,
-                  contact: MapContact | None = None) -> ParticleState:
+                  contact: MapContact | None = None, pairs: NeighbourPairs | None = None) -> ParticleState:
         """The state after the position update with map-boundary penetrations undone (anti-penetration,
-        ``MapBoundaryStage.project``); ``state`` itself without map boundaries. ``previous`` and its
-        ``contact`` (the start of the step) let it skip particles that cannot have reached a wall."""
+        ``MapBoundaryStage.project``) and, with ``pairs`` and ``EISPHConfig.wall_contact_distance > 0``,
+        fluid held off the wall particles (``torchsph.eisph.wall_contact``); ``state`` itself when neither
+        applies. ``previous`` and its ``contact`` (the start of the step) let the map projection skip
+        particles that cannot have reached a wall."""
+        if pairs is not None and self.config.wall_contact_distance > 0:
+            state = wall_contact(state, pairs, self.config.wall_contact_distance,
+                                 previous_position=None if previous is None else previous.position)
         if self.map_boundaries is None:
             return state
         return self.map_boundaries.project(state, previous=previous, contact=contact)
@@ -319,7 +325,7 @@ class EISPHStep(nn.Module):
         """One projection step (symplectic Euler): ``u^{n+1} = u* + dt a_p``, ``x^{n+1} = x + dt u^{n+1}``."""
         acc = self.acceleration(state, pairs, dt)
         new_state = self.constrain(advance(state, pairs, dt, acc.du_dt, None, acc), previous=state,
-                                   contact=acc.fields.boundary)
+                                   contact=acc.fields.boundary, pairs=pairs)
         return StepResult(state=new_state, fields=acc.fields, dt=dt)
 
 

@@ -93,8 +93,9 @@ class _ExplicitRungeKutta(Integrator):
         shifted = dataclasses.replace(last, fields=dataclasses.replace(
             last.fields, shift=evaluations[0].fields.shift, shift_velocity=evaluations[0].fields.shift_velocity))
         new_state = advance(state, pairs, dt, du, dx, shifted, pressure=pressure, density=density)
-        # Map boundaries: undo penetrations (the first evaluation's contact is at the start state).
-        new_state = self.step.constrain(new_state, previous=state, contact=evaluations[0].fields.boundary)
+        # Map boundaries and wall contact: undo penetrations (the first evaluation's contact is at the start state).
+        new_state = self.step.constrain(new_state, previous=state, contact=evaluations[0].fields.boundary,
+                                        pairs=pairs)
         return StepResult(state=new_state, fields=last.fields, dt=dt)
 
 

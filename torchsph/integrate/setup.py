@@ -32,11 +32,15 @@ def map_cache_dir() -> Path | None:
     return Path(value).expanduser() if value.strip() else None
 
 
-def step_config(physics: EISPHConfig, solver: SolverSettings) -> EISPHConfig:
-    """The scene's physics with the solver's viscosity form, artificial viscosity and pressure sweeps."""
-    return dataclasses.replace(physics, viscosity_form=ViscosityForm(solver.viscosity_form),
-                               artificial_viscosity=solver.artificial_viscosity,
-                               pressure_sweeps=solver.pressure_sweeps)
+def step_config(physics: EISPHConfig, solver: SolverSettings, spacing: float | None = None) -> EISPHConfig:
+    """The scene's physics with the solver's viscosity form, artificial viscosity and pressure sweeps,
+    and with particle spacing dx = ``spacing`` [m] its wall contact distance (``solver.wall_contact`` dx)."""
+    config = dataclasses.replace(physics, viscosity_form=ViscosityForm(solver.viscosity_form),
+                                 artificial_viscosity=solver.artificial_viscosity,
+                                 pressure_sweeps=solver.pressure_sweeps)
+    if spacing is not None:
+        config = dataclasses.replace(config, wall_contact_distance=solver.wall_contact * spacing)
+    return config
 
 
 def map_body(wall: MapWall, kernel: Kernel, spacing: float) -> MapBody:
@@ -51,5 +55,5 @@ def build_step(scene: Scene) -> EISPHStep:
     """The ``EISPHStep`` that runs ``scene``: its kernel, physics, body force and map walls."""
     kernel = scene.kernel
     boundaries = tuple(map_body(wall, kernel, scene.particle_spacing) for wall in scene.map_walls)
-    return EISPHStep(step_config(scene.physics, scene.solver), kernel, body_force=scene.body_force,
+    return EISPHStep(step_config(scene.physics, scene.solver, scene.particle_spacing), kernel, body_force=scene.body_force,
                      boundaries=boundaries)

@@ -46,6 +46,9 @@ class SolverSettings:
         artificial_viscosity: alpha of the artificial viscosity (``EISPHConfig.artificial_viscosity``), >= 0.
         pressure_sweeps: Jacobi sweeps of the pressure equation per step (``EISPHConfig.pressure_sweeps``),
             an integer >= 1; 1 is EISPH as published.
+        wall_contact: the no-penetration contact distance of fluid and wall particles / dx
+            (``EISPHConfig.wall_contact_distance``), in [0, 1); 0 turns it off. Above 1 / sqrt(2) no
+            fluid particle can pass between the particles of a wall layer.
     """
 
     kernel: str = "wendland_c2"
@@ -58,6 +61,7 @@ class SolverSettings:
     skin_ratio: float = 0.4
     artificial_viscosity: float = 0.0
     pressure_sweeps: int = 1
+    wall_contact: float = 0.0
 
     def __post_init__(self) -> None:
         owner = "solver"
