@@ -7,6 +7,8 @@ whole number of steps (datasets) keep the step the old frame-landing rule gave, 
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 import tomllib
 from pathlib import Path
@@ -28,7 +30,11 @@ FIELDS = ("position", "velocity", "pressure", "density")
 
 @pytest.fixture(scope="module")
 def scene():
-    return build_scene(DamBreakConfig(resolution=8))
+    # C = 0.1 with one sweep: some tens of steps to T_END, of changing length, so that every frame
+    # interval below holds several.
+    cfg = DamBreakConfig(resolution=8)
+    solver = dataclasses.replace(cfg.solver, cfl=0.1, pressure_sweeps=1, artificial_viscosity=0.1)
+    return build_scene(dataclasses.replace(cfg, solver=solver))
 
 
 @pytest.fixture(scope="module")

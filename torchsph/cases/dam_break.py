@@ -57,9 +57,12 @@ class DamBreakConfig:
     viscosity: float = 1e-6
     t_end: float | None = None
     walls: str = "particles"
-    # alpha = 0.1 puts the surge front on Martin & Moyce's data (RMS 0.07 at 25 particles across,
-    # 0.20 without: the front then runs ahead; docs/validation.md §2).
-    solver: SolverSettings = field(default_factory=lambda: SolverSettings(artificial_viscosity=0.1))
+    # C = 0.4 with 6 pressure sweeps: a quarter of the steps of C = 0.1 at one sweep, the wall contact
+    # holding the particle walls through the impact. The artificial viscosity alpha h^2 / (4 (d + 2) dt)
+    # falls as dt grows, so alpha = 0.43 there puts the surge front on Martin & Moyce's data at 25 and
+    # 50 particles across (docs/validation.md §4).
+    solver: SolverSettings = field(default_factory=lambda: SolverSettings(cfl=0.4, pressure_sweeps=6,
+                                                                          artificial_viscosity=0.43))
 
     def __post_init__(self) -> None:
         require(self.resolution >= 4, "dam-break.resolution", "an integer >= 4", self.resolution)

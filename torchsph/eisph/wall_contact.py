@@ -19,7 +19,7 @@ so it is held at least ``sqrt(r_c^2 - dx^2 / 4)`` from the line, on the fluid si
 References:
     Müller, Heidelberger, Hennix & Ratcliff (2007), Position based dynamics, J. Vis. Commun. Image
     Represent. 18:109, doi:10.1016/j.jvcir.2007.01.005 (projection of contact constraints, Jacobi
-    averaging); Monaghan & Kajtar (2009), SPH particle boundary forces for arbitrary boundaries,
+    summed pushes); Monaghan & Kajtar (2009), SPH particle boundary forces for arbitrary boundaries,
     Comput. Phys. Commun. 180:1811, doi:10.1016/j.cpc.2009.05.008 (wall particles as contact sites).
 """
 
@@ -34,11 +34,15 @@ from torchsph.backend import gather_rows, true_indices, where_rows
 from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.particles.state import ParticleState
 
-__all__ = ["WALL_CONTACT_ITERATIONS", "COMPILED_MOVES", "wall_contact"]
+__all__ = ["WALL_CONTACT_ITERATIONS", "NORMAL_RADIUS", "COMPILED_MOVES", "wall_contact"]
 
-#: Jacobi passes of the projection: a particle held by several wall particles (a face, a corner)
-#: gets the mean of their pushes, each pass moving it most of the remaining way out
+#: Jacobi passes of the projection: a particle held by several wall particles gets the sum of their
+#: pushes, exact between two particles of a flat layer, more than enough in a corner (it only ends
+#: further out), so a few passes settle it
 WALL_CONTACT_ITERATIONS = 4
+
+#: the wall normal at a contact is taken over the wall particles within this many r_c
+NORMAL_RADIUS = 3.0
 
 #: moves of a step's displacement under torch.compile (eager counts them from the longest path)
 COMPILED_MOVES = 3
@@ -57,7 +61,8 @@ def wall_contact(state: ParticleState, pairs: NeighbourPairs, distance: float, *
     Args:
         state: the state after the step's position update (walls at their fixed positions).
         pairs: the step's neighbour pairs (any list holding every fluid-wall pair within ``distance``
-            of a particle's path; their geometry is evaluated here).
+            of a particle's path and within ``NORMAL_RADIUS distance`` of its end; their geometry is
+            evaluated here).
         distance: the contact distance r_c [m], > 0.
         previous_position: ``[N, d]`` positions at the start of the step [m], or ``None``.
         iterations: Jacobi passes of the projection after each move.
@@ -75,6 +80,7 @@ def wall_contact(state: ParticleState, pairs: NeighbourPairs, distance: float, *
         # Only the fluid-wall pairs that the path can bring within reach (a small subset of the list).
         idx = true_indices(fluid_wall)
         receiver, sender = gather_rows(receiver, idx), gather_rows(sender, idx)
+        wall_receiver, wall_sender, wall_use = receiver, sender, None
         reach = distance + gather_rows(travel_length, receiver)
         near = torch.linalg.vector_norm(_displacement(pairs, x_end, receiver, sender), dim=-1) < reach
         if not bool(near.any()):
@@ -86,6 +92,7 @@ def wall_contact(state: ParticleState, pairs: NeighbourPairs, distance: float, *
         use = None
     else:  # a fixed count (no data-dependent loop in a graph): travel up to COMPILED_MOVES r_c / 2
         moves, use = COMPILED_MOVES, fluid_wall
+        wall_receiver, wall_sender, wall_use = receiver, sender, fluid_wall
     n, d = x_end.shape
     wall_position = gather_rows(x_end, sender)
     x = x_end - travel
@@ -103,16 +110,26 @@ def wall_contact(state: ParticleState, pairs: NeighbourPairs, distance: float, *
             weight = touching if weight is None else torch.maximum(weight, touching)
             # A particle exactly on a wall particle has no direction to be pushed along (that pair adds nothing).
             safe = torch.where(dist > 0, dist, torch.ones_like(dist))
-            total = x.new_zeros((n, d)).index_add(0, receiver, (deficit / safe).unsqueeze(1) * r)
-            count = x.new_zeros(n).index_add(0, receiver, touching)
-            push = total / count.clamp_min(1.0).unsqueeze(1)
+            push = x.new_zeros((n, d)).index_add(0, receiver, (deficit / safe).unsqueeze(1) * r)
             x = x + push
             pushed = pushed + push
     # The velocity into the wall, relative to the touching wall particles' mean velocity, is dropped
-    # along the direction the particle was pushed (the contact normal).
+    # along the wall's normal: the kernel-weighted mean direction from the wall particles within
+    # NORMAL_RADIUS r_c (exact for a flat wall wherever the particle meets it; the direction of a
+    # single wall particle's push is not, and would turn part of the impact into sliding). Where that
+    # sum vanishes, the push's direction.
     push_length = torch.linalg.vector_norm(pushed, dim=-1)
     touched = push_length > 0
-    normal = pushed / torch.where(touched, push_length, torch.ones_like(push_length)).unsqueeze(1)
+    r = _offset(pairs, gather_rows(x, wall_receiver), gather_rows(x_end, wall_sender))
+    q = (torch.linalg.vector_norm(r, dim=-1) / (NORMAL_RADIUS * distance)).clamp_max(1.0)
+    w = (1.0 - q) ** 4 * (1.0 + 4.0 * q)  # Wendland C2 profile
+    if wall_use is not None:
+        w = torch.where(wall_use, w, torch.zeros_like(w))
+    outward = x.new_zeros((n, d)).index_add(0, wall_receiver, w.unsqueeze(1) * r)
+    outward_length = torch.linalg.vector_norm(outward, dim=-1)
+    direction = torch.where((outward_length > 0).unsqueeze(1), outward, pushed)
+    length = torch.linalg.vector_norm(direction, dim=-1)
+    normal = direction / torch.where(length > 0, length, torch.ones_like(length)).unsqueeze(1)
     wall_velocity = x.new_zeros((n, d)).index_add(0, receiver, weight.unsqueeze(1) * gather_rows(state.velocity, sender))
     contacts = x.new_zeros(n).index_add(0, receiver, weight)
     wall_velocity = wall_velocity / contacts.clamp_min(1.0).unsqueeze(1)

@@ -102,7 +102,9 @@ def simulate(
     kernel = step.kernel
     time_step = TimeStepRule(smoothing_length=kernel.smoothing_length, reference_speed=scene.reference_speed,
                              viscosity=step.config.viscosity, max_body_acceleration=scene.max_body_acceleration,
-                             cfl=scene.solver.cfl, fixed_dt=dt if dt is not None else scene.solver.dt)
+                             cfl=scene.solver.cfl, fixed_dt=dt if dt is not None else scene.solver.dt,
+                             particle_spacing=scene.particle_spacing, support_radius=kernel.support_radius,
+                             domain=scene.domain)
     neighbours = NeighbourRebuild(support=kernel.support_radius, skin=scene.solver.skin_ratio * kernel.support_radius,
                                   domain=scene.domain, stage_reach=_stage_reach(integrator))
     guard = FluidGuard(bounds=scene.bounds, spill_height=scene.spill_height,
@@ -134,7 +136,7 @@ def simulate(
                 if done:
                     break
                 step_dt, limiting = time_step(max_speed, time=state.time, next_frame=frames.next_time, t_end=t_end,
-                                               first=step_index == 0, step=step_index)
+                                               first=step_index == 0, step=step_index, state=state)
                 if limiting is not None:
                     stats.limiting[limiting] = stats.limiting.get(limiting, 0) + 1
                 try:

@@ -17,7 +17,7 @@ from typing import Callable
 
 import torch
 
-from torchsph.integrate.timestep import check_time_step, time_step_limits
+from torchsph.integrate.timestep import ballistic_radius, check_time_step, split_speeds, time_step_limits
 from torchsph.neighbours.domain import Domain
 from torchsph.neighbours.pairs import NeighbourPairs, cell_order, find_pairs
 from torchsph.neighbours.verlet import VerletList, build_verlet_list
@@ -122,10 +122,23 @@ class TimeStepRule:
     steps, which changes the step by rounding only and keeps the frame times on the multiples of
     the interval.
 
+    With ``particle_spacing`` and ``support_radius`` set and the ``state`` handed to each call, ballistic
+    spray (``torchsph.integrate.timestep.split_speeds``: fluid particles with at most two fluid
+    neighbours within the support plus two steps' travel) does not set the advective limit of everyone:
+    the Courant number applies to the rest, and spray faster than the rest gets the ballistic limit
+    instead (it moves at most ``BALLISTIC_DISPLACEMENT`` dx per step: its pressure is 0, so only its
+    displacement needs bounding). The wall contact (``torchsph.eisph.wall_contact``) replays that
+    displacement in short moves, so spray meets a wall's first layer, and the neighbour radius keeps it
+    outside the bulk's support until the bulk's own step takes over. A function of the state only: the
+    frame cadence and a resume change nothing.
+
     Attributes:
         smoothing_length: h [m]. reference_speed: U_ref [m/s]. viscosity: nu [m^2/s].
         max_body_acceleration: largest body-force magnitude [m/s^2]. cfl: the Courant number.
         fixed_dt: a fixed step [s] (checked against the limits at the first step), or ``None``.
+        particle_spacing: dx [m], or ``None`` (every fluid particle's speed sets the advective limit).
+        support_radius: the kernel's support radius [m] (with ``particle_spacing``).
+        domain: the periodic axes (minimum image of the neighbour distances), or ``None``.
     """
 
     smoothing_length: float
@@ -134,17 +147,34 @@ class TimeStepRule:
     max_body_acceleration: float
     cfl: float
     fixed_dt: float | None = None
+    particle_spacing: float | None = None
+    support_radius: float | None = None
+    domain: Domain | None = None
+
+    def speeds(self, max_speed: float, state: ParticleState | None) -> tuple[float, float]:
+        """``(U_max, U_spray)`` [m/s] the advective and ballistic limits take: ``(max_speed, 0)`` unless
+        spray is told apart and some fluid moves faster than the reference speed."""
+        if (state is None or self.particle_spacing is None or self.support_radius is None or self.fixed_dt is not None
+                or not max_speed > self.reference_speed):
+            return max_speed, 0.0
+        displacement = None if self.domain is None else self.domain.displacement
+        return split_speeds(state.position, state.velocity, state.is_fluid, above=self.reference_speed,
+                            radius=ballistic_radius(self.support_radius, self.particle_spacing),
+                            displacement=displacement, batch=state.batch)
 
     def __call__(self, max_speed: float, *, time: float, next_frame: float, t_end: float,
-                 first: bool, step: int = 0) -> tuple[float, str | None]:
+                 first: bool, step: int = 0, state: ParticleState | None = None) -> tuple[float, str | None]:
         """The step from ``time`` [s] and the limit that set it (``None`` when fixed); ``next_frame``
-        [s] is the time of the next frame, ``t_end`` [s] the end of the run.
+        [s] is the time of the next frame, ``t_end`` [s] the end of the run; ``max_speed`` [m/s] is the
+        largest fluid speed of ``state`` (the state itself tells spray apart, see the class).
 
         Raises ``SimulationError`` (at ``step``) when the step underflows to 0 or the steps to ``t_end``
         are beyond counting: the run could never reach it."""
-        limits = time_step_limits(smoothing_length=self.smoothing_length, max_speed=max_speed,
+        bulk_speed, spray_speed = self.speeds(max_speed, state)
+        limits = time_step_limits(smoothing_length=self.smoothing_length, max_speed=bulk_speed,
                                   reference_speed=self.reference_speed, viscosity=self.viscosity,
-                                  max_body_acceleration=self.max_body_acceleration, cfl=self.cfl)
+                                  max_body_acceleration=self.max_body_acceleration, cfl=self.cfl,
+                                  spray_speed=spray_speed, particle_spacing=self.particle_spacing)
         if self.fixed_dt is not None:
             if first:
                 check_time_step(self.fixed_dt, limits)

@@ -48,7 +48,8 @@ class SolverSettings:
             an integer >= 1; 1 is EISPH as published.
         wall_contact: the no-penetration contact distance of fluid and wall particles / dx
             (``EISPHConfig.wall_contact_distance``), in [0, 1); 0 turns it off. Above 1 / sqrt(2) no
-            fluid particle can pass between the particles of a wall layer.
+            fluid particle can pass between the particles of a wall layer; below 1 a fluid at rest
+            (one spacing from the first layer) never touches it.
     """
 
     kernel: str = "wendland_c2"
@@ -61,7 +62,7 @@ class SolverSettings:
     skin_ratio: float = 0.4
     artificial_viscosity: float = 0.0
     pressure_sweeps: int = 1
-    wall_contact: float = 0.0
+    wall_contact: float = 0.75
 
     def __post_init__(self) -> None:
         owner = "solver"

@@ -22,10 +22,11 @@ import numpy as np  # noqa: E402
 
 from common import Recorder, read_spec, run_guarded  # noqa: E402
 
-#: the solver settings each torchsph scheme changes from the scene's defaults
-SOLVER_CHANGES = {"eisph": {}, "eisph-k8": {"cfl": 0.4, "pressure_sweeps": 8},
-                  "eisph-map": {"cfl": 0.3, "pressure_sweeps": 4},
-                  "eisph-map-c04": {"cfl": 0.4, "pressure_sweeps": 4}}
+#: the solver settings each torchsph scheme changes from the scene's defaults (the older schemes keep
+#: the artificial viscosity they were run with, alpha = 0.1)
+SOLVER_CHANGES = {"eisph": {}, "eisph-k8": {"cfl": 0.4, "pressure_sweeps": 8, "artificial_viscosity": 0.1},
+                  "eisph-map": {"cfl": 0.3, "pressure_sweeps": 4, "artificial_viscosity": 0.1},
+                  "eisph-map-c04": {"cfl": 0.4, "pressure_sweeps": 4, "artificial_viscosity": 0.1}}
 #: the scene settings they change (dam break only)
 SCENE_CHANGES = {scheme: {"walls": "density-map"} for scheme in ("eisph-map", "eisph-map-c04")}
 
