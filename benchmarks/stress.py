@@ -1,11 +1,12 @@
 """Stress tests of the EISPH solver (docs/validation.md §5): time-step limits, long runs, hard cases.
 
-1. Time-step sweep: per integrator (symplectic-euler, rk2, rk4), Taylor–Green, the dam break and the
-   fast dam break of examples/scenes/dam-break-fast.toml (density-map walls, 4 pressure sweeps, run
-   at C = 0.4) at rising Courant numbers C = dt U_ref / h (``solver.cfl`` up to 1, a fixed
-   ``solver.dt`` beyond) until the run blows up; the table gives the first C that fails and the
-   margin of the case's default C. Each run takes the same number of steps (an instability grows per
-   step, not per second). ``--sweep-cases`` reruns some cases and keeps the others' rows.
+1. Time-step sweep: per integrator (symplectic-euler, rk2, rk4), Taylor–Green, the dam break (25
+   across, the main job) and the fast dam break of examples/scenes/dam-break-fast.toml (density-map
+   walls, 4 pressure sweeps, run at C = 0.4) at rising Courant numbers C = dt U_ref / h
+   (``solver.cfl`` up to 1, a fixed ``solver.dt`` beyond) until the run blows up; the table gives the
+   first C that fails and the margin of the case's default C. Each run takes the same number of
+   steps (an instability grows per step, not per second). ``--sweep-cases`` and ``--integrators``
+   rerun some cases and keep the others' rows.
 2. Long runs: 10^5 steps of Taylor–Green 16 x 16 (total momentum drift; kinetic energy against the
    analytic decay e^{2bt}) and the dam break to T = t sqrt(2 g / a) = 20 (sloshing toward rest: the
    kinetic energy left, fluid particles inside the walls).
@@ -184,26 +185,28 @@ def _isolated(frame: Frame, fluid: torch.Tensor, support: float) -> int:
 
 def _sweep_cases(quick: bool) -> dict[str, tuple[object, float]]:
     """The swept scenes and the Courant number each runs at by default: the built-in Taylor–Green and
-    dam break, and the dam break of examples/scenes/dam-break-fast.toml (density-map walls, 4 pressure
-    sweeps, float32, C = 0.4: the peers' ``eisph-map-c04``)."""
-    dam = DamBreakConfig(resolution=8 if quick else 10)
-    fast = _with_solver(dataclasses.replace(dam, walls="density-map"), pressure_sweeps=4, dtype="float32")
-    return {"taylor-green": (TaylorGreenConfig(resolution=16), 0.1), "dam-break": (dam, 0.1),
-            "dam-break-fast": (fast, 0.4)}
+    dam break (25 across: the main job, at its default C), and the dam break of
+    examples/scenes/dam-break-fast.toml (density-map walls, 4 pressure sweeps, alpha = 0.1, float32,
+    C = 0.4: the peers' ``eisph-map-c04``)."""
+    dam = DamBreakConfig(resolution=8 if quick else 25)
+    fast = _with_solver(dataclasses.replace(DamBreakConfig(resolution=8 if quick else 10), walls="density-map"),
+                        pressure_sweeps=4, artificial_viscosity=0.1, dtype="float32")
+    tgv = TaylorGreenConfig(resolution=16)
+    return {"taylor-green": (tgv, tgv.solver.cfl), "dam-break": (dam, dam.solver.cfl), "dam-break-fast": (fast, 0.4)}
 
 
 SWEEP_CASES = tuple(_sweep_cases(quick=False))
 
 
 def sweep(quick: bool, directory: Path, report: Callable[[dict], None],
-          cases: tuple[str, ...] = SWEEP_CASES) -> None:
+          cases: tuple[str, ...] = SWEEP_CASES, integrators: tuple[str, ...] = INTEGRATORS) -> None:
     """Raise C per integrator and case until the run fails; later C are not tried."""
     steps = 150 if quick else 1000
     for name, (base, default_courant) in _sweep_cases(quick).items():
         if name not in cases:
             continue
         courants = sorted(set(COURANT_QUICK if quick else COURANT) | {default_courant})
-        for integrator in INTEGRATORS:
+        for integrator in integrators:
             for courant in courants:
                 probe = build_scene(_with_solver(base, integrator=integrator))
                 h = probe.kernel.smoothing_length
@@ -441,7 +444,8 @@ def _save(rows: list[dict], args: argparse.Namespace, started: float) -> None:
     previous = args.out / f"{name}.json"
     if previous.exists():  # keep the rows of the sections this run did not repeat
         kept = [r for r in json.loads(previous.read_text())["rows"] if r["section"] not in args.sections
-                or (r["section"] == "sweep" and r["case"] not in args.sweep_cases)]
+                or (r["section"] == "sweep" and (r["case"] not in args.sweep_cases
+                                                 or r["integrator"] not in args.integrators))]
         rows = kept + rows
     payload = {"machine": machine, "summary": sweep_summary(rows), "rows": rows}
     for suffix, text in ((".json", json.dumps(payload, indent=1, default=float)), (".md", _machine_line(machine) + "\n\n" + _tables(rows) + "\n")):
@@ -456,6 +460,8 @@ def main(argv: list[str] | None = None) -> int:
                         choices=["sweep", "long", "hard"])
     parser.add_argument("--sweep-cases", nargs="*", default=list(SWEEP_CASES), choices=SWEEP_CASES,
                         help="the time-step sweep's cases (default all); the others' rows are kept")
+    parser.add_argument("--integrators", nargs="*", default=list(INTEGRATORS), choices=INTEGRATORS,
+                        help="the time-step sweep's integrators (default all); the others' rows are kept")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -474,7 +480,7 @@ def main(argv: list[str] | None = None) -> int:
             print("ERROR: a non-finite value reached the disk", file=sys.stderr)
         _save(rows, args, started)  # after every case: an interrupted run keeps what it finished
 
-    sections = {"sweep": lambda q, d, r: sweep(q, d, r, tuple(args.sweep_cases)),
+    sections = {"sweep": lambda q, d, r: sweep(q, d, r, tuple(args.sweep_cases), tuple(args.integrators)),
                 "long": lambda q, d, r: (long_taylor_green(q, d, r), long_dam_break(q, d, r)), "hard": hard_cases}
     with tempfile.TemporaryDirectory(prefix="torchsph-stress-") as directory:
         for name in args.sections:

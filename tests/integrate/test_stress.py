@@ -99,7 +99,8 @@ def test_disordered_taylor_green_runs_finite(tmp_path, amplitude: float) -> None
 
 def test_disordered_dam_break_runs_finite(tmp_path) -> None:
     scene = stress._jittered(build_scene(DamBreakConfig(resolution=8)), 0.4)
-    outcome = stress._run(scene, tmp_path / "db.h5", t_end=0.05, frame_interval=0.01, max_steps=100,
+    # t_end beyond 100 steps at the scene's C: max_steps ends the run
+    outcome = stress._run(scene, tmp_path / "db.h5", t_end=0.25, frame_interval=0.05, max_steps=100,
                           on_frame=lambda frame: None)
     assert outcome.error is None and outcome.stats.steps == 100
     assert _all_finite(tmp_path / "db.h5")

@@ -39,7 +39,7 @@ from torchsph.scene.assemble import assemble_state
 from torchsph.scene.geometry import polygon_defect
 from torchsph.scene.sampling import jitter as jitter_positions
 from torchsph.scene.sampling import MAX_LATTICE_POINTS, lattice_block
-from torchsph.scene.scene import Scene, SolverSettings, wall_layer_count
+from torchsph.scene.scene import Scene, SolverSettings, WALL_CONTACT, wall_layer_count
 
 __all__ = [
     "DomainSpec", "FluidBlock", "WallBlock", "OutputSettings", "CustomSceneConfig", "build_custom",
@@ -393,7 +393,8 @@ class CustomSceneConfig:
     free_surface: bool = True
     background_pressure: float = 0.0
     shifting: float = 0.0
-    solver: SolverSettings = field(default_factory=lambda: SolverSettings(artificial_viscosity=0.1))
+    solver: SolverSettings = field(default_factory=lambda: SolverSettings(artificial_viscosity=0.1,
+                                                                          wall_contact=WALL_CONTACT))
     output: OutputSettings = field(default_factory=OutputSettings)
 
     def __post_init__(self) -> None:

@@ -25,7 +25,7 @@ from torchsph.particles.kinds import ParticleKind
 from torchsph.scene.assemble import assemble_state
 from torchsph.scene.map_walls import WallModel
 from torchsph.scene.sampling import lattice_block, wall_layers_around
-from torchsph.scene.scene import Scene, SolverSettings, wall_layer_count
+from torchsph.scene.scene import Scene, SolverSettings, WALL_CONTACT, wall_layer_count
 
 __all__ = ["DamBreakConfig", "build_dam_break", "martin_moyce_front", "surge_front", "front_rms_error",
            "dam_break_front", "dam_break_metrics", "validate", "plot_dam_break", "CASE"]
@@ -62,7 +62,8 @@ class DamBreakConfig:
     # falls as dt grows, so alpha = 0.43 there puts the surge front on Martin & Moyce's data at 25 and
     # 50 particles across (docs/validation.md §4).
     solver: SolverSettings = field(default_factory=lambda: SolverSettings(cfl=0.4, pressure_sweeps=6,
-                                                                          artificial_viscosity=0.43))
+                                                                          artificial_viscosity=0.43,
+                                                                          wall_contact=WALL_CONTACT))
 
     def __post_init__(self) -> None:
         require(self.resolution >= 4, "dam-break.resolution", "an integer >= 4", self.resolution)

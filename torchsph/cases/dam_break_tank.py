@@ -19,7 +19,7 @@ from torchsph.eisph.forces import ConstantAcceleration
 from torchsph.particles.kinds import ParticleKind
 from torchsph.scene.assemble import assemble_state
 from torchsph.scene.sampling import lattice_block, wall_layers_around
-from torchsph.scene.scene import Scene, SolverSettings
+from torchsph.scene.scene import Scene, SolverSettings, WALL_CONTACT
 
 __all__ = ["DamBreakTankConfig", "build_dam_break_tank", "CASE"]
 
@@ -48,7 +48,10 @@ class DamBreakTankConfig:
     rest_density: float = 1.0
     viscosity: float = 5e-5
     t_end: float = 12.0
-    solver: SolverSettings = field(default_factory=lambda: SolverSettings(artificial_viscosity=0.1))
+    # The wall contact: without it the impact on the far wall lets fluid through the walls at t = 2.96 s
+    # (dx = 0.025, alpha = 0.02; docs/validation.md §4).
+    solver: SolverSettings = field(default_factory=lambda: SolverSettings(artificial_viscosity=0.1,
+                                                                          wall_contact=WALL_CONTACT))
 
     def __post_init__(self) -> None:
         owner = "dam-break-tank"

@@ -20,10 +20,15 @@ from torchsph.particles.state import ParticleState
 from torchsph.scene.map_walls import MapWall
 from torchsph.sph.kernels import KERNELS, Kernel, kernel_from_name
 
-__all__ = ["SolverSettings", "Scene", "smoothing_length", "scene_kernel", "wall_layer_count"]
+__all__ = ["WALL_CONTACT", "SolverSettings", "Scene", "smoothing_length", "scene_kernel", "wall_layer_count"]
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
+
+#: the wall contact distance / dx of the free-surface cases (``SolverSettings.wall_contact``): past
+#: 1 / sqrt(2), so no fluid passes between two particles of a wall layer, and under 1, so a fluid at
+#: rest never touches the walls
+WALL_CONTACT = 0.75
 
 #: the most Jacobi pressure sweeps per step ``SolverSettings.pressure_sweeps`` allows
 MAX_PRESSURE_SWEEPS = 1000
@@ -47,9 +52,10 @@ class SolverSettings:
         pressure_sweeps: Jacobi sweeps of the pressure equation per step (``EISPHConfig.pressure_sweeps``),
             an integer >= 1; 1 is EISPH as published.
         wall_contact: the no-penetration contact distance of fluid and wall particles / dx
-            (``EISPHConfig.wall_contact_distance``), in [0, 1); 0 turns it off. Above 1 / sqrt(2) no
-            fluid particle can pass between the particles of a wall layer; below 1 a fluid at rest
-            (one spacing from the first layer) never touches it.
+            (``EISPHConfig.wall_contact_distance``), in [0, 1); 0 (the default) turns it off; the
+            free-surface cases (``dam-break``, ``dam-break-tank``, ``custom``) set ``WALL_CONTACT``.
+            Above 1 / sqrt(2) no fluid particle can pass between the particles of a wall layer;
+            below 1 a fluid at rest (one spacing from the first layer) never touches it.
     """
 
     kernel: str = "wendland_c2"
@@ -62,7 +68,7 @@ class SolverSettings:
     skin_ratio: float = 0.4
     artificial_viscosity: float = 0.0
     pressure_sweeps: int = 1
-    wall_contact: float = 0.75
+    wall_contact: float = 0.0
 
     def __post_init__(self) -> None:
         owner = "solver"
