@@ -17,12 +17,13 @@ from torchsph.scene.scene import SolverSettings
 
 def test_the_step_has_the_scene_kernel_physics_and_solver_choices():
     solver = SolverSettings(kernel="cubic_spline", smoothing_length_ratio=1.5, viscosity_form="morris",
-                            artificial_viscosity=0.25, pressure_sweeps=2)
+                            artificial_viscosity=0.25, pressure_sweeps=2, wall_contact=0.5)
     scene = build_scene(HydrostaticConfig(resolution=8, solver=solver))
     step = build_step(scene)
+    assert step.config.wall_contact_distance == 0.5 * scene.particle_spacing
     assert type(step.kernel).__name__ == "CubicSpline"
     assert step.kernel.smoothing_length == 1.5 * scene.particle_spacing
-    assert step.config == step_config(scene.physics, solver)
+    assert step.config == step_config(scene.physics, solver, scene.particle_spacing)
     assert step.config.viscosity_form is ViscosityForm.MORRIS
     assert step.config.artificial_viscosity == 0.25 and step.config.pressure_sweeps == 2
     assert step.config.rest_density == scene.physics.rest_density and step.config.viscosity == scene.physics.viscosity

@@ -37,7 +37,7 @@ from torchsph.particles.state import ParticleState
 __all__ = ["WALL_CONTACT_ITERATIONS", "NORMAL_RADIUS", "COMPILED_MOVES", "wall_contact"]
 
 #: Jacobi passes of the projection: a particle held by several wall particles gets the sum of their
-#: pushes, exact between two particles of a flat layer, more than enough in a corner (it only ends
+#: pushes, close to the needed move between two particles of a flat layer, more in a corner (it only ends
 #: further out), so a few passes settle it
 WALL_CONTACT_ITERATIONS = 4
 
@@ -60,9 +60,10 @@ def wall_contact(state: ParticleState, pairs: NeighbourPairs, distance: float, *
 
     Args:
         state: the state after the step's position update (walls at their fixed positions).
-        pairs: the step's neighbour pairs (any list holding every fluid-wall pair within ``distance``
-            of a particle's path and within ``NORMAL_RADIUS distance`` of its end; their geometry is
-            evaluated here).
+        pairs: the step's neighbour pairs: any list holding every fluid-wall pair within ``distance``
+            of a particle's path (the step's list, within the support of the start, does for a travel
+            up to support - r_c); their geometry is evaluated here. The wall normal sums the wall
+            particles of the list within ``NORMAL_RADIUS distance`` of the end (one missing tilts it).
         distance: the contact distance r_c [m], > 0.
         previous_position: ``[N, d]`` positions at the start of the step [m], or ``None``.
         iterations: Jacobi passes of the projection after each move.
