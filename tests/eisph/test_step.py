@@ -408,8 +408,10 @@ def test_hydrostatic_start_is_nearly_at_rest() -> None:
     exactly; what is left is the gradient-consistency error of the symmetric SPH pressure gradient at
     h = 1.3 dx (the lattice sum -sum V_j r_ij ∇W_ij is 1.95, not 2, per axis pair; see the
     ∇·r test) plus the one-sweep pressure update. Measured: 0.027 g at resolution 10; bound 0.1 g.
+    One sweep, alpha = 0.1 (the old default): more sweeps carry the free faces' p = 0 further into
+    the column within the step (the collapse's own pressure field, not an error).
     """
-    scene = build_scene(DamBreakConfig(resolution=10))
+    scene = build_scene(DamBreakConfig(resolution=10, solver=SolverSettings(artificial_viscosity=0.1)))
     state = scene.state
     dx = scene.particle_spacing
     dt = 1e-4

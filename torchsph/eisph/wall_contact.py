@@ -123,6 +123,8 @@ def wall_contact(state: ParticleState, pairs: NeighbourPairs, distance: float, *
     # sum vanishes, the push's direction.
     push_length = torch.linalg.vector_norm(pushed, dim=-1)
     touched = push_length > 0
+    if use is None and not bool(touched.any()):
+        return state  # within reach, never closer than r_c
     r = _offset(pairs, gather_rows(x, wall_receiver), gather_rows(x_end, wall_sender))
     q = (torch.linalg.vector_norm(r, dim=-1) / (NORMAL_RADIUS * distance)).clamp_max(1.0)
     w = (1.0 - q) ** 4 * (1.0 + 4.0 * q)  # Wendland C2 profile
