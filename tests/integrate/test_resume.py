@@ -162,7 +162,7 @@ def test_simulate_resume_refuses_other_times_and_state() -> None:
 def test_resume_with_a_changed_config_is_refused_and_keeps_the_files(straight, tmp_path, monkeypatch) -> None:
     out = tmp_path / "run.h5"
     _interrupt(monkeypatch, "dam-break", out, at_frame=3, after_write=True)
-    with pytest.raises(ValueError, match=r"another config \(solver\.cfl: 0\.1 in the file, 0\.2 now\)"):
+    with pytest.raises(ValueError, match=r"another config \(solver\.cfl: 0\.4 in the file, 0\.2 now\)"):
         torchsph.run("dam-break", out=out, resume=True, cfl=0.2, **CASE)
     with pytest.raises(ValueError, match=r"resolution: 8 in the file, 9 now"):
         torchsph.run("dam-break", out=out, resume=True, **{**CASE, "resolution": 9})

@@ -15,7 +15,7 @@ from torchsph.cases import CASES as SCENES, build_scene, default_config
 from torchsph.cases.custom import CustomSceneConfig, DomainSpec, FluidBlock, OutputSettings, WallBlock
 from torchsph.integrate.setup import build_step
 from torchsph.scene.files import config_to_dict, config_to_toml, with_overrides
-from torchsph.scene.scene import SolverSettings
+from torchsph.scene.scene import SolverSettings, WALL_CONTACT
 
 SCENE_FILES = sorted((Path(__file__).parents[2] / "examples" / "scenes").glob("*.toml"))
 
@@ -65,8 +65,8 @@ def test_base_is_valid():
     assert config.domain.periodic == (False, False)
     assert config.gravity == (0.0, -9.81)
     assert config.output == OutputSettings(frames=10)
-    # [solver] starts from the scene's own defaults (alpha = 0.1), as for the built-in scenes.
-    assert config.solver == SolverSettings(artificial_viscosity=0.1)
+    # [solver] starts from the scene's own defaults (alpha = 0.1, the wall contact), as for the built-in scenes.
+    assert config.solver == SolverSettings(artificial_viscosity=0.1, wall_contact=WALL_CONTACT)
 
 
 DELETE = object()  # a BAD value: remove the key
