@@ -23,7 +23,11 @@ F64 = torch.float64
 
 @pytest.fixture(scope="module")
 def scene():
-    return build_scene(DamBreakConfig(resolution=8))
+    # The loop's mechanics at the old dam-break step (C = 0.1, one sweep): tens of steps in the
+    # short runs below.
+    cfg = DamBreakConfig(resolution=8)
+    solver = dataclasses.replace(cfg.solver, cfl=0.1, pressure_sweeps=1, artificial_viscosity=0.1)
+    return build_scene(dataclasses.replace(cfg, solver=solver))
 
 
 def _first_fluid(scene) -> int:
