@@ -14,7 +14,7 @@ from torchsph.io import RunFileFrames, read_run_file
 from torchsph.trajectory import Frame
 
 #: a small dam break with many frames: 419 particles, one frame per step
-CASE = dict(resolution=8, t_end=0.02, frame_interval=0.0004)
+CASE = dict(resolution=8, t_end=0.08, frame_interval=0.0004)  # a frame at every step (about 46)
 
 
 def _watch_frames(monkeypatch) -> list[int]:
