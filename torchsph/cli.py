@@ -16,7 +16,7 @@ from typing import Iterator, NoReturn
 
 from torchsph._version import __version__
 from torchsph.backend import retain_freed_memory
-from torchsph.checks import finite_float, integer, require
+from torchsph.checks import fail, finite_float, integer, require
 
 _MIN_WINDOW_FRAMES = 8  # torchsph.datasets.generate.MIN_WINDOW_FRAMES, without importing torch for --help
 
@@ -164,6 +164,10 @@ def build_parser() -> argparse.ArgumentParser:
                               "or all three, as the published LagrangeBench datasets")
     dataset.add_argument("--seed", type=int, help="base seed (trajectory k uses seed + k)")
     dataset.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
+    dataset.add_argument("--batch-size", metavar="B",
+                         help="trajectories (chains) stepped together as one batched state per process, or "
+                              "auto (default: the recipe's [dataset] batch_size, else about 24000 particles a "
+                              "batch); changes no array")
     dataset.add_argument("--device", help="torch device every trajectory is simulated on, e.g. cuda:0 "
                                           "(default cpu)")
     dataset.add_argument("--dtype", choices=["float32", "float64"],
@@ -305,12 +309,20 @@ def _dataset(args: argparse.Namespace) -> int:
     if args.seed is not None:
         integer("--seed", args.seed, 0)
     integer("--workers", args.workers, 1)
+    batch_size = args.batch_size
+    if batch_size is not None and batch_size != "auto":
+        try:
+            batch_size = int(batch_size)
+        except ValueError:
+            pass
+        if isinstance(batch_size, str) or batch_size < 1:
+            fail("--batch-size", 'an integer >= 1 or "auto"', args.batch_size)
     require(not args.out.exists() or args.out.is_dir(), "--out", "a dataset directory, not a file", str(args.out))
     recipe = load_recipe(recipe_path).with_overrides(trajectories=args.trajectories, resolution=args.resolution,
                                                      t_end=args.t_end, dtype=args.dtype, names=_DATASET_FLAGS)
     try:
         report = generate_dataset(recipe, args.out, seed=args.seed, workers=args.workers, progress=not args.quiet,
-                                  device=device, statistics=args.statistics)
+                                  device=device, statistics=args.statistics, batch_size=batch_size)
     except KeyboardInterrupt:
         print(f"torchsph: interrupted; rerun the same command to resume {args.out}", file=sys.stderr)
         return 130
@@ -326,6 +338,7 @@ def _dataset(args: argparse.Namespace) -> int:
         "statistics_splits": list(report.metadata.statistics_splits or ()),
         "recipe_overrides": dict(recipe.overrides),
         "num_particles_max": report.metadata.num_particles_max,
+        "batch_size": report.batch_size,
     }
     if args.json:
         print(json.dumps(summary, indent=2))

@@ -146,11 +146,11 @@ def test_resolution_of_a_particle_spacing_scene_is_particles_per_metre():
 
 def test_t_end_of_a_time_split_recipe_scales_its_ranges():
     rpf = load_recipe(REPO / "datasets" / "rpf2d" / "recipe.toml", CASES)
-    quick = rpf.with_overrides(t_end=10.0)  # 201 frames at 0.05 s
+    quick = rpf.with_overrides(t_end=10.0)  # 201 frames at 0.05 s in each chain's run
     split = quick.time_split
-    assert quick.num_frames == 201 and split.total_frames == 201
-    assert min(split.train, split.valid, split.test) >= MIN_WINDOW_FRAMES
-    assert split.train > split.valid == split.test and split.skip_frames == int(998 * 201 / 41001)
+    assert quick.num_frames == 201 and split.total_frames == 201 and split.chains == rpf.time_split.chains
+    assert min(split.chain_frames(name) for name in ("train", "valid", "test")) >= MIN_WINDOW_FRAMES
+    assert split.train > split.valid == split.test and split.skip_frames == int(998 * 201 / 10998)
     least = (3 * MIN_WINDOW_FRAMES - 1) * 0.05
     with pytest.raises(ValueError, match=rf"t_end must be >= {least:.6g} s \(24 frames"):
         rpf.with_overrides(t_end=0.5)
@@ -242,7 +242,7 @@ def test_a_directory_name_that_needs_force_py_is_refused_up_front(tmp_path):
 
 
 def test_keyboard_interrupt_is_one_line_exit_130_and_the_rerun_resumes(place, capsys, monkeypatch):
-    real = gen.simulate
+    real = gen.simulate_batched
     calls = []
 
     def interrupted_third(*args, **kwargs):
@@ -251,8 +251,8 @@ def test_keyboard_interrupt_is_one_line_exit_130_and_the_rerun_resumes(place, ca
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(gen, "simulate", interrupted_third)
-    assert main(["dataset", "tiny.toml", "--out", "2D_TGV_int", "--quiet"]) == 130
+    monkeypatch.setattr(gen, "simulate_batched", interrupted_third)
+    assert main(["dataset", "tiny.toml", "--out", "2D_TGV_int", "--quiet", "--batch-size", "1"]) == 130
     err = capsys.readouterr().err
     assert err == "torchsph: interrupted; rerun the same command to resume 2D_TGV_int\n"
     committed = {s: trajectory_path(place / "2D_TGV_int", s).read_bytes() for s in (7, 8)}
@@ -260,8 +260,8 @@ def test_keyboard_interrupt_is_one_line_exit_130_and_the_rerun_resumes(place, ca
     assert sorted(p.name for p in (place / "2D_TGV_int" / "trajectories").iterdir()) == \
         ["seed-000007.h5", "seed-000008.h5"], "no partial or temporary file left"
 
-    monkeypatch.setattr(gen, "simulate", real)
-    assert main(["dataset", "tiny.toml", "--out", "2D_TGV_int", "--quiet"]) == 0
+    monkeypatch.setattr(gen, "simulate_batched", real)
+    assert main(["dataset", "tiny.toml", "--out", "2D_TGV_int", "--quiet"]) == 0  # resumed at the automatic size
     assert {s: trajectory_path(place / "2D_TGV_int", s).read_bytes() for s in (7, 8)} == committed
     assert main(["dataset", "tiny.toml", "--out", "2D_TGV_whole", "--quiet"]) == 0
     for split in ("train", "valid", "test"):

@@ -82,8 +82,11 @@ def quiet(monkeypatch):
     monkeypatch.delenv("TORCHSPH_DEBUG", raising=False)
 
 
-def _argv(recipe: Path, out: Path) -> list[str]:
-    return ["dataset", str(recipe), "--out", str(out), "--quiet"]
+def _argv(recipe: Path, out: Path, batch_size: str = "1") -> list[str]:
+    """The faulted runs step one trajectory a batch, so that each is committed before the next
+    starts (the kill points below are per trajectory); the straight generation batches all three, so
+    every comparison with it also checks that the batch size changes no array."""
+    return ["dataset", str(recipe), "--out", str(out), "--quiet", "--batch-size", batch_size]
 
 
 def assert_trajectory_complete(path: Path, straight: Path) -> None:

@@ -30,6 +30,8 @@ from torchsph.datasets.generate import (
 from torchsph.cases import CASES, build_scene
 from torchsph.datasets.lagrangebench import SPLITS, read_lagrangebench
 from torchsph.datasets.bulk import TrajectoryFileWriter
+from torchsph.integrate.batch import SceneFailure
+from torchsph.integrate.loop import simulate
 from torchsph.io.h5frames import partial_path
 from torchsph.io.resume import checkpoint_path
 from torchsph.trajectory import LoopCheckpoint, SimulationError
@@ -83,32 +85,45 @@ def reference(tmp_path_factory) -> Path:
 
 
 class _CountingSimulate:
-    """Wraps ``simulate``; counts calls per seed and can raise for chosen seeds."""
+    """Wraps ``simulate_batched``; counts the scenes it runs and can raise for a batch holding chosen seeds."""
 
     def __init__(self, fail_seed_at: dict[int, BaseException] | None = None) -> None:
         self.calls: list[float] = []
         self.fail = fail_seed_at or {}
-        self.real = gen.simulate
+        self.real = gen.simulate_batched
 
-    def __call__(self, scene, *, state, **kwargs):
-        self.calls.append(float(state.position[0, 0]))
-        seed = getattr(self, "current_seed", None)
-        if seed in self.fail:
-            raise self.fail[seed]
-        return self.real(scene, state=state, **kwargs)
+    def __call__(self, scenes, *, states, **kwargs):
+        """A chosen seed's ``SimulationError`` is its scene's blow-up at the start (the batch goes on
+        without it); any other exception stops the whole batch."""
+        self.calls.extend(float(state.position[0, 0]) for state in states if state is not None)
+        seeds = getattr(self, "current_seeds", ())
+        for seed in seeds:
+            if seed in self.fail and not isinstance(self.fail[seed], SimulationError):
+                raise self.fail[seed]
+        failing = {k for k, seed in enumerate(seeds) if isinstance(self.fail.get(seed), SimulationError)}
+
+        def events():
+            for k in sorted(failing):
+                yield SceneFailure(k, self.fail[seeds[k]])
+            for event in self.real(scenes, states=states, **kwargs):
+                if event.scene not in failing:
+                    yield event
+
+        return events()
 
 
 @pytest.fixture
 def counting(monkeypatch):
     wrapper = _CountingSimulate()
-    real_run_seed = gen._run_seed
+    real_run_batch = gen._run_batch
 
-    def run_seed(recipe, directory, seed, progress, slot, *rest):
-        wrapper.current_seed = seed
-        return real_run_seed(recipe, directory, seed, progress, slot, *rest)
+    def run_batch(recipe, directory, seeds, progress, slot, *rest):
+        wrapper.current_seeds = [s for s in seeds if not gen._is_finished(directory, recipe, s)
+                                 and not gen.failure_path(directory, s).exists()]
+        return real_run_batch(recipe, directory, seeds, progress, slot, *rest)
 
-    monkeypatch.setattr(gen, "simulate", wrapper)
-    monkeypatch.setattr(gen, "_run_seed", run_seed)
+    monkeypatch.setattr(gen, "simulate_batched", wrapper)
+    monkeypatch.setattr(gen, "_run_batch", run_batch)
     return wrapper
 
 
@@ -139,8 +154,8 @@ def test_two_workers_equal_one(reference, tmp_path):
 def test_resume_after_interruption_recomputes_nothing_finished(reference, tmp_path, counting):
     out = tmp_path / "2D_TGV_64_tiny"
     counting.fail = {9: KeyboardInterrupt()}
-    with pytest.raises(KeyboardInterrupt):
-        generate_dataset(tiny_recipe(), out, progress=False)
+    with pytest.raises(KeyboardInterrupt):  # one seed a batch: seeds 7 and 8 are committed before 9 starts
+        generate_dataset(tiny_recipe(), out, progress=False, batch_size=1)
     done = [trajectory_path(out, s) for s in (7, 8)]
     assert all(p.exists() for p in done) and not trajectory_path(out, 9).exists()
     assert not (out / "metadata.json").exists() and not (out / "train.h5").exists()
@@ -246,8 +261,8 @@ def test_finite_differences_of_positions_are_the_velocities(tmp_path):
     velocity = frame_velocities(stored, (1.0, 1.0)) / recipe.dt  # [T-1, N, d] m/s
 
     scene, export, state = gen._prepare_run(recipe, recipe.seed)
-    frames = list(gen.simulate(scene, state=state, t_end=recipe.run_end, frame_interval=recipe.frame_spacing,
-                               dt=recipe.dt, progress=False))
+    frames = list(simulate(scene, state=state, t_end=recipe.run_end, frame_interval=recipe.frame_spacing,
+                           dt=recipe.dt, progress=False))
     solver_velocity = torch.stack([f.velocity for f in frames[1:]]).double()
     scale = float(solver_velocity.abs().max())
     # float32 positions of magnitude 1 carry 6e-8 m, i.e. 6e-6 m/s at dt = 0.01 s.
@@ -289,15 +304,16 @@ def test_trajectories_override_scales_the_splits():
 
 # ------------------------------------------------------------------------------------------- recipes vs §5
 
-# dataset: (dim, particles in file, dx, frame spacing, t_end, train/valid/test or time split frames)
+# dataset: (dim, particles in file, dx, frame spacing, t_end, train/valid/test trajectories, or the time
+# split: spin-up frames, train/valid/test frames over all chains, chains; t_end then ends one chain's run)
 SECTION_5 = {
     "tgv2d": (2, 2500, 0.02, 0.04, 5.0, ("splits", 100, 50, 50)),
-    "rpf2d": (2, 3200, 0.025, 0.05, 2050.0, ("time", 998, 20001, 10001, 10001)),
-    "ldc2d": (2, 2708, 0.02, 0.04, 850.0, ("time", 1248, 10001, 5001, 5001)),
+    "rpf2d": (2, 3200, 0.025, 0.05, 549.85, ("time", 998, 20000, 10000, 10000, 4)),
+    "ldc2d": (2, 2708, 0.02, 0.04, 249.88, ("time", 1248, 10000, 5000, 5000, 4)),
     "dam2d": (2, 5740, 0.02, 0.03, 12.0, ("splits", 50, 25, 25)),
     "tgv3d": (3, 8000, 2 * math.pi / 20, 0.5, 30.0, ("splits", 200, 100, 100)),
-    "rpf3d": (3, 8000, 0.05, 0.1, 2050.0, ("time", 498, 10001, 5001, 5001)),
-    "ldc3d": (3, 8160, 1 / 24, 0.09, 1850.0, ("time", 555, 9999, 5001, 5001)),
+    "rpf3d": (3, 8000, 0.05, 0.1, 549.7, ("time", 498, 10000, 5000, 5000, 4)),
+    "ldc3d": (3, 8160, 1 / 24, 0.09, 499.86, ("time", 555, 10000, 5000, 5000, 4)),
 }
 
 
@@ -317,6 +333,7 @@ def test_recipes_match_the_lagrangebench_cases(name):
         assert dataclasses.astuple(recipe.splits) == split[1:]
     else:
         assert dataclasses.astuple(recipe.time_split) == split[1:]
+        assert recipe.time_split.total_frames == recipe.num_frames  # t_end ends a chain's last frame
     assert scene.physics.shifting == 0.0
     assert (REPO / "datasets" / name / "README.md").exists()
 
@@ -365,8 +382,8 @@ def test_a_killed_workers_temporaries_are_swept_on_resume(reference, tmp_path, c
     # the resumed run removes those of dead processes of this machine and finishes the dataset.
     out = tmp_path / "2D_TGV_64_tiny"
     counting.fail = {9: KeyboardInterrupt()}
-    with pytest.raises(KeyboardInterrupt):
-        generate_dataset(tiny_recipe(), out, progress=False)
+    with pytest.raises(KeyboardInterrupt):  # one seed a batch: seeds 7 and 8 are committed before 9 starts
+        generate_dataset(tiny_recipe(), out, progress=False, batch_size=1)
     counting.fail = {}
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()

@@ -126,7 +126,7 @@ from torchsph.datasets.metadata import (
     statistics_rule,
 )
 from torchsph.backend import retain_freed_memory
-from torchsph.integrate.loop import simulate
+from torchsph.integrate.batch import SceneFailure, simulate_batched
 from torchsph.io.h5frames import partial_path
 from torchsph.io.lock import output_lock
 from torchsph.io.resume import checkpoint_path, open_resumable
@@ -183,40 +183,61 @@ class SplitCounts:
 
 @dataclass(frozen=True)
 class TimeSplit:
-    """One long run cut into consecutive frame ranges after ``skip_frames`` spin-up frames."""
+    """Long runs cut into consecutive frame ranges after ``skip_frames`` spin-up frames.
+
+    ``chains`` independent runs (seeds ``seed, seed + 1, ...``, each its own perturbed start and its
+    own spin-up) each give one trajectory per split: a chain's frames ``[skip_frames, skip_frames +
+    train / chains)`` go to ``train``, the next ``valid / chains`` to ``valid``, the next ``test /
+    chains`` to ``test``. ``train``, ``valid`` and ``test`` are the split's frames over all chains
+    (multiples of ``chains``); one chain is the single long run of the jax-sph datasets.
+    """
 
     skip_frames: int
     train: int
     valid: int
     test: int
+    chains: int = 1
 
     def __post_init__(self) -> None:
         integer("dataset.time_split.skip_frames", self.skip_frames, 0)
+        integer("dataset.time_split.chains", self.chains, 1)
         for split in SPLITS:
-            integer(f"dataset.time_split.{split}", getattr(self, split), 3)
+            value = integer(f"dataset.time_split.{split}", getattr(self, split), 3 * self.chains)
+            if value % self.chains:
+                fail(f"dataset.time_split.{split}", f"a multiple of dataset.time_split.chains = {self.chains} "
+                                                    "(each chain gives the same frames to every split)", value)
+
+    def chain_frames(self, split: str) -> int:
+        """Frames one chain gives ``split``."""
+        return getattr(self, split) // self.chains
 
     @property
     def total_frames(self) -> int:
-        return self.skip_frames + self.train + self.valid + self.test
+        """Frames of one chain's run, spin-up included."""
+        return self.skip_frames + sum(self.chain_frames(split) for split in SPLITS)
 
     def scaled(self, num_frames: int, minimum: int = MIN_WINDOW_FRAMES) -> "TimeSplit | None":
-        """Ranges filling ``num_frames`` frames in about this split's proportions (valid and test rounded
-        down, train takes the rest), each split >= ``minimum`` frames; ``None`` if they do not fit."""
+        """Ranges filling a chain's run of ``num_frames`` frames in about this split's proportions
+        (valid and test rounded down, train takes the rest), each chain's share of a split >=
+        ``minimum`` frames, the same chains; ``None`` if they do not fit."""
         factor = num_frames / self.total_frames
         skip = int(self.skip_frames * factor)
-        valid = max(minimum, int(self.valid * factor))
-        test = max(minimum, int(self.test * factor))
+        valid = max(minimum, int(self.chain_frames("valid") * factor))
+        test = max(minimum, int(self.chain_frames("test") * factor))
         train = num_frames - skip - valid - test
         if train < minimum:  # spin-up frames go first
             skip = max(0, skip - (minimum - train))
             train = num_frames - skip - valid - test
-        return TimeSplit(skip, train, valid, test) if train >= minimum else None
+        if train < minimum:
+            return None
+        c = self.chains
+        return TimeSplit(skip, train * c, valid * c, test * c, c)
 
     def frame_range(self, split: str) -> tuple[int, int]:
-        """Global frames ``[start, stop)`` of ``split``."""
+        """Frames ``[start, stop)`` of ``split`` within each chain's run."""
         start = self.skip_frames
         for name in SPLITS:
-            stop = start + getattr(self, name)
+            stop = start + self.chain_frames(name)
             if name == split:
                 return start, stop
             start = stop
@@ -242,6 +263,8 @@ class DatasetRecipe:
         vary: ``(key, low, high)`` scene keys drawn uniformly per seed, in order.
         max_extra_seeds: seeds tried beyond the needed ones to replace blow-ups (>= 0).
         checkpoint_frames: frames between the loop checkpoints of a time-split run (>= 1).
+        batch_size: trajectories (chains) stepped together as one batched state per process, or
+            ``None`` for :func:`automatic_batch_size`; changes no array, so no part of the fingerprint.
         statistics: which splits the statistics pool, ``"train"`` (default) or ``"all"``
             (:mod:`torchsph.datasets.metadata`); no part of the fingerprint.
         overrides: what :meth:`with_overrides` changed of the recipe, ``(key, value)`` pairs
@@ -264,6 +287,7 @@ class DatasetRecipe:
     vary: tuple[tuple[str, float, float], ...] = ()
     max_extra_seeds: int = 0
     checkpoint_frames: int = 500
+    batch_size: int | None = None
     statistics: str = "train"
     overrides: tuple[tuple[str, Any], ...] = ()
     case: DatasetCase | None = dataclasses.field(default=None, compare=False, repr=False)
@@ -284,12 +308,15 @@ class DatasetRecipe:
             fail("dataset.initial.relax_coefficient", "in (0, 0.5]", coefficient)
         integer("dataset.max_extra_seeds", self.max_extra_seeds, 0)
         integer("dataset.checkpoint_frames", self.checkpoint_frames, 1)
+        if self.batch_size is not None:
+            integer("dataset.batch_size", self.batch_size, 1)
         one_of("dataset.statistics", self.statistics, tuple(STATISTICS_RULES))
         if self.num_frames < 3:
             fail("dataset.t_end", f">= 2 frame spacings dt * write_every = {self.frame_spacing!r} (3 frames)",
                  self.t_end)
         if self.time_split is not None and self.time_split.total_frames > self.num_frames:
-            fail("dataset.time_split", f"at most t_end / frame_spacing + 1 = {self.num_frames} frames in all",
+            fail("dataset.time_split", f"at most t_end / frame_spacing + 1 = {self.num_frames} frames in a chain's "
+                                       "run (skip_frames + (train + valid + test) / chains)",
                  self.time_split.total_frames)
         fields = {f.name: f for f in dataclasses.fields(self.scene)}
         for key, low, high in self.vary:
@@ -326,8 +353,15 @@ class DatasetRecipe:
 
     @property
     def needed_runs(self) -> int:
-        """Successful runs the dataset needs."""
-        return self.splits.total if self.splits is not None else 1
+        """Successful runs the dataset needs (trajectories, or chains of a time split)."""
+        return self.splits.total if self.splits is not None else self.time_split.chains
+
+    def with_batch_size(self, batch_size: int | str | None) -> "DatasetRecipe":
+        """The recipe with ``batch_size`` (an integer >= 1, or ``"auto"``) replaced; ``None`` keeps it.
+        No override: no array depends on it."""
+        if batch_size is None:
+            return self
+        return dataclasses.replace(self, batch_size=_batch_size("batch_size", batch_size))
 
     def with_trajectories(self, total: int | None) -> "DatasetRecipe":
         """The recipe with ``total`` trajectories spread over the splits in the recipe's proportions,
@@ -412,8 +446,9 @@ class DatasetRecipe:
         return with_overrides(self.scene, **changes) if changes else self.scene
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-able description (scene as a scene-file dict)."""
-        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "case"}
+        """JSON-able description (scene as a scene-file dict); not ``batch_size``, which describes how a
+        machine makes the dataset, not the dataset."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("case", "batch_size")}
         out["scene"] = config_to_dict(self.scene)
         out["splits"] = dataclasses.asdict(self.splits) if self.splits is not None else None
         out["time_split"] = dataclasses.asdict(self.time_split) if self.time_split is not None else None
@@ -425,8 +460,11 @@ class DatasetRecipe:
         """Hash of everything that decides a trajectory's arrays (not the name, counts, base seed or
         statistics rule), and of the overrides of a quick dataset."""
         data = self.to_dict()
-        for key in ("name", "seed", "max_extra_seeds", "statistics") + (("splits",) if self.splits is not None else ()):
+        for key in ("name", "seed", "max_extra_seeds", "statistics") + (
+                ("splits",) if self.splits is not None else ()):
             data.pop(key)
+        if data["time_split"] is not None and data["time_split"]["chains"] == 1:
+            del data["time_split"]["chains"]  # one long run: the fingerprint it always had
         if not data["recipe_overrides"]:  # the recipe's own dataset: the fingerprint it always had
             data.pop("recipe_overrides")
         text = json.dumps(data, sort_keys=True, default=str)
@@ -472,7 +510,16 @@ def _with_t_end(recipe: "DatasetRecipe", t_end: float, field: str) -> "DatasetRe
 
 
 _DATASET_KEYS = ("name", "dt", "write_every", "frame_spacing", "t_end", "seed", "max_extra_seeds",
-                 "checkpoint_frames", "statistics", "splits", "time_split", "initial", "vary")
+                 "checkpoint_frames", "batch_size", "statistics", "splits", "time_split", "initial", "vary")
+
+
+def _batch_size(field: str, value: Any) -> int | None:
+    """A batch size: an integer >= 1, or ``"auto"`` (``None``: chosen from the particle count)."""
+    if value == "auto" or value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        fail(field, 'an integer >= 1 or "auto"', value)
+    return int(value)
 
 
 def recipe_from_dict(data: dict, cases: Mapping[str, DatasetCase]) -> DatasetRecipe:
@@ -522,8 +569,9 @@ def recipe_from_dict(data: dict, cases: Mapping[str, DatasetCase]) -> DatasetRec
         s = table("dataset.splits", section["splits"], SPLITS)
         splits = SplitCounts(**{k: s.get(k) for k in SPLITS})
     if "time_split" in section:
-        s = table("dataset.time_split", section["time_split"], ("skip_frames",) + SPLITS)
-        time_split = TimeSplit(**{k: s.get(k, 0 if k == "skip_frames" else None) for k in ("skip_frames",) + SPLITS})
+        s = table("dataset.time_split", section["time_split"], ("skip_frames",) + SPLITS + ("chains",))
+        time_split = TimeSplit(**{k: s.get(k, 0 if k == "skip_frames" else None) for k in ("skip_frames",) + SPLITS},
+                               chains=s.get("chains", 1))
     initial = table("dataset.initial", section.get("initial", {}), ("jitter", "relax_iterations", "relax_coefficient"))
     vary_table = section.get("vary", {})
     if not isinstance(vary_table, dict):
@@ -549,6 +597,7 @@ def recipe_from_dict(data: dict, cases: Mapping[str, DatasetCase]) -> DatasetRec
         jitter=initial.get("jitter", 0.0), relax_iterations=initial.get("relax_iterations", 0),
         relax_coefficient=initial.get("relax_coefficient", 0.1), vary=tuple(vary),
         max_extra_seeds=section.get("max_extra_seeds", 0), checkpoint_frames=section.get("checkpoint_frames", 500),
+        batch_size=_batch_size("dataset.batch_size", section.get("batch_size", "auto")),
         statistics=section.get("statistics", "train"), case=cases[data["scene"]],
     )
 
@@ -663,49 +712,93 @@ def _write_failure(directory: Path, seed: int, exc: SimulationError) -> RunOutco
     return RunOutcome(seed, "failed", str(exc))
 
 
-def _frame_bar(total: int, seed: int, progress: bool, slot: int) -> tqdm:
-    return tqdm(total=total, desc=f"seed {seed}", unit="frame", position=slot + 1, leave=False,
-                disable=not progress, dynamic_ncols=True)
-
-
 #: How to continue a generation, in the message of a failed write.
 _RESUME_HINT = "rerun the same command to resume"
 
 
-def _generate_trajectory(recipe: DatasetRecipe, directory: Path, seed: int, *, progress: bool, slot: int,
-                         device: torch.device | None = None) -> RunOutcome:
-    scene, export, state = _prepare_run(recipe, seed, device)
-    stats = RunStats()
-    bar = _frame_bar(recipe.num_frames, seed, progress, slot)
-    writer = None
-    try:  # the writer made inside: an interrupt right after it made its partial file still aborts it
-        stop_if_interrupted()  # the relaxation of the initial state is not interrupted midway
-        writer = _trajectory_writer(trajectory_path(directory, seed), scene, export)
-        for frame in simulate(scene, state=state, t_end=recipe.run_end, frame_interval=recipe.frame_spacing,
-                              dt=recipe.dt, progress=False, stats=stats):
-            writer.append(frame)
+#: Particles a batched step aims at (:func:`automatic_batch_size`): a batch spreads each step's fixed
+#: costs (one dispatch per pass over the particles and pairs, the loop's checks) over its scenes;
+#: beyond a few 10^4 particles the step is bound by its pairs and a larger batch only takes memory.
+BATCH_PARTICLES = 24_000
+
+
+def automatic_batch_size(num_particles: int, runs: int, workers: int = 1) -> int:
+    """Scenes per batch for scenes of ``num_particles`` particles: about :data:`BATCH_PARTICLES` /
+    N, at most the ``runs`` a worker gets of ``workers`` (so that every worker has a batch), >= 1."""
+    share = max(1, math.ceil(runs / max(1, workers)))
+    return max(1, min(share, round(BATCH_PARTICLES / max(1, num_particles))))
+
+
+def _batch_size_for(recipe: DatasetRecipe, runs: int, workers: int) -> int:
+    """The recipe's ``batch_size``, or the automatic one; 1 for a recipe that varies its scene (the
+    scenes of a batch share one step module)."""
+    if recipe.batch_size is not None:
+        return recipe.batch_size
+    if recipe.vary:
+        return 1
+    scene = recipe.case.build(recipe.scene, device=_CPU)
+    return automatic_batch_size(scene.state.num_particles, runs, workers)
+
+
+def _batches(seeds: Sequence[int], size: int) -> list[list[int]]:
+    """``seeds`` in order, cut into batches of ``size`` (the last one shorter)."""
+    return [list(seeds[i:i + size]) for i in range(0, len(seeds), size)]
+
+
+def _batch_bar(total: int, seeds: Sequence[int], progress: bool, slot: int) -> tqdm:
+    label = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {seeds[0]}..{seeds[-1]}"
+    return tqdm(total=total, desc=label, unit="frame", position=slot + 1, leave=False, disable=not progress,
+                dynamic_ncols=True)
+
+
+def _generate_trajectories(recipe: DatasetRecipe, directory: Path, seeds: Sequence[int], *, progress: bool,
+                           slot: int, device: torch.device | None = None) -> list[RunOutcome]:
+    """The trajectories of ``seeds`` stepped as one batched state (``simulate_batched``); a seed that
+    blows up is recorded and leaves the batch, the others go on unchanged. An interrupted batch
+    removes its partial files (the committed trajectories stay), as a trajectory run alone does."""
+    prepared = [_prepare_run(recipe, seed, device) for seed in seeds]
+    stats = [RunStats() for _ in seeds]
+    bar = _batch_bar(recipe.num_frames * len(seeds), seeds, progress, slot)
+    writers: dict[int, TrajectoryFileWriter] = {}
+    outcomes: dict[int, RunOutcome] = {}
+    try:  # the writers made inside: an interrupt right after one made its partial file still aborts it
+        stop_if_interrupted()  # the relaxation of the initial states is not interrupted midway
+        for k, (seed, (scene, export, _)) in enumerate(zip(seeds, prepared)):
+            writers[k] = _trajectory_writer(trajectory_path(directory, seed), scene, export)
+        for event in simulate_batched([p[0] for p in prepared], states=[p[2] for p in prepared],
+                                      t_end=recipe.run_end, frame_interval=recipe.frame_spacing, dt=recipe.dt,
+                                      stats=stats):
+            if isinstance(event, SceneFailure):
+                writers.pop(event.scene).abort()
+                seed = seeds[event.scene]
+                outcomes[seed] = _write_failure(directory, seed, event.error)
+                continue
+            writers[event.scene].append(event.frame)
             bar.update()
             stop_if_interrupted()
-        if writer.num_frames != recipe.num_frames:
-            raise RuntimeError(f"seed {seed}: the run gave {writer.num_frames} frames, expected {recipe.num_frames}")
-        writer.set_attrs({"seed": seed, "steps": stats.steps, "wall_time_s": stats.wall_time,
-                          "num_particles_simulated": scene.state.num_particles})
-        writer.close()
-    except SimulationError as exc:
-        writer.abort()
-        return _write_failure(directory, seed, exc)
-    except OSError as exc:  # a full disk: this seed's partial file goes, the committed trajectories stay
-        writer.abort()
+        for k in list(writers):
+            writer, seed = writers[k], seeds[k]
+            if writer.num_frames != recipe.num_frames:
+                raise RuntimeError(f"seed {seed}: the run gave {writer.num_frames} frames, expected {recipe.num_frames}")
+            # wall_time_s: the batch's (the file, like the arrays, does not say how the batch was made up)
+            writer.set_attrs({"seed": seed, "steps": stats[k].steps, "wall_time_s": stats[k].wall_time,
+                              "num_particles_simulated": prepared[k][0].state.num_particles})
+            writer.close()
+            del writers[k]
+            outcomes[seed] = RunOutcome(seed, "generated", steps=stats[k].steps, frames=recipe.num_frames,
+                                        num_particles=int(prepared[k][1].keep.sum()), wall_time=stats[k].wall_time)
+    except OSError as exc:  # a full disk: the batch's partial files go, the committed trajectories stay
+        for writer in writers.values():
+            writer.abort()
         raise WriteError(f"{exc}; the trajectories committed so far are kept: make room, then {_RESUME_HINT}",
                          getattr(exc, "errno", None)) from exc
     except BaseException:
-        if writer is not None:
+        for writer in writers.values():
             writer.abort()
         raise
     finally:
         bar.close()
-    return RunOutcome(seed, "generated", steps=stats.steps, frames=recipe.num_frames,
-                      num_particles=int(export.keep.sum()), wall_time=stats.wall_time)
+    return [outcomes[seed] for seed in seeds]
 
 
 def _trajectory_writer(path: Path, scene: Scene, export: CaseExport, *, resumable: bool = False,
@@ -719,74 +812,123 @@ def _trajectory_writer(path: Path, scene: Scene, export: CaseExport, *, resumabl
     return TrajectoryFileWriter.reopen(path, kinds, num_frames=num_frames, **options)
 
 
-def _generate_long_run(recipe: DatasetRecipe, directory: Path, seed: int, *, progress: bool, slot: int,
-                       device: torch.device | None = None) -> RunOutcome:
-    """The one long run of a time-split recipe, resumable (``torchsph.io.resume``): frames stream into
-    its partial file and a loop checkpoint beside it every ``checkpoint_frames`` frames; rerunning
-    continues from the last checkpoint, bitwise as if never interrupted."""
+def _generate_chains(recipe: DatasetRecipe, directory: Path, seeds: Sequence[int], *, progress: bool, slot: int,
+                     device: torch.device | None = None) -> list[RunOutcome]:
+    """The chains of a time-split recipe for ``seeds``, stepped as one batched state, each resumable
+    on its own (``torchsph.io.resume``): its frames stream into its partial file and its loop
+    checkpoint is kept beside it every ``checkpoint_frames`` frames; rerunning continues every chain
+    from its last checkpoint, bitwise as if never interrupted (chains whose checkpoints are at
+    different steps run as separate batches, which changes none of their arrays)."""
     assert recipe.time_split is not None
-    scene, export, initial = _prepare_run(recipe, seed, device)
-    path = _long_run_path(directory, seed)
-    path.parent.mkdir(parents=True, exist_ok=True)
     total = recipe.time_split.total_frames
-    output = open_resumable(
-        checkpoint_path(path), resume=True, has_partial=partial_path(path).exists(),
-        create=lambda: _trajectory_writer(path, scene, export, resumable=True),
-        reopen=lambda frames: _trajectory_writer(path, scene, export, num_frames=frames),
-        device=scene.state.position.device, what=f"trajectory {partial_path(path)}", every=recipe.checkpoint_frames,
-        partial_file=partial_path(path), resume_hint=_RESUME_HINT)
-    stats = RunStats()
-    started = wall_clock.perf_counter()
-    bar = _frame_bar(total, seed, progress, slot)
-    bar.update(output.writer.num_frames)
+    prepared, outputs = [], []
+    outcomes: dict[int, RunOutcome] = {}
     try:
-        for frame in simulate(scene, state=None if output.checkpoint is not None else initial,
-                              resume_from=output.checkpoint, t_end=(total - 1) * recipe.frame_spacing,
-                              frame_interval=recipe.frame_spacing, dt=recipe.dt, progress=False, stats=stats,
-                              on_checkpoint=output.save):
-            output.writer.append(frame)
-            bar.update()
-            stop_if_interrupted()
-        if output.writer.num_frames != total:
-            raise RuntimeError(f"seed {seed}: the run gave {output.writer.num_frames} frames, expected {total}")
-        output.writer.set_attrs({"seed": seed, "first_frame": 0, "steps": stats.steps,
-                                 "wall_time_s": stats.wall_time})
-        output.finish()
-    except SimulationError as exc:
-        output.discard()
-        return _write_failure(directory, seed, exc)
-    except OSError as exc:  # a full disk: kept for the rerun where the partial file is intact
-        raise output.failed(exc) from exc
+        for seed in seeds:
+            scene, export, initial = _prepare_run(recipe, seed, device)
+            path = _long_run_path(directory, seed)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            outputs.append(open_resumable(
+                checkpoint_path(path), resume=True, has_partial=partial_path(path).exists(),
+                create=lambda path=path, scene=scene, export=export: _trajectory_writer(path, scene, export,
+                                                                                         resumable=True),
+                reopen=lambda frames, path=path, scene=scene, export=export: _trajectory_writer(
+                    path, scene, export, num_frames=frames),
+                device=scene.state.position.device, what=f"trajectory {partial_path(path)}",
+                every=recipe.checkpoint_frames, partial_file=partial_path(path), resume_hint=_RESUME_HINT))
+            prepared.append((scene, export, initial))
     except BaseException:
-        output.interrupt()
+        for output in outputs:
+            output.interrupt()
+        raise
+    groups: dict[int, list[int]] = {}
+    for k, output in enumerate(outputs):
+        groups.setdefault(0 if output.checkpoint is None else output.checkpoint.step, []).append(k)
+    open_outputs = set(range(len(seeds)))
+    bar = _batch_bar(total * len(seeds), seeds, progress, slot)
+    bar.update(sum(output.writer.num_frames for output in outputs))
+    current = None
+    try:
+        for members in groups.values():
+            stats = [RunStats() for _ in members]
+            started = wall_clock.perf_counter()
+            for event in simulate_batched(
+                    [prepared[k][0] for k in members],
+                    states=[None if outputs[k].checkpoint is not None else prepared[k][2] for k in members],
+                    resume_from=[outputs[k].checkpoint for k in members], t_end=(total - 1) * recipe.frame_spacing,
+                    frame_interval=recipe.frame_spacing, dt=recipe.dt, stats=stats,
+                    on_checkpoint=lambda j, c: outputs[members[j]].save(c)):
+                k = members[event.scene]
+                current = k
+                if isinstance(event, SceneFailure):
+                    outputs[k].discard()
+                    open_outputs.discard(k)
+                    outcomes[seeds[k]] = _write_failure(directory, seeds[k], event.error)
+                    continue
+                outputs[k].writer.append(event.frame)
+                bar.update()
+                stop_if_interrupted()
+            for j, k in enumerate(members):
+                if k not in open_outputs:
+                    continue
+                current = k
+                writer, seed = outputs[k].writer, seeds[k]
+                if writer.num_frames != total:
+                    raise RuntimeError(f"seed {seed}: the run gave {writer.num_frames} frames, expected {total}")
+                writer.set_attrs({"seed": seed, "first_frame": 0, "steps": stats[j].steps,
+                                  "wall_time_s": stats[j].wall_time})
+                outputs[k].finish()
+                open_outputs.discard(k)
+                outcomes[seed] = RunOutcome(seed, "generated", steps=stats[j].steps, frames=total,
+                                            num_particles=int(prepared[k][1].keep.sum()),
+                                            wall_time=wall_clock.perf_counter() - started)
+    except OSError as exc:  # a full disk: every chain keeps its partial file and checkpoint for the rerun
+        failing = outputs[current] if current in open_outputs else None
+        for k in sorted(open_outputs - {current}):
+            outputs[k].interrupt()
+        if failing is not None:
+            raise failing.failed(exc) from exc
+        raise WriteError(f"{exc}; every chain's partial file and checkpoint are kept: make room, then "
+                         f"{_RESUME_HINT}", getattr(exc, "errno", None)) from exc
+    except BaseException:
+        for k in sorted(open_outputs):
+            outputs[k].interrupt()
         raise
     finally:
         bar.close()
-    return RunOutcome(seed, "generated", steps=stats.steps, frames=total, num_particles=int(export.keep.sum()),
-                      wall_time=wall_clock.perf_counter() - started)
+    return [outcomes[seed] for seed in seeds]
 
 
-def _run_seed(recipe: DatasetRecipe, directory: Path, seed: int, progress: bool, slot: int,
-              device: torch.device | None = None) -> RunOutcome:
-    """Generate one seed unless it is already committed or recorded as failed."""
-    if _is_finished(directory, recipe, seed):
-        return RunOutcome(seed, "skipped")
-    if failure_path(directory, seed).exists():
-        return RunOutcome(seed, "failed", json.loads(failure_path(directory, seed).read_text()).get("message", ""))
-    # Temporaries of this seed's files left by a killed worker of this machine (never another's).
-    remove_dead_temporaries(trajectory_path(directory, seed))
-    remove_dead_temporaries(failure_path(directory, seed))
-    remove_dead_temporaries(checkpoint_path(_long_run_path(directory, seed)))
-    with _reproducible():
-        if recipe.time_split is None:
-            return _generate_trajectory(recipe, directory, seed, progress=progress, slot=slot, device=device)
-        return _generate_long_run(recipe, directory, seed, progress=progress, slot=slot, device=device)
+def _run_batch(recipe: DatasetRecipe, directory: Path, seeds: Sequence[int], progress: bool, slot: int,
+               device: torch.device | None = None) -> list[RunOutcome]:
+    """Generate the seeds of one batch that are neither committed nor recorded as failed, stepped
+    together; one outcome per seed, in order."""
+    known: dict[int, RunOutcome] = {}
+    todo = []
+    for seed in seeds:
+        if _is_finished(directory, recipe, seed):
+            known[seed] = RunOutcome(seed, "skipped")
+        elif failure_path(directory, seed).exists():
+            known[seed] = RunOutcome(seed, "failed",
+                                     json.loads(failure_path(directory, seed).read_text()).get("message", ""))
+        else:
+            # Temporaries of this seed's files left by a killed worker of this machine (never another's).
+            remove_dead_temporaries(trajectory_path(directory, seed))
+            remove_dead_temporaries(failure_path(directory, seed))
+            remove_dead_temporaries(checkpoint_path(_long_run_path(directory, seed)))
+            todo.append(seed)
+    if todo:
+        with _reproducible():
+            generate = _generate_trajectories if recipe.time_split is None else _generate_chains
+            for outcome in generate(recipe, directory, todo, progress=progress, slot=slot, device=device):
+                known[outcome.seed] = outcome
+    return [known[seed] for seed in seeds]
 
 
 # ---------------------------------------------------------------------------------------------- workers
 
 _WORKER_SLOT = 0
-_WORKER_STOP: Any = None  # the pool's stop event: set, a queued seed is not started
+_WORKER_STOP: Any = None  # the pool's stop event: set, a queued batch is not started
 
 
 def _init_worker(counter: Any, stop: Any) -> None:
@@ -801,17 +943,17 @@ def _init_worker(counter: Any, stop: Any) -> None:
         counter.value += 1
 
 
-def _worker_run(recipe: DatasetRecipe, directory: str, seed: int, progress: bool,
-                device: torch.device | None) -> RunOutcome:
+def _worker_run(recipe: DatasetRecipe, directory: str, seeds: list[int], progress: bool,
+                device: torch.device | None) -> list[RunOutcome]:
     if (_WORKER_STOP is not None and _WORKER_STOP.is_set()) or interrupt_requested():
         raise KeyboardInterrupt  # queued before the interrupt: never started
-    return _run_seed(recipe, Path(directory), seed, progress, _WORKER_SLOT, device)
+    return _run_batch(recipe, Path(directory), seeds, progress, _WORKER_SLOT, device)
 
 
 def _interrupt_pool(pool: ProcessPoolExecutor, stop: Any) -> None:
-    """After the parent's KeyboardInterrupt: cancel the seeds not started (those already queued to a worker
-    see ``stop``), interrupt the running ones at their next frame (their writers remove their partial
-    files) and wait for the workers to exit. Committed files stay as they are."""
+    """After the parent's KeyboardInterrupt: cancel the batches not started (those already queued to a
+    worker see ``stop``), interrupt the running ones at their next frame (their writers remove their
+    partial files) and wait for the workers to exit. Committed files stay as they are."""
     stop.set()
     processes = list(getattr(pool, "_processes", None) or {})  # pid -> Process; private, hence the guard
     pool.shutdown(wait=False, cancel_futures=True)
@@ -822,27 +964,30 @@ def _interrupt_pool(pool: ProcessPoolExecutor, stop: Any) -> None:
 
 
 def _run_many(recipe: DatasetRecipe, directory: Path, seeds: Sequence[int], *, workers: int, progress: bool,
-              overall: tqdm, device: torch.device | None = None) -> list[RunOutcome]:
+              overall: tqdm, device: torch.device | None = None, batch_size: int = 1) -> list[RunOutcome]:
+    """Generate ``seeds`` in batches of ``batch_size`` on ``workers`` processes."""
     outcomes: list[RunOutcome] = []
 
-    def record(outcome: RunOutcome) -> None:
-        outcomes.append(outcome)
-        if outcome.status != "failed":
-            overall.update()
-        if outcome.status == "failed":
-            overall.write(f"seed {outcome.seed} failed and is left out: {outcome.message}")
+    def record(batch: list[RunOutcome]) -> None:
+        for outcome in batch:
+            outcomes.append(outcome)
+            if outcome.status != "failed":
+                overall.update()
+            else:
+                overall.write(f"seed {outcome.seed} failed and is left out: {outcome.message}")
 
-    if workers <= 1 or len(seeds) <= 1:
-        for seed in seeds:
-            record(_run_seed(recipe, directory, seed, progress, 0, device))
+    batches = _batches(seeds, batch_size)
+    if workers <= 1 or len(batches) <= 1:
+        for batch in batches:
+            record(_run_batch(recipe, directory, batch, progress, 0, device))
         return outcomes
     context = multiprocessing.get_context("spawn")
     counter = context.Value("i", 0)
     stop = context.Event()
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(seeds)), mp_context=context, initializer=_init_worker,
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(batches)), mp_context=context, initializer=_init_worker,
                                initargs=(counter, stop))
     try:
-        futures = [pool.submit(_worker_run, recipe, str(directory), seed, progress, device) for seed in seeds]
+        futures = [pool.submit(_worker_run, recipe, str(directory), batch, progress, device) for batch in batches]
         for future in as_completed(futures):
             record(future.result())
     except BaseException:  # KeyboardInterrupt here, or a worker's (the terminal sent SIGINT to all)
@@ -903,6 +1048,7 @@ class GenerationReport:
             ``"restated"`` (a finished dataset whose statistics rule changed: ``metadata.json``
             rewritten, the split files untouched), ``"unchanged"`` (finished, nothing written), or
             ``""`` on other ranks.
+        batch_size: trajectories (chains) this call stepped together per process.
     """
 
     directory: Path
@@ -912,6 +1058,7 @@ class GenerationReport:
     skipped: tuple[int, ...]
     metadata: DatasetMetadata | None
     merge: str = ""
+    batch_size: int = 1
 
 
 def _overrides_text(overrides: Mapping[str, Any]) -> str:
@@ -962,8 +1109,22 @@ def _base_metadata(recipe: DatasetRecipe, scene: Scene, export: CaseExport, seed
         is_bc_trick=export.walls, scheme="EISPH", kernel=solver.kernel, rho0=scene.physics.rest_density,
         u_ref=export.reference_speed, h_factor=solver.smoothing_length_ratio, seeds=tuple(seeds),
         failed_seeds=tuple(failed), statistics_splits=STATISTICS_RULES[recipe.statistics],
-        recipe_overrides=recipe.overrides or None,
+        recipe_overrides=recipe.overrides or None, trajectory=_trajectory_rule(recipe),
+        chains=None if recipe.time_split is None else recipe.time_split.chains,
     )
+
+
+def _trajectory_rule(recipe: DatasetRecipe) -> str:
+    """What one trajectory (one group of a split file) is, for ``metadata.json``."""
+    if recipe.time_split is None:
+        return (f"one run per seed (seeds, in split order), {recipe.num_frames} frames from t = 0 every "
+                f"dt * write_every = {recipe.frame_spacing:g} s; the batch size and worker count that made "
+                "the dataset change no array")
+    split = recipe.time_split
+    ranges = ", ".join(f"the next {split.chain_frames(name)} its {name} trajectory" for name in SPLITS)
+    return (f"{split.chains} independent chain(s), one per seed (seeds), each from its own perturbed start and "
+            f"with its own spin-up: a chain's first {split.skip_frames} frames are dropped, {ranges}; group k "
+            "of every split is chain k; the batch size and worker count that made the dataset change no array")
 
 
 def _finished_metadata(directory: Path, base: DatasetMetadata) -> DatasetMetadata | None:
@@ -995,7 +1156,7 @@ def _merge(directory: Path, recipe: DatasetRecipe, split_seeds: dict[str, tuple[
     export = recipe.case.export(scene)
     used = [s for split in SPLITS for s in split_seeds[split]]
     if recipe.time_split is not None:
-        used = used[:1]
+        used = list(split_seeds["train"])  # the chains, each in every split
     base = _base_metadata(recipe, scene, export, used, failed)
     finished = _finished_metadata(directory, base)
     if finished is not None:
@@ -1008,9 +1169,8 @@ def _merge(directory: Path, recipe: DatasetRecipe, split_seeds: dict[str, tuple[
     if recipe.time_split is None:
         sources = {split: [trajectory_path(directory, s) for s in split_seeds[split]] for split in SPLITS}
     else:
-        (seed,) = split_seeds["train"]
-        paths = (_long_run_path(directory, seed),)
-        sources = {split: [FrameSegments(paths, *recipe.time_split.frame_range(split))] for split in SPLITS}
+        sources = {split: [FrameSegments((_long_run_path(directory, seed),), *recipe.time_split.frame_range(split))
+                           for seed in split_seeds[split]] for split in SPLITS}
     built: dict[str, Path] = {}
     try:
         for split in SPLITS:
@@ -1088,6 +1248,7 @@ def generate_dataset(
     resolution: int | None = None,
     t_end: float | None = None,
     statistics: str | None = None,
+    batch_size: int | str | None = None,
 ) -> GenerationReport:
     """Generate (or resume) the dataset of ``recipe`` into ``out_dir``.
 
@@ -1111,6 +1272,9 @@ def generate_dataset(
             and ``dtype``): recorded as ``recipe_overrides``, part of the fingerprint.
         statistics: the statistics rule instead of the recipe's (``"train"`` or ``"all"``); on a
             finished dataset only ``metadata.json`` is rewritten.
+        batch_size: trajectories (chains) stepped together per process instead of the recipe's
+            ``batch_size``: an integer >= 1 or ``"auto"`` (:func:`automatic_batch_size`). No array
+            depends on it (nor on ``workers``): each scene of a batch is stepped bitwise as alone.
 
     Nothing is written until the whole recipe has passed :func:`check_recipe`.
 
@@ -1126,7 +1290,7 @@ def generate_dataset(
             raise ValueError("generate_dataset: a recipe path needs cases= (torchsph.cases.CASES) to read it")
         recipe = load_recipe(recipe, cases)
     recipe = recipe.with_overrides(trajectories=trajectories, resolution=resolution, t_end=t_end, dtype=dtype)
-    recipe = recipe.with_seed(seed).with_statistics(statistics)
+    recipe = recipe.with_seed(seed).with_statistics(statistics).with_batch_size(batch_size)
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
     device = None if device is None else torch.device(device)
@@ -1141,6 +1305,7 @@ def generate_dataset(
                 held.enter_context(output_lock(directory))
             _prepare_directory(directory, recipe, group)
             needed = recipe.needed_runs
+            batch_size = _batch_size_for(recipe, math.ceil(needed / group.world_size), workers)
             limit = needed + recipe.max_extra_seeds
             succeeded: list[int] = []
             failed: list[int] = []
@@ -1154,7 +1319,7 @@ def generate_dataset(
                     wave = list(range(next_index, min(limit, next_index + needed - len(succeeded))))
                     mine = [recipe.seed + k for k in wave if k % group.world_size == group.rank]
                     for outcome in _run_many(recipe, directory, mine, workers=workers, progress=progress,
-                                             overall=overall, device=device):
+                                             overall=overall, device=device, batch_size=batch_size):
                         if outcome.status == "generated":
                             generated.append(outcome.seed)
                         elif outcome.status == "skipped":
@@ -1182,12 +1347,12 @@ def generate_dataset(
                     count = getattr(recipe.splits, split)
                     split_seeds[split] = tuple(succeeded[start:start + count])
                     start += count
-            else:
-                split_seeds = {split: (succeeded[0],) for split in SPLITS}
+            else:  # every chain gives one trajectory to each split
+                split_seeds = {split: tuple(succeeded) for split in SPLITS}
             metadata, merge = _merge(directory, recipe, split_seeds, failed) if group.rank == 0 else (None, "")
             _barrier(group)
             return GenerationReport(directory, split_seeds, tuple(failed), tuple(generated), tuple(skipped), metadata,
-                                    merge)
+                                    merge, batch_size)
         finally:
             if group.owned:
                 import torch.distributed as dist

@@ -25,8 +25,9 @@ plus the informational keys the jax-sph generator writes (``case``, ``solver``,
 ``description``, ``sequence_length`` (frames − 1, the DeepMind/gns convention, so the
 same file also satisfies those loaders) and this project's own provenance keys
 (``scheme``, ``kernel``, ``rho0``, ``c0``, ``u_ref``, ``h_factor``, ``seeds``,
-``failed_seeds``, ``statistics_splits``, and ``recipe_overrides`` for a quick dataset that is
-not its recipe's, e.g. ``{"trajectories": 3, "resolution": 16, "t_end": 0.2}``).
+``failed_seeds``, ``statistics_splits``, ``recipe_overrides`` for a quick dataset that is
+not its recipe's, e.g. ``{"trajectories": 3, "resolution": 16, "t_end": 0.2}``, ``trajectory``
+saying what one trajectory is, and ``chains`` for a time-split dataset of independent long runs).
 LagrangeBench ignores keys it does not read, so the extras are harmless.
 
 Statistics convention (LagrangeBench ``data_gen/lagrangebench_data/gen_dataset.py``, jax-sph
@@ -163,6 +164,8 @@ _KEY_ORDER: tuple[str, ...] = (
     "seeds",
     "failed_seeds",
     "recipe_overrides",
+    "trajectory",
+    "chains",
 )
 
 def statistics_description(splits: Sequence[str] = ("train",)) -> str:
@@ -269,6 +272,8 @@ _CONVERTERS: dict[str, Callable[[str, Any], Any]] = {
     "failed_seeds": to_int_tuple,
     "statistics_splits": lambda label, value: _checked_splits(label, value),
     "recipe_overrides": to_pairs,
+    "trajectory": to_str,
+    "chains": to_int,
 }
 
 
@@ -342,6 +347,9 @@ class DatasetMetadata:
         recipe_overrides: what a quick dataset changed of its recipe (``torchsph dataset
             --trajectories/--resolution/--t-end/--dtype``) as ``(key, value)`` pairs, written as a
             JSON object; absent for the recipe's own dataset.
+        trajectory: what one trajectory (one group of a split file) is: a run per seed, or a
+            chain's frame range of a time-split recipe (``torchsph dataset``).
+        chains: the independent long runs of a time-split recipe, each one trajectory in every split.
 
     Raises:
         ValueError: On a wrong type or a value outside the allowed range; the
@@ -386,6 +394,8 @@ class DatasetMetadata:
     failed_seeds: tuple[int, ...] | None = None
     statistics_splits: tuple[str, ...] | None = None
     recipe_overrides: tuple[tuple[str, Any], ...] | None = None
+    trajectory: str | None = None
+    chains: int | None = None
 
     def __post_init__(self) -> None:
         # Normalise first (lists -> tuples, numpy scalars -> Python), so the frozen
@@ -427,6 +437,8 @@ class DatasetMetadata:
                     "as periodic when any flag is true",
                     stacklevel=3,
                 )
+        if self.chains is not None:
+            require(self.chains >= 1, "DatasetMetadata.chains", ">= 1", self.chains)
         if self.num_particles_max is not None:
             require(self.num_particles_max >= 1, "DatasetMetadata.num_particles_max", ">= 1", self.num_particles_max)
         for name in ("vel_mean", "vel_std", "acc_mean", "acc_std"):
