@@ -134,6 +134,7 @@ def test_round_trip_with_every_optional_key():
         sequence_length_train=401, num_trajs_train=50, sequence_length_test=401, num_trajs_test=25,
         sequence_length=400, description="d", scheme="EISPH", kernel="wendland_c2", rho0=1.0, c0=14.1,
         u_ref=1.41, h_factor=1.3, seeds=[1, 2, 3], failed_seeds=[4], statistics_splits=["test", "train"],
+        trajectory="one run per seed", chains=3,
         recipe_overrides={"trajectories": 3, "resolution": 16, "t_end": 0.2, "dtype": "float64"},
         periodic_boundary_conditions=(False, False, False), bounds=((-0.1, 5.4), (-0.1, 2.1)),
     )
