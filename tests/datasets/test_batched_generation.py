@@ -220,3 +220,10 @@ def test_a_failed_chain_is_replaced_by_the_next_seed(tmp_path, monkeypatch):
     meta = json.loads((out / "metadata.json").read_text())
     assert meta["seeds"] == [0, 2, 3] and meta["failed_seeds"] == [1] and meta["chains"] == 3
     assert gen.failure_path(out, 1).exists() and not trajectory_path(out, 1).exists()
+
+
+def test_a_recipe_that_varies_its_scene_runs_one_trajectory_a_batch():
+    varied = _recipe(TGV, vary={"velocity": [0.9, 1.1]})
+    assert gen._batch_size_for(varied, runs=10, workers=1) == 1  # its scenes may need different steps
+    assert gen._batch_size_for(_recipe(TGV), runs=10, workers=1) == 10
+    assert gen._batch_size_for(_recipe(TGV, batch_size=2), runs=10, workers=1) == 2

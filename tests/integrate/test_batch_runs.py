@@ -141,3 +141,22 @@ def test_scenes_that_need_another_step_are_refused():
         next(simulate_batched([scenes[0], other], **times))
     with pytest.raises(ValueError, match="at least one scene"):
         next(simulate_batched([], **times))
+
+
+def test_joined_pairs_keep_each_scenes_pairs_and_row_pointer():
+    from torchsph.integrate.batch import concatenate_states, joined_pairs
+    from torchsph.neighbours import find_pairs
+    from torchsph.neighbours.csr import _receiver_rows
+
+    scenes, states, _ = _scenes("taylor-green", 2)
+    support = scenes[0].kernel.support_radius
+    lists = [find_pairs(s.position, cutoff=support, domain=scenes[0].domain) for s in states]
+    batch = concatenate_states(states)
+    joined = joined_pairs(lists, batch.position)
+    n0 = states[0].num_particles
+    assert joined.num_particles == batch.num_particles and joined.num_pairs == sum(p.num_pairs for p in lists)
+    assert torch.equal(joined.receiver, torch.cat([lists[0].receiver, lists[1].receiver + n0]))
+    assert torch.equal(joined.sender, torch.cat([lists[0].sender, lists[1].sender + n0]))
+    assert torch.equal(joined.r_ij, torch.cat([lists[0].r_ij, lists[1].r_ij]))
+    assert torch.equal(joined.index_cache.row_pointer.long(), _receiver_rows(joined.receiver, joined.num_particles).long())
+    assert joined.at(batch.position) is joined  # evaluated at the batch's positions: nothing recomputed

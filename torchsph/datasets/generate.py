@@ -11,6 +11,7 @@ A **recipe** is a TOML scene file (``scene = "taylor-green"``, scene keys, ``[so
     t_end = 5.0                        # [s]: frames at multiples of frame_spacing up to t_end (126 here)
     seed = 0                           # trajectory k uses seed + k
     max_extra_seeds = 20               # seeds tried beyond the needed ones to replace blow-ups
+    batch_size = "auto"                # trajectories stepped together per process (changes no array)
     statistics = "train"               # vel/acc statistics of the train split ("all": the three pooled)
 
     [dataset.splits]                   # independent trajectories per split ...
@@ -18,11 +19,12 @@ A **recipe** is a TOML scene file (``scene = "taylor-green"``, scene keys, ``[so
     valid = 50
     test = 50
 
-    # [dataset.time_split]             # ... or one long run cut into consecutive frame ranges
-    # skip_frames = 998
-    # train = 20001
-    # valid = 10001
-    # test = 10001
+    # [dataset.time_split]             # ... or long runs cut into consecutive frame ranges
+    # skip_frames = 998                # each chain's spin-up, dropped
+    # train = 20000                    # frames over all chains (multiples of chains)
+    # valid = 10000
+    # test = 10000
+    # chains = 4                       # independent runs, seeds seed .. seed + 3: one trajectory per split each
 
     [dataset.initial]                  # per-seed initial condition (torchsph.datasets.export)
     jitter = 0.25                      # Gaussian std of the lattice jitter [dx]
@@ -55,25 +57,33 @@ rule writes nothing.
     DIR/generation.json                 the resolved recipe and its fingerprint (resume guard)
     DIR/trajectories/seed-000007.h5     one committed trajectory per seed (streamed, committed atomically)
     DIR/trajectories/seed-000007.failed.json   a blow-up: seed, step, time, cause
-    DIR/trajectories/seed-000000-run.h5 the long run of a time-split recipe (while it runs: its
+    DIR/trajectories/seed-000000-run.h5 a chain of a time-split recipe (while it runs: its
                                         .partial file and .resume.pt loop checkpoint)
     DIR/{train,valid,test}.h5, metadata.json, force.py   written by the final merge
 
+**Batches**: each process steps ``batch_size`` trajectories (chains) as one batched state
+(:func:`torchsph.integrate.batch.simulate_batched`; default :func:`automatic_batch_size`, about
+:data:`BATCH_PARTICLES` particles). Every scene of a batch keeps its own neighbour list, guard,
+frame schedule and checkpoints, and the step's sums and pinned mean pressure are per scene, so
+a scene's arrays are bitwise those of the scene alone: the batch size is no part of the dataset.
+A seed that blows up leaves its batch (a failure record); the others go on unchanged.
+
 **Determinism**: trajectory k draws everything from ``torch.Generator().manual_seed(seed + k)``
 and runs with one intra-op thread and deterministic algorithms, so its arrays do not depend on
-the number of workers or ranks. A long time-split run keeps a loop checkpoint beside its partial
-file every ``checkpoint_frames`` frames and resumes from it through :mod:`torchsph.io.resume` (the
-mechanism of ``torchsph run --resume``), so a resumed run equals an uninterrupted one bitwise.
+the number of workers or ranks, nor on the batch size. Each chain of a time-split recipe keeps a
+loop checkpoint beside its partial file every ``checkpoint_frames`` frames and resumes from it
+through :mod:`torchsph.io.resume` (the mechanism of ``torchsph run --resume``), so a resumed run
+equals an uninterrupted one bitwise, in whatever batch it is resumed.
 
 **Resume**: rerunning the same command skips every committed trajectory and every recorded
-failure and finishes the rest; files reach their final names only through
+failure and finishes the rest (an interrupted batch of a split recipe restarts; chains continue); files reach their final names only through
 :mod:`torchsph.trajectory.atomic`. Blown-up seeds are replaced by the next seeds (at most
 ``max_extra_seeds``); the splits take the first successful seeds in seed order, so the result
 does not depend on which process finished first. ``metadata.json`` lists ``seeds`` (split
 order) and ``failed_seeds``.
 
 **Scale-out**: ``workers=K`` runs a local spawn-context process pool (one torch thread per
-worker). Under ``torchrun`` (``RANK``/``WORLD_SIZE`` set, or a process group already
+worker), one batch of seeds per task. Under ``torchrun`` (``RANK``/``WORLD_SIZE`` set, or a process group already
 initialised) the gloo group is used: rank r generates the seeds with ``k % world_size == r``,
 all ranks meet at a barrier after each wave, and rank 0 merges. Ranks must share ``DIR``
 (one machine, or a shared filesystem across nodes).
@@ -138,7 +148,8 @@ from torchsph.trajectory.interrupt import (clear_interrupt, interrupt_requested,
                                            stop_if_interrupted)
 
 __all__ = ["SplitCounts", "TimeSplit", "DatasetRecipe", "GenerationReport", "load_recipe", "recipe_from_dict",
-           "generate_dataset", "check_recipe", "trajectory_path", "failure_path", "MIN_WINDOW_FRAMES"]
+           "generate_dataset", "check_recipe", "trajectory_path", "failure_path", "MIN_WINDOW_FRAMES",
+           "automatic_batch_size", "BATCH_PARTICLES"]
 
 logger = logging.getLogger(__name__)
 
