@@ -1,6 +1,8 @@
 """Batched dataset generation: throughput per recipe and the projected cost of every recipe in ``datasets/``.
 
-1. Solver throughput of every recipe's scene on one thread, one trajectory at a time (B = 1) and
+1. Solver throughput (particle-steps per CPU second: the cores are shared, and one thread's CPU
+   time is what a run costs whatever else runs) of every recipe's scene on one thread, one
+   trajectory at a time (B = 1) and
    batched (B from ``automatic_batch_size`` for 2 workers: about 24 000 particles a batch, at most
    the runs a worker gets), both through ``simulate_batched`` from the recipe's randomised
    initial states (a few steps after a warm-up), and the relaxation time of one initial state.
@@ -28,6 +30,7 @@ import json
 import math
 import os
 import platform
+import resource
 import statistics
 import sys
 import tempfile
@@ -55,9 +58,10 @@ def _load() -> str:
     return " / ".join(f"{v:.2f}" for v in os.getloadavg())
 
 
-def _rate(recipe, prepared, steps: int) -> tuple[float, str]:
-    """Particle-steps/s of the prepared scenes stepped as one batch for ``steps`` steps (after a
-    2-step warm-up: first neighbour builds, allocator), and the outcome."""
+def _rate(recipe, prepared, steps: int) -> tuple[float, float, str]:
+    """Particle-steps per CPU second and per wall second of the prepared scenes stepped as one batch
+    for ``steps`` steps (after a 2-step warm-up: first neighbour builds, allocator), and the outcome.
+    One thread: CPU seconds are what the run costs whatever else shares the cores."""
     scenes = [p[0] for p in prepared]
     states = [p[2] for p in prepared]
     with warnings.catch_warnings():
@@ -66,14 +70,14 @@ def _rate(recipe, prepared, steps: int) -> tuple[float, str]:
             pass
         stats = [RunStats() for _ in scenes]
         outcome = "ok"
-        started = time.perf_counter()
+        started, cpu = time.perf_counter(), time.process_time()
         for event in simulate_batched(scenes, states=states, t_end=steps * recipe.dt, frame_interval=1e9,
                                       dt=recipe.dt, stats=stats):
             if isinstance(event, SceneFailure):  # reported in the table: the recipe itself is unstable
                 outcome = f"seed {event.scene} blew up at step {event.error.step}: {event.error.cause}"
-        wall = time.perf_counter() - started
+        wall, cpu = time.perf_counter() - started, time.process_time() - cpu
     particle_steps = sum(s.steps * p[2].num_particles for s, p in zip(stats, prepared))
-    return particle_steps / wall, outcome
+    return particle_steps / cpu, particle_steps / wall, outcome
 
 
 def solver_rates(name: str, steps: int, workers: int = CORES) -> dict:
@@ -81,14 +85,14 @@ def solver_rates(name: str, steps: int, workers: int = CORES) -> dict:
     recipe = load_recipe(ROOT / "datasets" / name / "recipe.toml", CASES)
     runs = recipe.needed_runs
     with _reproducible():
-        started = time.perf_counter()
+        started = time.process_time()
         first = _prepare_run(recipe, recipe.seed)
-        relax_s = time.perf_counter() - started
+        relax_s = time.process_time() - started
         n = first[0].state.num_particles
         batch = recipe.batch_size or automatic_batch_size(n, runs, workers)
         prepared = [first] + [_prepare_run(recipe, recipe.seed + k) for k in range(1, batch)]
-        one, outcome_one = _rate(recipe, prepared[:1], steps)
-        batched, outcome = _rate(recipe, prepared, steps) if batch > 1 else (one, outcome_one)
+        one, one_wall, outcome_one = _rate(recipe, prepared[:1], steps)
+        batched, batched_wall, outcome = _rate(recipe, prepared, steps) if batch > 1 else (one, one_wall, outcome_one)
     if recipe.time_split is None:
         steps_per_run = round(recipe.run_end / recipe.dt)
         serial_steps = None
@@ -109,6 +113,7 @@ def solver_rates(name: str, steps: int, workers: int = CORES) -> dict:
             "runs": runs, "kind": "trajectories" if recipe.time_split is None else "chains",
             "steps_per_run": steps_per_run, "timed_steps": steps, "batch_size": batch,
             "particle_steps_per_s_one": one, "particle_steps_per_s_batched": batched, "batch_gain": batched / one,
+            "particle_steps_per_wall_s_one": one_wall, "particle_steps_per_wall_s_batched": batched_wall,
             "relaxation_s": relax_s, "core_hours": core_s / 3600, "wall_hours_2_cores": wall_s / 3600,
             "one_at_a_time_core_hours": before_core_s / 3600, "one_at_a_time_wall_hours_2_cores": before_wall_s / 3600,
             "outcome": outcome if outcome != "ok" else outcome_one, "load": _load()}
@@ -123,18 +128,31 @@ def tgv_chunk(trajectories: int, batch_size: int | str, workers: int = CORES) ->
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / recipe.name
         started = time.perf_counter()
+        cpu_before = _cpu_seconds()
         report = generate_dataset(chunk, out, progress=False, workers=workers, batch_size=batch_size)
+        cpu = _cpu_seconds() - cpu_before  # the workers have exited: their time is counted
         wall = time.perf_counter() - started
     return {"trajectories": trajectories, "workers": workers, "batch_size": report.batch_size,
-            "wall_s": wall, "frames": trajectories * recipe.num_frames, "failed": len(report.failed_seeds),
-            "projected_full_wall_min": wall * full / trajectories / 60, "load_before": load, "load_after": _load()}
+            "wall_s": wall, "cpu_s": cpu, "frames": trajectories * recipe.num_frames, "failed": len(report.failed_seeds),
+            "projected_full_wall_min": wall * full / trajectories / 60,
+            "projected_full_wall_min_quiet": cpu / workers * full / trajectories / 60,
+            "load_before": load, "load_after": _load()}
+
+
+def _cpu_seconds() -> float:
+    """CPU seconds of this process and its finished children (the pool's workers): what a run costs
+    whatever else shares the cores."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
 def markdown(rates: list[dict], chunks: list[dict], quick: bool) -> str:
     lines = [f"# Dataset generation, batched ({'quick' if quick else 'full'} run)", "",
              f"Machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
              f"{os.cpu_count()} cores shared with other jobs (load averages 1/5/15 min in the last column); one "
-             "torch thread per process. B: trajectories (chains) per batch (automatic for 2 workers).", "",
+             "torch thread per process. B: trajectories (chains) per batch (automatic for 2 workers). "
+             "Throughput in particle-steps per CPU second of the one-thread process (load-independent); "
+             "relaxation in CPU seconds per initial state.", "",
              "#### Throughput and projected full-recipe cost", "",
              "| recipe | d | N | runs | steps/run | B | particle-steps/s B=1 | batched | gain | relax s | "
              "core-h | wall h (2 cores) | one at a time: core-h | wall h | timed run | load |",
@@ -157,16 +175,23 @@ def markdown(rates: list[dict], chunks: list[dict], quick: bool) -> str:
               "\"one at a time\" is their former single serial run of all frames at the B = 1 rate.", ""]
     if chunks:
         lines += ["#### TGV 2D end to end (recipe resolution and horizon; relax, run, export, commit, merge)", "",
-                  "| trajectories | workers | B | wall s | projected full recipe (200) wall min | load before | "
-                  "load after |", "|---|---|---|---|---|---|---|"]
+                  "| trajectories | workers | B | wall s | CPU s | full recipe (200) wall min, as measured | "
+                  "on 2 idle cores (CPU s / 2) | load before | load after |", "|---|---|---|---|---|---|---|---|---|"]
         for c in chunks:
+            quiet = c.get("projected_full_wall_min_quiet")
             lines.append(f"| {c['trajectories']} | {c['workers']} | {c['batch_size']} | {c['wall_s']:.1f} | "
-                         f"{c['projected_full_wall_min']:.1f} | {c['load_before']} | {c['load_after']} |")
+                         f"{c.get('cpu_s', float('nan')):.1f} | {c['projected_full_wall_min']:.1f} | "
+                         f"{'' if quiet is None else f'{quiet:.1f}'} | {c['load_before']} | {c['load_after']} |")
         for b in sorted({c["batch_size"] for c in chunks}):
             walls = [c["projected_full_wall_min"] for c in chunks if c["batch_size"] == b]
-            lines.append(f"\nB = {b}: median projected full-recipe wall {statistics.median(walls):.1f} min "
-                         f"over {len(walls)} run(s).")
-        lines.append("")
+            quiet = [c["projected_full_wall_min_quiet"] for c in chunks if c["batch_size"] == b
+                     and "projected_full_wall_min_quiet" in c]
+            lines.append(f"\nB = {b}: median projected full-recipe wall {statistics.median(walls):.1f} min as "
+                         f"measured" + (f", {statistics.median(quiet):.1f} min on 2 idle cores" if quiet else "")
+                         + f" ({len(walls)} run(s)).")
+        lines += ["", "The cores are shared: the wall times scale with the load; the CPU seconds of the "
+                  "generating processes (this one and its workers) do not, and give the wall time on 2 idle cores.",
+                  ""]
     return "\n".join(lines)
 
 
