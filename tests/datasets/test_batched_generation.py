@@ -114,8 +114,8 @@ def test_a_bad_batch_size_flag_is_one_line(tmp_path, capsys, monkeypatch, value)
         main(["dataset", str(recipe), "--out", str(tmp_path / "2D_TGV_x"), "--batch-size", value])
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip()
-    assert err == f'torchsph dataset: error: --batch-size must be an integer >= 1 or "auto", got {value!r}' \
-        or err == f'torchsph: error: --batch-size must be an integer >= 1 or "auto", got {value!r}', err
+    assert err == f'torchsph: error: --batch-size must be an integer >= 1 or "auto", got {value!r}', err
+    assert not (tmp_path / "2D_TGV_x").exists()
 
 
 def test_the_automatic_batch_size():
