@@ -7,8 +7,9 @@ process, the steps and the front error the run reports (RMS of Z - Z_MM over T <
 Moyce 1952). Variants:
 
 * ``default``: the built-in scene, nothing changed (what ``torchsph run dam-break`` does);
-* ``calibrated-c01``: the same with the Courant number the scene used before its step rule was
-  revisited (``[solver] cfl = 0.1``), as a scene file: the reference the speed-up is quoted against.
+* ``calibrated-c01``: the solver settings the scene had before its time step was revisited (C = 0.1,
+  one pressure sweep, alpha = 0.1, no wall contact), as a scene file: the reference the speed-up is
+  quoted against.
 
     .venv/bin/python benchmarks/main_job.py                 # writes benchmarks/results/main_job.{md,json}
     .venv/bin/python benchmarks/main_job.py --repeats 5 --threads 2
@@ -40,7 +41,8 @@ RESULTS = ROOT / "benchmarks" / "results"
 #: variant -> scene-file text (``None``: the built-in scene by name)
 VARIANTS: dict[str, str | None] = {
     "default": None,
-    "calibrated-c01": 'scene = "dam-break"\n\n[solver]\ncfl = 0.1\n',
+    "calibrated-c01": ('scene = "dam-break"\n\n[solver]\ncfl = 0.1\npressure_sweeps = 1\n'
+                       'artificial_viscosity = 0.1\nwall_contact = 0.0\n'),
 }
 
 

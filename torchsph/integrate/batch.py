@@ -242,7 +242,7 @@ def simulate_batched(
             raise ValueError(f"{name} must have one entry per scene ({count}), got {len(values)}")
     step = build_step(scenes[0])
     for k, scene in enumerate(scenes[1:], 1):
-        if step_config(scene.physics, scene.solver) != step.config or scene.domain != scenes[0].domain \
+        if step_config(scene.physics, scene.solver, scene.particle_spacing) != step.config or scene.domain != scenes[0].domain \
                 or scene.map_walls != scenes[0].map_walls or not _same_force(scene.body_force, scenes[0].body_force):
             raise ValueError(f"scenes[{k}] needs another step (physics, solver, walls, body force or domain) "
                              "than scenes[0]; a batch runs one step module")
