@@ -19,8 +19,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
 PAGES = {
-    "docs/performance.md": ("peers", "neighbours", "gradients", "stages", "step_cost", "compile", "datasets",
-                            "scaling", "batching", "gpu"),
+    "docs/performance.md": ("main_job", "peers_main_job/peers", "peers", "neighbours", "gradients", "stages",
+                            "step_cost", "compile", "datasets", "scaling", "batching", "gpu"),
     "docs/validation.md": ("validation",),
     "docs/reliability.md": ("fuzz_inputs", "reliability"),
 }
