@@ -140,3 +140,30 @@ def test_without_the_contact_the_thrown_block_gets_into_the_wall():
     except Exception:  # noqa: BLE001 - a particle leaving the closed box is the same failure
         deepest = math.inf
     assert deepest > 0.0
+
+
+def test_a_tiny_contact_distance_or_a_runaway_travel_caps_the_moves():
+    """The moves of r_c / 2 are capped (``MAX_MOVES``): a contact distance of 1e-300 m or a travel of
+    1e300 m finishes in at most that many moves instead of stalling the step; the result is finite."""
+    state, previous, pairs = _wall_and_particle((0.6 * DX, 0.0), (-0.9 * DX, 0.0), (-3.0, 0.0))
+    out = wall_contact(state, pairs, 1e-300, previous_position=previous)
+    assert torch.isfinite(out.position).all()
+    far = previous.clone()
+    far[0, 0] = 1e300
+    out = wall_contact(state, pairs, R_C, previous_position=far)
+    assert torch.isfinite(out.position).all()
+
+
+@pytest.mark.parametrize("value", [1e-300, 0.05, 1.0, 2.5, -0.1, float("nan"), True])
+def test_solver_wall_contact_out_of_range_is_refused_naming_the_field(value):
+    from torchsph.scene.scene import SolverSettings
+
+    with pytest.raises(ValueError, match=r"solver\.wall_contact"):
+        SolverSettings(wall_contact=value)
+
+
+@pytest.mark.parametrize("value", [0.0, 0.1, 0.75, 0.99])
+def test_solver_wall_contact_in_range_is_accepted(value):
+    from torchsph.scene.scene import SolverSettings
+
+    assert SolverSettings(wall_contact=value).wall_contact == value

@@ -34,7 +34,7 @@ from torchsph.backend import gather_rows, true_indices, where_rows
 from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.particles.state import ParticleState
 
-__all__ = ["WALL_CONTACT_ITERATIONS", "NORMAL_RADIUS", "COMPILED_MOVES", "wall_contact"]
+__all__ = ["WALL_CONTACT_ITERATIONS", "NORMAL_RADIUS", "COMPILED_MOVES", "MAX_MOVES", "wall_contact"]
 
 #: Jacobi passes of the projection: a particle held by several wall particles gets the sum of their
 #: pushes, close to the needed move between two particles of a flat layer, more in a corner (it only ends
@@ -46,6 +46,9 @@ NORMAL_RADIUS = 3.0
 
 #: moves of a step's displacement under torch.compile (eager counts them from the longest path)
 COMPILED_MOVES = 3
+
+#: the most moves of a step's displacement in eager (then each longer than r_c / 2)
+MAX_MOVES = 128
 
 
 def wall_contact(state: ParticleState, pairs: NeighbourPairs, distance: float, *,
@@ -90,8 +93,11 @@ def wall_contact(state: ParticleState, pairs: NeighbourPairs, distance: float, *
             return state
         idx = true_indices(near)
         receiver, sender = gather_rows(receiver, idx), gather_rows(sender, idx)
+        # A path longer than the list's reach cannot be followed on it (the run's guard reports such a
+        # step); the moves are capped so that a tiny r_c or a runaway travel cannot stall the step.
         longest = float(gather_rows(travel_length, receiver).max())
-        moves = max(1, math.ceil(longest / (0.5 * distance)))
+        longest = min(longest, pairs.cutoff) if math.isfinite(longest) else pairs.cutoff
+        moves = min(max(1, math.ceil(longest / (0.5 * distance))), MAX_MOVES)
         use = None
     else:  # a fixed count (no data-dependent loop in a graph): travel up to COMPILED_MOVES r_c / 2
         moves, use = COMPILED_MOVES, fluid_wall

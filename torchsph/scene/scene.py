@@ -20,10 +20,13 @@ from torchsph.particles.state import ParticleState
 from torchsph.scene.map_walls import MapWall
 from torchsph.sph.kernels import KERNELS, Kernel, kernel_from_name
 
-__all__ = ["WALL_CONTACT", "SolverSettings", "Scene", "smoothing_length", "scene_kernel", "wall_layer_count"]
+__all__ = ["WALL_CONTACT", "MIN_WALL_CONTACT", "SolverSettings", "Scene", "smoothing_length", "scene_kernel", "wall_layer_count"]
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
+
+#: the smallest wall contact distance / dx ``SolverSettings.wall_contact`` allows (besides 0, off)
+MIN_WALL_CONTACT = 0.1
 
 #: the wall contact distance / dx of the free-surface cases (``SolverSettings.wall_contact``): past
 #: 1 / sqrt(2), so no fluid passes between two particles of a wall layer, and under 1, so a fluid at
@@ -52,7 +55,7 @@ class SolverSettings:
         pressure_sweeps: Jacobi sweeps of the pressure equation per step (``EISPHConfig.pressure_sweeps``),
             an integer >= 1; 1 is EISPH as published.
         wall_contact: the no-penetration contact distance of fluid and wall particles / dx
-            (``EISPHConfig.wall_contact_distance``), in [0, 1); 0 (the default) turns it off; the
+            (``EISPHConfig.wall_contact_distance``), 0 or in [0.1, 1); 0 (the default) turns it off; the
             free-surface cases (``dam-break``, ``dam-break-tank``, ``custom``) set ``WALL_CONTACT``.
             Above 1 / sqrt(2) no fluid particle can pass between the particles of a wall layer;
             below 1 a fluid at rest (one spacing from the first layer) never touches it.
@@ -90,6 +93,10 @@ class SolverSettings:
                 "cleary, morris or normalised", self.viscosity_form)
         require(self.dtype in _DTYPES, f"{owner}.dtype", "float32 or float64", self.dtype)
         require(0 <= self.skin_ratio <= 1, f"{owner}.skin_ratio", "in [0, 1]", self.skin_ratio)
+        # Below MIN_WALL_CONTACT dx the replayed moves of r_c / 2 a step's travel takes grow past a hundred.
+        require(isinstance(self.wall_contact, (int, float)) and not isinstance(self.wall_contact, bool)
+                and (self.wall_contact == 0 or MIN_WALL_CONTACT <= self.wall_contact < 1), f"{owner}.wall_contact",
+                f"0 (off) or in [{MIN_WALL_CONTACT}, 1) (a fraction of dx)", self.wall_contact)
 
     @property
     def torch_dtype(self) -> torch.dtype:
