@@ -321,12 +321,19 @@ def test_a_second_generation_into_the_same_directory_is_refused(place, capsys):
         while not (lock_path(out).exists() and lock_path(out).read_text().strip()):
             assert first.poll() is None and time.monotonic() < deadline, "the first generation never took the lock"
             time.sleep(0.05)
+        # The first generation is frozen while the second is refused: what it writes meanwhile would
+        # otherwise show up between the two listings.
+        os.kill(first.pid, signal.SIGSTOP)
         before = sorted(p.relative_to(out).as_posix() for p in out.rglob("*")) if out.exists() else []
         line = error_line(capsys, argv)
         assert line == (f"torchsph: error: {out.name} is locked by another run (pid {first.pid}); wait for it to "
                         f"end or write elsewhere")
         after = sorted(p.relative_to(out).as_posix() for p in out.rglob("*")) if out.exists() else []
         assert [p for p in after if not p.endswith(".partial")] == [p for p in before if not p.endswith(".partial")]
+        os.kill(first.pid, signal.SIGCONT)
+        deadline = time.monotonic() + 60  # the first records its request before it is killed
+        while not (out / "generation.json").exists() and first.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
     finally:
         first.kill()
         first.wait(timeout=30)
