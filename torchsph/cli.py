@@ -314,8 +314,8 @@ def _dataset(args: argparse.Namespace) -> int:
         try:
             batch_size = int(batch_size)
         except ValueError:
-            pass
-        if isinstance(batch_size, str) or batch_size < 1:
+            batch_size = 0  # not a number: answered as out of range
+        if batch_size < 1:
             fail("--batch-size", 'an integer >= 1 or "auto"', args.batch_size)
     require(not args.out.exists() or args.out.is_dir(), "--out", "a dataset directory, not a file", str(args.out))
     recipe = load_recipe(recipe_path).with_overrides(trajectories=args.trajectories, resolution=args.resolution,
