@@ -124,6 +124,8 @@ class FrameStore:
         self._group = group
         self._num_frames = num_frames
         self._closed = False
+        # Per-frame datasets by name, looked up once: h5py resolves a name afresh on every lookup.
+        self._datasets: dict[str, h5py.Dataset] = {}
 
     @classmethod
     def create(cls, path: str | os.PathLike[str], *, base: str | os.PathLike[str] | None = None,
@@ -232,19 +234,27 @@ class FrameStore:
     def append(self, values: Mapping[str, Any]) -> None:
         """Write one frame: ``values[name]`` goes to row ``num_frames`` of the per-frame dataset ``name``;
         then flush."""
-        root = self.root
         t = self._num_frames
         arrays = {name: np.asarray(value) for name, value in values.items()}
+        datasets = [self._dataset(name) for name in arrays]
         self.reserve(sum(a.nbytes for a in arrays.values()), f"frame {t}")
         try:
-            for name in arrays:
-                root[name].resize(t + 1, axis=0)
-            for name, value in arrays.items():
-                root[name][t] = value
+            for dataset in datasets:
+                dataset.resize(t + 1, axis=0)
+            for dataset, value in zip(datasets, arrays.values()):
+                dataset[t] = value
             self.file.flush()
         except Exception as exc:  # HDF5 failed midway; a KeyboardInterrupt lands between its calls
             raise self._damaged(exc, f"frame {t}") from exc
         self._num_frames = t + 1
+
+    def _dataset(self, name: str) -> h5py.Dataset:
+        """The per-frame dataset ``name`` of the open file."""
+        root = self.root  # raises once the writer is closed
+        dataset = self._datasets.get(name)
+        if dataset is None:
+            dataset = self._datasets[name] = root[name]
+        return dataset
 
     def flush(self, what: str = "the file") -> None:
         """Flush what was written through :attr:`file` (after :meth:`reserve` for it).

@@ -187,12 +187,17 @@ class RunFileFrames(Sequence):
     def __len__(self) -> int:
         return self._num_frames
 
-    def _read(self, f: h5py.File, index: int) -> Frame:
-        fields = {name: torch.from_numpy(np.asarray(f[name][index])) for name in _FIELD_NDIM}
+    @staticmethod
+    def _datasets(f: h5py.File) -> dict[str, h5py.Dataset]:
+        """The per-frame datasets by name, looked up once (h5py resolves a name afresh on every lookup)."""
+        return {name: f[name] for name in (*_FIELD_NDIM, "time", "step") if name in f}
+
+    def _read(self, datasets: dict[str, h5py.Dataset], index: int) -> Frame:
+        fields = {name: torch.from_numpy(np.asarray(datasets[name][index])) for name in _FIELD_NDIM}
         if self._like is not None:
             fields = {name: value.to(self._like) for name, value in fields.items()}
-        step = int(f["step"][index]) if "step" in f else -1
-        return Frame(time=float(f["time"][index]), step=step, **fields)
+        step = int(datasets["step"][index]) if "step" in datasets else -1
+        return Frame(time=float(datasets["time"][index]), step=step, **fields)
 
     def __getitem__(self, index):  # type: ignore[override]
         if isinstance(index, slice):
@@ -201,12 +206,13 @@ class RunFileFrames(Sequence):
         if not -t <= index < t:
             raise IndexError(f"frame index {index} out of range for a run file with {t} frames")
         with self._open() as f:
-            return self._read(f, index % t)
+            return self._read(self._datasets(f), index % t)
 
     def __iter__(self) -> Iterator[Frame]:
         with self._open() as f:
+            datasets = self._datasets(f)
             for index in range(self._num_frames):
-                yield self._read(f, index)
+                yield self._read(datasets, index)
 
 
 class RunFileWriter:
