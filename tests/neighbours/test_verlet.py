@@ -247,3 +247,53 @@ def test_passive_particles_lose_only_their_mutual_pairs():
         assert torch.equal(rows[1:] - rows[:-1], counts.to(rows.dtype))
     with pytest.raises(ValueError, match="passive"):
         build_verlet_list(x, cutoff=0.1, skin=0.03, passive=passive[:10])
+
+
+@pytest.mark.parametrize("d", [1, 2, 3])
+@pytest.mark.parametrize("periodic", [False, True])
+@pytest.mark.parametrize("layout", ["dense", "flat"])
+@pytest.mark.parametrize("cell_ordered", [False, True])
+def test_passive_pairs_are_left_out_by_the_search(d, periodic, layout, cell_ordered, monkeypatch):
+    """The search leaves the passive pairs out itself (their senders read from a copy at infinity):
+    the same pairs, order and geometry as filtering a full search, in every layout, with periodic
+    axes, in caller order and in search order; with no passive particle the full list."""
+    from torchsph.neighbours import candidates
+    from torchsph.neighbours.pairs import search_order
+
+    monkeypatch.setattr(candidates, "_DENSE_SLOTS_PER_CANDIDATE", 1e9 if layout == "dense" else 0.0)
+    g = _gen(31 + d)
+    n = {1: 200, 2: 400, 3: 500}[d]
+    x = torch.rand(n, d, generator=g, dtype=F64)
+    x[:3] = x[0]  # coincident particles
+    domain = Domain(lower=[0.0] * d, upper=[1.0] * d, periodic=[periodic] * d)
+    cutoff, skin = {1: (0.02, 0.01), 2: (0.1, 0.03), 3: (0.15, 0.05)}[d]
+    if cell_ordered:
+        x = x[search_order(x, cutoff=cutoff + skin, domain=domain).order]
+    passive = torch.rand(n, generator=g) < 0.5
+    full = find_pairs(x, cutoff=cutoff + skin, domain=domain)
+    for mask in (passive, torch.zeros(n, dtype=torch.bool), torch.ones(n, dtype=torch.bool)):
+        kept = build_verlet_list(x, cutoff=cutoff, skin=skin, domain=domain, passive=mask).pairs
+        keep = ~(mask[full.receiver] & mask[full.sender])
+        assert int(keep.sum()) == kept.num_pairs
+        for name in ("receiver", "sender", "r_ij", "dist"):
+            assert torch.equal(getattr(kept, name), getattr(full, name)[keep]), name
+
+
+@pytest.mark.parametrize("periodic", [False, True])
+def test_a_list_in_search_order_equals_one_built_after_cell_order(periodic):
+    """``search_order`` gives ``cell_order``'s permutation, and a list built on the permuted particles
+    from its search structure (``ordered=``) is the list a fresh search of them builds, bitwise."""
+    from torchsph.neighbours.pairs import cell_order, search_order
+
+    x = torch.rand(600, 2, generator=_gen(41), dtype=F64)
+    domain = Domain(lower=[0.0, 0.0], upper=[1.0, 1.0], periodic=[periodic, False])
+    passive = torch.rand(600, generator=_gen(42)) < 0.3
+    ordered = search_order(x, cutoff=0.13, domain=domain)
+    assert torch.equal(ordered.order, cell_order(x, cell_size=0.13, domain=domain))
+    xs, ps = x[ordered.order], passive[ordered.order]
+    reused = build_verlet_list(xs, cutoff=0.1, skin=0.03, domain=domain, passive=ps, ordered=ordered).pairs
+    fresh = build_verlet_list(xs, cutoff=0.1, skin=0.03, domain=domain, passive=ps).pairs
+    for name in ("receiver", "sender", "r_ij", "dist"):
+        assert torch.equal(getattr(reused, name), getattr(fresh, name)), name
+    with pytest.raises(ValueError, match="search order"):
+        build_verlet_list(xs, cutoff=0.1, skin=0.05, domain=domain, ordered=ordered)

@@ -19,7 +19,7 @@ import torch
 
 from torchsph.integrate.timestep import ballistic_radius, check_time_step, split_speeds, time_step_limits
 from torchsph.neighbours.domain import Domain
-from torchsph.neighbours.pairs import NeighbourPairs, cell_order, find_pairs
+from torchsph.neighbours.pairs import NeighbourPairs, find_pairs, search_order
 from torchsph.neighbours.verlet import VerletList, build_verlet_list
 from torchsph.particles.state import ParticleState
 from torchsph.trajectory import LoopCheckpoint, RunStats, SimulationError
@@ -105,10 +105,11 @@ class NeighbourRebuild:
         margin = 1.5 * self.stage_reach * dt * max_speed
         rebuilt = self.verlet is None or self.verlet.max_displacement(state.position) + margin > 0.5 * self.skin
         if rebuilt:
-            order = cell_order(state.position, cell_size=self.support + self.skin, domain=self.domain)
-            state = state.permute(order)
+            # The cell order and the search structure of the permuted particles from one pass.
+            ordered = search_order(state.position, cutoff=self.support + self.skin, domain=self.domain)
+            state = state.permute(ordered.order)
             self.verlet = build_verlet_list(state.position, cutoff=self.support, skin=self.skin, domain=self.domain,
-                                            passive=self._passive(state.is_fluid))
+                                            passive=self._passive(state.is_fluid), ordered=ordered)
         return state, self.verlet.within(state.position, self.support + 2.0 * margin), rebuilt
 
 

@@ -359,8 +359,10 @@ def _floor_divide(values: Tensor, divisor: int, bound: int, *, out: Tensor) -> T
     return torch.mul(values, -(-(1 << shift) // divisor), out=out).bitwise_right_shift_(shift)
 
 
-def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, domain: Domain | None):
-    """Pairs in rank space, sorted by (receiver rank, sender rank): ``(recv, send, r_ij, dist)``.
+def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, domain: Domain | None,
+                         passive: Tensor | None = None):
+    """Pairs in rank space, sorted by (receiver rank, sender rank): ``(recv, send, r_ij, dist)``;
+    ``passive`` (optional ``[N]`` bool, in rank order): no pair joins two passive particles.
 
     The candidates of each receiver are disjoint ascending rank ranges, so the expanded list is
     already in (receiver, sender) order and the filter keeps that order. Receivers are processed in
@@ -384,6 +386,12 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     gather of complex values straight into the ``[E, 2]`` output. The arithmetic is the same as per
     axis (componentwise subtraction, ``x^2 + y^2`` as two products and a sum), so the pairs and their
     geometry are bitwise those of the per-axis path, and of either layout.
+
+    Passive pairs are left out by the distance filter itself: the senders are read from positions
+    extended by a copy in which every passive particle is at infinity, ``shift`` (a power of two)
+    ranks further on, and a passive receiver's ranges are moved into that copy. Its candidates are
+    the same ranks in the same order, a passive sender among them is infinitely far, and the kept
+    senders come back by one bitwise and. No pass over the candidates is added.
     """
     n, d = position.shape
     if n >= 2**31 - 1:
@@ -408,6 +416,13 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     z = complex_rows(sorted_pos) if d == 2 and all(length is None for length in lengths) else None
     planar = z is not None
     dense = bool(index.pad) and index.scenes == 1 and n * width <= _DENSE_SLOTS_PER_CANDIDATE * total
+    # Passive receivers read their senders from the copy of the positions ``shift`` ranks on (see
+    # the docstring); past a dense row's last range it continues with more than ``width`` far slots.
+    shift = 0
+    if passive is not None and bool(passive.any()):
+        shift = 1 << (n + width).bit_length()
+        moved = (passive.to(starts.dtype) * shift).unsqueeze(1)
+        starts, ends = starts + moved, ends + moved
     jumps = _expansion_jumps(starts, ends, across_receivers=not dense)
     if dense:
         # Blocks of whole receiver rows, in equal shares.
@@ -447,7 +462,8 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
     f, i = position.dtype, _CANDIDATE_DTYPE
     complex_dtype = torch.complex128 if f == torch.float64 else torch.complex64
     geometry = [(size, complex_dtype)] if planar else [(size, f)] * d
-    far = ([(n + width, complex_dtype)] if planar else [(n + width, f)] * d) if dense else []
+    source_length = 2 * shift if shift else n + width
+    far = ([(source_length, complex_dtype)] if planar else [(source_length, f)] * d) if dense or shift else []
     # The dense steps have a spare column per row: the jumps of its empty last ranges land there.
     steps = (size // width) * (width + 1) if dense else size + 1
     # In 2D the squares of r_ij (one complex number per slot) overwrite the steps, spent by then
@@ -463,18 +479,23 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         columns = [z]
     else:
         columns = [sorted_pos[:, axis] for axis in range(d)]
-    if dense:
+    if dense or shift:
         for column, buf in zip(columns, far_bufs):
             buf[:n] = column
             buf[n:] = math.inf
+            if shift:
+                buf[shift: shift + n] = column
+                buf[shift: shift + n].masked_fill_(passive, math.inf)
         sources = far_bufs
+    else:
+        sources = columns if planar else [c.contiguous() for c in columns]
+    if dense:
         # Each later range's first slot in its row of an [N, width + 1] table of steps (a row's
         # first slot is its first range's start). The jumps of empty last ranges land in the
         # spare column, which no row reads.
         slot = local_end[:, :-1]  # each later range's first candidate: the previous one's end
         jumps = jumps[:, 1:]
     else:
-        sources = columns if planar else [c.contiguous() for c in columns]
         per_receiver = per_receiver.to(_CANDIDATE_DTYPE)
     kept = 0
     for a, b, first, end in zip(bounds[:-1], bounds[1:], block_first, block_end):
@@ -538,6 +559,8 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         else:
             gather_values(receiver, flat, out=out_recv[kept:stop])
         gather_values(candidate, flat, out=out_send[kept:stop])
+        if shift:
+            out_send[kept:stop].bitwise_and_(shift - 1)
         if planar:
             gather_values(geometry_bufs[0][:t], flat, out=out_z[kept:stop])
         else:

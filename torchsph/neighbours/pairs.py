@@ -10,8 +10,10 @@ caller's order unless the particles already are in search order (the solver keep
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -197,8 +199,20 @@ def find_pairs(
         ValueError: wrong shape or dtype, non-finite positions, ``cutoff <= 0``, a particle outside a
             non-periodic domain, or a periodic axis shorter than ``2 * cutoff``.
     """
-    bounds = _check_inputs(position, cutoff, domain)
-    _check_batch(batch, position)
+    return _find_pairs(position, cutoff=cutoff, domain=domain, batch=batch, rows_per_cutoff=rows_per_cutoff)
+
+
+def _find_pairs(position: Tensor, *, cutoff: float, domain: Domain | None = None, batch: Tensor | None = None,
+                rows_per_cutoff: int | None = None, passive: Tensor | None = None,
+                ordered: "SearchOrder | None" = None) -> NeighbourPairs:
+    """``find_pairs`` less the pairs between two ``passive`` particles (``[N]`` bool, optional), left out
+    by the search itself; ``ordered``: the ``search_order`` the particles ``position`` were put in
+    (its search structure is reused, nothing is checked or sorted again)."""
+    if ordered is None:
+        bounds = _check_inputs(position, cutoff, domain)
+        _check_batch(batch, position)
+    elif (ordered.cutoff, ordered.domain, ordered.order.shape[0]) != (float(cutoff), domain, position.shape[0]):
+        raise ValueError("the search order was made for another cutoff, domain or number of particles")
     if rows_per_cutoff is None:
         rows_per_cutoff = default_rows_per_cutoff(position.shape[1])
     if rows_per_cutoff not in (1, 2, 3):
@@ -208,8 +222,13 @@ def find_pairs(
     if n < 2:
         return _empty_pairs(position, cutoff, domain)
     with torch.no_grad():
-        index = _row_index(position.detach(), cutoff, domain, rows_per_cutoff, batch, bounds)
-        recv, send, r_ij, dist = _pairs_in_rank_order(position.detach(), cutoff, index, domain)
+        if ordered is None:
+            index = _row_index(position.detach(), cutoff, domain, rows_per_cutoff, batch, bounds)
+        else:
+            index = ordered.index
+        if passive is not None and not index.in_order:
+            passive = passive.index_select(0, index.order)
+        recv, send, r_ij, dist = _pairs_in_rank_order(position.detach(), cutoff, index, domain, passive)
         if not index.in_order:
             # Back to the caller's indices. Particles kept in search order (the solver's) skip this.
             recv, send, perm = _caller_order(index.order, recv, send)
@@ -218,6 +237,41 @@ def find_pairs(
     pairs = NeighbourPairs(recv, send, r_ij, dist, n, cutoff, domain, position, position._version)
     # Geometry stays differentiable: re-evaluate it on the final index lists.
     return pairs.at(position) if position.requires_grad else pairs
+
+
+class SearchOrder(NamedTuple):
+    """``cell_order``'s permutation with the search structure it was found from, that of the permuted
+    particles (``search_order``)."""
+
+    order: Tensor
+    index: _RowIndex
+    cutoff: float
+    domain: Domain | None
+
+
+def search_order(position: Tensor, *, cutoff: float, domain: Domain | None = None) -> SearchOrder:
+    """``cell_order(position, cell_size=cutoff, domain=domain)`` and the search structure of the
+    permuted particles ``position[order]``: a search of those with that cutoff (``_find_pairs``,
+    ``ordered=``) builds no structure of its own.
+
+    The structure of the permuted particles is this one re-indexed: every per-particle value is
+    computed elementwise (the same bits at the new index), the bounds and bin counts do not depend
+    on the order, and a stable sort of sorted keys is the identity.
+
+    Raises:
+        ValueError: any input ``find_pairs`` rejects.
+    """
+    bounds = _check_inputs(position, cutoff, domain)
+    n = int(position.shape[0])
+    cutoff = float(cutoff)
+    rows = default_rows_per_cutoff(position.shape[1])
+    if n < 2:
+        order = torch.arange(n, device=position.device)
+        return SearchOrder(order, None, cutoff, domain)
+    with torch.no_grad():
+        index = _row_index(position.detach(), cutoff, domain, rows, None, bounds)
+    in_order = dataclasses.replace(index, order=torch.arange(n, device=position.device), in_order=True)
+    return SearchOrder(index.order, in_order, cutoff, domain)
 
 
 def cell_order(position: Tensor, *, cell_size: float, domain: Domain | None = None,

@@ -11,7 +11,7 @@ from torchsph.backend import PairIndexCache, gather_rows, indices_at_most, row_p
 from torchsph.neighbours.csr import receiver_row_pointer
 from torchsph.neighbours.distance import distance_sq_threshold, safe_sqrt, squared_pair_distance
 from torchsph.neighbours.domain import Domain
-from torchsph.neighbours.pairs import NeighbourPairs, find_pairs
+from torchsph.neighbours.pairs import NeighbourPairs, SearchOrder, _find_pairs, find_pairs
 
 __all__ = ["VerletList", "build_verlet_list"]
 
@@ -105,22 +105,30 @@ def _kept_index_cache(listed: NeighbourPairs, keep: Tensor) -> PairIndexCache:
 
 
 def build_verlet_list(position: Tensor, *, cutoff: float, skin: float, domain: Domain | None = None,
-                      batch: Tensor | None = None, passive: Tensor | None = None) -> VerletList:
+                      batch: Tensor | None = None, passive: Tensor | None = None,
+                      ordered: SearchOrder | None = None) -> VerletList:
     """Search pairs within ``cutoff + skin`` and remember the positions [m].
 
     ``batch``: optional ``[N]`` scene index, as in ``find_pairs`` (no pair joins two scenes).
     ``passive``: optional ``[N]`` bool; pairs whose receiver and sender are both passive are left out
-    (wall particles, where no sum of the step reads a wall-wall pair). The other pairs keep their
-    order, so every row of an active receiver is the same as without ``passive``.
+    (wall particles, where no sum of the step reads a wall-wall pair), by the search itself. The
+    other pairs keep their order, so every row of an active receiver is the same as without ``passive``.
+    ``ordered``: the ``search_order(..., cutoff=cutoff + skin)`` that ``position`` was permuted by
+    (no batch): the search reuses its structure.
 
     Raises:
-        ValueError: ``skin < 0``, or any input ``find_pairs`` rejects.
+        ValueError: ``skin < 0``, a ``passive`` of another shape or dtype, an ``ordered`` made for
+            another search, or any input ``find_pairs`` rejects.
     """
     if not skin >= 0:
         raise ValueError(f"skin must be >= 0, got {skin!r}")
-    pairs = find_pairs(position, cutoff=cutoff + skin, domain=domain, batch=batch)
-    if passive is not None:
-        pairs = _without_passive_pairs(pairs, passive)
+    if passive is not None and (not isinstance(passive, Tensor) or passive.shape != (position.shape[0],)
+                                or passive.dtype != torch.bool):
+        raise ValueError(f"passive must be a bool tensor of shape [{position.shape[0]}], got "
+                         f"{getattr(passive, 'dtype', type(passive))} {tuple(getattr(passive, 'shape', ()))}")
+    if ordered is not None and batch is not None:
+        raise ValueError("build_verlet_list: ordered= is for unbatched particles")
+    pairs = _find_pairs(position, cutoff=cutoff + skin, domain=domain, batch=batch, passive=passive, ordered=ordered)
     return VerletList(pairs, position.detach().clone(), float(cutoff), float(skin))
 
 
