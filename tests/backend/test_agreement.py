@@ -186,6 +186,30 @@ def test_order_checks_and_counts(dtype):
     assert both(backend.total_and_max, counts)[0] == (int(counts.sum()), int(counts.max()))
 
 
+@pytest.mark.parametrize("dtype", [torch.int64, torch.float64, torch.complex128])
+def test_repeated_values(dtype):
+    values = torch.randn(300, generator=_gen(13), dtype=torch.float64).to(dtype)
+    counts = torch.randint(0, 5, (300,), generator=_gen(14))
+    total = int(counts.sum())
+    for v, c, t in ((values, counts, total), (values[100:200], counts[100:200], int(counts[100:200].sum())),
+                    (values[:0], counts[:0], 0)):
+        fast, ref = both(backend.repeated_values, v, c, t)
+        assert torch.equal(fast, ref) and fast.dtype == ref.dtype == dtype and fast.shape == (t,)
+    assert torch.equal(ref, torch.repeat_interleave(values[:0], counts[:0]))
+
+
+@pytest.mark.parametrize("out_dtype", [torch.int32, torch.int64])
+def test_sorted_insertion_points(out_dtype):
+    keys = torch.sort(torch.randint(0, 50, (1000,), generator=_gen(15))).values
+    queries = torch.arange(-2, 53)
+    for k in (keys, keys[:0]):
+        fast, ref = both(backend.sorted_insertion_points, k, queries, out_dtype)
+        assert torch.equal(fast, ref) and fast.dtype == ref.dtype == out_dtype
+    assert torch.equal(ref, torch.zeros(55, dtype=out_dtype))
+    assert torch.equal(both(backend.sorted_insertion_points, keys, queries, torch.int64)[0],
+                       torch.searchsorted(keys, queries))
+
+
 @pytest.mark.parametrize("nbytes", [0, 100, 8 << 20])
 def test_empty_bytes(nbytes):
     fast, ref = both(backend.empty_bytes, nbytes, torch.device("cpu"))

@@ -18,12 +18,13 @@ from torchsph.backend.compile import mark_dynamic
 from torchsph.backend.csr import PairIndexCache, receiver_sum, row_pointer_dtype, weighted_sender_sum
 from torchsph.backend.memory import retain_freed_memory
 from torchsph.backend.primitives import (complex_rows, empty_bytes, gather_rows, gather_values, indices_at_most,
-                                         is_ascending, safe_sqrt, scaled_rows, total_and_max, true_indices, untraced,
-                                         where_rows)
+                                         is_ascending, repeated_values, safe_sqrt, scaled_rows,
+                                         sorted_insertion_points, total_and_max, true_indices, untraced, where_rows)
 from torchsph.backend.switch import REFERENCE_VARIABLE, fast_paths, fast_paths_enabled, reference_path, use_fast_paths
 
 __all__ = ["REFERENCE_VARIABLE", "fast_paths", "fast_paths_enabled", "reference_path", "use_fast_paths",
            "gather_rows", "gather_values", "scaled_rows", "where_rows", "true_indices", "indices_at_most",
-           "is_ascending", "total_and_max", "empty_bytes", "complex_rows", "safe_sqrt", "untraced",
+           "is_ascending", "total_and_max", "empty_bytes", "complex_rows", "safe_sqrt", "untraced", "repeated_values",
+           "sorted_insertion_points",
            "tracks_derivatives", "PairIndexCache", "row_pointer_dtype", "receiver_sum", "weighted_sender_sum",
            "retain_freed_memory", "mark_dynamic"]

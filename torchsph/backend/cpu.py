@@ -29,7 +29,7 @@ from torchsph.backend import reference
 from torchsph.backend.autograd import tracks_derivatives
 
 __all__ = ["gather_rows", "gather_values", "scaled_rows", "where_rows", "true_indices", "indices_at_most",
-           "is_ascending", "total_and_max", "empty_bytes", "complex_rows"]
+           "is_ascending", "total_and_max", "empty_bytes", "complex_rows", "repeated_values", "sorted_insertion_points"]
 
 
 def complex_rows(rows: Tensor, dtypes: tuple[torch.dtype, ...] = (torch.float32, torch.float64)) -> Tensor | None:
@@ -153,3 +153,21 @@ def empty_bytes(nbytes: int, device: torch.device) -> Tensor:
     if nbytes >= _HUGE_PAGE_BYTES and not torch.compiler.is_compiling():
         return torch.from_numpy(np.empty(nbytes, dtype=np.uint8))
     return reference.empty_bytes(nbytes, device)
+
+
+def repeated_values(values: Tensor, counts: Tensor, total: int) -> Tensor:
+    """``torch.repeat_interleave(values, counts, output_size=total)`` for 1-D ``values`` (real, complex
+    or integer) and int64 ``counts``, by numpy's ``repeat`` on views: one copy per run instead of an
+    index pass and a gather. A traced ``values`` keeps the reference."""
+    if tracks_derivatives(values) or tracks_derivatives(counts) or values.dim() != 1:
+        return reference.repeated_values(values, counts, total)
+    return torch.from_numpy(np.repeat(values.numpy(), counts.numpy()))
+
+
+def sorted_insertion_points(sorted_values: Tensor, queries: Tensor, dtype: torch.dtype) -> Tensor:
+    """``torch.searchsorted(sorted_values, queries).to(dtype)`` (left side) for 1-D integer tensors of
+    one dtype, by numpy's ``searchsorted`` on views."""
+    if tracks_derivatives(sorted_values) or sorted_values.dtype != queries.dtype:
+        return reference.sorted_insertion_points(sorted_values, queries, dtype)
+    points = np.searchsorted(sorted_values.numpy(), queries.numpy(), side="left")
+    return torch.from_numpy(points).to(dtype)

@@ -14,7 +14,8 @@ from torchsph.backend.autograd import tracks_derivatives
 from torchsph.backend.switch import fast_paths, fast_paths_enabled
 
 __all__ = ["gather_rows", "gather_values", "scaled_rows", "where_rows", "true_indices", "indices_at_most",
-           "is_ascending", "total_and_max", "empty_bytes", "complex_rows", "safe_sqrt", "untraced"]
+           "is_ascending", "total_and_max", "empty_bytes", "complex_rows", "safe_sqrt", "untraced", "repeated_values",
+           "sorted_insertion_points"]
 
 
 def gather_rows(values: Tensor, index: Tensor) -> Tensor:
@@ -89,3 +90,19 @@ def safe_sqrt(sq: Tensor) -> Tensor:
     """``sqrt(sq)`` for ``sq >= 0`` ``[E]`` with a finite (zero) derivative at 0; a plain square root
     where no derivative is traced (two masked selects fewer per pair, the same values)."""
     return torch.sqrt(sq) if untraced(sq) else reference.sqrt_with_zero_gradient(sq)
+
+
+def repeated_values(values: Tensor, counts: Tensor, total: int) -> Tensor:
+    """``[total]``: each entry of the 1-D ``values`` ``[K]`` repeated ``counts`` ``[K]`` (int64) times, in
+    order; ``total`` is ``counts.sum()``."""
+    if fast_paths(values) and counts.device.type == "cpu":
+        return cpu.repeated_values(values, counts, total)
+    return reference.repeated_values(values, counts, total)
+
+
+def sorted_insertion_points(sorted_values: Tensor, queries: Tensor, dtype: torch.dtype) -> Tensor:
+    """``[Q]`` ``dtype``: for each of the 1-D integer ``queries`` the number of entries of the ascending
+    1-D ``sorted_values`` below it (``torch.searchsorted``, left side)."""
+    if fast_paths(sorted_values) and queries.device.type == "cpu":
+        return cpu.sorted_insertion_points(sorted_values, queries, dtype)
+    return reference.sorted_insertion_points(sorted_values, queries, dtype)

@@ -11,7 +11,8 @@ import torch
 from torch import Tensor
 
 __all__ = ["gather_rows", "gather_values", "scaled_rows", "where_rows", "true_indices", "indices_at_most",
-           "is_ascending", "total_and_max", "empty_bytes", "sqrt_with_zero_gradient"]
+           "is_ascending", "total_and_max", "empty_bytes", "sqrt_with_zero_gradient", "repeated_values",
+           "sorted_insertion_points"]
 
 
 def gather_values(values: Tensor, index: Tensor, *, out: Tensor | None = None) -> Tensor:
@@ -66,3 +67,14 @@ def sqrt_with_zero_gradient(sq: Tensor) -> Tensor:
     """``sqrt(sq)`` for ``sq >= 0`` with a zero (finite) derivative at 0."""
     positive = sq > 0
     return torch.where(positive, torch.sqrt(torch.where(positive, sq, torch.ones_like(sq))), torch.zeros_like(sq))
+
+
+def repeated_values(values: Tensor, counts: Tensor, total: int) -> Tensor:
+    """``[total]``: each entry of the 1-D ``values`` repeated ``counts`` times, in order (``total`` =
+    ``counts.sum()``)."""
+    return torch.repeat_interleave(values, counts, output_size=total)
+
+
+def sorted_insertion_points(sorted_values: Tensor, queries: Tensor, dtype: torch.dtype) -> Tensor:
+    """For each query, the number of entries of the ascending 1-D ``sorted_values`` below it, as ``dtype``."""
+    return torch.searchsorted(sorted_values, queries.to(sorted_values.dtype)).to(dtype)

@@ -25,7 +25,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torchsph.backend import complex_rows, empty_bytes, gather_rows, gather_values, indices_at_most, total_and_max
+from torchsph.backend import (complex_rows, empty_bytes, gather_rows, gather_values, indices_at_most, repeated_values,
+                              total_and_max)
 from torchsph.neighbours.cells import _ROW_LEVELS, _WINDOW_SLACK, _Axis, _RowIndex
 from torchsph.neighbours.distance import distance_sq_threshold
 from torchsph.neighbours.domain import Domain
@@ -497,6 +498,7 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
         jumps = jumps[:, 1:]
     else:
         per_receiver = per_receiver.to(_CANDIDATE_DTYPE)
+        ranks = torch.arange(n, dtype=_CANDIDATE_DTYPE, device=device)
     kept = 0
     for a, b, first, end in zip(bounds[:-1], bounds[1:], block_first, block_end):
         t = end - first
@@ -519,8 +521,8 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
             # The first jump is starts[a, 0] - ends[a - 1, -1] (starts[0, 0] for a = 0): restart at starts[a, 0].
             step[0] += ends[a - 1, -1] - 1 if a else -1
             candidate = torch.cumsum(step[:t], 0, dtype=_CANDIDATE_DTYPE, out=candidate_buf[:t])
-            # Receiver ranks: each repeated once per candidate (one pass; a telescoping sum takes three).
-            receiver = torch.repeat_interleave(per_receiver[a:b], output_size=t).add_(a)
+            # Receiver ranks, each repeated once per candidate (one pass; a telescoping sum takes three).
+            receiver = repeated_values(ranks[a:b], per_receiver[a:b], t)
         dist_sq = dist_sq_buf[:t]
         work = work_buf[:t]
         # r_ij = x_i - x_j, per axis (1-D gathers cost less than gathering [T, d] rows) or as
@@ -531,9 +533,10 @@ def _pairs_in_rank_order(position: Tensor, cutoff: float, index: _RowIndex, doma
                 gather_values(source, candidate, out=r)
                 torch.sub(column[a:b].unsqueeze(1), r.view(b - a, width), out=r.view(b - a, width))
             else:
-                gather_values(source, receiver, out=r)
+                # The receivers' positions repeated in runs (a copy per receiver, no gather).
                 scratch = squares_buf[:t] if planar else work  # the steps are spent
-                r.sub_(gather_values(source, candidate, out=scratch))
+                torch.sub(repeated_values(column[a:b], per_receiver[a:b], t),
+                          gather_values(source, candidate, out=scratch), out=r)
             if length is not None:
                 r.copy_(domain.minimum_image(r, axis=axis))
         # Same association as pair_distance (no fused multiply-add), so dist_sq <= threshold is its

@@ -7,12 +7,12 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
-from torchsph.backend import PairIndexCache, fast_paths, is_ascending, row_pointer_dtype
+from torchsph.backend import PairIndexCache, fast_paths, is_ascending, row_pointer_dtype, sorted_insertion_points
 
 if TYPE_CHECKING:
     from torchsph.neighbours.pairs import NeighbourPairs
 
-__all__ = ["PairIndexCache", "receiver_row_pointer", "row_pointer_dtype"]
+__all__ = ["PairIndexCache", "receiver_row_pointer", "sorted_receiver_row_pointer", "row_pointer_dtype"]
 
 
 def receiver_row_pointer(pairs: NeighbourPairs) -> Tensor | None:
@@ -25,6 +25,21 @@ def receiver_row_pointer(pairs: NeighbourPairs) -> Tensor | None:
     cache = pairs.index_cache
     if cache.row_pointer is None:
         cache.row_pointer = _receiver_rows(pairs.receiver, pairs.num_particles)
+    return cache.row_pointer if isinstance(cache.row_pointer, Tensor) else None
+
+
+def sorted_receiver_row_pointer(pairs: NeighbourPairs) -> Tensor | None:
+    """``receiver_row_pointer`` of pairs known to be sorted by receiver (``find_pairs``'s): built by one
+    binary search per particle in the receivers, without checking their order."""
+    if not fast_paths(pairs.receiver) or torch.compiler.is_compiling() or pairs.num_pairs == 0:
+        return None
+    cache = pairs.index_cache
+    if cache.row_pointer is None:
+        with torch.no_grad():
+            n = pairs.num_particles
+            queries = torch.arange(n + 1, dtype=pairs.receiver.dtype, device=pairs.receiver.device)
+            cache.row_pointer = sorted_insertion_points(pairs.receiver, queries,
+                                                        row_pointer_dtype(pairs.num_pairs, n))
     return cache.row_pointer if isinstance(cache.row_pointer, Tensor) else None
 
 

@@ -7,8 +7,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from torchsph.backend import PairIndexCache, gather_rows, indices_at_most, row_pointer_dtype, true_indices
-from torchsph.neighbours.csr import receiver_row_pointer
+from torchsph.backend import (PairIndexCache, gather_rows, indices_at_most, row_pointer_dtype, sorted_insertion_points,
+                              true_indices)
+from torchsph.neighbours.csr import receiver_row_pointer, sorted_receiver_row_pointer
 from torchsph.neighbours.distance import distance_sq_threshold, safe_sqrt, squared_pair_distance
 from torchsph.neighbours.domain import Domain
 from torchsph.neighbours.pairs import NeighbourPairs, SearchOrder, _find_pairs, find_pairs
@@ -54,7 +55,11 @@ class VerletList:
         moved = position.detach() - self.reference_position
         if self.domain is not None:
             moved = self.domain.minimum_image(moved)
-        return float((moved * moved).sum(dim=1).max().sqrt())
+        squares = moved * moved
+        # In 2D the two columns added: the sum over rows of two (a reduction along a short last axis
+        # costs several times more), the same number.
+        sq = squares[:, 0] + squares[:, 1] if squares.shape[1] == 2 else squares.sum(dim=1)
+        return float(sq.max().sqrt())
 
     def needs_rebuild(self, position: Tensor) -> bool:
         """True once some particle moved more than ``skin / 2`` since the build."""
@@ -100,7 +105,7 @@ def _kept_index_cache(listed: NeighbourPairs, keep: Tensor) -> PairIndexCache:
     rows = receiver_row_pointer(listed)
     if rows is not None and keep.shape[0] > 0:
         dtype = row_pointer_dtype(keep.shape[0], listed.num_particles)
-        cache.row_pointer = torch.searchsorted(keep, rows.to(keep.dtype)).to(dtype)
+        cache.row_pointer = sorted_insertion_points(keep, rows.to(keep.dtype), dtype)
     return cache
 
 
@@ -129,6 +134,8 @@ def build_verlet_list(position: Tensor, *, cutoff: float, skin: float, domain: D
     if ordered is not None and batch is not None:
         raise ValueError("build_verlet_list: ordered= is for unbatched particles")
     pairs = _find_pairs(position, cutoff=cutoff + skin, domain=domain, batch=batch, passive=passive, ordered=ordered)
+    # The search sorts by receiver: its CSR row pointer is one binary search per particle.
+    sorted_receiver_row_pointer(pairs)
     return VerletList(pairs, position.detach().clone(), float(cutoff), float(skin))
 
 
