@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from torchsph.backend import (PairIndexCache, gather_rows, indices_at_most, row_pointer_dtype, sorted_insertion_points,
-                              true_indices)
+from torchsph.backend import PairIndexCache, gather_rows, indices_at_most, row_pointer_dtype, sorted_insertion_points
 from torchsph.neighbours.csr import receiver_row_pointer, sorted_receiver_row_pointer
 from torchsph.neighbours.distance import distance_sq_threshold, safe_sqrt, squared_pair_distance
 from torchsph.neighbours.domain import Domain
@@ -79,7 +80,7 @@ class VerletList:
         """
         listed = self.pairs
         if listed._evaluated_at(position):  # the build's own positions: its distances hold
-            keep = true_indices(listed.dist < radius)
+            keep = indices_at_most(listed.dist, _largest_below(float(radius), listed.dist.dtype))
             r_kept = gather_rows(listed.r_ij, keep)
             dist = gather_rows(listed.dist, keep)
         else:
@@ -93,6 +94,13 @@ class VerletList:
         return NeighbourPairs(gather_rows(listed.receiver, keep), gather_rows(listed.sender, keep),
                               r_kept, dist, listed.num_particles, float(radius), listed.domain, position,
                               position._version, _kept_index_cache(listed, keep))
+
+
+@functools.lru_cache(maxsize=64)
+def _largest_below(radius: float, dtype: torch.dtype) -> Tensor:
+    """The largest ``s`` of ``dtype`` below ``radius``: ``dist <= s`` is ``dist < radius`` (a 0-d CPU
+    tensor; cached, do not modify)."""
+    return torch.nextafter(torch.tensor(radius, dtype=dtype), torch.tensor(-math.inf, dtype=dtype))
 
 
 def _kept_index_cache(listed: NeighbourPairs, keep: Tensor) -> PairIndexCache:
@@ -138,17 +146,3 @@ def build_verlet_list(position: Tensor, *, cutoff: float, skin: float, domain: D
     sorted_receiver_row_pointer(pairs)
     return VerletList(pairs, position.detach().clone(), float(cutoff), float(skin))
 
-
-def _without_passive_pairs(pairs: NeighbourPairs, passive: Tensor) -> NeighbourPairs:
-    """``pairs`` less those between two ``passive`` particles, in list order (the kept rows' CSR
-    pointer from the full list's, as ``within``)."""
-    if passive.shape != (pairs.num_particles,) or passive.dtype != torch.bool:
-        raise ValueError(f"passive must be a bool tensor of shape [{pairs.num_particles}], got "
-                         f"{getattr(passive, 'dtype', type(passive))} {tuple(getattr(passive, 'shape', ()))}")
-    if pairs.num_pairs == 0 or not bool(passive.any()):
-        return pairs
-    keep = true_indices(~(gather_rows(passive, pairs.receiver) & gather_rows(passive, pairs.sender)))
-    return NeighbourPairs(gather_rows(pairs.receiver, keep), gather_rows(pairs.sender, keep),
-                          gather_rows(pairs.r_ij, keep), gather_rows(pairs.dist, keep), pairs.num_particles,
-                          pairs.cutoff, pairs.domain, pairs.evaluated_at, pairs.evaluated_version,
-                          _kept_index_cache(pairs, keep))
