@@ -24,7 +24,7 @@ from torchsph.neighbours.cells import _row_index, default_rows_per_cutoff
 from torchsph.neighbours.distance import pair_distance
 from torchsph.neighbours.domain import Domain
 
-__all__ = ["NeighbourPairs", "find_pairs", "cell_order"]
+__all__ = ["NeighbourPairs", "find_pairs", "cell_order", "search_order", "SearchOrder"]
 
 
 @dataclass(frozen=True)
