@@ -279,21 +279,29 @@ def test_passive_pairs_are_left_out_by_the_search(d, periodic, layout, cell_orde
             assert torch.equal(getattr(kept, name), getattr(full, name)[keep]), name
 
 
+@pytest.mark.parametrize("d", [2, 3])
 @pytest.mark.parametrize("periodic", [False, True])
-def test_a_list_in_search_order_equals_one_built_after_cell_order(periodic):
+def test_a_list_in_search_order_equals_one_built_after_cell_order(d, periodic):
     """``search_order`` gives ``cell_order``'s permutation, and a list built on the permuted particles
     from its search structure (``ordered=``) is the list a fresh search of them builds, bitwise."""
     from torchsph.neighbours.pairs import cell_order, search_order
 
-    x = torch.rand(600, 2, generator=_gen(41), dtype=F64)
-    domain = Domain(lower=[0.0, 0.0], upper=[1.0, 1.0], periodic=[periodic, False])
+    x = torch.rand(600, d, generator=_gen(41), dtype=F64)
+    domain = Domain(lower=[0.0] * d, upper=[1.0] * d, periodic=[periodic] + [False] * (d - 1))
     passive = torch.rand(600, generator=_gen(42)) < 0.3
-    ordered = search_order(x, cutoff=0.13, domain=domain)
-    assert torch.equal(ordered.order, cell_order(x, cell_size=0.13, domain=domain))
+    cutoff, skin = (0.1, 0.03) if d == 2 else (0.2, 0.05)
+    ordered = search_order(x, cutoff=cutoff + skin, domain=domain)
+    assert torch.equal(ordered.order, cell_order(x, cell_size=cutoff + skin, domain=domain))
     xs, ps = x[ordered.order], passive[ordered.order]
-    reused = build_verlet_list(xs, cutoff=0.1, skin=0.03, domain=domain, passive=ps, ordered=ordered).pairs
-    fresh = build_verlet_list(xs, cutoff=0.1, skin=0.03, domain=domain, passive=ps).pairs
+    reused = build_verlet_list(xs, cutoff=cutoff, skin=skin, domain=domain, passive=ps, ordered=ordered).pairs
+    fresh = build_verlet_list(xs, cutoff=cutoff, skin=skin, domain=domain, passive=ps).pairs
+    assert reused.num_pairs > 0
     for name in ("receiver", "sender", "r_ij", "dist"):
         assert torch.equal(getattr(reused, name), getattr(fresh, name)), name
     with pytest.raises(ValueError, match="search order"):
-        build_verlet_list(xs, cutoff=0.1, skin=0.05, domain=domain, ordered=ordered)
+        build_verlet_list(xs, cutoff=cutoff, skin=2 * skin, domain=domain, ordered=ordered)
+    with pytest.raises(ValueError, match="unbatched"):
+        build_verlet_list(xs, cutoff=cutoff, skin=skin, domain=domain, ordered=ordered,
+                          batch=torch.zeros(600, dtype=torch.int64))
+    one = search_order(x[:1], cutoff=cutoff + skin, domain=domain)
+    assert build_verlet_list(x[:1], cutoff=cutoff, skin=skin, domain=domain, ordered=one).pairs.num_pairs == 0
