@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from torchsph.backend import PairIndexCache, gather_rows, indices_at_most, row_pointer_dtype, true_indices
-from torchsph.neighbours.csr import receiver_row_pointer
+from torchsph.backend import PairIndexCache, gather_rows, indices_at_most, row_pointer_dtype, sorted_insertion_points
+from torchsph.neighbours.csr import receiver_row_pointer, sorted_receiver_row_pointer
 from torchsph.neighbours.distance import distance_sq_threshold, safe_sqrt, squared_pair_distance
 from torchsph.neighbours.domain import Domain
-from torchsph.neighbours.pairs import NeighbourPairs, find_pairs
+from torchsph.neighbours.pairs import NeighbourPairs, SearchOrder, _find_pairs, find_pairs
 
 __all__ = ["VerletList", "build_verlet_list"]
 
@@ -54,7 +56,11 @@ class VerletList:
         moved = position.detach() - self.reference_position
         if self.domain is not None:
             moved = self.domain.minimum_image(moved)
-        return float((moved * moved).sum(dim=1).max().sqrt())
+        squares = moved * moved
+        # In 2D the two columns added: the sum over rows of two (a reduction along a short last axis
+        # costs several times more), the same number.
+        sq = squares[:, 0] + squares[:, 1] if squares.shape[1] == 2 else squares.sum(dim=1)
+        return float(sq.max().sqrt())
 
     def needs_rebuild(self, position: Tensor) -> bool:
         """True once some particle moved more than ``skin / 2`` since the build."""
@@ -74,7 +80,7 @@ class VerletList:
         """
         listed = self.pairs
         if listed._evaluated_at(position):  # the build's own positions: its distances hold
-            keep = true_indices(listed.dist < radius)
+            keep = indices_at_most(listed.dist, _largest_below(float(radius), listed.dist.dtype))
             r_kept = gather_rows(listed.r_ij, keep)
             dist = gather_rows(listed.dist, keep)
         else:
@@ -90,6 +96,13 @@ class VerletList:
                               position._version, _kept_index_cache(listed, keep))
 
 
+@functools.lru_cache(maxsize=64)
+def _largest_below(radius: float, dtype: torch.dtype) -> Tensor:
+    """The largest ``s`` of ``dtype`` below ``radius``: ``dist <= s`` is ``dist < radius`` (a 0-d CPU
+    tensor; cached, do not modify)."""
+    return torch.nextafter(torch.tensor(radius, dtype=dtype), torch.tensor(-math.inf, dtype=dtype))
+
+
 def _kept_index_cache(listed: NeighbourPairs, keep: Tensor) -> PairIndexCache:
     """The index cache of the pairs ``keep`` (ascending) of ``listed``, with the receivers' CSR row
     pointer where ``listed`` has one (``receiver_row_pointer``, built once per list): the kept pairs
@@ -100,40 +113,36 @@ def _kept_index_cache(listed: NeighbourPairs, keep: Tensor) -> PairIndexCache:
     rows = receiver_row_pointer(listed)
     if rows is not None and keep.shape[0] > 0:
         dtype = row_pointer_dtype(keep.shape[0], listed.num_particles)
-        cache.row_pointer = torch.searchsorted(keep, rows.to(keep.dtype)).to(dtype)
+        cache.row_pointer = sorted_insertion_points(keep, rows.to(keep.dtype), dtype)
     return cache
 
 
 def build_verlet_list(position: Tensor, *, cutoff: float, skin: float, domain: Domain | None = None,
-                      batch: Tensor | None = None, passive: Tensor | None = None) -> VerletList:
+                      batch: Tensor | None = None, passive: Tensor | None = None,
+                      ordered: SearchOrder | None = None) -> VerletList:
     """Search pairs within ``cutoff + skin`` and remember the positions [m].
 
     ``batch``: optional ``[N]`` scene index, as in ``find_pairs`` (no pair joins two scenes).
     ``passive``: optional ``[N]`` bool; pairs whose receiver and sender are both passive are left out
-    (wall particles, where no sum of the step reads a wall-wall pair). The other pairs keep their
-    order, so every row of an active receiver is the same as without ``passive``.
+    (wall particles, where no sum of the step reads a wall-wall pair), by the search itself. The
+    other pairs keep their order, so every row of an active receiver is the same as without ``passive``.
+    ``ordered``: the ``search_order(..., cutoff=cutoff + skin)`` that ``position`` was permuted by
+    (no batch): the search reuses its structure.
 
     Raises:
-        ValueError: ``skin < 0``, or any input ``find_pairs`` rejects.
+        ValueError: ``skin < 0``, a ``passive`` of another shape or dtype, an ``ordered`` made for
+            another search, or any input ``find_pairs`` rejects.
     """
     if not skin >= 0:
         raise ValueError(f"skin must be >= 0, got {skin!r}")
-    pairs = find_pairs(position, cutoff=cutoff + skin, domain=domain, batch=batch)
-    if passive is not None:
-        pairs = _without_passive_pairs(pairs, passive)
+    if passive is not None and (not isinstance(passive, Tensor) or passive.shape != (position.shape[0],)
+                                or passive.dtype != torch.bool):
+        raise ValueError(f"passive must be a bool tensor of shape [{position.shape[0]}], got "
+                         f"{getattr(passive, 'dtype', type(passive))} {tuple(getattr(passive, 'shape', ()))}")
+    if ordered is not None and batch is not None:
+        raise ValueError("build_verlet_list: ordered= is for unbatched particles")
+    pairs = _find_pairs(position, cutoff=cutoff + skin, domain=domain, batch=batch, passive=passive, ordered=ordered)
+    # The search sorts by receiver: its CSR row pointer is one binary search per particle.
+    sorted_receiver_row_pointer(pairs)
     return VerletList(pairs, position.detach().clone(), float(cutoff), float(skin))
 
-
-def _without_passive_pairs(pairs: NeighbourPairs, passive: Tensor) -> NeighbourPairs:
-    """``pairs`` less those between two ``passive`` particles, in list order (the kept rows' CSR
-    pointer from the full list's, as ``within``)."""
-    if passive.shape != (pairs.num_particles,) or passive.dtype != torch.bool:
-        raise ValueError(f"passive must be a bool tensor of shape [{pairs.num_particles}], got "
-                         f"{getattr(passive, 'dtype', type(passive))} {tuple(getattr(passive, 'shape', ()))}")
-    if pairs.num_pairs == 0 or not bool(passive.any()):
-        return pairs
-    keep = true_indices(~(gather_rows(passive, pairs.receiver) & gather_rows(passive, pairs.sender)))
-    return NeighbourPairs(gather_rows(pairs.receiver, keep), gather_rows(pairs.sender, keep),
-                          gather_rows(pairs.r_ij, keep), gather_rows(pairs.dist, keep), pairs.num_particles,
-                          pairs.cutoff, pairs.domain, pairs.evaluated_at, pairs.evaluated_version,
-                          _kept_index_cache(pairs, keep))
