@@ -15,7 +15,8 @@ which path ran never changes a value (bitwise, for finite inputs), except the CS
 
 from torchsph.backend.autograd import tracks_derivatives
 from torchsph.backend.compile import mark_dynamic
-from torchsph.backend.csr import PairIndexCache, receiver_sum, row_pointer_dtype, weighted_sender_sum
+from torchsph.backend.csr import (PairIndexCache, receiver_sum, row_pointer_dtype, weighted_sender_matrix,
+                                  weighted_sender_sum)
 from torchsph.backend.memory import retain_freed_memory
 from torchsph.backend.primitives import (complex_rows, empty_bytes, gather_rows, gather_values, indices_at_most,
                                          is_ascending, safe_sqrt, scaled_rows, total_and_max, true_indices, untraced,
@@ -26,4 +27,5 @@ __all__ = ["REFERENCE_VARIABLE", "fast_paths", "fast_paths_enabled", "reference_
            "gather_rows", "gather_values", "scaled_rows", "where_rows", "true_indices", "indices_at_most",
            "is_ascending", "total_and_max", "empty_bytes", "complex_rows", "safe_sqrt", "untraced",
            "tracks_derivatives", "PairIndexCache", "row_pointer_dtype", "receiver_sum", "weighted_sender_sum",
+           "weighted_sender_matrix",
            "retain_freed_memory", "mark_dynamic"]

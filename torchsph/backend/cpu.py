@@ -84,10 +84,16 @@ def gather_rows(values: Tensor, index: Tensor) -> Tensor:
     return torch.view_as_real(gather_values(z, index))
 
 
+# float64 rows up to this many are scaled as complex numbers too; above it the broadcast, which
+# torch splits across threads, costs less than a complex128-by-float64 product (docs/performance.md §6).
+_COMPLEX_FLOAT64_ROWS = 1 << 16
+
+
 def scaled_rows(scale: Tensor, vectors: Tensor) -> Tensor:
-    """``scale[..., None] * vectors``; 2D float32 vectors scaled as complex numbers. float64 keeps the
-    broadcast, which costs less there than a complex128-by-float64 product. Differentiable in both."""
-    z = complex_rows(vectors, (torch.float32,)) if scale.dtype == vectors.dtype and scale.dim() == 1 else None
+    """``scale[..., None] * vectors``; 2D float32 vectors, and float64 ones up to ``2^16`` rows, scaled as
+    complex numbers. Differentiable in both."""
+    dtypes = (torch.float32, torch.float64) if vectors.shape[0] <= _COMPLEX_FLOAT64_ROWS else (torch.float32,)
+    z = complex_rows(vectors, dtypes) if scale.dtype == vectors.dtype and scale.dim() == 1 else None
     if z is None:
         return reference.scaled_rows(scale, vectors)
     return torch.view_as_real(z * scale)

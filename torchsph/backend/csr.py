@@ -28,7 +28,7 @@ from torchsph.backend.autograd import tracks_derivatives
 from torchsph.backend.primitives import gather_rows
 from torchsph.backend.switch import fast_paths
 
-__all__ = ["PairIndexCache", "row_pointer_dtype", "receiver_sum", "weighted_sender_sum"]
+__all__ = ["PairIndexCache", "row_pointer_dtype", "receiver_sum", "weighted_sender_sum", "weighted_sender_matrix"]
 
 
 class PairIndexCache:
@@ -91,6 +91,20 @@ def weighted_sender_sum(weight_ij: Tensor, values: Tensor, receiver: Tensor, sen
         return None
     return _call(_WeightedSenderSum, (weight_ij, values), weight_ij, values, rows,
                  _sender_columns(sender, rows.dtype, cache), receiver, sender)
+
+
+def weighted_sender_matrix(weight_ij: Tensor, sender: Tensor, num_particles: int,
+                           cache: PairIndexCache) -> Tensor | None:
+    """The ``[N, N]`` CSR matrix ``W[i, j] = weight_ij`` over sorted receivers, for products with many
+    value vectors (``W @ values`` is ``weighted_sender_sum``'s forward, bitwise), or ``None`` where it does
+    not apply: fast paths off, no row pointer, another dtype, a derivative to trace, torch.compile."""
+    if (not fast_paths(weight_ij) or weight_ij.dtype not in (torch.float32, torch.float64)
+            or torch.compiler.is_compiling() or tracks_derivatives(weight_ij)):
+        return None
+    rows = cache.row_pointer
+    if not isinstance(rows, Tensor):
+        return None
+    return _csr(rows, _sender_columns(sender, rows.dtype, cache), weight_ij, (num_particles, num_particles))
 
 
 def _segment_sum(values: Tensor, rows: Tensor) -> Tensor:

@@ -153,22 +153,27 @@ def viscous_acceleration(
     """
     pairs = geometry.pairs
     n, d = velocity.shape
-    if isinstance(viscosity, Tensor) and viscosity.dim() == 1:
+    per_receiver = isinstance(viscosity, Tensor) and viscosity.dim() == 1
+    if per_receiver:
         viscosity = gather_rows(viscosity, pairs.receiver)
     u_ij = gather_rows(velocity, pairs.receiver) - gather_rows(sender_velocity, pairs.sender)
-    v_j = gather_rows(volume, pairs.sender)
-    if sender_weight is not None:
-        v_j = v_j * gather_rows(sender_weight, pairs.sender)
+    sender_volume = volume if sender_weight is None else volume * sender_weight
     if form is ViscosityForm.CLEARY:
-        # sum_j V_j 2(d+2) nu (u_ij . r_ij) / (r^2 + eta^2) ∇W_ij
-        scale = (2.0 * (d + 2) * viscosity) * v_j * geometry.clipped_ij * rowwise_dot(u_ij, pairs.r_ij)
+        # sum_j V_j 2(d+2) nu (u_ij . r_ij) / (r^2 + eta^2) ∇W_ij; a shared nu scales the [N] volumes
+        # before the gather (the same values, one product per particle).
+        coefficient = 2.0 * (d + 2) * viscosity
+        scaled_v_j = (coefficient * gather_rows(sender_volume, pairs.sender) if per_receiver
+                      else gather_rows(coefficient * sender_volume, pairs.sender))
+        scale = scaled_v_j * geometry.clipped_ij * rowwise_dot(u_ij, pairs.r_ij)
         values = scaled_rows(scale, pairs.r_ij)
     elif form is ViscosityForm.MORRIS:
         # sum_j V_j 2 nu (r_ij . ∇W_ij) / (r^2 + eta^2) u_ij
+        v_j = gather_rows(sender_volume, pairs.sender)
         values = scaled_rows((2.0 * viscosity) * v_j * geometry.laplacian_ij, u_ij)
     else:
         # Morris weights times (c_i + c_j) / 2, c_i = -d / sum_j V_j F_ij r_ij^2 (all senders, walls
         # included, so a free-slip wall does not look like a truncated support).
+        v_j = gather_rows(sender_volume, pairs.sender)
         all_v_j = gather_rows(volume, pairs.sender)
         moment = sum_over_neighbours(all_v_j * geometry.laplacian_ij * pairs.dist**2, pairs, n)
         scale = torch.where(moment < 0, -d / torch.where(moment < 0, moment, -1.0), 1.0)

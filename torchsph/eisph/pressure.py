@@ -12,7 +12,8 @@ from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.sph.operators import PairGeometry, rowwise_dot
 from torchsph.sph.scatter import sum_over_neighbours, sum_weighted_senders
 
-__all__ = ["velocity_and_position_divergence", "PoissonSystem", "poisson_system", "jacobi_sweep",
+__all__ = ["velocity_and_position_divergence", "PoissonSystem", "poisson_system", "jacobi_sweep", "jacobi_diagonal",
+           "jacobi_update",
            "explicit_pressure", "pressure_acceleration"]
 
 
@@ -73,7 +74,8 @@ def poisson_system(intermediate_density: Tensor, mass: Tensor, geometry: PairGeo
     pairs = geometry.pairs
     rho_i = gather_rows(intermediate_density, pairs.receiver)
     rho_j = gather_rows(intermediate_density, pairs.sender)
-    a_ij = 8.0 * gather_rows(mass, pairs.sender) / (rho_i + rho_j) ** 2 * geometry.laplacian_ij
+    # The constant scales the [N] masses before the gather (the same values, one product per particle).
+    a_ij = gather_rows(8.0 * mass, pairs.sender) / (rho_i + rho_j) ** 2 * geometry.laplacian_ij
     a_sum = sum_over_neighbours(a_ij, pairs, intermediate_density.shape[0])
     source = (rest_density - intermediate_density) / (rest_density * dt * dt)
     return PoissonSystem(pairs, a_ij, a_sum, source)
@@ -87,17 +89,29 @@ def jacobi_sweep(system: PoissonSystem, pressure: Tensor, boundary_weight: Tenso
     ``boundary_weight`` ``[N]`` ``sum_b A_ib`` (<= 0) joins ``sum_j A_ij``, and
     ``boundary_pressure_sum`` ``[N]`` ``sum_b A_ib p_b`` joins ``sum_j A_ij p_j``
     (``torchsph.eisph.map_boundaries.boundary_pressure_sums``; both or neither).
-    Particles without neighbours get p = 0.
+    Particles without neighbours get p = 0. Several sweeps on one system: ``jacobi_diagonal`` once,
+    then ``jacobi_update`` per sweep (the same values).
     """
     a_sum = system.a_sum
     ap_sum = sum_weighted_senders(system.a_ij, pressure, system.pairs)
     if boundary_weight is not None:
         a_sum = a_sum + boundary_weight
         ap_sum = ap_sum + boundary_pressure_sum
+    return jacobi_update(system.source, ap_sum, *jacobi_diagonal(a_sum))
+
+
+def jacobi_diagonal(a_sum: Tensor) -> tuple[Tensor, Tensor]:
+    """``(connected, safe)``, ``[N]`` each, of the diagonal ``sum_j A_ij`` of a Jacobi sweep: whether a
+    particle has neighbours, and the diagonal where it has (-1 elsewhere, never divided by 0)."""
     # sum_j A_ij ~ -S / rho_0 with S h^2 ~ 4.5 in the bulk; a tiny sum means no neighbours.
     connected = a_sum < -1e-12 * a_sum.abs().max().clamp_min(1e-300)
-    safe = torch.where(connected, a_sum, -torch.ones_like(a_sum))
-    return torch.where(connected, (system.source + ap_sum) / safe, torch.zeros_like(a_sum))
+    return connected, torch.where(connected, a_sum, -1.0)
+
+
+def jacobi_update(source: Tensor, ap_sum: Tensor, connected: Tensor, safe: Tensor) -> Tensor:
+    """``p_i = (B_i + sum_j A_ij p_j) / sum_j A_ij`` [Pa] ``[N]`` with the diagonal of ``jacobi_diagonal``;
+    0 where a particle has no neighbours."""
+    return torch.where(connected, (source + ap_sum) / safe, 0.0)
 
 
 def explicit_pressure(
@@ -142,7 +156,7 @@ def pressure_acceleration(pressure: Tensor, density: Tensor, mass: Tensor, geome
     """
     pairs = geometry.pairs
     p_over_rho_sq = pressure / (density * density)
-    coeff = -gather_rows(mass, pairs.sender) * (
+    coeff = gather_rows(-mass, pairs.sender) * (
         gather_rows(p_over_rho_sq, pairs.receiver) + gather_rows(p_over_rho_sq, pairs.sender)
     )
     return sum_over_neighbours(scaled_rows(coeff, geometry.grad_w_ij), pairs, pressure.shape[0])

@@ -34,9 +34,10 @@ from torchsph.eisph.particle_walls import WallState, adami_wall_state
 from torchsph.eisph.config import EISPHConfig, WallSlip
 from torchsph.eisph.forces import viscous_acceleration
 from torchsph.eisph.map_boundaries import MapContact, boundary_pressure_sums
-from torchsph.eisph.pressure import jacobi_sweep, poisson_system, pressure_acceleration
+from torchsph.eisph.pressure import jacobi_diagonal, jacobi_update, poisson_system, pressure_acceleration
 from torchsph.particles.state import ParticleState
 from torchsph.sph.operators import PairGeometry
+from torchsph.sph.scatter import weighted_senders
 
 __all__ = ["AdamiWalls", "NonPressureAcceleration", "PressureInputs", "PressureStage", "ExplicitPressure",
            "PressureGradientAcceleration"]
@@ -192,13 +193,39 @@ class ExplicitPressure(nn.Module):
         if cfg.free_surface:
             threshold = cfg.surface_threshold(state.dim)
             fade = ((inputs.position_divergence - (threshold - 0.25)) / 0.5).clamp(0.0, 1.0)
+        fluid = state.is_fluid
+        # The system is the same in every sweep: its diagonal and its weights' product are made once.
+        diagonal = jacobi_diagonal(system.a_sum)
+        weighted = weighted_senders(system.a_ij, system.pairs)
         pressure = previous
+        if boundary is None and fade is not None and cfg.pressure_relaxation == 1.0 and cfg.min_pressure is None:
+            return self._faded_sweeps(system.source, weighted, diagonal, fade, fluid, previous)
         for sweep in range(cfg.pressure_sweeps):
-            terms = (boundary_pressure_sums(pressure, inputs.density_star, g, inputs.rest_density, boundary,
-                                            clamp=cfg.free_surface) if boundary is not None else (None, None))
-            swept = self._constrain(jacobi_sweep(system, pressure, *terms), pressure, fade, state)
+            ap_sum = weighted(pressure)
+            sweep_diagonal = diagonal
+            if boundary is not None:
+                weight, pressure_sum = boundary_pressure_sums(pressure, inputs.density_star, g, inputs.rest_density,
+                                                              boundary, clamp=cfg.free_surface)
+                ap_sum = ap_sum + pressure_sum
+                sweep_diagonal = jacobi_diagonal(system.a_sum + weight)
+            swept = self._constrain(jacobi_update(system.source, ap_sum, *sweep_diagonal), pressure, fade, state)
             # Walls keep the pressure extrapolated from p^n through every sweep.
-            pressure = swept if sweep == cfg.pressure_sweeps - 1 else torch.where(state.is_fluid, swept, previous)
+            pressure = swept if sweep == cfg.pressure_sweeps - 1 else torch.where(fluid, swept, previous)
+        return pressure
+
+    def _faded_sweeps(self, source: Tensor, weighted, diagonal: tuple[Tensor, Tensor], fade: Tensor, fluid: Tensor,
+                      previous: Tensor) -> Tensor:
+        """The sweeps with only the free-surface fade after each (no relaxation, clamp or map boundary):
+        ``jacobi_update``, the fade and the walls' ``previous`` folded into one selection per sweep
+        (0 times the fade is 0, so the values are the loop's)."""
+        connected, safe = diagonal
+        swept = connected & fluid
+        held = torch.where(fluid, 0.0, previous)
+        pressure = previous
+        for sweep in range(self.config.pressure_sweeps):
+            faded = (source + weighted(pressure)) / safe * fade
+            last = sweep == self.config.pressure_sweeps - 1
+            pressure = torch.where(connected, faded, 0.0) if last else torch.where(swept, faded, held)
         return pressure
 
     def _constrain(self, pressure: Tensor, previous: Tensor, fade: Tensor | None, state: ParticleState) -> Tensor:

@@ -11,13 +11,17 @@ keeps ``index_add``.
 
 from __future__ import annotations
 
+from typing import Callable
+
 from torch import Tensor
 
-from torchsph.backend import gather_rows, receiver_sum, weighted_sender_sum
+from torchsph.backend import (gather_rows, receiver_sum, tracks_derivatives, weighted_sender_matrix,
+                              weighted_sender_sum)
 from torchsph.neighbours.csr import receiver_row_pointer
 from torchsph.neighbours.pairs import NeighbourPairs
 
-__all__ = ["sum_over_neighbours", "sum_weighted_senders", "receiver_row_pointer", "prepare_compiled_sums"]
+__all__ = ["sum_over_neighbours", "sum_weighted_senders", "weighted_senders", "receiver_row_pointer",
+           "prepare_compiled_sums"]
 
 
 def sum_over_neighbours(values_ij: Tensor, pairs: NeighbourPairs, num_particles: int) -> Tensor:
@@ -49,6 +53,26 @@ def sum_weighted_senders(weight_ij: Tensor, values: Tensor, pairs: NeighbourPair
     gathered = gather_rows(values, pairs.sender)
     weights = weight_ij if values.dim() == 1 else weight_ij.unsqueeze(1)
     return sum_over_neighbours(weights * gathered, pairs, values.shape[0])
+
+
+def weighted_senders(weight_ij: Tensor, pairs: NeighbourPairs) -> Callable[[Tensor], Tensor]:
+    """``values -> sum_weighted_senders(weight_ij, values, pairs)`` for the same weights and many values
+    (the sweeps of one Jacobi solve): where the backend serves it, the CSR matrix of the weights is
+    made once (the same products, bitwise); elsewhere each call is ``sum_weighted_senders``."""
+    matrix = None
+    if _serves(weight_ij, pairs, pairs.num_particles):
+        receiver_row_pointer(pairs)
+        matrix = weighted_sender_matrix(weight_ij, pairs.sender, pairs.num_particles, pairs.index_cache)
+    if matrix is None:
+        return lambda values: sum_weighted_senders(weight_ij, values, pairs)
+
+    def product(values: Tensor) -> Tensor:
+        if (values.dtype != weight_ij.dtype or values.device != weight_ij.device
+                or values.shape[0] != pairs.num_particles or tracks_derivatives(values)):
+            return sum_weighted_senders(weight_ij, values, pairs)
+        return matrix @ values
+
+    return product
 
 
 def prepare_compiled_sums(pairs: NeighbourPairs) -> tuple[Tensor, ...]:
