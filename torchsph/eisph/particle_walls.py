@@ -70,23 +70,18 @@ def adami_wall_state(
         send = gather_rows(pairs.sender, idx)
         w = gather_rows(geometry.w_ij, idx)
         r_wf = gather_rows(pairs.r_ij, idx)
-    values = torch.cat(
-        [
-            w.unsqueeze(1),
-            (gather_rows(pressure, send) * w).unsqueeze(1),
-            scaled_rows(gather_rows(density, send) * w, r_wf),
-            scaled_rows(w, gather_rows(velocity, send)),
-        ],
-        dim=1,
-    )
+    # One gather of the senders' fields [p, rho, u]; their products with W_wf are the sums' columns.
+    sender_fields = gather_rows(torch.cat([pressure.unsqueeze(1), density.unsqueeze(1), velocity], dim=1), send)
+    weighted = w.unsqueeze(1) * sender_fields
+    values = torch.cat([w.unsqueeze(1), weighted[:, :1], weighted[:, 1:2] * r_wf, weighted[:, 2:]], dim=1)
     # Compiled: a sum over every pair (CSR where the compiled step prepared it); eager: the subset.
     sums = (sum_over_neighbours(values, pairs, n) if torch.compiler.is_compiling()
             else velocity.new_zeros((n, 2 + 2 * d)).index_add(0, recv, values))
     w_sum = sums[:, 0]
     has_fluid = w_sum > 0
-    safe = torch.where(has_fluid, w_sum, torch.ones_like(w_sum))
+    safe = torch.where(has_fluid, w_sum, 1.0)
     hydrostatic = rowwise_dot(body_acceleration, sums[:, 2:2 + d])
-    p_wall = torch.where(has_fluid, (sums[:, 1] + hydrostatic) / safe, torch.zeros_like(w_sum))
+    p_wall = torch.where(has_fluid, (sums[:, 1] + hydrostatic) / safe, 0.0)
     smoothed = sums[:, 2 + d:] / safe.unsqueeze(1)
     ghost = where_rows(has_fluid, 2.0 * velocity - smoothed, velocity)
     return WallState(pressure=p_wall, ghost_velocity=ghost)

@@ -116,6 +116,8 @@ def wall_contact(state: ParticleState, pairs: NeighbourPairs, distance: float, *
             if use is not None:
                 deficit = torch.where(use, deficit, torch.zeros_like(deficit))
             touching = (deficit > 0).to(x.dtype)
+            if use is None and weight is not None and not bool(touching.any()):
+                break  # nothing within r_c: the move's remaining passes would add zeros
             weight = touching if weight is None else torch.maximum(weight, touching)
             # A particle exactly on a wall particle has no direction to be pushed along (that pair adds nothing).
             safe = torch.where(dist > 0, dist, torch.ones_like(dist))
