@@ -35,8 +35,8 @@ __all__ = ["gather_rows", "gather_values", "scaled_rows", "where_rows", "true_in
 def complex_rows(rows: Tensor, dtypes: tuple[torch.dtype, ...] = (torch.float32, torch.float64)) -> Tensor | None:
     """``rows`` ``[M, 2]`` as ``[M]`` complex numbers (a view), or ``None`` where that does not apply
     (torch.compile, another dtype or shape, a layout a complex view cannot take)."""
-    if (rows.dim() != 2 or rows.shape[1] != 2 or rows.dtype not in dtypes or torch.compiler.is_compiling()
-            or rows.stride(1) != 1 or rows.stride(0) % 2 or rows.storage_offset() % 2):
+    if (rows.dim() != 2 or rows.shape[1] != 2 or rows.dtype not in dtypes or rows.stride(1) != 1
+            or rows.stride(0) % 2 or rows.storage_offset() % 2 or torch.compiler.is_compiling()):
         return None
     return torch.view_as_complex(rows)
 
@@ -53,10 +53,12 @@ def gather_values(values: Tensor, index: Tensor, *, out: Tensor | None = None) -
     With several threads and at least ``2^15`` indices, ``gather`` on ``values`` expanded to one row
     per thread. The same values, bitwise; differentiable with respect to ``values`` (without ``out``).
     """
+    size = index.shape[0]
+    if size < _PARALLEL_GATHER or values.dim() != 1:
+        return reference.gather_values(values, index, out=out)
     # A graph being traced keeps index_select (get_num_threads cannot be traced).
     threads = 1 if torch.compiler.is_compiling() else torch.get_num_threads()
-    size = index.shape[0]
-    if threads < 2 or size < _PARALLEL_GATHER or values.dim() != 1:
+    if threads < 2:
         return reference.gather_values(values, index, out=out)
     body = size - size % threads
     rows = values.expand(threads, -1)

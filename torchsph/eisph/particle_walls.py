@@ -93,7 +93,8 @@ _ROWS_FROM_PAIRS = 100_000
 
 def _wall_fluid_mask(pairs: NeighbourPairs, is_fluid: Tensor) -> Tensor:
     """``[E]`` bool: the pair's receiver is a wall particle and its sender a fluid one."""
-    return ~gather_rows(is_fluid, pairs.receiver) & gather_rows(is_fluid, pairs.sender)
+    # False < True: one comparison for the negation and the conjunction.
+    return gather_rows(is_fluid, pairs.receiver) < gather_rows(is_fluid, pairs.sender)
 
 
 def wall_fluid_pairs(pairs: NeighbourPairs, is_fluid: Tensor) -> Tensor:

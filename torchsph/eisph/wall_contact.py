@@ -81,7 +81,7 @@ def wall_contact(state: ParticleState, pairs: NeighbourPairs, distance: float, *
         travel = where_rows(fluid, _offset(pairs, x_end, previous_position), 0.0)
     travel_length = torch.linalg.vector_norm(travel, dim=-1)
     receiver, sender = pairs.receiver, pairs.sender
-    fluid_wall = gather_rows(fluid, receiver) & ~gather_rows(fluid, sender)
+    fluid_wall = gather_rows(fluid, receiver) > gather_rows(fluid, sender)  # fluid receiver, wall sender
     if not torch.compiler.is_compiling():
         # Only the fluid-wall pairs that the path can bring within reach (a small subset of the list).
         idx = true_indices(fluid_wall)
