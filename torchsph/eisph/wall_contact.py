@@ -115,12 +115,12 @@ def wall_contact(state: ParticleState, pairs: NeighbourPairs, distance: float, *
             deficit = (distance - dist).clamp_min(0.0)
             if use is not None:
                 deficit = torch.where(use, deficit, torch.zeros_like(deficit))
-            touching = (deficit > 0).to(x.dtype)
+            touching = deficit > 0
             if use is None and weight is not None and not bool(touching.any()):
                 break  # nothing within r_c: the move's remaining passes would add zeros
-            weight = touching if weight is None else torch.maximum(weight, touching)
+            weight = touching if weight is None else weight | touching  # has the pair touched in any pass
             # A particle exactly on a wall particle has no direction to be pushed along (that pair adds nothing).
-            safe = torch.where(dist > 0, dist, torch.ones_like(dist))
+            safe = torch.where(dist > 0, dist, 1.0)
             push = x.new_zeros((n, d)).index_add(0, receiver, (deficit / safe).unsqueeze(1) * r)
             x = x + push
             pushed = pushed + push
@@ -142,7 +142,8 @@ def wall_contact(state: ParticleState, pairs: NeighbourPairs, distance: float, *
     outward_length = torch.linalg.vector_norm(outward, dim=-1)
     direction = torch.where((outward_length > 0).unsqueeze(1), outward, pushed)
     length = torch.linalg.vector_norm(direction, dim=-1)
-    normal = direction / torch.where(length > 0, length, torch.ones_like(length)).unsqueeze(1)
+    normal = direction / torch.where(length > 0, length, 1.0).unsqueeze(1)
+    weight = weight.to(x.dtype)
     wall_velocity = x.new_zeros((n, d)).index_add(0, receiver, weight.unsqueeze(1) * gather_rows(state.velocity, sender))
     contacts = x.new_zeros(n).index_add(0, receiver, weight)
     wall_velocity = wall_velocity / contacts.clamp_min(1.0).unsqueeze(1)
