@@ -572,3 +572,31 @@ def test_the_default_step_reads_no_wall_wall_pair(dam_break_8) -> None:
     assert normalised.reads_wall_pairs
     assert step.replace(learned_acceleration=torch.nn.Identity()).reads_wall_pairs
     assert step.replace(pressure_stage=lambda inputs: inputs.previous_pressure).reads_wall_pairs
+
+
+def test_faded_sweeps_equal_the_general_sweep_loop() -> None:
+    """With only the free-surface fade after each sweep the stage folds the update, the fade and the
+    walls' pressure into one selection per sweep: the pressures of the general loop (forced here by a
+    clamp that never acts), bitwise, on a dam break with walls, a free surface and a pressure field."""
+    from torchsph.eisph.stages import ExplicitPressure
+
+    scene = build_scene(DamBreakConfig(resolution=10))
+    step = build_step(scene)
+    state = scene.state
+    fluid = state.is_fluid
+    g = torch.Generator().manual_seed(5)
+    state = state.replace(pressure=torch.where(fluid, 500.0 * torch.rand(state.num_particles, generator=g,
+                                                                         dtype=F64), 0.0),
+                          position=torch.where(fluid.unsqueeze(1), jitter(state.position, 0.02 * scene.kernel.smoothing_length, torch.Generator().manual_seed(2)),
+                                               state.position))
+    pairs = _pairs(scene, state)
+    captured = []
+    hook = step.pressure.register_forward_hook(lambda module, args, out: captured.append(args[0]))
+    step.acceleration(state, pairs, 1e-3)
+    hook.remove()
+    inputs = captured[0]
+    folded = ExplicitPressure(step.config)(inputs)
+    general = ExplicitPressure(dataclasses.replace(step.config, min_pressure=-1e300))(inputs)
+    assert step.config.free_surface and step.config.pressure_sweeps > 1
+    assert bool((folded != 0).any()) and bool((inputs.position_divergence < 1.5).any())  # a surface, a field
+    assert torch.equal(folded, general)

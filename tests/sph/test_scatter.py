@@ -7,7 +7,7 @@ import torch
 
 from torchsph.backend import fast_paths_enabled
 from torchsph.neighbours import NeighbourPairs, find_pairs
-from torchsph.sph.scatter import sum_over_neighbours
+from torchsph.sph.scatter import sum_over_neighbours, sum_weighted_senders, weighted_senders
 
 # The CSR products are the CPU fast path: tests of their internals do not apply to the reference path.
 fast_path_only = pytest.mark.skipif(not fast_paths_enabled(), reason="tests the CPU fast path (reference forced)")
@@ -122,3 +122,22 @@ def test_unsorted_pairs_prepare_no_compiled_sums():
                               pairs.num_particles, pairs.cutoff)
     assert prepare_compiled_sums(shuffled) == ()
     assert shuffled.index_cache.row_pointer is False  # no row pointer: the compiled sums keep index_add
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("columns", [(), (3,)])
+def test_weighted_senders_is_sum_weighted_senders_for_each_value(dtype, columns):
+    """The product made once for many values (a Jacobi solve's sweeps) gives each value's
+    ``sum_weighted_senders``, bitwise, on either path; values with a derivative get their gradient."""
+    pairs = _cloud(dtype=dtype)
+    g = torch.Generator().manual_seed(4)
+    weight = torch.randn(pairs.num_pairs, generator=g, dtype=dtype)
+    product = weighted_senders(weight, pairs)
+    for _ in range(3):
+        values = torch.randn(pairs.num_particles, *columns, generator=g, dtype=dtype)
+        assert torch.equal(product(values), sum_weighted_senders(weight, values, pairs))
+    traced = torch.randn(pairs.num_particles, *columns, generator=g, dtype=dtype, requires_grad=True)
+    product(traced).sum().backward()
+    expected = torch.zeros_like(traced).index_add(0, pairs.sender, (weight if not columns else weight[:, None])
+                                                  .expand(pairs.num_pairs, *columns))
+    torch.testing.assert_close(traced.grad, expected)
