@@ -35,8 +35,9 @@ __all__ = ["gather_rows", "gather_values", "scaled_rows", "where_rows", "true_in
 def complex_rows(rows: Tensor, dtypes: tuple[torch.dtype, ...] = (torch.float32, torch.float64)) -> Tensor | None:
     """``rows`` ``[M, 2]`` as ``[M]`` complex numbers (a view), or ``None`` where that does not apply
     (torch.compile, another dtype or shape, a layout a complex view cannot take)."""
-    if (rows.dim() != 2 or rows.shape[1] != 2 or rows.dtype not in dtypes or rows.stride(1) != 1
-            or rows.stride(0) % 2 or rows.storage_offset() % 2 or torch.compiler.is_compiling()):
+    # Under torch.compile the layout tests would break the graph: the compile test comes before them.
+    if (rows.dim() != 2 or rows.shape[1] != 2 or rows.dtype not in dtypes or torch.compiler.is_compiling()
+            or rows.stride(1) != 1 or rows.stride(0) % 2 or rows.storage_offset() % 2):
         return None
     return torch.view_as_complex(rows)
 
