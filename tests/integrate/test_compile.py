@@ -138,6 +138,7 @@ def test_padding_adds_exact_zeros_in_eager(tiny, monkeypatch) -> None:
     # CSR product): the padding's terms then add exact zeros after the real ones.
     monkeypatch.setattr(scatter, "receiver_sum", lambda *args: None)
     monkeypatch.setattr(scatter, "weighted_sender_sum", lambda *args: None)
+    monkeypatch.setattr(scatter, "weighted_sender_matrix", lambda *args: None)
     pairs = _pairs(tiny, 1)(tiny.state.position)
     buffer = PairBuffer(factor=1.5)
     padded = buffer.pack(pairs)

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from torchsph.backend import gather_rows, scaled_rows, true_indices, where_rows
+from torchsph.backend import gather_rows, true_indices, where_rows
 from torchsph.neighbours.csr import receiver_row_pointer
 from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.sph.operators import PairGeometry, rowwise_dot
