@@ -194,8 +194,9 @@ class ExplicitPressure(nn.Module):
             threshold = cfg.surface_threshold(state.dim)
             fade = ((inputs.position_divergence - (threshold - 0.25)) / 0.5).clamp(0.0, 1.0)
         fluid = state.is_fluid
-        # The system is the same in every sweep: its diagonal and its weights' product are made once.
-        diagonal = jacobi_diagonal(system.a_sum)
+        # The system is the same in every sweep: its diagonal (without map boundaries, whose weights
+        # join it per sweep) and its weights' product are made once.
+        diagonal = jacobi_diagonal(system.a_sum) if boundary is None else None
         weighted = weighted_senders(system.a_ij, system.pairs)
         pressure = previous
         if boundary is None and fade is not None and cfg.pressure_relaxation == 1.0 and cfg.min_pressure is None:
@@ -203,7 +204,7 @@ class ExplicitPressure(nn.Module):
         for sweep in range(cfg.pressure_sweeps):
             ap_sum = weighted(pressure)
             sweep_diagonal = diagonal
-            if boundary is not None:
+            if boundary is not None:  # map boundaries: their weight joins the diagonal in every sweep
                 weight, pressure_sum = boundary_pressure_sums(pressure, inputs.density_star, g, inputs.rest_density,
                                                               boundary, clamp=cfg.free_surface)
                 ap_sum = ap_sum + pressure_sum
