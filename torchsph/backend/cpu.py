@@ -35,6 +35,7 @@ __all__ = ["gather_rows", "gather_values", "scaled_rows", "where_rows", "true_in
 def complex_rows(rows: Tensor, dtypes: tuple[torch.dtype, ...] = (torch.float32, torch.float64)) -> Tensor | None:
     """``rows`` ``[M, 2]`` as ``[M]`` complex numbers (a view), or ``None`` where that does not apply
     (torch.compile, another dtype or shape, a layout a complex view cannot take)."""
+    # Under torch.compile the layout tests would break the graph: the compile test comes before them.
     if (rows.dim() != 2 or rows.shape[1] != 2 or rows.dtype not in dtypes or torch.compiler.is_compiling()
             or rows.stride(1) != 1 or rows.stride(0) % 2 or rows.storage_offset() % 2):
         return None
@@ -53,10 +54,12 @@ def gather_values(values: Tensor, index: Tensor, *, out: Tensor | None = None) -
     With several threads and at least ``2^15`` indices, ``gather`` on ``values`` expanded to one row
     per thread. The same values, bitwise; differentiable with respect to ``values`` (without ``out``).
     """
+    size = index.shape[0]
+    if size < _PARALLEL_GATHER or values.dim() != 1:
+        return reference.gather_values(values, index, out=out)
     # A graph being traced keeps index_select (get_num_threads cannot be traced).
     threads = 1 if torch.compiler.is_compiling() else torch.get_num_threads()
-    size = index.shape[0]
-    if threads < 2 or size < _PARALLEL_GATHER or values.dim() != 1:
+    if threads < 2:
         return reference.gather_values(values, index, out=out)
     body = size - size % threads
     rows = values.expand(threads, -1)
@@ -84,10 +87,16 @@ def gather_rows(values: Tensor, index: Tensor) -> Tensor:
     return torch.view_as_real(gather_values(z, index))
 
 
+# float64 rows up to this many are scaled as complex numbers too; above it the broadcast, which
+# torch splits across threads, costs less than a complex128-by-float64 product (docs/performance.md §6).
+_COMPLEX_FLOAT64_ROWS = 1 << 16
+
+
 def scaled_rows(scale: Tensor, vectors: Tensor) -> Tensor:
-    """``scale[..., None] * vectors``; 2D float32 vectors scaled as complex numbers. float64 keeps the
-    broadcast, which costs less there than a complex128-by-float64 product. Differentiable in both."""
-    z = complex_rows(vectors, (torch.float32,)) if scale.dtype == vectors.dtype and scale.dim() == 1 else None
+    """``scale[..., None] * vectors``; 2D float32 vectors, and float64 ones up to ``2^16`` rows, scaled as
+    complex numbers. Differentiable in both."""
+    dtypes = (torch.float32, torch.float64) if vectors.shape[0] <= _COMPLEX_FLOAT64_ROWS else (torch.float32,)
+    z = complex_rows(vectors, dtypes) if scale.dtype == vectors.dtype and scale.dim() == 1 else None
     if z is None:
         return reference.scaled_rows(scale, vectors)
     return torch.view_as_real(z * scale)
