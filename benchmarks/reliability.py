@@ -458,8 +458,9 @@ def _run_faults(points: int) -> list[FaultResult]:
     from torchsph.trajectory import LoopCheckpoint
 
     frames = 24
+    # A checkpoint after every frame, so a kill lands after a chosen checkpointed frame.
     argv = ["run", "dam-break", "--resolution", "10", "--t-end", "0.12", "--frames", str(frames), "--quiet",
-            "--out", "r.h5"]
+            "--out", "r.h5", "--checkpoint-interval", "0"]
     results = []
     with tempfile.TemporaryDirectory(prefix="torchsph-faults-") as tmp:
         cwd = Path(tmp)

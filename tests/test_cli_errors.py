@@ -42,6 +42,8 @@ BAD_INPUTS = [
     (["run", "dam-break", "--frames", "0"], "--frames"),
     (["run", "dam-break", "--frames", "-3"], "--frames"),
     (["run", "dam-break", "--max-steps", "-1"], "--max-steps"),
+    (["run", "dam-break", "--checkpoint-interval", "-1"], "--checkpoint-interval must be >= 0.0"),
+    (["run", "dam-break", "--checkpoint-interval", "inf"], "--checkpoint-interval"),
     (["run", "dam-break", "--resolution", "0"], "--resolution"),
     (["run", "dam-break", "--resolution", "-5"], "--resolution"),
     (["run", "dam-break", "--resolution", "2"], "dam-break.resolution must be an integer >= 4"),  # the case's rule

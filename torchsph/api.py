@@ -94,6 +94,10 @@ def check_dtype(dtype: torch.dtype | str | None) -> torch.dtype | None:
     return resolved
 
 
+#: the least wall time [s] between two committed run checkpoints (``run(checkpoint_interval=...)``): a
+#: checkpoint every frame would cost a short run a tenth of its time, and a Ctrl-C commits the last one anyway
+CHECKPOINT_INTERVAL = 2.0
+
 RECIPE_FILE_NAME = "recipe.toml"  # a dataset directory's recipe (datasets/<name>/recipe.toml)
 
 
@@ -181,12 +185,15 @@ def run(
     device: torch.device | str | None = None,
     dtype: torch.dtype | str | None = None,
     overwrite: bool = False,
+    checkpoint_interval: float = CHECKPOINT_INTERVAL,
     **overrides: Any,
 ) -> RunResult:
     """Run a built-in scene (``"dam-break"``), a scene file or a config.
 
-    With ``out``, frames stream into ``<out>.partial`` (one frame in memory at a time) and, after each
-    frame, a checkpoint of the loop goes to ``<out>.resume.pt`` (``checkpoint_path``); a clean finish
+    With ``out``, frames stream into ``<out>.partial`` (one frame in memory at a time) and, after a
+    frame, a checkpoint of the loop goes to ``<out>.resume.pt`` (``checkpoint_path``): after the first
+    frame, then at most every ``checkpoint_interval`` seconds of wall time, and at an interruption
+    (Ctrl-C, a failed write) the last frame's; a clean finish
     moves the partial file onto ``out`` and deletes the checkpoint. An interrupted run (Ctrl-C, a
     kill, a lost machine) leaves both; ``resume=True`` continues it from its last complete frame,
     with frames and steps bitwise identical to an uninterrupted run (on CPU with the same thread
@@ -223,6 +230,9 @@ def run(
             written from another config, another ``frame_interval``/``frame_count`` or ``max_steps``
             (the summary's ``request``), a file there that is not a run file, or a PNG beside it with
             no run file, is refused before the scene is built; the same run is rerun in place.
+        checkpoint_interval: the least wall time [s] between two committed checkpoints (>= 0; 0: after
+            every frame). A checkpoint costs a few milliseconds (the frames made durable, the loop's
+            state saved); a kill or a lost machine redoes at most this much computing on a resume.
         **overrides: scene keys (``resolution=30``) and solver keys (``kernel="cubic_spline"``).
 
     Without ``resume``, an earlier partial file and checkpoint at ``out`` are replaced. One process at a
@@ -250,6 +260,7 @@ def run(
         frame_count = integer("frame_count", frame_count, 1)
     if max_steps is not None:
         max_steps = integer("max_steps", max_steps, 0)
+    checkpoint_interval = finite_float("checkpoint_interval", checkpoint_interval, minimum=0.0)
     if out is not None:
         require(not Path(out).is_dir(), "out", "a run file path, not a directory", str(out))
         require(Path(out).suffix.lower() not in (".png", ".xdmf"), "out",
@@ -282,12 +293,13 @@ def run(
         check_replaceable(out, config=config_to_dict(config), request=request, pictures=(out.with_suffix(".png"),),
                           overwrite=overwrite, resume=resume)
         return _run(config, out, request, frame_interval=frame_interval, frame_count=frame_count,
-                    progress=progress, max_steps=max_steps, resume=resume, keep_frames=keep_frames, device=device)
+                    progress=progress, max_steps=max_steps, resume=resume, keep_frames=keep_frames, device=device,
+                    checkpoint_interval=checkpoint_interval)
 
 
 def _run(config: object, out: Path | None, request: dict, *, frame_interval: float | None, frame_count: int | None,
          progress: bool, max_steps: int | None, resume: bool, keep_frames: bool,
-         device: torch.device | None) -> RunResult:
+         device: torch.device | None, checkpoint_interval: float = 0.0) -> RunResult:
     """``run`` after its checks (and, writing ``out``, holding its lock)."""
     built = build_scene(config, device=device)
     check_run_memory(built.state.num_particles, built.state.dim, built.solver, shifting=_shifting(config),
@@ -304,7 +316,8 @@ def _run(config: object, out: Path | None, request: dict, *, frame_interval: flo
     output_file = None
     if out is not None:
         output_file = open_run_file(out, particle_type=built.state.kind[built.state.particle_id.argsort()],
-                                    config=config_to_dict(config), resume=resume, device=like.device)
+                                    config=config_to_dict(config), resume=resume, device=like.device,
+                                    checkpoint_interval=checkpoint_interval)
     checkpoint = None if output_file is None else output_file.checkpoint
     frames: list[Frame] | None = None
     if keep_frames:

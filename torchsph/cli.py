@@ -130,6 +130,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--json", action="store_true", help="print the summary as JSON")
     run.add_argument("--overwrite", action="store_true",
                      help="replace the run file and its pictures even if another scene or config wrote them")
+    run.add_argument("--checkpoint-interval", type=float, metavar="SECONDS", default=None,
+                     help="least wall time between two checkpoints of the run (OUT.resume.pt), >= 0; 0: after "
+                          "every frame (default 2). Ctrl-C keeps every frame written; a kill redoes at most "
+                          "this much on --resume")
     run.add_argument("--resume", action="store_true",
                      help="continue an interrupted run from its last complete frame (OUT.partial and "
                           "OUT.resume.pt), bitwise as if uninterrupted; same scene, options and --frames; "
@@ -249,10 +253,12 @@ def _check_run_options(args: argparse.Namespace) -> None:
         integer("--max-steps", args.max_steps, 0)
     if args.resolution is not None:
         integer("--resolution", args.resolution, 1)  # each scene's config holds its own, higher minimum
+    if args.checkpoint_interval is not None:
+        finite_float("--checkpoint-interval", args.checkpoint_interval, minimum=0.0)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from torchsph.api import resolve_config, run
+    from torchsph.api import CHECKPOINT_INTERVAL, resolve_config, run
     from torchsph.io.resume import OutputExists
     from torchsph.scene.files import config_to_toml, scene_name
 
@@ -267,8 +273,10 @@ def _run(args: argparse.Namespace) -> int:
     out, field, frames = _output(args, config, name)
     _output_file(field, out, run_file=True)
     try:
+        interval = CHECKPOINT_INTERVAL if args.checkpoint_interval is None else args.checkpoint_interval
         result = run(config, out=out, frame_count=frames, progress=not args.quiet, resume=args.resume,
-                     max_steps=args.max_steps, device=device, dtype=args.dtype, overwrite=args.overwrite)
+                     max_steps=args.max_steps, device=device, dtype=args.dtype, overwrite=args.overwrite,
+                     checkpoint_interval=interval)
     except OutputExists as exc:
         raise exc.asking("--overwrite") from None
     except KeyboardInterrupt:

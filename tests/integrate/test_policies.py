@@ -157,6 +157,42 @@ def test_resumable_output_checkpoints_every_k_frames_after_syncing(scene, tmp_pa
     assert not ResumableOutput(_Writer(), tmp_path / "none.pt", None).interrupt()  # nothing counts its frames
 
 
+def test_resumable_output_holds_checkpoints_within_its_interval_and_commits_the_last_at_an_interruption(
+        scene, tmp_path, monkeypatch) -> None:
+    clock = {"now": 100.0}
+    monkeypatch.setattr("torchsph.io.resume.time.monotonic", lambda: clock["now"])
+    writer = _Writer()
+    output = ResumableOutput(writer, tmp_path / "c.pt", None, min_interval=2.0)
+    for frames in range(1, 6):  # 0.5 s of wall time a frame
+        output.save(_checkpoint(scene, frames))
+        clock["now"] += 0.5
+    # the first frame's at once; the next 2 s after it (frame 5); the ones between are held
+    assert writer.synced == 2 and LoopCheckpoint.load(tmp_path / "c.pt").frames == 5
+    output.save(_checkpoint(scene, 6))
+    assert LoopCheckpoint.load(tmp_path / "c.pt").frames == 5
+    assert output.interrupt() and writer.state == "suspended"
+    assert writer.synced == 3 and LoopCheckpoint.load(tmp_path / "c.pt").frames == 6  # nothing written is lost
+    assert output.saved_frames == 6
+
+
+def test_resumable_output_keeps_the_last_committed_checkpoint_when_the_held_one_cannot_be_written(
+        scene, tmp_path, monkeypatch) -> None:
+    clock = {"now": 0.0}
+    monkeypatch.setattr("torchsph.io.resume.time.monotonic", lambda: clock["now"])
+    output = ResumableOutput(_Writer(), tmp_path / "c.pt", None, min_interval=10.0)
+    output.save(_checkpoint(scene, 1))
+    output.save(_checkpoint(scene, 2))
+
+    def no_room(self, path):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(LoopCheckpoint, "save", no_room)
+    assert output.interrupt()
+    assert output.saved_frames == 1
+    monkeypatch.undo()
+    assert LoopCheckpoint.load(tmp_path / "c.pt").frames == 1
+
+
 def test_simulate_takes_the_step_to_integrate(scene) -> None:
     from torchsph.integrate.loop import simulate
 

@@ -259,12 +259,37 @@ def test_cli_resume_flag(tmp_path, capsys) -> None:
 # ---------------------------------------------------------------------------------------------- a real kill
 
 
+def test_a_run_killed_within_its_checkpoint_interval_redoes_those_frames_bitwise(straight, tmp_path) -> None:
+    """A process that dies without cleaning up (``os._exit``, as a kill) within its checkpoint interval
+    leaves only the first frame's checkpoint: the resume redoes the frames after it, to the straight run."""
+    out = tmp_path / "run.h5"
+    code = (f"import os, torchsph\n"
+            f"from torchsph.io.runfile import RunFileWriter\n"
+            f"append = RunFileWriter.append\n"
+            f"def dying(self, frame):\n"
+            f"    append(self, frame)\n"
+            f"    if self.num_frames == 7:\n"
+            f"        os._exit(9)\n"
+            f"RunFileWriter.append = dying\n"
+            f"torchsph.api._save_pictures = lambda *args: None\n"
+            f"torchsph.run('dam-break', out={str(out)!r}, checkpoint_interval=1e6, **{CASE!r})\n")
+    env = {**os.environ, "OMP_NUM_THREADS": str(torch.get_num_threads())}
+    assert subprocess.run([sys.executable, "-c", code], env=env, timeout=300).returncode == 9
+    assert LoopCheckpoint.load(checkpoint_path(out)).frames == 1
+    with h5py.File(partial_path(out), "r") as f:
+        assert f["time"].shape[0] == 7
+    result = torchsph.run("dam-break", out=out, resume=True, **CASE)
+    assert result.summary["resumed_from_frame"] == 0
+    _assert_same_run_file(out, straight["dam-break"][0])
+    assert _leftovers(tmp_path) == []
+
+
 def test_a_killed_run_resumes_to_the_straight_result(straight, tmp_path) -> None:
     """SIGKILL a run in a subprocess after its first frames: no ``finally`` runs, yet the partial file
     and checkpoint it leaves let a resume finish it bitwise."""
     out = tmp_path / "run.h5"
     # 3x longer than CASE (150 steps): the kill lands mid-run; the first 10 frames are CASE's
-    kwargs = dict(resolution=8, t_end=0.06, frame_interval=0.002)
+    kwargs = dict(resolution=8, t_end=0.06, frame_interval=0.002, checkpoint_interval=0.0)  # a checkpoint a frame
     code = f"import torchsph; torchsph.run('dam-break', out={str(out)!r}, **{kwargs!r})"
     # the same thread count as this process: reductions then add up in the same order
     env = {**os.environ, "OMP_NUM_THREADS": str(torch.get_num_threads())}

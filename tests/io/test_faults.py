@@ -32,8 +32,9 @@ UNEQUAL_SUMMARY = ("wall_time_s", "particle_steps_per_s", "resumed", "resumed_fr
 
 
 def _argv(out: Path, *extra: str) -> list[str]:
+    # A checkpoint after every frame: a kill then lands after a chosen checkpointed frame.
     return ["run", "dam-break", "--resolution", str(RESOLUTION), "--t-end", str(T_END), "--frames", str(FRAMES),
-            "--out", str(out), "--quiet", *extra]
+            "--out", str(out), "--quiet", "--checkpoint-interval", "0", *extra]
 
 
 @pytest.fixture(scope="module")
@@ -203,7 +204,8 @@ def test_a_checkpoint_that_cannot_be_written_keeps_the_previous_one(straight, tm
     out = tmp_path / "run.h5"
     fail_at(monkeypatch, LoopCheckpoint, "save", 8, RuntimeError("[enforce fail at inline_container.cc] unexpected pos"))
     with pytest.raises(WriteError) as failed:
-        torchsph.run("dam-break", out=out, resolution=RESOLUTION, t_end=T_END, frame_count=FRAMES)
+        torchsph.run("dam-break", out=out, resolution=RESOLUTION, t_end=T_END, frame_count=FRAMES,
+                     checkpoint_interval=0.0)
     assert f"could not write the checkpoint {checkpoint_path(out)}" in str(failed.value)
     assert "(8 complete frames)" in str(failed.value)
     assert LoopCheckpoint.load(checkpoint_path(out)).frames == 8

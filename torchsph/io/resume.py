@@ -17,9 +17,11 @@ and how to continue.
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import os
+import time
 from pathlib import Path
 from typing import Callable, Generic, Protocol, TypeVar
 
@@ -67,25 +69,42 @@ class ResumableOutput(Generic[W]):
     """
 
     def __init__(self, writer: W, checkpoint_file: Path, checkpoint: LoopCheckpoint | None, *,
-                 every: int = 1, partial_file: Path | None = None,
+                 every: int = 1, min_interval: float = 0.0, partial_file: Path | None = None,
                  resume_hint: str = "rerun with resume=True to continue") -> None:
         self.writer = writer
         self.checkpoint_file = Path(checkpoint_file)
         self.checkpoint = checkpoint
         self.every = every
+        self.min_interval = float(min_interval)
         self.partial_file = partial_file
         self.resume_hint = resume_hint
         self.saved_frames = None if checkpoint is None else checkpoint.frames
+        self._saved_at = time.monotonic()
+        self._pending: LoopCheckpoint | None = None
 
     def save(self, loop_checkpoint: LoopCheckpoint) -> None:
         """Make the frames so far durable, then commit ``loop_checkpoint`` (which counts them); only at
         every ``every``-th frame (a resume drops the frames written after the last checkpoint).
+
+        With ``min_interval`` > 0, a checkpoint less than that many seconds of wall time after the last
+        committed one is held instead (the latest one), and committed by :meth:`interrupt` (a Ctrl-C, a
+        failed write): an interruption keeps every frame written, and only a kill or a crash of the
+        machine loses up to ``min_interval`` of computing (a resume redoes it, bitwise). The first
+        frame's checkpoint is always committed.
 
         Raises:
             WriteError: the checkpoint could not be written (the previous one is kept).
         """
         if loop_checkpoint.frames % self.every:
             return
+        if self.saved_frames is not None and time.monotonic() - self._saved_at < self.min_interval:
+            # The loop hands out fresh tensors, but a held checkpoint must not see a later change.
+            self._pending = copy.deepcopy(loop_checkpoint)
+            return
+        self._commit(loop_checkpoint)
+
+    def _commit(self, loop_checkpoint: LoopCheckpoint) -> None:
+        self._pending = None
         self.writer.sync()
         try:
             loop_checkpoint.save(self.checkpoint_file)
@@ -93,6 +112,7 @@ class ResumableOutput(Generic[W]):
             reason, number = _why_not_written(self.checkpoint_file, exc)
             raise WriteError(f"could not write the checkpoint {self.checkpoint_file}: {reason}", number) from exc
         self.saved_frames = loop_checkpoint.frames
+        self._saved_at = time.monotonic()
 
     def finish(self) -> None:
         """Commit the output atomically and delete the checkpoint."""
@@ -101,12 +121,21 @@ class ResumableOutput(Generic[W]):
 
     def discard(self) -> None:
         """Delete the partial output and the checkpoint."""
+        self._pending = None
         self.writer.abort()
         self.checkpoint_file.unlink(missing_ok=True)
 
     def interrupt(self) -> bool:
         """Keep the partial output for a resume if a checkpoint counts its frames (else discard both);
-        whether it was kept."""
+        whether it was kept. A checkpoint held back by ``min_interval`` is committed first where it can
+        be (else the last committed one stays)."""
+        pending, self._pending = self._pending, None
+        if pending is not None and (self.partial_file is None or self.partial_file.exists()):
+            try:
+                self._commit(pending)
+            except (OSError, RuntimeError) as exc:  # no room, or the writer is gone: the last committed one stands
+                logger.info("the checkpoint of frame %d was not written (%s); the one of frame %s stands",
+                            pending.frames - 1, exc, None if self.saved_frames is None else self.saved_frames - 1)
         if self.checkpoint_file.exists() and (self.partial_file is None or self.partial_file.exists()):
             self.writer.suspend()
             return True
@@ -152,7 +181,7 @@ def _why_not_written(path: Path, exc: BaseException) -> tuple[str, int | None]:
 
 def open_resumable(checkpoint_file: Path, *, resume: bool, has_partial: bool, create: Callable[[], W],
                    reopen: Callable[[int], W], device: torch.device | str | None = None,
-                   what: str = "output", every: int = 1, partial_file: Path | None = None,
+                   what: str = "output", every: int = 1, min_interval: float = 0.0, partial_file: Path | None = None,
                    resume_hint: str = "rerun with resume=True to continue") -> ResumableOutput[W]:
     """A new output, or with ``resume`` the interrupted one (its partial file and checkpoint both present).
 
@@ -165,6 +194,8 @@ def open_resumable(checkpoint_file: Path, *, resume: bool, has_partial: bool, cr
         device: where the checkpoint's tensors go (the scene's device).
         what: the output's name in messages.
         every: checkpoint at every ``every``-th frame only.
+        min_interval: commit a checkpoint at most every this many seconds of wall time, holding the
+            latest one in between (committed at an interruption; ``ResumableOutput.save``).
         partial_file: the writer's partial file (kept by an interruption only while it exists).
         resume_hint: how to continue, in the message of a failed write ("rerun with resume=True ...").
 
@@ -192,21 +223,23 @@ def open_resumable(checkpoint_file: Path, *, resume: bool, has_partial: bool, cr
                 raise
             logger.info("resuming %s at t = %.6g s (step %d, frame %d)", what, checkpoint.state.time,
                         checkpoint.step, checkpoint.frames)
-            return ResumableOutput(writer, checkpoint_file, checkpoint, every=every, partial_file=partial_file,
-                                   resume_hint=resume_hint)
+            return ResumableOutput(writer, checkpoint_file, checkpoint, every=every, min_interval=min_interval,
+                                   partial_file=partial_file, resume_hint=resume_hint)
         missing = " and ".join(name for name, present in (("partial file", has_partial),
                                                           (str(checkpoint_file), checkpoint_file.exists()))
                                if not present)
         logger.info("nothing to resume (no %s): starting %s from t = 0", missing, what)
     # A stale checkpoint must never be paired with the new partial file.
     checkpoint_file.unlink(missing_ok=True)
-    return ResumableOutput(create(), checkpoint_file, None, every=every, partial_file=partial_file,
-                           resume_hint=resume_hint)
+    return ResumableOutput(create(), checkpoint_file, None, every=every, min_interval=min_interval,
+                           partial_file=partial_file, resume_hint=resume_hint)
 
 
 def open_run_file(out: str | os.PathLike[str], *, particle_type: torch.Tensor, config: dict, resume: bool,
-                  device: torch.device | str | None = None, dtype=np.float32) -> ResumableOutput[RunFileWriter]:
-    """The resumable run file at ``out`` (``RunFileWriter``), checkpoint at :func:`checkpoint_path`.
+                  device: torch.device | str | None = None, dtype=np.float32,
+                  checkpoint_interval: float = 0.0) -> ResumableOutput[RunFileWriter]:
+    """The resumable run file at ``out`` (``RunFileWriter``), checkpoint at :func:`checkpoint_path`,
+    committed at most every ``checkpoint_interval`` seconds of wall time (``ResumableOutput.save``).
 
     Raises:
         ValueError: resuming a partial file written with another config (naming the keys), a damaged one,
@@ -219,7 +252,7 @@ def open_run_file(out: str | os.PathLike[str], *, particle_type: torch.Tensor, c
         reopen=lambda frames: RunFileWriter.reopen(out, particle_type=particle_type, config=config,
                                                    num_frames=frames),
         device=device, what=f"run file {partial_path(out)}", partial_file=partial_path(out),
-        resume_hint="rerun the same command with --resume (resume=True) to continue")
+        min_interval=checkpoint_interval, resume_hint="rerun the same command with --resume (resume=True) to continue")
 
 
 class OutputExists(ValueError):
