@@ -35,17 +35,20 @@ class PairIndexCache:
     """Structures derived from a pair list's index tensors alone, built on first use.
 
     The receivers' CSR rows (``row_pointer``, ``None`` until built, ``False`` when the receivers are
-    not sorted), the senders as CSR column indices and the receivers' incidence matrix. Every
+    not sorted), the senders as CSR column indices, the receivers' incidence matrix and the pairs'
+    fluid flags of one particle-kind mask (``fluid_flags``). Every
     re-evaluation of the same lists shares the cache, so a Verlet list builds it once per rebuild.
     Never compared or printed.
     """
 
-    __slots__ = ("row_pointer", "sender_columns", "row_sum_matrix")
+    __slots__ = ("row_pointer", "sender_columns", "row_sum_matrix", "fluid_flags")
 
     def __init__(self) -> None:
         self.row_pointer: Tensor | bool | None = None
         self.sender_columns: Tensor | None = None
         self.row_sum_matrix: Tensor | None = None
+        # (is_fluid, its _version, receiver's flag [E], sender's flag [E]): torchsph.eisph.particle_walls
+        self.fluid_flags: tuple | None = None
 
 
 def row_pointer_dtype(num_pairs: int, num_particles: int) -> torch.dtype:

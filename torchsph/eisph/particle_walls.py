@@ -13,7 +13,7 @@ from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.sph.operators import PairGeometry, rowwise_dot
 from torchsph.sph.scatter import sum_over_neighbours
 
-__all__ = ["WallState", "adami_wall_state", "wall_fluid_pairs", "ramped_wall_velocity"]
+__all__ = ["WallState", "adami_wall_state", "wall_fluid_pairs", "pair_fluid_flags", "ramped_wall_velocity"]
 
 
 @dataclass(frozen=True)
@@ -91,10 +91,26 @@ def adami_wall_state(
 _ROWS_FROM_PAIRS = 100_000
 
 
+def pair_fluid_flags(pairs: NeighbourPairs, is_fluid: Tensor) -> tuple[Tensor, Tensor]:
+    """``([E], [E])`` bool: whether each pair's receiver, and its sender, is a fluid particle.
+
+    Made once per pair list and ``is_fluid`` tensor (unchanged since) and kept with the list's index
+    cache: the walls' pressure and the wall contact of a step read the same flags."""
+    if torch.compiler.is_compiling():
+        return gather_rows(is_fluid, pairs.receiver), gather_rows(is_fluid, pairs.sender)
+    cached = pairs.index_cache.fluid_flags
+    if cached is not None and cached[0] is is_fluid and cached[1] == is_fluid._version:
+        return cached[2], cached[3]
+    flags = gather_rows(is_fluid, pairs.receiver), gather_rows(is_fluid, pairs.sender)
+    pairs.index_cache.fluid_flags = (is_fluid, is_fluid._version, *flags)
+    return flags
+
+
 def _wall_fluid_mask(pairs: NeighbourPairs, is_fluid: Tensor) -> Tensor:
     """``[E]`` bool: the pair's receiver is a wall particle and its sender a fluid one."""
     # False < True: one comparison for the negation and the conjunction.
-    return gather_rows(is_fluid, pairs.receiver) < gather_rows(is_fluid, pairs.sender)
+    receiver_fluid, sender_fluid = pair_fluid_flags(pairs, is_fluid)
+    return receiver_fluid < sender_fluid
 
 
 def wall_fluid_pairs(pairs: NeighbourPairs, is_fluid: Tensor) -> Tensor:

@@ -31,6 +31,7 @@ import torch
 from torch import Tensor
 
 from torchsph.backend import gather_rows, true_indices, where_rows
+from torchsph.eisph.particle_walls import pair_fluid_flags
 from torchsph.neighbours.pairs import NeighbourPairs
 from torchsph.particles.state import ParticleState
 
@@ -81,7 +82,8 @@ def wall_contact(state: ParticleState, pairs: NeighbourPairs, distance: float, *
         travel = where_rows(fluid, _offset(pairs, x_end, previous_position), 0.0)
     travel_length = torch.linalg.vector_norm(travel, dim=-1)
     receiver, sender = pairs.receiver, pairs.sender
-    fluid_wall = gather_rows(fluid, receiver) > gather_rows(fluid, sender)  # fluid receiver, wall sender
+    receiver_fluid, sender_fluid = pair_fluid_flags(pairs, fluid)
+    fluid_wall = receiver_fluid > sender_fluid  # fluid receiver, wall sender
     if not torch.compiler.is_compiling():
         # Only the fluid-wall pairs that the path can bring within reach (a small subset of the list).
         idx = true_indices(fluid_wall)

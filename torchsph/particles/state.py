@@ -113,8 +113,17 @@ class ParticleState:
 
     @property
     def is_fluid(self) -> Tensor:
-        """``[N]`` bool."""
-        return self.kind == int(ParticleKind.FLUID)
+        """``[N]`` bool (read-only by convention: the mask is made once per ``kind`` tensor and shared
+        by the states ``replace`` derives with the same ``kind``)."""
+        if torch.compiler.is_compiling():
+            return self.kind == int(ParticleKind.FLUID)
+        cached = self.__dict__.get("_fluid_mask")
+        kind = self.kind
+        if cached is not None and cached[0] is kind and cached[1] == kind._version:
+            return cached[2]
+        mask = kind == int(ParticleKind.FLUID)
+        object.__setattr__(self, "_fluid_mask", (kind, kind._version, mask))
+        return mask
 
     @property
     def is_wall(self) -> Tensor:
@@ -130,7 +139,15 @@ class ParticleState:
 
     def replace(self, **changes) -> "ParticleState":
         """A copy with some fields replaced (the dataclass is frozen)."""
-        return dataclasses.replace(self, **changes)
+        state = dataclasses.replace(self, **changes)
+        cached = self.__dict__.get("_fluid_mask")
+        if cached is not None and state.kind is cached[0]:
+            object.__setattr__(state, "_fluid_mask", cached)
+        return state
+
+    def __getstate__(self) -> dict:
+        # The cached fluid mask is derived data: not pickled.
+        return {k: v for k, v in self.__dict__.items() if k != "_fluid_mask"}
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> "ParticleState":
         """Move every tensor to ``device``; convert the float fields only to ``dtype``."""
