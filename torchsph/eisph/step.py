@@ -262,7 +262,7 @@ class EISPHStep(nn.Module):
                                                                 state.batch))
         # Under torch.compile the wall pass always runs (no wall particle: it adds zeros), since
         # branching on tensor data would break the graph.
-        has_walls = torch.compiler.is_compiling() or not bool(fluid.all())
+        has_walls = torch.compiler.is_compiling() or not state.all_fluid
         # Density is reset to rho_0 every step: volumes are m / rho_0.
         density0 = (torch.full_like(state.mass, rho0) if not isinstance(rho0, Tensor)
                     else rho0.expand_as(state.mass))

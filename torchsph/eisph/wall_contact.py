@@ -73,7 +73,7 @@ def wall_contact(state: ParticleState, pairs: NeighbourPairs, distance: float, *
         iterations: Jacobi passes of the projection after each move.
     """
     fluid = state.is_fluid
-    if not torch.compiler.is_compiling() and bool(fluid.all()):
+    if not torch.compiler.is_compiling() and state.all_fluid:
         return state  # no wall particles (periodic boxes, map walls)
     x_end = state.position
     if previous_position is None:

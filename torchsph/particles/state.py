@@ -126,6 +126,18 @@ class ParticleState:
         return mask
 
     @property
+    def all_fluid(self) -> bool:
+        """Whether every particle is a fluid one (no wall particle); one host sync per ``kind`` tensor."""
+        if torch.compiler.is_compiling():
+            return bool(self.is_fluid.all())
+        mask = self.is_fluid
+        cached = self.__dict__["_fluid_mask"]
+        if len(cached) == 3:
+            cached = (*cached, bool(mask.all()))
+            object.__setattr__(self, "_fluid_mask", cached)
+        return cached[3]
+
+    @property
     def is_wall(self) -> Tensor:
         """``[N]`` bool: fixed and moving walls."""
         return self.kind != int(ParticleKind.FLUID)
