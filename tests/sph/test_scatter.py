@@ -141,3 +141,24 @@ def test_weighted_senders_is_sum_weighted_senders_for_each_value(dtype, columns)
     expected = torch.zeros_like(traced).index_add(0, pairs.sender, (weight if not columns else weight[:, None])
                                                   .expand(pairs.num_pairs, *columns))
     torch.testing.assert_close(traced.grad, expected)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("columns", [(), (3,)])
+def test_weighted_senders_plus_is_the_sum_plus_the_product(dtype, columns):
+    """``product(values, plus=b)`` is ``b + product(values)``, bitwise, on either path (the CSR path
+    adds ``b`` in its matrix-vector product); with a derivative to trace, both inputs get theirs."""
+    pairs = _cloud(dtype=dtype)
+    g = torch.Generator().manual_seed(5)
+    weight = torch.randn(pairs.num_pairs, generator=g, dtype=dtype)
+    product = weighted_senders(weight, pairs)
+    for scale in (1.0, 1e-6, 1e6):
+        values = torch.randn(pairs.num_particles, *columns, generator=g, dtype=dtype)
+        plus = scale * torch.randn(pairs.num_particles, *columns, generator=g, dtype=dtype)
+        assert torch.equal(product(values, plus=plus), plus + sum_weighted_senders(weight, values, pairs))
+    assert torch.equal(product(values, plus=None), product(values))
+    traced = torch.randn(pairs.num_particles, *columns, generator=g, dtype=dtype, requires_grad=True)
+    traced_plus = torch.randn(pairs.num_particles, *columns, generator=g, dtype=dtype, requires_grad=True)
+    product(traced, plus=traced_plus).sum().backward()
+    assert torch.equal(traced_plus.grad, torch.ones_like(traced_plus))
+    assert traced.grad is not None

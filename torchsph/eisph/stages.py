@@ -224,7 +224,7 @@ class ExplicitPressure(nn.Module):
         held = torch.where(fluid, 0.0, previous)
         pressure = previous
         for sweep in range(self.config.pressure_sweeps):
-            faded = (source + weighted(pressure)) / safe * fade
+            faded = weighted(pressure, plus=source) / safe * fade
             last = sweep == self.config.pressure_sweeps - 1
             pressure = torch.where(connected, faded, 0.0) if last else torch.where(swept, faded, held)
         return pressure

@@ -79,7 +79,9 @@ def wall_contact(state: ParticleState, pairs: NeighbourPairs, distance: float, *
     if previous_position is None:
         travel = torch.zeros_like(x_end)
     else:
-        travel = where_rows(fluid, _offset(pairs, x_end, previous_position), 0.0)
+        # Only the fluid rows of the travel are read (the receivers of the fluid-wall pairs; a wall row
+        # is never pushed, so never touched), so the walls' rows need no zeroing.
+        travel = _offset(pairs, x_end, previous_position)
     travel_length = torch.linalg.vector_norm(travel, dim=-1)
     receiver, sender = pairs.receiver, pairs.sender
     receiver_fluid, sender_fluid = pair_fluid_flags(pairs, fluid)

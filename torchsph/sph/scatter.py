@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from typing import Callable
 
+import torch
 from torch import Tensor
 
 from torchsph.backend import (gather_rows, receiver_sum, tracks_derivatives, weighted_sender_matrix,
@@ -55,22 +56,30 @@ def sum_weighted_senders(weight_ij: Tensor, values: Tensor, pairs: NeighbourPair
     return sum_over_neighbours(weights * gathered, pairs, values.shape[0])
 
 
-def weighted_senders(weight_ij: Tensor, pairs: NeighbourPairs) -> Callable[[Tensor], Tensor]:
-    """``values -> sum_weighted_senders(weight_ij, values, pairs)`` for the same weights and many values
-    (the sweeps of one Jacobi solve): where the backend serves it, the CSR matrix of the weights is
-    made once (the same products, bitwise); elsewhere each call is ``sum_weighted_senders``."""
+def weighted_senders(weight_ij: Tensor, pairs: NeighbourPairs) -> Callable[..., Tensor]:
+    """``(values, plus=None) -> plus + sum_weighted_senders(weight_ij, values, pairs)`` for the same
+    weights and many values (the sweeps of one Jacobi solve, ``plus`` their source): where the backend
+    serves it, the CSR matrix of the weights is made once and ``plus`` joins its product (the same
+    products and sums, bitwise); elsewhere each call is ``sum_weighted_senders``, then ``plus +``."""
     matrix = None
     if _serves(weight_ij, pairs, pairs.num_particles):
         receiver_row_pointer(pairs)
         matrix = weighted_sender_matrix(weight_ij, pairs.sender, pairs.num_particles, pairs.index_cache)
-    if matrix is None:
-        return lambda values: sum_weighted_senders(weight_ij, values, pairs)
 
-    def product(values: Tensor) -> Tensor:
+    def reference(values: Tensor, plus: Tensor | None = None) -> Tensor:
+        out = sum_weighted_senders(weight_ij, values, pairs)
+        return out if plus is None else plus + out
+
+    if matrix is None:
+        return reference
+
+    def product(values: Tensor, plus: Tensor | None = None) -> Tensor:
         if (values.dtype != weight_ij.dtype or values.device != weight_ij.device
-                or values.shape[0] != pairs.num_particles or tracks_derivatives(values)):
-            return sum_weighted_senders(weight_ij, values, pairs)
-        return matrix @ values
+                or values.shape[0] != pairs.num_particles or tracks_derivatives(values)
+                or (plus is not None and (values.dim() != 1 or plus.shape != values.shape
+                                          or plus.dtype != values.dtype or tracks_derivatives(plus)))):
+            return reference(values, plus)
+        return matrix @ values if plus is None else torch.addmv(plus, matrix, values)
 
     return product
 
