@@ -103,13 +103,23 @@ def wall_contact(state: ParticleState, pairs: NeighbourPairs, distance: float, *
         longest = min(longest, pairs.cutoff) if math.isfinite(longest) else pairs.cutoff
         moves = min(max(1, math.ceil(longest / (0.5 * distance))), MAX_MOVES)
         use = None
+        # The projection runs on the rows of the particles in reach alone (``rows``, the receivers
+        # renumbered into them; the other particles keep their state): each row gets the same pushes
+        # in the same order, so the same values.
+        rows, receiver = torch.unique(receiver, sorted=True, return_inverse=True)
+        in_reach = torch.zeros_like(fluid).index_fill_(0, rows, True)
+        kept = true_indices(gather_rows(in_reach, wall_receiver))
+        wall_receiver = torch.searchsorted(rows, gather_rows(wall_receiver, kept))
+        wall_sender = gather_rows(wall_sender, kept)
+        end, travel, velocity = gather_rows(x_end, rows), gather_rows(travel, rows), gather_rows(state.velocity, rows)
     else:  # a fixed count (no data-dependent loop in a graph): travel up to COMPILED_MOVES r_c / 2
         moves, use = COMPILED_MOVES, fluid_wall
         wall_receiver, wall_sender, wall_use = receiver, sender, fluid_wall
-    n, d = x_end.shape
+        rows, end, velocity = None, x_end, state.velocity
+    n, d = end.shape
     wall_position = gather_rows(x_end, sender)
-    x = x_end - travel
-    pushed = torch.zeros_like(x_end)
+    x = end - travel
+    pushed = torch.zeros_like(end)
     weight = None
     for move in range(moves):
         x = x + travel / moves
@@ -151,10 +161,13 @@ def wall_contact(state: ParticleState, pairs: NeighbourPairs, distance: float, *
     wall_velocity = x.new_zeros((n, d)).index_add(0, receiver, weight.unsqueeze(1) * gather_rows(state.velocity, sender))
     contacts = x.new_zeros(n).index_add(0, receiver, weight)
     wall_velocity = wall_velocity / contacts.clamp_min(1.0).unsqueeze(1)
-    into = ((state.velocity - wall_velocity) * normal).sum(-1).clamp_max(0.0)
-    velocity = where_rows(touched, state.velocity - into.unsqueeze(1) * normal, state.velocity)
+    into = ((velocity - wall_velocity) * normal).sum(-1).clamp_max(0.0)
+    velocity = where_rows(touched, velocity - into.unsqueeze(1) * normal, velocity)
     # Untouched particles keep their positions bitwise (the replayed path only rounds back to them).
-    position = where_rows(touched, x, x_end)
+    position = where_rows(touched, x, end)
+    if rows is not None:
+        velocity = state.velocity.index_copy(0, rows, velocity)
+        position = x_end.index_copy(0, rows, position)
     if pairs.domain is not None:
         position = pairs.domain.wrap(position)
     return state.replace(position=position, velocity=velocity)
