@@ -77,6 +77,44 @@ def test_velocity_into_a_moving_wall_is_dropped_relative_to_the_wall():
     assert _nearest_wall(out) >= R_C * (1 - 1e-3)
 
 
+def _wall_and_particles(moves):
+    """``_wall_and_particle``'s walls with one fluid particle per ``(start, end, velocity)`` of ``moves``."""
+    ys = torch.arange(-10, 11, dtype=torch.float64) * DX
+    walls = torch.stack([torch.cat([torch.full_like(ys, -(k + 0.5) * DX) for k in range(3)]), ys.repeat(3)], dim=1)
+    f = len(moves)
+    position = torch.cat([torch.tensor([end for _, end, _ in moves], dtype=torch.float64), walls])
+    kind = torch.full((position.shape[0],), int(ParticleKind.WALL), dtype=torch.int64)
+    kind[:f] = int(ParticleKind.FLUID)
+    v = torch.zeros_like(position)
+    v[:f] = torch.tensor([u for _, _, u in moves], dtype=torch.float64)
+    state = ParticleState.create(position, mass=DX * DX, density=1.0, velocity=v, kind=kind)
+    previous = position.clone()
+    previous[:f] = torch.tensor([start for start, _, _ in moves], dtype=torch.float64)
+    return state, previous, find_pairs(previous, cutoff=2.6 * DX + 2.0 * DX)
+
+
+def test_each_particle_in_contact_gets_what_it_gets_alone_bitwise():
+    """The projection runs on the rows of the particles in reach only: two particles thrown at the
+    wall far apart along it, one that comes within reach without touching, and one clear of it end
+    bitwise where each ends alone (the same moves) (the wall normal reads the wall particles within 3 r_c, so they do
+    not interact), and the walls keep their state."""
+    # The two thrown ones travel as far (the moves of the replayed path are the longest travel's).
+    moves = [((0.6 * DX, -5 * DX), (-0.9 * DX, -5 * DX), (-3.0, 0.4)),
+             ((1.6 * DX, 5 * DX), (0.1 * DX, 5 * DX), (-1.0, 0.25)),
+             ((1.7 * DX, 0.0), (0.9 * DX, 0.0), (-1.0, 0.0)),
+             ((4.0 * DX, 1 * DX), (4.0 * DX, 1.1 * DX), (0.0, 1.0))]
+    state, previous, pairs = _wall_and_particles(moves)
+    out = wall_contact(state, pairs, R_C, previous_position=previous)
+    f = len(moves)
+    assert torch.equal(out.position[f:], state.position[f:]) and torch.equal(out.velocity[f:], state.velocity[f:])
+    for i, move in enumerate(moves):
+        alone, alone_previous, alone_pairs = _wall_and_particles([move])
+        expected = wall_contact(alone, alone_pairs, R_C, previous_position=alone_previous)
+        assert torch.equal(out.position[i], expected.position[0]) and torch.equal(out.velocity[i], expected.velocity[0])
+    assert not torch.equal(out.position[0], state.position[0]) and not torch.equal(out.position[1], state.position[1])
+    assert torch.equal(out.position[2:f], state.position[2:f])
+
+
 def test_a_particle_clear_of_the_walls_is_left_bitwise_alone():
     state, previous, pairs = _wall_and_particle((1.2 * DX, 0.0), (0.9 * DX, 0.1 * DX), (-1.0, 0.0))
     assert wall_contact(state, pairs, R_C, previous_position=previous) is state
