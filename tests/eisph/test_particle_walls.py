@@ -98,3 +98,22 @@ def test_solver_wall_slip_reaches_the_step_from_a_scene_file(tmp_path):
     assert build_step(build_scene(DamBreakConfig(resolution=8))).config.wall_slip is WallSlip.NO_SLIP
     with pytest.raises(ValueError, match="solver.wall_slip"):
         SolverSettings(wall_slip="partial")
+
+
+def test_pair_fluid_flags_are_the_gathered_kinds_made_once_per_list_and_mask():
+    """The flags are ``is_fluid`` at each pair's receiver and sender; a list's re-evaluations share
+    them, and another mask (or the same one changed in place) gets its own."""
+    from torchsph.neighbours.pairs import find_pairs
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(60, 2, generator=g, dtype=torch.float64)
+    fluid = torch.rand(60, generator=g) < 0.6
+    pairs = find_pairs(x, cutoff=0.3)
+    receiver_fluid, sender_fluid = boundary.pair_fluid_flags(pairs, fluid)
+    assert torch.equal(receiver_fluid, fluid[pairs.receiver]) and torch.equal(sender_fluid, fluid[pairs.sender])
+    again = boundary.pair_fluid_flags(pairs.at(x + 0.0), fluid)
+    assert again[0] is receiver_fluid and again[1] is sender_fluid
+    other = ~fluid
+    assert torch.equal(boundary.pair_fluid_flags(pairs, other)[0], other[pairs.receiver])
+    fluid[:30] = True  # in place
+    assert torch.equal(boundary.pair_fluid_flags(pairs, fluid)[1], fluid[pairs.sender])

@@ -244,3 +244,22 @@ def test_select_and_joined_reject_mismatches() -> None:
         s.joined(s.to(dtype=F32))
     with pytest.raises(ValueError, match="join"):
         s.joined(_state(n=3, d=3))
+
+
+def test_the_fluid_mask_follows_the_kind_tensor():
+    """``is_fluid`` is made once per ``kind`` tensor: the states ``replace`` derives share it, a new
+    ``kind`` (or one changed in place) gets its own, and ``all_fluid`` and a pickled copy agree."""
+    import pickle
+
+    kind = torch.tensor([int(ParticleKind.FLUID), int(ParticleKind.WALL), int(ParticleKind.FLUID)])
+    state = ParticleState.create(torch.zeros(3, 2, dtype=torch.float64), mass=1.0, density=1.0, kind=kind)
+    mask = state.is_fluid
+    assert mask.tolist() == [True, False, True] and state.is_fluid is mask and not state.all_fluid
+    moved = state.replace(position=torch.ones(3, 2, dtype=torch.float64))
+    assert moved.is_fluid is mask and not moved.all_fluid
+    fluid_only = state.replace(kind=torch.zeros_like(state.kind) + int(ParticleKind.FLUID))
+    assert fluid_only.is_fluid.all() and fluid_only.all_fluid
+    state.kind[1] = int(ParticleKind.FLUID)  # in place: the next read sees it
+    assert state.is_fluid.all() and state.all_fluid and not mask.all()
+    copy = pickle.loads(pickle.dumps(state))
+    assert "_fluid_mask" not in copy.__dict__ and copy.all_fluid and torch.equal(copy.is_fluid, state.is_fluid)
