@@ -100,7 +100,10 @@ class VerletList:
 def _largest_below(radius: float, dtype: torch.dtype) -> Tensor:
     """The largest ``s`` of ``dtype`` below ``radius``: ``dist <= s`` is ``dist < radius`` (a 0-d CPU
     tensor; cached, do not modify)."""
-    return torch.nextafter(torch.tensor(radius, dtype=dtype), torch.tensor(-math.inf, dtype=dtype))
+    # On the CPU explicitly: a 0-d CPU tensor meets tensors of any device, and a cached one made under a
+    # torch.device context would otherwise live on that context's device.
+    return torch.nextafter(torch.tensor(radius, dtype=dtype, device="cpu"),
+                           torch.tensor(-math.inf, dtype=dtype, device="cpu"))
 
 
 def _kept_index_cache(listed: NeighbourPairs, keep: Tensor) -> PairIndexCache:
