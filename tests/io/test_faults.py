@@ -109,6 +109,9 @@ def test_killed_and_interrupted_at_seeded_points_the_resumed_run_is_the_straight
             argv = _argv(out, *(["--resume"] if index else []))
             done = interrupt_when(argv, lambda: frames_of() >= target, sig, delay=delays[index])
             if not done.landed or out.exists():  # it ended, or committed, before the signal came
+                # a run that ended on its own ended cleanly, never by an error
+                assert done.landed or done.returncode == 0, \
+                    f"the run failed before its kill point: {done.stderr[-600:]}"
                 break
             exercised.append((signal.Signals(sig).name, target, frames_of()))  # frames_of: what the kill left
             if sig == signal.SIGINT:
