@@ -132,7 +132,8 @@ def wall_fluid_pairs(pairs: NeighbourPairs, is_fluid: Tensor) -> Tensor:
     # Each wall's row start, minus the pairs listed before it, repeated over its row: + arange.
     first = start - (torch.cumsum(count, 0) - count)
     idx = torch.repeat_interleave(first, count, output_size=total) + torch.arange(total, device=first.device)
-    return gather_rows(idx, true_indices(gather_rows(is_fluid, gather_rows(pairs.sender, idx))))
+    sender_fluid = pair_fluid_flags(pairs, is_fluid)[1]  # the flags the wall contact reads too
+    return gather_rows(idx, true_indices(gather_rows(sender_fluid, idx)))
 
 
 def ramped_wall_velocity(velocity: Tensor, is_fluid: Tensor, time: float | Tensor, ramp_time: float,
